@@ -1,0 +1,25 @@
+//! # routerlt-core — the RouteRLT runtime contract
+//!
+//! Algorithm 1 of the RouteRLT paper as a library a robot stack embeds at control rate: the controller bank 𝒞,
+//! action chunks, the action-boundary manager ([`ActionQueue`]), the three-phase [`Stabilizer`], the causal
+//! [`LatentWindow`], the traits every pluggable part implements ([`Generalist`], [`Specialist`],
+//! [`PhaseSelector`], [`Env`]), [`Runtime::step`], the JSON-lines [`EpisodeTrace`] and the metrics the paper
+//! reports.
+//!
+//! This crate has no ML framework and no physics: models, simulators and remote bridges depend on it, never the
+//! reverse.
+#![warn(missing_docs)]
+
+mod chunk;
+mod controller;
+mod env;
+mod policy;
+
+pub use chunk::ActionChunk;
+pub use controller::ControllerId;
+pub use env::{
+    CameraSpec, Env, EnvError, EnvSpec, Image, Observation, ResetOptions, StageFlags, Step, StepInfo, check_action,
+};
+pub use policy::{
+    ControllerError, Encoding, Generalist, GeneralistSpec, PhaseSelector, PrefixTokens, SelectorInput, Specialist,
+};

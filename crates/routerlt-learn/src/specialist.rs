@@ -1,0 +1,1 @@
+//! specialist (in progress)

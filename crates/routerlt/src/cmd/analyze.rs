@@ -1,0 +1,10 @@
+//! `routerlt analyze --traces …`: routing analysis from episode traces.
+
+/// Arguments of this command.
+#[derive(clap::Args, Debug)]
+pub struct Args {}
+
+/// Run the command.
+pub fn run(_args: Args) -> anyhow::Result<()> {
+    anyhow::bail!("this stage is not built yet")
+}

@@ -1,0 +1,17 @@
+//! `routerlt bench …`: known-answer checks and throughput figures.
+
+use super::bench_pendulum;
+
+/// Benchmarks.
+#[derive(clap::Subcommand, Debug)]
+pub enum Cmd {
+    /// Train the specialist learner on Pendulum-v1 and report the evaluation return.
+    Pendulum(bench_pendulum::Args),
+}
+
+/// Run the benchmark.
+pub fn run(cmd: Cmd) -> anyhow::Result<()> {
+    match cmd {
+        Cmd::Pendulum(a) => bench_pendulum::run(a),
+    }
+}

@@ -1,0 +1,10 @@
+//! `routerlt eval --method …`: evaluate a method on held-out episodes.
+
+/// Arguments of this command.
+#[derive(clap::Args, Debug)]
+pub struct Args {}
+
+/// Run the command.
+pub fn run(_args: Args) -> anyhow::Result<()> {
+    anyhow::bail!("this stage is not built yet")
+}

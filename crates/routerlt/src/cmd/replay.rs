@@ -1,0 +1,10 @@
+//! `routerlt replay`: replay a JSON-lines action sequence in an env.
+
+/// Arguments of this command.
+#[derive(clap::Args, Debug)]
+pub struct Args {}
+
+/// Run the command.
+pub fn run(_args: Args) -> anyhow::Result<()> {
+    anyhow::bail!("this stage is not built yet")
+}

@@ -1,0 +1,10 @@
+//! `routerlt stabilize --params ETA.json`: replay posteriors through a stabilizer.
+
+/// Arguments of this command.
+#[derive(clap::Args, Debug)]
+pub struct Args {}
+
+/// Run the command.
+pub fn run(_args: Args) -> anyhow::Result<()> {
+    anyhow::bail!("this stage is not built yet")
+}

@@ -1,0 +1,10 @@
+//! `routerlt train router`: stage 4, phase selector + stabilizer grid search.
+
+/// Arguments of this command.
+#[derive(clap::Args, Debug)]
+pub struct Args {}
+
+/// Run the command.
+pub fn run(_args: Args) -> anyhow::Result<()> {
+    anyhow::bail!("this stage is not built yet")
+}

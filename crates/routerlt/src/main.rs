@@ -1,0 +1,69 @@
+//! `routerlt`: train, route, evaluate and report RouteRLT on the embedded benchmark (and, through the bridge,
+//! on real LIBERO / SmolVLA).
+
+mod cmd;
+
+use clap::{Parser, Subcommand};
+use std::process::ExitCode;
+
+/// RouteRLT: learn when and which RL specialist should control a VLA policy.
+#[derive(Parser)]
+#[command(name = "routerlt", version, about)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Quick end-to-end run on the embedded pick-place benchmark (the README's main command).
+    Demo(cmd::demo::Args),
+    /// Replay logged router posteriors (JSON lines on stdin) through a stabilizer η.
+    Stabilize(cmd::stabilize::Args),
+    /// Inspect the embedded environments (render a frame, …).
+    #[command(subcommand)]
+    Env(cmd::env::Cmd),
+    /// Replay a JSON-lines action sequence in an env and print one JSON line per step.
+    Replay(cmd::replay::Args),
+    /// Collect scripted expert demonstrations into a LeRobotDataset v3.0 directory.
+    Demos(cmd::demos::Args),
+    /// Training stages 1–4.
+    #[command(subcommand)]
+    Train(cmd::train::Cmd),
+    /// Collect data under privileged routing (routing labels).
+    #[command(subcommand)]
+    Collect(cmd::collect::Cmd),
+    /// Evaluate a method on held-out episodes.
+    Eval(cmd::eval::Args),
+    /// Routing analysis from episode traces.
+    Analyze(cmd::analyze::Args),
+    /// Run the paper's experiment end to end (all stages, every baseline, report).
+    Reproduce(cmd::reproduce::Args),
+    /// Benchmarks with known answers or throughput figures.
+    #[command(subcommand)]
+    Bench(cmd::bench::Cmd),
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::Demo(a) => cmd::demo::run(a),
+        Command::Stabilize(a) => cmd::stabilize::run(a),
+        Command::Env(c) => cmd::env::run(c),
+        Command::Replay(a) => cmd::replay::run(a),
+        Command::Demos(a) => cmd::demos::run(a),
+        Command::Train(c) => cmd::train::run(c),
+        Command::Collect(c) => cmd::collect::run(c),
+        Command::Eval(a) => cmd::eval::run(a),
+        Command::Analyze(a) => cmd::analyze::run(a),
+        Command::Reproduce(a) => cmd::reproduce::run(a),
+        Command::Bench(c) => cmd::bench::run(c),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            if e.downcast_ref::<cmd::UsageError>().is_some() { ExitCode::from(2) } else { ExitCode::FAILURE }
+        }
+    }
+}
