@@ -1,1 +1,94 @@
-//! placeholder
+//! # routerlt-sim — the embedded benchmark
+//!
+//! Pure-Rust analogues of the paper's two experiments (§V) plus a known-answer control task, all behind
+//! [`routerlt_core::Env`]:
+//!
+//! - `pick-place` — LIBERO-Object analogue: a parallel-jaw gripper picks one of several grocery objects and places
+//!   it in a basket (rapier3d, mm-scale contacts, physical friction grasp).
+//! - `cable-insertion` — Trossen analogue: pick a connector, carry it to a fixture, seat it in a port with 1 mm
+//!   clearance, retract.
+//! - `pendulum` — gymnasium `Pendulum-v1`, exactly.
+//!
+//! Every env also carries a privileged scripted expert ([`SimEnv::expert_action`]) used to record demonstrations.
+#![warn(missing_docs)]
+
+pub mod pendulum;
+
+use routerlt_core::{ControllerId, Env, Observation, StepInfo};
+
+/// The env names [`make_env`] accepts.
+pub const TASKS: &[&str] = &["pick-place", "cable-insertion", "pendulum"];
+
+/// Configuration shared by the embedded envs.
+#[derive(Clone, Debug, PartialEq)]
+pub struct SimConfig {
+    /// Camera width and height in pixels (both cameras are square). Default 64.
+    pub image_size: u32,
+    /// σ of the scripted expert's Gaussian action noise, in normalized action units. Default 0.
+    pub expert_noise: f32,
+    /// Whether `step`/`reset` render the cameras. `false` leaves [`Observation::images`] empty, for physics-only
+    /// benchmarks and state-based tests. Default `true`.
+    pub render: bool,
+}
+
+impl Default for SimConfig {
+    fn default() -> Self {
+        Self { image_size: 64, expert_noise: 0.0, render: true }
+    }
+}
+
+/// Why an env could not be built.
+#[derive(Debug, thiserror::Error, PartialEq, Eq)]
+pub enum SimError {
+    /// The name is not one of [`TASKS`].
+    #[error("unknown env {0:?}; known envs: {known}", known = TASKS.join(", "))]
+    UnknownEnv(String),
+    /// A configuration field is out of range.
+    #[error("bad sim config: {0}")]
+    BadConfig(String),
+}
+
+/// An embedded env with a privileged scripted expert.
+pub trait SimEnv: Env + Send {
+    /// The scripted expert's action for the current state: reads privileged simulator state, is smooth over time
+    /// (so it chunks well) and adds Gaussian noise of σ = [`SimConfig::expert_noise`].
+    fn expert_action(&mut self) -> Vec<f32>;
+}
+
+/// Build an embedded env by name (one of [`TASKS`]).
+pub fn make_env(name: &str, cfg: &SimConfig) -> Result<Box<dyn SimEnv>, SimError> {
+    if cfg.image_size == 0 || cfg.image_size > 1024 {
+        return Err(SimError::BadConfig(format!("image_size must be in 1..=1024, got {}", cfg.image_size)));
+    }
+    if !cfg.expert_noise.is_finite() || cfg.expert_noise < 0.0 {
+        return Err(SimError::BadConfig(format!("expert_noise must be finite and ≥ 0, got {}", cfg.expert_noise)));
+    }
+    match name {
+        "pendulum" => Ok(Box::new(pendulum::Pendulum::new(cfg))),
+        _ => Err(SimError::UnknownEnv(name.to_string())),
+    }
+}
+
+/// Cable-insertion oracle — the paper's scripted end-effector-height rule: which controller owns control now.
+///
+/// Below the pickup height while the connector is not yet held → π_1; below the insertion height while it is held
+/// and not yet seated → π_2; otherwise the generalist. `obs.proprio[2]` is the end-effector height (m).
+pub fn height_rule_controller(obs: &Observation, info: &StepInfo) -> ControllerId {
+    let Some(&z) = obs.proprio.get(2) else { return ControllerId::GENERALIST };
+    let z = z as f64;
+    if !info.stages.picked && z < cable::PICKUP_HEIGHT {
+        ControllerId::specialist(0)
+    } else if info.stages.picked && !info.stages.inserted && z < cable::INSERTION_HEIGHT {
+        ControllerId::specialist(1)
+    } else {
+        ControllerId::GENERALIST
+    }
+}
+
+/// Cable-insertion constants (the rest of the task lands with the env).
+pub mod cable {
+    /// End-effector height (m) under which an un-held connector is in its pickup phase.
+    pub const PICKUP_HEIGHT: f64 = 0.06;
+    /// End-effector height (m) under which a held connector is in its insertion phase.
+    pub const INSERTION_HEIGHT: f64 = 0.12;
+}
