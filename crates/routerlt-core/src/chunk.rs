@@ -16,7 +16,7 @@ impl ActionChunk {
     /// A chunk from row-major data. Returns `None` if `data.len()` is not a multiple of `action_dim` or
     /// `action_dim == 0`.
     pub fn new(action_dim: usize, data: Vec<f32>) -> Option<Self> {
-        (action_dim > 0 && data.len() % action_dim == 0).then_some(Self { action_dim, data })
+        (action_dim > 0 && data.len().is_multiple_of(action_dim)).then_some(Self { action_dim, data })
     }
 
     /// An empty chunk of the given action dimension (buffer to be filled with [`Self::set_rows`]).

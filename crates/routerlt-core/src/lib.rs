@@ -3,7 +3,7 @@
 //! Algorithm 1 of the RouteRLT paper as a library a robot stack embeds at control rate: the controller bank 𝒞,
 //! action chunks, the action-boundary manager ([`ActionQueue`]), the three-phase [`Stabilizer`], the causal
 //! [`LatentWindow`], the traits every pluggable part implements ([`Generalist`], [`Specialist`],
-//! [`PhaseSelector`], [`Env`]), [`Runtime::step`], the JSON-lines [`EpisodeTrace`] and the metrics the paper
+//! [`PhaseSelector`], [`Env`]), [`Runtime::step`], the JSON-lines [`EpisodeTrace`] and the [`metrics`] the paper
 //! reports.
 //!
 //! This crate has no ML framework and no physics: models, simulators and remote bridges depend on it, never the
@@ -13,7 +13,15 @@
 mod chunk;
 mod controller;
 mod env;
+pub mod metrics;
 mod policy;
+mod queue;
+mod rollout;
+mod runtime;
+mod selectors;
+mod stabilizer;
+mod trace;
+mod window;
 
 pub use chunk::ActionChunk;
 pub use controller::ControllerId;
@@ -23,3 +31,10 @@ pub use env::{
 pub use policy::{
     ControllerError, Encoding, Generalist, GeneralistSpec, PhaseSelector, PrefixTokens, SelectorInput, Specialist,
 };
+pub use queue::{ActionQueue, Provenance, ProvenanceViolation};
+pub use rollout::{EpisodeSummary, RolloutError, StepContext, run_episode};
+pub use runtime::{ConfigError, Controllers, Faults, Runtime, RuntimeConfig, RuntimeError, StepOutput};
+pub use selectors::{ConstantSelector, PrivilegedSelector, ReferenceSpecialist, RuleSelector};
+pub use stabilizer::{InvalidParams, Phase, Stabilizer, StabilizerParams};
+pub use trace::{EpisodeTrace, PosteriorRecord, ProvenanceReport, TraceRecord};
+pub use window::{LatentWindow, WindowError, validate_window, window_source_steps};

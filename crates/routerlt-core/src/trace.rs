@@ -1,0 +1,191 @@
+//! Episode traces: one JSON line per executed step (DESIGN §5), and the provenance check anyone can run on them.
+
+use crate::{ControllerId, Phase, StepOutput};
+use serde::{Deserialize, Serialize};
+use std::io::{self, BufRead, Write};
+
+/// p_t as recorded: the specialist probability (binary) or the full posterior (multi).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(untagged)]
+pub enum PosteriorRecord {
+    /// Binary bank: p_t = P(π_1).
+    Binary(f32),
+    /// Multi-specialist bank: [p_VLA, p_1, …, p_M].
+    Multi(Vec<f32>),
+}
+
+impl PosteriorRecord {
+    /// From a posterior over 𝒞. Non-finite values are written as JSON `null` by serde_json, so they are
+    /// replaced by NaN-free sentinels: -1 marks "no valid posterior".
+    pub fn from_posterior(p: &[f32]) -> Self {
+        let clean = |v: f32| if v.is_finite() { v } else { -1.0 };
+        if p.len() == 2 { Self::Binary(clean(p[1])) } else { Self::Multi(p.iter().map(|&v| clean(v)).collect()) }
+    }
+}
+
+/// One executed step.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct TraceRecord {
+    /// Episode index within the evaluation.
+    pub episode: u64,
+    /// Control step t.
+    pub t: u64,
+    /// c_t (0 = VLA).
+    pub controller: ControllerId,
+    /// ψ_t: "PRE" | "ACTIVE" | "POST".
+    pub phase: String,
+    /// p_t of the latest decision.
+    pub p: PosteriorRecord,
+    /// Whether t was a router decision.
+    pub decision: bool,
+    /// Provenance: the plan the action came from.
+    pub plan_id: u64,
+    /// Provenance: the plan's controller.
+    pub plan_controller: ControllerId,
+    /// Provenance: the step the plan was queued at.
+    pub plan_created_at: u64,
+    /// Provenance: the action's index within its plan.
+    pub action_index: u32,
+    /// Whether the plan is a fault fallback.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub fallback: bool,
+    /// a_t as executed.
+    pub action: Vec<f32>,
+    /// r_t.
+    pub reward: f32,
+    /// terminated || truncated after this step.
+    pub done: bool,
+    /// y_t's name where the env provides it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub privileged_phase: Option<String>,
+    /// Fault events of this step.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub faults: Vec<String>,
+}
+
+impl TraceRecord {
+    /// Build a record from a runtime step and the env's response.
+    pub fn new(
+        episode: u64,
+        out: &StepOutput,
+        posterior: &[f32],
+        action: &[f32],
+        reward: f32,
+        done: bool,
+        privileged_phase: Option<String>,
+    ) -> Self {
+        Self {
+            episode,
+            t: out.t,
+            controller: out.controller,
+            phase: out.phase.as_str().to_string(),
+            p: PosteriorRecord::from_posterior(posterior),
+            decision: out.decision,
+            plan_id: out.provenance.plan_id,
+            plan_controller: out.provenance.controller,
+            plan_created_at: out.provenance.created_at,
+            action_index: out.provenance.index,
+            fallback: out.provenance.fallback,
+            action: action.to_vec(),
+            reward,
+            done,
+            privileged_phase,
+            faults: out.faults.names().map(String::from).collect(),
+        }
+    }
+
+    /// The stabilizer phase as an enum (ACTIVE carries the controller).
+    pub fn phase(&self) -> Option<Phase> {
+        match self.phase.as_str() {
+            "PRE" => Some(Phase::Pre),
+            "ACTIVE" => Some(Phase::Active(self.controller)),
+            "POST" => Some(Phase::Post),
+            _ => None,
+        }
+    }
+}
+
+/// The trace of one or more episodes.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct EpisodeTrace {
+    /// Records in execution order.
+    pub records: Vec<TraceRecord>,
+}
+
+/// Result of checking a trace's provenance.
+#[derive(Clone, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct ProvenanceReport {
+    /// Episodes checked.
+    pub episodes_checked: u64,
+    /// Steps checked.
+    pub steps_checked: u64,
+    /// Human-readable violations (empty when clean).
+    pub violations: Vec<String>,
+}
+
+impl EpisodeTrace {
+    /// Append a record.
+    pub fn push(&mut self, r: TraceRecord) {
+        self.records.push(r);
+    }
+
+    /// Write JSON lines.
+    pub fn write_jsonl(&self, w: &mut dyn Write) -> io::Result<()> {
+        for r in &self.records {
+            serde_json::to_writer(&mut *w, r)?;
+            w.write_all(b"\n")?;
+        }
+        Ok(())
+    }
+
+    /// Read JSON lines; the error names the line.
+    pub fn read_jsonl(r: &mut dyn BufRead) -> Result<Self, String> {
+        let mut records = Vec::new();
+        for (i, line) in r.lines().enumerate() {
+            let line = line.map_err(|e| format!("line {}: {e}", i + 1))?;
+            if line.trim().is_empty() {
+                continue;
+            }
+            records.push(serde_json::from_str(&line).map_err(|e| format!("line {}: {e}", i + 1))?);
+        }
+        Ok(Self { records })
+    }
+
+    /// Verify from the trace alone that no executed action came from a superseded plan or an inactive
+    /// controller: within an episode plan ids only grow, a plan's actions execute consecutively from index 0
+    /// starting at its creation step, and the plan's controller is the step's owner (unless a flagged fallback).
+    pub fn verify_provenance(&self) -> ProvenanceReport {
+        let mut rep = ProvenanceReport::default();
+        let mut prev: Option<&TraceRecord> = None;
+        for r in &self.records {
+            let new_episode = prev.is_none_or(|p| p.episode != r.episode);
+            if new_episode {
+                rep.episodes_checked += 1;
+            }
+            rep.steps_checked += 1;
+            let mut bad = |msg: String| rep.violations.push(format!("episode {} t {}: {msg}", r.episode, r.t));
+            if r.plan_controller != r.controller && !r.fallback {
+                bad(format!("action of {} executed while {} owns control", r.plan_controller, r.controller));
+            }
+            let continues = !new_episode && prev.is_some_and(|p| p.plan_id == r.plan_id);
+            if continues {
+                let p = prev.expect("checked");
+                if r.action_index != p.action_index + 1 || r.t != p.t + 1 {
+                    bad(format!("plan {} resumed out of order", r.plan_id));
+                }
+            } else {
+                if !new_episode && prev.is_some_and(|p| r.plan_id <= p.plan_id) {
+                    bad(format!("plan {} executed after a newer plan", r.plan_id));
+                }
+                if r.action_index != 0 || r.plan_created_at != r.t {
+                    bad(format!(
+                        "plan {} starts at index {} (created at {}, executed at {})",
+                        r.plan_id, r.action_index, r.plan_created_at, r.t
+                    ));
+                }
+            }
+            prev = Some(r);
+        }
+        rep
+    }
+}
