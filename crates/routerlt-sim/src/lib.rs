@@ -12,7 +12,12 @@
 //! Every env also carries a privileged scripted expert ([`SimEnv::expert_action`]) used to record demonstrations.
 #![warn(missing_docs)]
 
+pub mod gripper;
+pub mod manip;
 pub mod pendulum;
+pub mod pick_place;
+pub mod render;
+pub mod world;
 
 use routerlt_core::{ControllerId, Env, Observation, StepInfo};
 
@@ -65,6 +70,7 @@ pub fn make_env(name: &str, cfg: &SimConfig) -> Result<Box<dyn SimEnv>, SimError
     }
     match name {
         "pendulum" => Ok(Box::new(pendulum::Pendulum::new(cfg))),
+        "pick-place" => Ok(Box::new(pick_place::PickPlace::new(cfg))),
         _ => Err(SimError::UnknownEnv(name.to_string())),
     }
 }

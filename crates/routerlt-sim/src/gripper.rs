@@ -1,0 +1,210 @@
+//! The parallel-jaw gripper: a kinematic palm driven by 7-D delta actions and two *dynamic* fingers on prismatic
+//! force motors. A grasp holds only through contact and Coulomb friction — there is no weld on command.
+
+use crate::world::{self, GRIPPER, SUBSTEPS, Shape, World};
+use rapier3d::prelude::*;
+
+/// Geometry and drive of a gripper (per task: the opening is sized to the objects, so grasps need mm precision).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct GripperParams {
+    /// Maximum half-opening: distance of each finger's inner face from the centre line (m).
+    pub max_half_open: f32,
+    /// Finger thickness along the closing axis (m).
+    pub finger_thickness: f32,
+    /// Finger width across the closing axis (m).
+    pub finger_width: f32,
+    /// Finger length (m).
+    pub finger_length: f32,
+    /// Height of the tool centre point above the finger tips (m).
+    pub tcp_above_tips: f32,
+    /// Maximum squeeze force per finger (N).
+    pub max_force: f32,
+    /// Translation per control step at |action| = 1 (m).
+    pub dpos_scale: f32,
+    /// Rotation per control step at |action| = 1 (rad).
+    pub drot_scale: f32,
+    /// Workspace lower corner for the TCP (m).
+    pub ws_low: Vector,
+    /// Workspace upper corner for the TCP (m).
+    pub ws_high: Vector,
+}
+
+/// A gripper living in a [`World`].
+pub struct Gripper {
+    /// Parameters.
+    pub p: GripperParams,
+    /// Kinematic palm; its origin is the tool centre point (TCP).
+    pub palm: RigidBodyHandle,
+    /// Fingers: index 0 on the palm's −x side, 1 on +x.
+    pub fingers: [RigidBodyHandle; 2],
+    /// Finger colliders.
+    pub finger_colliders: [ColliderHandle; 2],
+    joints: [ImpulseJointHandle; 2],
+    /// Palm pose the current control step moves towards.
+    target: Pose,
+    start: Pose,
+}
+
+const FINGER_COLOR: [f32; 3] = [0.15, 0.15, 0.17];
+const PALM_COLOR: [f32; 3] = [0.55, 0.56, 0.6];
+/// Pad friction (rubber).
+const FINGER_FRICTION: f32 = 1.2;
+/// Motor stiffness (N/m) and damping (N·s/m) of the finger position drive.
+const MOTOR_K: f32 = 3000.0;
+const MOTOR_C: f32 = 40.0;
+
+impl Gripper {
+    /// Build the gripper with its TCP at `tcp` (fingers open).
+    pub fn new(w: &mut World, p: GripperParams, tcp: Pose) -> Self {
+        let palm_hz = 0.008;
+        let finger_top = p.finger_length - p.tcp_above_tips;
+        let palm_local = Pose::translation(0.0, 0.0, finger_top + palm_hz);
+        let palm_half = Vector::new(p.max_half_open + p.finger_thickness, p.finger_width / 2.0, palm_hz);
+        let (palm, _) = w.add(
+            RigidBodyBuilder::kinematic_position_based().pose(tcp),
+            Shape::Cuboid(palm_half),
+            palm_local,
+            GRIPPER,
+            0.5,
+            1000.0,
+            PALM_COLOR,
+        );
+        let zc = finger_top - p.finger_length / 2.0;
+        let half = Vector::new(p.finger_thickness / 2.0, p.finger_width / 2.0, p.finger_length / 2.0);
+        let mut fingers = [palm; 2];
+        let mut fcs = [ColliderHandle::invalid(); 2];
+        let mut joints = [ImpulseJointHandle::invalid(); 2];
+        for (i, sign) in [-1.0f32, 1.0].into_iter().enumerate() {
+            let d = p.max_half_open + p.finger_thickness / 2.0;
+            let local = Pose::translation(sign * d, 0.0, zc);
+            let (f, c) = w.add(
+                RigidBodyBuilder::dynamic()
+                    .pose(tcp * local)
+                    .can_sleep(false)
+                    .angular_damping(2.0)
+                    .ccd_enabled(true),
+                Shape::Cuboid(half),
+                Pose::IDENTITY,
+                GRIPPER,
+                FINGER_FRICTION,
+                // ~0.1 kg per finger: a lighter finger driven at `max_force` crosses a box wall within one substep.
+                0.1 / (p.finger_thickness * p.finger_width * p.finger_length),
+                FINGER_COLOR,
+            );
+            let lo = p.finger_thickness / 2.0;
+            let hi = p.max_half_open + p.finger_thickness / 2.0;
+            let joint = PrismaticJointBuilder::new(Vector::new(sign, 0.0, 0.0))
+                .local_anchor1(Vector::new(0.0, 0.0, zc))
+                .local_anchor2(Vector::ZERO)
+                .limits([lo, hi])
+                .motor_model(MotorModel::ForceBased)
+                .motor_position(hi, MOTOR_K, MOTOR_C)
+                .motor_max_force(p.max_force)
+                .contacts_enabled(false);
+            joints[i] = w.phys.impulse_joints.insert(palm, f, joint, true);
+            fingers[i] = f;
+            fcs[i] = c;
+        }
+        Self { p, palm, fingers, finger_colliders: fcs, joints, target: tcp, start: tcp }
+    }
+
+    /// TCP pose.
+    pub fn tcp(&self, w: &World) -> Pose {
+        w.pose(self.palm)
+    }
+
+    /// Half-opening of each finger: distance of its inner face from the palm centre line (m).
+    pub fn finger_openings(&self, w: &World) -> [f32; 2] {
+        let palm = self.tcp(w);
+        let mut out = [0.0; 2];
+        for (i, sign) in [-1.0f32, 1.0].into_iter().enumerate() {
+            let local = palm.inverse_transform_point(w.pose(self.fingers[i]).translation);
+            out[i] = sign * local.x - self.p.finger_thickness / 2.0;
+        }
+        out
+    }
+
+    /// Apply a clamped 7-D action: set the palm's target pose for this control step and the finger drive.
+    /// The gripper component maps −1 → fully open, +1 → fully closed (squeezing at `max_force`).
+    pub fn command(&mut self, w: &mut World, a: &[f32; 7]) {
+        let cur = self.tcp(w);
+        let dpos = Vector::new(a[0], a[1], a[2]) * self.p.dpos_scale;
+        let drot = Vector::new(a[3], a[4], a[5]) * self.p.drot_scale;
+        let t = (cur.translation + dpos).clamp(self.p.ws_low, self.p.ws_high);
+        let r = (Rotation::from_scaled_axis(drot) * cur.rotation).normalize();
+        self.start = cur;
+        self.target = Pose::from_parts(t, r);
+        let open = self.p.max_half_open * (1.0 - a[6]) / 2.0;
+        let d = open + self.p.finger_thickness / 2.0;
+        for j in self.joints {
+            if let Some(joint) = w.phys.impulse_joints.get_mut(j, true) {
+                joint.data.set_motor_position(JointAxis::LinX, d, MOTOR_K, MOTOR_C);
+            }
+        }
+    }
+
+    /// Set the palm's kinematic target for substep `k` (1-based) of the control step: a straight interpolation,
+    /// so the palm sweeps rather than jumps.
+    pub fn drive(&self, w: &mut World, k: usize) {
+        let s = k as f32 / SUBSTEPS as f32;
+        let pose = Pose::from_parts(
+            self.start.translation.lerp(self.target.translation, s),
+            self.start.rotation.slerp(self.target.rotation, s),
+        );
+        w.phys.bodies[self.palm].set_next_kinematic_position(pose);
+    }
+
+    /// Teleport the palm, and the fingers with it, to `tcp` (no sweep); velocities zeroed. Used only to construct
+    /// reset and phase-entry states. Returns the rigid transform applied.
+    pub fn teleport(&mut self, w: &mut World, tcp: Pose, carry: &[RigidBodyHandle]) -> Pose {
+        let delta = tcp * self.tcp(w).inverse();
+        for &h in [self.palm].iter().chain(self.fingers.iter()).chain(carry) {
+            let b = &mut w.phys.bodies[h];
+            let np = delta * *b.position();
+            b.set_position(np, true);
+            b.set_linvel(Vector::ZERO, true);
+            b.set_angvel(Vector::ZERO, true);
+        }
+        w.phys.bodies[self.palm].set_next_kinematic_position(tcp);
+        self.start = tcp;
+        self.target = tcp;
+        delta
+    }
+
+    /// 8-D proprioception: TCP position (3), axis-angle of the palm rotation (3), finger openings (2).
+    pub fn proprio(&self, w: &World) -> Vec<f32> {
+        let tcp = self.tcp(w);
+        let aa = tcp.rotation.to_scaled_axis();
+        let o = self.finger_openings(w);
+        vec![tcp.translation.x, tcp.translation.y, tcp.translation.z, aa.x, aa.y, aa.z, o[0], o[1]]
+    }
+
+    /// Whether both fingers touch collider `c`.
+    pub fn pinches(&self, w: &World, c: ColliderHandle) -> bool {
+        self.finger_colliders.iter().all(|&f| w.touching(f, c))
+    }
+
+    /// Whether either finger touches collider `c`.
+    pub fn touches(&self, w: &World, c: ColliderHandle) -> bool {
+        self.finger_colliders.iter().any(|&f| w.touching(f, c))
+    }
+
+    /// Yaw of the palm.
+    pub fn yaw(&self, w: &World) -> f32 {
+        world::yaw_of(self.tcp(w).rotation)
+    }
+}
+
+/// Parse and clamp a 7-D manipulation action: returns the clamped action and whether anything was clamped.
+/// Out-of-range components are clamped to [−1, 1] (documented behaviour); length and finiteness are checked by
+/// the caller through [`routerlt_core::check_action`].
+pub fn clamp7(a: &[f32]) -> ([f32; 7], bool) {
+    let mut out = [0.0; 7];
+    let mut clamped = false;
+    for (o, &x) in out.iter_mut().zip(a) {
+        let c = x.clamp(-1.0, 1.0);
+        clamped |= c != x;
+        *o = c;
+    }
+    (out, clamped)
+}

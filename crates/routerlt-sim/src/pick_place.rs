@@ -1,0 +1,520 @@
+//! `pick-place`, the LIBERO-Object analogue: pick up the named grocery item and place it in the basket.
+//!
+//! The gripper opens to 70 mm and every item is 56–62 mm across its grasp axis, so a grasp tolerates only 4–7 mm
+//! of lateral error (and a few degrees of yaw for boxes): a finger that lands on the item cannot close around it.
+//! Approach and transport, by contrast, tolerate centimetres. That asymmetry is physical, not scripted.
+
+use crate::gripper::{Gripper, GripperParams};
+use crate::manip::{self, add_noise, hdist, move_to};
+use crate::render::Renderer;
+use crate::world::{OBJECTS, Shape, World, nearest_mod, yaw_of};
+use crate::{SimConfig, SimEnv};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rapier3d::prelude::*;
+use routerlt_core::{Env, EnvError, EnvSpec, Observation, ResetOptions, StageFlags, Step, StepInfo};
+
+/// A grocery item of the LIBERO-Object list.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Item {
+    /// Name as in the instruction.
+    pub name: &'static str,
+    /// Shape (boxes are oriented so local x is the grasp axis, the narrower side).
+    pub shape: Shape,
+    /// Colour.
+    pub color: [f32; 3],
+}
+
+impl Item {
+    /// Half-height (m).
+    pub fn half_height(&self) -> f32 {
+        match self.shape {
+            Shape::Cuboid(h) => h.z,
+            Shape::Cylinder(_, hh) => hh,
+        }
+    }
+    /// Half-width across the grasp axis (m).
+    pub fn grasp_half_width(&self) -> f32 {
+        match self.shape {
+            Shape::Cuboid(h) => h.x,
+            Shape::Cylinder(r, _) => r,
+        }
+    }
+    /// Yaw symmetry period of the grasp (π for boxes, π/2 for square cartons, 0 = any for cylinders).
+    pub fn yaw_period(&self) -> f32 {
+        match self.shape {
+            Shape::Cuboid(h) if (h.x - h.y).abs() < 1e-6 => std::f32::consts::FRAC_PI_2,
+            Shape::Cuboid(_) => std::f32::consts::PI,
+            Shape::Cylinder(..) => 0.0,
+        }
+    }
+}
+
+const fn cyl(name: &'static str, r: f32, hh: f32, color: [f32; 3]) -> Item {
+    Item { name, shape: Shape::Cylinder(r, hh), color }
+}
+const fn cuboid(name: &'static str, hx: f32, hy: f32, hz: f32, color: [f32; 3]) -> Item {
+    Item { name, shape: Shape::Cuboid(Vector::new(hx, hy, hz)), color }
+}
+
+/// The LIBERO-Object items, with sizes chosen so each is 56–62 mm across its grasp axis.
+pub const ITEMS: [Item; 10] = [
+    cyl("alphabet soup", 0.031, 0.045, [0.78, 0.12, 0.1]),
+    cuboid("cream cheese", 0.029, 0.045, 0.022, [0.25, 0.45, 0.9]),
+    cyl("salad dressing", 0.028, 0.065, [0.3, 0.7, 0.25]),
+    cyl("bbq sauce", 0.03, 0.06, [0.35, 0.18, 0.08]),
+    cyl("ketchup", 0.029, 0.06, [0.95, 0.25, 0.2]),
+    cyl("tomato sauce", 0.03, 0.04, [0.9, 0.45, 0.1]),
+    cuboid("butter", 0.028, 0.055, 0.02, [0.98, 0.88, 0.3]),
+    cuboid("milk", 0.031, 0.031, 0.07, [0.95, 0.95, 0.95]),
+    cuboid("chocolate pudding", 0.03, 0.042, 0.028, [0.45, 0.28, 0.15]),
+    cuboid("orange juice", 0.031, 0.031, 0.07, [1.0, 0.6, 0.05]),
+];
+
+/// Privileged phases, in order.
+pub const PHASES: [&str; 4] = ["approach", "pickup", "transport", "place"];
+/// Horizon in control steps.
+pub const MAX_STEPS: u32 = 300;
+/// Number of items on the table each episode.
+pub const NUM_ITEMS: usize = 3;
+/// Lift (m) above rest that, while pinched, counts as "picked".
+pub const PICK_LIFT: f32 = 0.05;
+
+/// Control steps without a two-finger contact after which the item no longer counts as held.
+const HOLD_GAP: u32 = 3;
+
+const BASKET_INNER: f32 = 0.085;
+const BASKET_WALL_H: f32 = 0.06;
+const BASKET_FLOOR: f32 = 0.006;
+const WALL_T: f32 = 0.008;
+
+/// The gripper of pick-place: 70 mm maximum opening.
+pub fn gripper_params() -> GripperParams {
+    GripperParams {
+        max_half_open: 0.035,
+        finger_thickness: 0.008,
+        finger_width: 0.02,
+        finger_length: 0.05,
+        tcp_above_tips: 0.01,
+        max_force: 15.0,
+        dpos_scale: 0.01,
+        drot_scale: 0.1,
+        ws_low: Vector::new(-0.35, -0.35, 0.0115),
+        ws_high: Vector::new(0.35, 0.4, 0.35),
+    }
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Mode {
+    Approach,
+    Descend,
+    Close(u8),
+    Lift,
+    Transport,
+    Lower,
+    Release(u8),
+    Retreat,
+}
+
+struct Scene {
+    world: World,
+    gripper: Gripper,
+    /// Bodies and colliders of the items; index 0 is the target.
+    items: Vec<(Item, RigidBodyHandle, ColliderHandle)>,
+    basket: Vector,
+    rest_z: f32,
+}
+
+/// The pick-place env.
+pub struct PickPlace {
+    cfg: SimConfig,
+    spec: EnvSpec,
+    scene: Option<Scene>,
+    renderer: Renderer,
+    instruction: String,
+    t: u32,
+    running: bool,
+    noise_rng: ChaCha8Rng,
+    mode: Mode,
+    /// Control steps since both fingers last touched the target: contact manifolds flicker for a substep now and
+    /// then under a steady squeeze, so "held" tolerates a short gap.
+    since_pinch: u32,
+    /// Target height relative to the TCP when the expert started lifting (detects a dropped item).
+    grasp_offset: f32,
+}
+
+impl PickPlace {
+    /// A pick-place env (call `reset` before `step`).
+    pub fn new(cfg: &SimConfig) -> Self {
+        Self {
+            cfg: cfg.clone(),
+            spec: manip::manip_spec("pick-place", cfg, &PHASES, &["pickup"], MAX_STEPS),
+            scene: None,
+            renderer: Renderer::default(),
+            instruction: String::new(),
+            t: 0,
+            running: false,
+            noise_rng: ChaCha8Rng::seed_from_u64(0),
+            mode: Mode::Approach,
+            since_pinch: u32::MAX,
+            grasp_offset: 0.0,
+        }
+    }
+
+    /// The target item of the current episode.
+    pub fn target(&self) -> Option<Item> {
+        self.scene.as_ref().map(|s| s.items[0].0)
+    }
+
+    /// Pose of the target item (privileged).
+    pub fn target_pose(&self) -> Option<Pose> {
+        self.scene.as_ref().map(|s| s.world.pose(s.items[0].1))
+    }
+
+    /// Place the open gripper above the target at grasp height offset by `offset` (m, in the palm frame: x is the
+    /// closing axis), aligned with the target's grasp axis. For precision tests and isolated evaluation.
+    pub fn place_gripper_at_grasp(&mut self, offset: [f32; 2], height_above_grasp: f32) -> Result<(), EnvError> {
+        let s = self.scene.as_mut().ok_or(EnvError::NotRunning)?;
+        let (item, h, _) = s.items[0];
+        let p = s.world.pose(h);
+        let yaw = yaw_of(p.rotation);
+        let rot = Rotation::from_rotation_z(yaw);
+        let grasp = grasp_z(&item, s.rest_z);
+        let off = rot * Vector::new(offset[0], offset[1], 0.0);
+        let tcp =
+            Pose::from_parts(Vector::new(p.translation.x, p.translation.y, grasp + height_above_grasp) + off, rot);
+        s.gripper.teleport(&mut s.world, tcp, &[]);
+        self.mode = Mode::Descend;
+        Ok(())
+    }
+
+    fn build(&mut self, seed: u64, options: &ResetOptions) -> Result<(), EnvError> {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let target = match &options.task {
+            Some(name) => ITEMS.iter().position(|i| i.name == name).ok_or_else(|| {
+                let known: Vec<_> = ITEMS.iter().map(|i| i.name).collect();
+                EnvError::BadOption(format!(
+                    "task {name:?} is not a LIBERO-Object item; known: {}",
+                    known.join(", ")
+                ))
+            })?,
+            None => rng.random_range(0..ITEMS.len()),
+        };
+        let mut chosen = vec![target];
+        while chosen.len() < NUM_ITEMS {
+            let k = rng.random_range(0..ITEMS.len());
+            if !chosen.contains(&k) {
+                chosen.push(k);
+            }
+        }
+        let mut w = World::new();
+        w.fixed_box(Vector::new(0.0, 0.0, -0.02), Vector::new(0.45, 0.45, 0.02), 0.6, [0.62, 0.46, 0.3]);
+        let basket = Vector::new(rng.random_range(-0.08..0.08), 0.2, 0.0);
+        let wall_c = [0.55, 0.35, 0.65];
+        w.fixed_box(
+            basket + Vector::new(0.0, 0.0, BASKET_FLOOR / 2.0),
+            Vector::new(BASKET_INNER + WALL_T, BASKET_INNER + WALL_T, BASKET_FLOOR / 2.0),
+            0.6,
+            [0.42, 0.26, 0.5],
+        );
+        let off = BASKET_INNER + WALL_T / 2.0;
+        let hz = BASKET_WALL_H / 2.0;
+        for (dx, dy, hx, hy) in [
+            (off, 0.0, WALL_T / 2.0, BASKET_INNER + WALL_T),
+            (-off, 0.0, WALL_T / 2.0, BASKET_INNER + WALL_T),
+            (0.0, off, BASKET_INNER, WALL_T / 2.0),
+            (0.0, -off, BASKET_INNER, WALL_T / 2.0),
+        ] {
+            w.fixed_box(basket + Vector::new(dx, dy, hz), Vector::new(hx, hy, hz), 0.6, wall_c);
+        }
+        let mut placed: Vec<Vector> = Vec::new();
+        let mut items = Vec::new();
+        for &k in &chosen {
+            let item = ITEMS[k];
+            let mut pos;
+            let mut tries = 0;
+            loop {
+                pos = Vector::new(rng.random_range(-0.17..0.17), rng.random_range(-0.2..0.04), 0.0);
+                tries += 1;
+                if placed.iter().all(|p| hdist(*p, pos) > 0.135) || tries > 200 {
+                    break;
+                }
+            }
+            placed.push(pos);
+            let yaw = rng.random_range(-std::f32::consts::PI..std::f32::consts::PI);
+            let body = RigidBodyBuilder::dynamic()
+                .pose(Pose::from_parts(
+                    Vector::new(pos.x, pos.y, item.half_height()),
+                    Rotation::from_rotation_z(yaw),
+                ))
+                .angular_damping(0.5);
+            let (h, c) = w.add(body, item.shape, Pose::IDENTITY, OBJECTS, 0.9, 500.0, item.color);
+            items.push((item, h, c));
+        }
+        let tcp0 = Vector::new(rng.random_range(-0.03..0.03), rng.random_range(-0.08..-0.02), 0.24);
+        let gripper = Gripper::new(&mut w, gripper_params(), Pose::from_translation(tcp0));
+        // Let contacts settle before the episode starts.
+        for _ in 0..12 {
+            w.substep();
+        }
+        let rest_z = w.pose(items[0].1).translation.z - items[0].0.half_height();
+        self.instruction = format!("pick up the {} and place it in the basket", items[0].0.name);
+        self.scene = Some(Scene { world: w, gripper, items, basket, rest_z });
+        self.mode = Mode::Approach;
+        self.since_pinch = u32::MAX;
+        self.t = 0;
+        self.running = true;
+        Ok(())
+    }
+
+    fn update_pinch(&mut self) {
+        let s = self.scene.as_ref().expect("scene built by reset");
+        if s.gripper.pinches(&s.world, s.items[0].2) {
+            self.since_pinch = 0;
+        } else {
+            self.since_pinch = self.since_pinch.saturating_add(1);
+        }
+    }
+
+    fn flags_and_phase(&self) -> (StageFlags, u32, bool) {
+        let s = self.scene.as_ref().expect("scene built by reset");
+        let (item, h, c) = s.items[0];
+        let p = s.world.pose(h).translation;
+        let bottom_now = p.z - item.half_height();
+        let lifted = bottom_now - s.rest_z;
+        let held = self.since_pinch <= HOLD_GAP;
+        let _ = c;
+        let picked = held && lifted >= PICK_LIFT;
+        let inside =
+            (p.x - s.basket.x).abs() < BASKET_INNER - 0.005 && (p.y - s.basket.y).abs() < BASKET_INNER - 0.005;
+        let speed = s.world.phys.bodies[h].linvel().length();
+        let success = inside && bottom_now < BASKET_FLOOR + 0.03 && !s.gripper.touches(&s.world, c) && speed < 0.05;
+        let tcp = s.gripper.tcp(&s.world).translation;
+        let over_basket =
+            (p.x - s.basket.x).abs() < BASKET_INNER + 0.04 && (p.y - s.basket.y).abs() < BASKET_INNER + 0.04;
+        let phase = if success || (!held && inside) {
+            3
+        } else if picked {
+            if over_basket { 3 } else { 2 }
+        } else if hdist(tcp, p) < 0.03 && tcp.z < p.z + item.half_height() + 0.04 {
+            1
+        } else {
+            0
+        };
+        let fell = p.z < -0.05;
+        (StageFlags { picked, at_fixture: false, inserted: false, success }, phase, fell)
+    }
+
+    fn info(&self, clamped: bool) -> StepInfo {
+        let (stages, phase, _) = self.flags_and_phase();
+        StepInfo { privileged_phase: Some(phase), stages, state: None, action_clamped: clamped }
+    }
+
+    fn observation(&mut self) -> Observation {
+        let s = self.scene.as_ref().expect("scene built by reset");
+        manip::observe(&self.cfg, &mut self.renderer, &s.world, &s.gripper, self.t, &self.instruction)
+    }
+
+    /// The noise-free expert action (advances the expert's mode machine).
+    fn expert_clean(&mut self) -> [f32; 7] {
+        let Some(s) = self.scene.as_ref() else { return [0.0; 7] };
+        let (w, g) = (&s.world, &s.gripper);
+        let (item, h, c) = s.items[0];
+        let p = w.pose(h);
+        let tcp = g.tcp(w).translation;
+        let yaw_now = g.yaw(w);
+        let yaw_t = match item.yaw_period() {
+            0.0 => yaw_now,
+            per => nearest_mod(yaw_of(p.rotation), yaw_now, per),
+        };
+        let grasp = grasp_z(&item, s.rest_z);
+        let top = s.rest_z + 2.0 * item.half_height();
+        let above = Vector::new(p.translation.x, p.translation.y, (grasp + 0.05).max(top + 0.025));
+        let carry_z = 0.11 + grasp - s.rest_z;
+        let rel = p.translation.z - tcp.z;
+        let held = g.pinches(w, c) || (hdist(tcp, p.translation) < 0.03 && (rel - self.grasp_offset).abs() < 0.015);
+        let basket_above = Vector::new(s.basket.x, s.basket.y, carry_z);
+        let lost = !held && matches!(self.mode, Mode::Lift | Mode::Transport | Mode::Lower);
+        if lost {
+            self.mode = Mode::Approach;
+        }
+        let (a, next) = match self.mode {
+            Mode::Approach => {
+                // Climb first when low, so the fingers never sweep through other items.
+                let target = if hdist(tcp, above) > 0.02 && tcp.z < above.z - 0.01 {
+                    Vector::new(tcp.x, tcp.y, above.z + 0.03)
+                } else {
+                    above
+                };
+                let a = move_to(w, g, target, yaw_t, -1.0, 0.7);
+                let ok =
+                    hdist(tcp, above) < 0.0015 && (tcp.z - above.z).abs() < 0.01 && (yaw_t - yaw_now).abs() < 0.02;
+                (a, if ok { Mode::Descend } else { Mode::Approach })
+            }
+            Mode::Descend => {
+                let target = Vector::new(p.translation.x, p.translation.y, grasp);
+                let a = move_to(w, g, target, yaw_t, -1.0, 0.6);
+                (a, if (tcp.z - grasp).abs() < 0.002 { Mode::Close(0) } else { Mode::Descend })
+            }
+            Mode::Close(n) => {
+                let a = move_to(w, g, tcp, yaw_now, 1.0, 0.6);
+                self.grasp_offset = p.translation.z - tcp.z;
+                (a, if n >= 5 { Mode::Lift } else { Mode::Close(n + 1) })
+            }
+            Mode::Lift => {
+                let a = move_to(w, g, Vector::new(tcp.x, tcp.y, carry_z), yaw_now, 1.0, 0.7);
+                (a, if (tcp.z - carry_z).abs() < 0.01 { Mode::Transport } else { Mode::Lift })
+            }
+            Mode::Transport => {
+                let a = move_to(w, g, basket_above, yaw_now, 1.0, 0.7);
+                (a, if hdist(tcp, basket_above) < 0.008 { Mode::Lower } else { Mode::Transport })
+            }
+            Mode::Lower => {
+                let z = BASKET_FLOOR + 0.012 + grasp - s.rest_z;
+                let a = move_to(w, g, Vector::new(s.basket.x, s.basket.y, z), yaw_now, 1.0, 0.6);
+                (a, if (tcp.z - z).abs() < 0.004 { Mode::Release(0) } else { Mode::Lower })
+            }
+            Mode::Release(n) => {
+                let a = move_to(w, g, tcp, yaw_now, -1.0, 0.6);
+                (a, if n >= 5 { Mode::Retreat } else { Mode::Release(n + 1) })
+            }
+            Mode::Retreat => (move_to(w, g, Vector::new(tcp.x, tcp.y, 0.25), yaw_now, -1.0, 0.7), Mode::Retreat),
+        };
+        self.mode = next;
+        a
+    }
+
+    fn run_expert_until_phase(&mut self, phase: u32) -> Result<(), EnvError> {
+        let render = std::mem::replace(&mut self.cfg.render, false);
+        let mut out =
+            Err(EnvError::Backend(format!("the scripted expert did not reach phase {:?}", PHASES[phase as usize])));
+        for _ in 0..MAX_STEPS {
+            if self.flags_and_phase().1 == phase {
+                out = Ok(());
+                break;
+            }
+            let a = self.expert_clean();
+            let s = self.scene.as_mut().expect("scene built by reset");
+            manip::apply_action(&self.spec, &mut s.world, &mut s.gripper, &a)?;
+            self.update_pinch();
+        }
+        self.cfg.render = render;
+        out
+    }
+}
+
+/// TCP height for a grasp of `item` resting at `rest_z`: low on the item, keeping the tips off the table and the
+/// palm (40 mm above the TCP) clear of a tall item's top.
+fn grasp_z(item: &Item, rest_z: f32) -> f32 {
+    let top = rest_z + 2.0 * item.half_height();
+    (rest_z + item.half_height().min(0.03)).max(0.016).max(top - 0.034)
+}
+
+impl Env for PickPlace {
+    fn spec(&self) -> &EnvSpec {
+        &self.spec
+    }
+
+    fn reset(&mut self, seed: u64, options: &ResetOptions) -> Result<(Observation, StepInfo), EnvError> {
+        if let Some(p) = &options.protocol {
+            return Err(EnvError::BadOption(format!("protocol {p:?}: pick-place has no protocols")));
+        }
+        if options.init_state.is_some() {
+            return Err(EnvError::BadOption("init_state: pick-place has no low-dimensional state".into()));
+        }
+        self.build(seed, options)?;
+        self.noise_rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5eed_0f_e4be47);
+        match options.entry_state.as_deref() {
+            None => {}
+            Some("pickup") => {
+                self.run_expert_until_phase(1)?;
+                // Standardized pickup entry: the expert's pre-grasp pose, perturbed so the specialist must align.
+                let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0xe4_7e_55);
+                let s = self.scene.as_mut().expect("built");
+                let tcp = s.gripper.tcp(&s.world);
+                let d = Vector::new(rng.random_range(-0.004..0.004), rng.random_range(-0.004..0.004), 0.0);
+                let r = Rotation::from_rotation_z(rng.random_range(-0.05..0.05)) * tcp.rotation;
+                s.gripper.teleport(&mut s.world, Pose::from_parts(tcp.translation + d, r), &[]);
+                self.t = 0;
+            }
+            Some(e) => {
+                return Err(EnvError::BadOption(format!("entry_state {e:?}: pick-place supports \"pickup\"")));
+            }
+        }
+        let obs = self.observation();
+        Ok((obs, self.info(false)))
+    }
+
+    fn step(&mut self, action: &[f32]) -> Result<Step, EnvError> {
+        if !self.running {
+            return Err(EnvError::NotRunning);
+        }
+        let s = self.scene.as_mut().ok_or(EnvError::NotRunning)?;
+        let clamped = manip::apply_action(&self.spec, &mut s.world, &mut s.gripper, action)?;
+        self.t += 1;
+        self.update_pinch();
+        let (stages, phase, fell) = self.flags_and_phase();
+        let terminated = stages.success || fell;
+        let truncated = !terminated && self.t >= MAX_STEPS;
+        if terminated || truncated {
+            self.running = false;
+        }
+        let observation = self.observation();
+        Ok(Step {
+            observation,
+            reward: if stages.success { 1.0 } else { 0.0 },
+            terminated,
+            truncated,
+            info: StepInfo { privileged_phase: Some(phase), stages, state: None, action_clamped: clamped },
+        })
+    }
+}
+
+impl SimEnv for PickPlace {
+    fn expert_action(&mut self) -> Vec<f32> {
+        let a = self.expert_clean();
+        add_noise(a, self.cfg.expert_noise, &mut self.noise_rng)
+    }
+}
+
+/// Read access for the renderer CLI and tests.
+impl PickPlace {
+    /// The world (privileged).
+    pub fn world(&self) -> Option<&World> {
+        self.scene.as_ref().map(|s| &s.world)
+    }
+}
+
+#[cfg(test)]
+mod debug_tests {
+    use super::*;
+    #[test]
+    #[ignore]
+    fn trace_seed() {
+        let seed: u64 = std::env::var("SEED").ok().and_then(|s| s.parse().ok()).unwrap_or(0);
+        let mut e = PickPlace::new(&SimConfig { render: false, ..Default::default() });
+        e.reset(seed, &ResetOptions::default()).unwrap();
+        for t in 0..140 {
+            let a = e.expert_action();
+            let s = e.step(&a).unwrap();
+            let sc = e.scene.as_ref().unwrap();
+            let p = sc.world.pose(sc.items[0].1);
+            let tcp = sc.gripper.tcp(&sc.world);
+            let f0 = sc.world.pose(sc.gripper.fingers[0]).translation;
+            println!(
+                "t{t} {:?} tcp {:.4?} yaw {:.3} obj {:.4?} oyaw {:.3} fing {:.4?} f0 {:.4?} ph {:?}",
+                e.mode,
+                tcp.translation,
+                yaw_of(tcp.rotation),
+                p.translation,
+                yaw_of(p.rotation),
+                &s.observation.proprio[6..],
+                f0,
+                s.info.privileged_phase
+            );
+            if s.terminated {
+                break;
+            }
+        }
+    }
+}
