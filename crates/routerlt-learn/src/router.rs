@@ -1,1 +1,71 @@
-//! router (in progress)
+//! Stage 4: the latent-space phase router (paper §III "Latent-Space Phase Router", Algorithm 1 "Router fitting").
+//!
+//! * [`window`]: causal windows Z_t = [z_{t-(W-1)Δ}; …; z_t] built from per-episode latent sequences exactly as
+//!   core's `LatentWindow` builds them at deployment.
+//! * [`standardize`]: input standardization fitted on training single latents and stored with the weights.
+//! * [`net`]: f_φ as a burn module (shared Linear(d_z → 64) + ReLU tied across the W positions, concatenation →
+//!   one logit or a |𝒞|-way softmax).
+//! * [`selector`]: the framework-free deploy-time f_φ implementing [`routerlt_core::PhaseSelector`].
+//! * [`fit`]: class-balanced BCE / CE with Adam and early stopping on validation AUPRC.
+//! * [`grid`]: stabilizer selection — replay validation posteriors through every η of a grid.
+//! * [`io`]: `model.safetensors` + `config.json` of a fitted router.
+//! * [`analysis`]: the routing analysis of §V from episode traces.
+//! * [`collect`]: routing-label rollouts under privileged routing with the specialists frozen.
+//! * [`dataset`]: turning routing-dataset rows into train/validation windows.
+//! * [`train`]: stage 4 end to end, producing everything `RUN/router/` holds.
+
+pub mod analysis;
+pub mod collect;
+pub mod dataset;
+pub mod fit;
+pub mod grid;
+pub mod io;
+pub mod net;
+pub mod selector;
+pub mod standardize;
+pub mod train;
+pub mod window;
+
+pub use analysis::{RoutingAnalysis, TraceEpisode, analyze_routing, episodes_from_trace};
+pub use collect::{CollectOptions, collect_routing, split_of};
+pub use dataset::{
+    ROUTING_FORMAT, RoutingMeta, RoutingRow, RoutingSplits, Split, ValLayout, build_splits, read_routing_dataset,
+    write_routing_dataset,
+};
+pub use fit::{
+    EpochStats, FitConfig, FitReport, SelectorKind, WindowedSplit, fit_selector, predict_split, val_auprc,
+};
+pub use grid::{GridConstraints, GridRow, GridSelection, StabilizerGrid, ValEpisode, replay_episode, select_eta};
+pub use io::{ROUTER_KIND, RouterConfig, load_router, save_router};
+pub use net::SelectorNet;
+pub use selector::{LearnedSelector, SelectorWeights};
+pub use standardize::Standardization;
+pub use train::{RouterTrainOptions, TrainedRouter, ValPrediction, train_router};
+pub use window::WindowSpec;
+
+use std::fmt;
+
+/// Everything that can go wrong while fitting, selecting, saving or loading a router. Messages name the file,
+/// field or episode that was wrong.
+#[derive(Debug)]
+pub struct RouterError(pub String);
+
+impl fmt::Display for RouterError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(&self.0)
+    }
+}
+
+impl std::error::Error for RouterError {}
+
+impl From<std::io::Error> for RouterError {
+    fn from(e: std::io::Error) -> Self {
+        Self(e.to_string())
+    }
+}
+
+/// `Err(RouterError(format!(…)))`.
+macro_rules! router_bail {
+    ($($arg:tt)*) => { return Err($crate::router::RouterError(format!($($arg)*))) };
+}
+pub(crate) use router_bail;

@@ -1,0 +1,138 @@
+//! Routing-label collection (paper §III-F, stage 4): rollouts under privileged routing with the specialists
+//! frozen, recording z_t, ȳ_t = g(y_t) and y_t at every step, split into train / validation by episode.
+//!
+//! Generic over core's traits — any [`Env`], [`Generalist`] and [`Specialist`]s — so the same code collects
+//! from the embedded benchmark, a remote LIBERO or scripted stand-ins in tests. The runtime routes with core's
+//! [`PrivilegedSelector`] through the ordinary stabilizer with η = (0.5, 0.5, 1, 1, 0), which follows the one-hot
+//! privileged posterior at every decision: the data are the states the privileged-routed system actually
+//! visits, with its real handoffs.
+//!
+//! z_t is recorded at the steps where the runtime encoded the current observation (every decision, and refills);
+//! at other steps the row's `z` is empty, because the runtime's latest encoding there belongs to an earlier
+//! observation and recording it would mislabel it.
+
+use super::{ROUTING_FORMAT, RouterError, RoutingMeta, RoutingRow, Split, router_bail};
+use routerlt_core::{
+    Controllers, Env, Generalist, PhaseSelector, PrivilegedSelector, ResetOptions, Runtime, RuntimeConfig,
+    Specialist, StabilizerParams, run_episode,
+};
+
+/// What to collect.
+#[derive(Clone, Debug, PartialEq)]
+pub struct CollectOptions {
+    /// Episodes in total.
+    pub episodes: usize,
+    /// Fraction of episodes for validation (at least one of each split).
+    pub val_fraction: f64,
+    /// Episode i is reset with seed `seed + i`.
+    pub seed: u64,
+    /// Reset options of every episode.
+    pub reset: ResetOptions,
+}
+
+/// Which episodes are validation: the last ⌈N · fraction⌉ (at least 1, at most N − 1). Splitting by a contiguous
+/// block of seeds keeps the split a pure function of (N, fraction).
+pub fn split_of(i: usize, episodes: usize, val_fraction: f64) -> Split {
+    let n_val = ((episodes as f64 * val_fraction).ceil() as usize).clamp(1, episodes.saturating_sub(1).max(1));
+    if i + n_val >= episodes { Split::Val } else { Split::Train }
+}
+
+/// Run the rollouts. `runtime` fixes Δ_r, C_VLA, C, W, Δ and the action bounds; its η and M are replaced by the
+/// privileged-routing values. `on_episode` sees (episode index, steps, success) for progress reporting.
+pub fn collect_routing(
+    env: &mut dyn Env,
+    runtime: &RuntimeConfig,
+    generalist: &mut dyn Generalist,
+    specialists: &mut [&mut dyn Specialist],
+    opts: &CollectOptions,
+    on_episode: &mut dyn FnMut(usize, u64, bool),
+) -> Result<(RoutingMeta, Vec<RoutingRow>), RouterError> {
+    let spec = env.spec().clone();
+    if spec.critical_phases.is_empty() {
+        router_bail!("env {} defines no critical phase: there is nothing to route", spec.name);
+    }
+    if specialists.len() != spec.critical_phases.len() {
+        router_bail!(
+            "env {} has {} critical phases ({:?}) but {} specialists were given",
+            spec.name,
+            spec.critical_phases.len(),
+            spec.critical_phases,
+            specialists.len()
+        );
+    }
+    if opts.episodes < 2 {
+        router_bail!("routing collection needs at least 2 episodes (one per split), got {}", opts.episodes);
+    }
+    if !(opts.val_fraction > 0.0 && opts.val_fraction < 1.0) {
+        router_bail!("validation fraction {} must lie strictly between 0 and 1", opts.val_fraction);
+    }
+    let mut cfg = runtime.clone();
+    cfg.eta = StabilizerParams { tau_enter: 0.5, tau_exit: 0.5, d_enter: 1, d_exit: 1, d_occ: 0 };
+    cfg.num_specialists = specialists.len();
+    let d_z = generalist.spec().latent_dim;
+    cfg.latent_dim = d_z;
+    let mut rt = Runtime::new(cfg.clone()).map_err(|e| RouterError(format!("runtime config: {}", e.0)))?;
+    let mut selector = PrivilegedSelector::from_spec(&spec);
+    let mut rows = Vec::new();
+    for i in 0..opts.episodes {
+        let split = split_of(i, opts.episodes, opts.val_fraction);
+        let mut ctl = Controllers {
+            generalist: &mut *generalist,
+            specialists: &mut *specialists,
+            selector: &mut selector as &mut dyn PhaseSelector,
+        };
+        let mut bad: Option<String> = None;
+        let summary = run_episode(env, &mut rt, &mut ctl, opts.seed + i as u64, &opts.reset, &mut |ctx| {
+            let t = ctx.output.t;
+            let fresh = ctx.encoding.t == t && ctx.encoding.z.len() == d_z;
+            if ctx.output.decision && !fresh && bad.is_none() {
+                bad = Some(format!("episode {i} step {t}: the runtime made a decision without encoding o_t"));
+            }
+            let phase = ctx.info.privileged_phase;
+            rows.push(RoutingRow {
+                episode: i as u64,
+                t,
+                z: if fresh { ctx.encoding.z.clone() } else { Vec::new() },
+                label: phase.map(|p| spec.controller_of_phase(p).0).unwrap_or(0),
+                privileged_phase: phase,
+                split,
+            });
+            true
+        })
+        .map_err(|e| RouterError(format!("routing episode {i} (seed {}): {e}", opts.seed + i as u64)))?;
+        if let Some(b) = bad {
+            return Err(RouterError(b));
+        }
+        on_episode(i, summary.steps, summary.stages.success);
+    }
+    let n_val = (0..opts.episodes).filter(|&i| split_of(i, opts.episodes, opts.val_fraction) == Split::Val).count();
+    let meta = RoutingMeta {
+        format: ROUTING_FORMAT.to_string(),
+        env: spec.name.clone(),
+        phase_names: spec.phase_names.clone(),
+        critical_phases: spec.critical_phases.clone(),
+        control_hz: spec.control_hz,
+        delta_r: cfg.delta_r,
+        d_z,
+        controllers: specialists.len() + 1,
+        train_episodes: opts.episodes - n_val,
+        val_episodes: n_val,
+        seed: opts.seed,
+    };
+    Ok((meta, rows))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn split_is_a_contiguous_tail_with_both_sides_non_empty() {
+        let s: Vec<_> = (0..10).map(|i| split_of(i, 10, 0.2)).collect();
+        assert_eq!(s.iter().filter(|x| **x == Split::Val).count(), 2);
+        assert_eq!(s[9], Split::Val);
+        assert_eq!(s[7], Split::Train);
+        assert_eq!(split_of(0, 2, 0.9), Split::Train);
+        assert_eq!(split_of(1, 2, 0.01), Split::Val);
+    }
+}
