@@ -12,6 +12,7 @@
 //! Every env also carries a privileged scripted expert ([`SimEnv::expert_action`]) used to record demonstrations.
 #![warn(missing_docs)]
 
+pub mod cable;
 pub mod gripper;
 pub mod manip;
 pub mod pendulum;
@@ -71,30 +72,27 @@ pub fn make_env(name: &str, cfg: &SimConfig) -> Result<Box<dyn SimEnv>, SimError
     match name {
         "pendulum" => Ok(Box::new(pendulum::Pendulum::new(cfg))),
         "pick-place" => Ok(Box::new(pick_place::PickPlace::new(cfg))),
+        "cable-insertion" => Ok(Box::new(cable::CableInsertion::new(cfg))),
         _ => Err(SimError::UnknownEnv(name.to_string())),
     }
 }
 
 /// Cable-insertion oracle — the paper's scripted end-effector-height rule: which controller owns control now.
 ///
-/// Below the pickup height while the connector is not yet held → π_1; below the insertion height while it is held
-/// and not yet seated → π_2; otherwise the generalist. `obs.proprio[2]` is the end-effector height (m).
+/// Below [`cable::PICKUP_HEIGHT`] while the connector is not yet picked → π_1; below
+/// [`cable::INSERTION_HEIGHT`] while the connector is at the fixture and not yet seated → π_2; otherwise the
+/// generalist. `obs.proprio[2]` is the end-effector height (m). The env's privileged phases follow the same rule,
+/// so this oracle and `EnvSpec::controller_of_phase(info.privileged_phase)` agree.
 pub fn height_rule_controller(obs: &Observation, info: &StepInfo) -> ControllerId {
     let Some(&z) = obs.proprio.get(2) else { return ControllerId::GENERALIST };
     let z = z as f64;
-    if !info.stages.picked && z < cable::PICKUP_HEIGHT {
+    if info.stages.inserted {
+        ControllerId::GENERALIST
+    } else if !info.stages.picked && !info.stages.at_fixture && z < cable::PICKUP_HEIGHT {
         ControllerId::specialist(0)
-    } else if info.stages.picked && !info.stages.inserted && z < cable::INSERTION_HEIGHT {
+    } else if info.stages.at_fixture && !info.stages.inserted && z < cable::INSERTION_HEIGHT {
         ControllerId::specialist(1)
     } else {
         ControllerId::GENERALIST
     }
-}
-
-/// Cable-insertion constants (the rest of the task lands with the env).
-pub mod cable {
-    /// End-effector height (m) under which an un-held connector is in its pickup phase.
-    pub const PICKUP_HEIGHT: f64 = 0.06;
-    /// End-effector height (m) under which a held connector is in its insertion phase.
-    pub const INSERTION_HEIGHT: f64 = 0.12;
 }

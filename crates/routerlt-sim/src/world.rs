@@ -71,6 +71,10 @@ impl World {
         ip.length_unit = 0.01;
         ip.friction_model = FrictionModel::Coulomb;
         ip.num_solver_iterations = 4;
+        // Stiffer contacts than the defaults (30 Hz): soft contacts scale with the effective mass, and a 25 g
+        // connector squeezed at 12 N sank 8 mm into the fingers.
+        ip.contact_softness = SpringCoefficients { natural_frequency: 200.0, damping_ratio: 5.0 };
+        ip.static_contact_softness = SpringCoefficients { natural_frequency: 200.0, damping_ratio: 5.0 };
         // A squeezing finger slides along its contact for the whole grasp; recycled manifolds went stale and let
         // the fingers sink through the item.
         ip.contact_recycling = false;
