@@ -1,0 +1,371 @@
+//! The chunked actor–critic learner of one specialist: TD updates of the twin critics, the RLT actor loss,
+//! Polyak targets, and the full training state (for `--resume`).
+//!
+//! Critic target (DESIGN §4): `y = Σ_{i<L} γ^i r_{t+i} + γ^L (1 − done) min_j Q̄_j(s', a')` with
+//! `a' ~ π(· | s', ã')` drawn from the *current* actor (fixed-σ noise, clipped), evaluated by the
+//! Polyak-averaged target critics. Actor loss (paper eq. 2):
+//! `−λ_Q(n)·Q_1(s, â) + λ_ref(n)/(C·d_a)·‖â − ã‖² + λ_Δ·L_Δ(â)`, with `â = μ(s, m ⊙ ã)` where the reference
+//! input is zeroed with probability p_drop (m = 0) but the deviation penalty uses the true ã.
+
+use super::config::SpecialistConfig;
+use super::nets::{Actor, TwinCritic, polyak_update};
+use crate::replay::Batch;
+use burn::module::Module;
+use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
+use burn::store::ModuleRecord;
+use burn::tensor::{Bytes, Device, Tensor, TensorData};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::StandardNormal;
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+
+/// Losses and values of one [`Learner::update`].
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct UpdateStats {
+    /// Mean squared TD error of Q_1 plus that of Q_2.
+    pub critic_loss: f32,
+    /// Mean Q_1(s, a) on the batch.
+    pub q_mean: f32,
+    /// The actor loss, when this update also stepped the actor.
+    pub actor_loss: Option<f32>,
+    /// λ_Q(n) used by that actor step.
+    pub lambda_q: f32,
+    /// λ_ref(n) used by that actor step.
+    pub lambda_ref: f32,
+}
+
+/// Counters that make a resumed run continue exactly.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct LearnerCounters {
+    /// Critic updates done.
+    pub critic_updates: u64,
+    /// n, actor updates done (the schedule step).
+    pub actor_updates: u64,
+}
+
+/// A training-state or checkpoint error naming the file.
+#[derive(Debug)]
+pub struct StateError(pub String);
+
+impl std::fmt::Display for StateError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(&self.0)
+    }
+}
+
+impl std::error::Error for StateError {}
+
+/// The actor, the twin critics, their targets and optimisers, and the learner's RNG.
+pub struct Learner {
+    cfg: SpecialistConfig,
+    device: Device,
+    plain: Device,
+    actor: Actor,
+    critic: TwinCritic,
+    target: TwinCritic,
+    actor_opt: ModuleOptimizer,
+    critic_opt: ModuleOptimizer,
+    counters: LearnerCounters,
+    rng: ChaCha8Rng,
+    /// Cached inference copy of the actor (no autodiff), refreshed after each actor step.
+    actor_eval: Option<Actor>,
+}
+
+/// The CPU devices the learner runs on (flex, with and without autodiff).
+pub fn cpu_devices() -> (Device, Device) {
+    let plain = Device::flex();
+    (plain.clone().autodiff(), plain)
+}
+
+fn tensor2(data: &[f32], rows: usize, cols: usize, device: &Device) -> Tensor<2> {
+    Tensor::from_data(TensorData::new(data.to_vec(), [rows, cols]), device)
+}
+
+fn to_vec(t: Tensor<2>) -> Vec<f32> {
+    t.into_data().try_to_vec::<f32>().unwrap_or_default()
+}
+
+impl Learner {
+    /// A freshly initialised learner (weights from `cfg.seed`).
+    pub fn new(cfg: SpecialistConfig) -> Result<Self, super::config::ConfigError> {
+        cfg.validate()?;
+        let (device, plain) = cpu_devices();
+        let mut init = ChaCha8Rng::seed_from_u64(cfg.seed);
+        let actor = Actor::new(&cfg, &mut init, &device);
+        let critic = TwinCritic::new(&cfg, &mut init, &device);
+        let target = critic.valid();
+        let rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ 0x5eed_1ea2_0000_0001);
+        Ok(Self {
+            device,
+            plain,
+            actor,
+            critic,
+            target,
+            actor_opt: AdamConfig::new().with_epsilon(1e-8).init(),
+            critic_opt: AdamConfig::new().with_epsilon(1e-8).init(),
+            counters: LearnerCounters::default(),
+            rng,
+            actor_eval: None,
+            cfg,
+        })
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &SpecialistConfig {
+        &self.cfg
+    }
+
+    /// Update counters.
+    pub fn counters(&self) -> LearnerCounters {
+        self.counters
+    }
+
+    fn eval_actor(&mut self) -> &Actor {
+        if self.actor_eval.is_none() {
+            self.actor_eval = Some(self.actor.valid());
+        }
+        self.actor_eval.as_ref().expect("just set")
+    }
+
+    /// One critic update on `batch`, followed by an actor update every `critic_updates_per_actor` critic
+    /// updates, and a Polyak step of the target critics.
+    pub fn update(&mut self, batch: &Batch) -> UpdateStats {
+        let (b, ds, dc) = (batch.size, self.cfg.state_dim(), self.cfg.chunk_dim());
+        let mut stats = UpdateStats::default();
+        if b == 0 {
+            return stats;
+        }
+        // ---- TD target on the plain device (no graph).
+        let clip = self.cfg.target_noise_clip;
+        let std = self.cfg.action_std;
+        let noise: Vec<f32> =
+            (0..b * dc).map(|_| (self.rng.sample::<f32, _>(StandardNormal) * std).clamp(-clip, clip)).collect();
+        let plain = self.plain.clone();
+        let s_next = tensor2(&batch.next_state, b, ds, &plain);
+        let ref_next = tensor2(&batch.next_reference, b, dc, &plain);
+        let a_next = self.eval_actor().mean(s_next.clone(), ref_next);
+        let a_next = a_next.add(tensor2(&noise, b, dc, &plain)).clamp(-1.0, 1.0);
+        let (tq1, tq2) = self.target.forward(s_next, a_next);
+        let q_next = to_vec(tq1.min_pair(tq2));
+        let y: Vec<f32> = (0..b).map(|i| batch.reward_sum[i] + batch.bootstrap[i] * q_next[i]).collect();
+
+        // ---- Critic step.
+        let dev = self.device.clone();
+        let s = tensor2(&batch.state, b, ds, &dev);
+        let a = tensor2(&batch.action, b, dc, &dev);
+        let y = tensor2(&y, b, 1, &dev);
+        let (q1, q2) = self.critic.forward(s.clone(), a);
+        stats.q_mean = to_vec(q1.clone().detach().mean().reshape([1, 1]))[0];
+        let loss = q1.sub(y.clone()).square().mean().add(q2.sub(y).square().mean());
+        stats.critic_loss = loss.clone().into_data().try_to_vec::<f32>().unwrap_or_default()[0];
+        let grads = GradientsParams::from_grads(loss.backward(), &self.critic);
+        self.critic = self.critic_opt.step(self.cfg.critic_lr, self.critic.clone(), grads);
+        self.counters.critic_updates += 1;
+
+        // ---- Actor step.
+        if self.counters.critic_updates % self.cfg.critic_updates_per_actor as u64 == 0 {
+            stats.actor_loss = Some(self.actor_step(batch, &s, &mut stats));
+        }
+        // ---- Target critics.
+        let online = self.critic.valid();
+        self.target = polyak_update(self.target.clone(), &online, self.cfg.tau);
+        stats
+    }
+
+    fn actor_step(&mut self, batch: &Batch, s: &Tensor<2>, stats: &mut UpdateStats) -> f32 {
+        let (b, c, da) = (batch.size, self.cfg.chunk_len, self.cfg.action_dim);
+        let dc = c * da;
+        let n = self.counters.actor_updates;
+        let (lq, lr) = (self.cfg.lambda_q.at(n), self.cfg.lambda_ref.at(n));
+        stats.lambda_q = lq;
+        stats.lambda_ref = lr;
+        let p_drop = self.cfg.ref_dropout;
+        // Zero the reference input of whole samples with probability p_drop.
+        let mut ref_in = batch.reference.clone();
+        for row in ref_in.chunks_mut(dc) {
+            if self.rng.random::<f32>() < p_drop {
+                row.fill(0.0);
+            }
+        }
+        let dev = self.device.clone();
+        let ref_true = tensor2(&batch.reference, b, dc, &dev);
+        let a_hat = self.actor.mean(s.clone(), tensor2(&ref_in, b, dc, &dev));
+        let q1 = self.critic.q1(s.clone(), a_hat.clone());
+        let mut loss = q1.mean().mul_scalar(-lq);
+        if lr != 0.0 {
+            // ‖â − ã‖² / (C·d_a), averaged over the batch = the element mean.
+            loss = loss.add(a_hat.clone().sub(ref_true).square().mean().mul_scalar(lr));
+        }
+        if self.cfg.lambda_delta != 0.0 && c > 1 {
+            let rows = a_hat.reshape([b, c, da]);
+            let diff = rows.clone().narrow(1, 1, c - 1).sub(rows.narrow(1, 0, c - 1));
+            loss = loss.add(diff.square().mean().mul_scalar(self.cfg.lambda_delta));
+        }
+        let value = loss.clone().into_data().try_to_vec::<f32>().unwrap_or_default()[0];
+        let grads = GradientsParams::from_grads(loss.backward(), &self.actor);
+        self.actor = self.actor_opt.step(self.cfg.actor_lr, self.actor.clone(), grads);
+        self.actor_eval = None;
+        self.counters.actor_updates += 1;
+        value
+    }
+
+    /// The deterministic action chunk μ(s, ã) in env units (C·d_a values). `reference` is ã in env units.
+    pub fn act_mean(&mut self, state: &[f32], reference: &[f32]) -> Vec<f32> {
+        let cfg = self.cfg.clone();
+        let plain = self.plain.clone();
+        let r = normalise_chunk(reference, &cfg);
+        let mu = to_vec(
+            self.eval_actor()
+                .mean(tensor2(state, 1, cfg.state_dim(), &plain), tensor2(&r, 1, cfg.chunk_dim(), &plain)),
+        );
+        denormalise_chunk(&mu, &cfg)
+    }
+
+    /// A chunk sampled from π(· | s, ã) = N(μ, σ²) (clipped to the bounds), env units, noise from `rng`.
+    pub fn act_sample(&mut self, state: &[f32], reference: &[f32], rng: &mut ChaCha8Rng) -> Vec<f32> {
+        let cfg = self.cfg.clone();
+        let plain = self.plain.clone();
+        let r = normalise_chunk(reference, &cfg);
+        let mut mu = to_vec(
+            self.eval_actor()
+                .mean(tensor2(state, 1, cfg.state_dim(), &plain), tensor2(&r, 1, cfg.chunk_dim(), &plain)),
+        );
+        for m in &mut mu {
+            *m = (*m + rng.sample::<f32, _>(StandardNormal) * cfg.action_std).clamp(-1.0, 1.0);
+        }
+        denormalise_chunk(&mu, &cfg)
+    }
+
+    /// The inference copy of the actor (for deployment as a [`super::RlSpecialist`]).
+    pub fn actor_snapshot(&mut self) -> Actor {
+        self.eval_actor().clone()
+    }
+
+    /// Write the full training state (networks, targets, optimisers, counters, RNG) into `dir`, each file
+    /// atomically.
+    pub fn save_state(&self, dir: &Path) -> Result<(), StateError> {
+        let err = |p: &Path, e: String| StateError(format!("{}: {e}", p.display()));
+        std::fs::create_dir_all(dir).map_err(|e| err(dir, e.to_string()))?;
+        let write = |name: &str, bytes: &[u8]| {
+            let p = dir.join(name);
+            super::atomic_write(&p, bytes).map_err(|e| err(&p, e.to_string()))
+        };
+        let rec = |m: ModuleRecord| m.into_bytes().map(|b| b.to_vec()).map_err(|e| format!("{e:?}"));
+        write("actor.bpk", &rec(self.actor.clone().into_record()).map_err(|e| err(&dir.join("actor.bpk"), e))?)?;
+        write("critic.bpk", &rec(self.critic.clone().into_record()).map_err(|e| err(&dir.join("critic.bpk"), e))?)?;
+        write("target.bpk", &rec(self.target.clone().into_record()).map_err(|e| err(&dir.join("target.bpk"), e))?)?;
+        let opt = |o: &ModuleOptimizer, name: &str| {
+            o.into_bytes().map(|b| b.to_vec()).map_err(|e| err(&dir.join(name), format!("{e:?}")))
+        };
+        write("actor_opt.bpk", &opt(&self.actor_opt, "actor_opt.bpk")?)?;
+        write("critic_opt.bpk", &opt(&self.critic_opt, "critic_opt.bpk")?)?;
+        let meta = serde_json::json!({
+            "config": self.cfg,
+            "counters": self.counters,
+            "rng": RngState::of(&self.rng),
+        });
+        write("learner.json", serde_json::to_string_pretty(&meta).map_err(|e| err(dir, e.to_string()))?.as_bytes())
+    }
+
+    /// Restore a state written by [`Self::save_state`]. The stored config must equal `cfg`.
+    pub fn load_state(cfg: SpecialistConfig, dir: &Path) -> Result<Self, StateError> {
+        let err = |p: &Path, e: String| StateError(format!("{}: {e}", p.display()));
+        let mut me = Self::new(cfg).map_err(|e| err(dir, e.to_string()))?;
+        let read = |name: &str| {
+            let p = dir.join(name);
+            std::fs::read(&p).map_err(|e| err(&p, e.to_string()))
+        };
+        let meta_path = dir.join("learner.json");
+        let meta: serde_json::Value =
+            serde_json::from_slice(&read("learner.json")?).map_err(|e| err(&meta_path, e.to_string()))?;
+        let stored: SpecialistConfig = serde_json::from_value(meta["config"].clone())
+            .map_err(|e| err(&meta_path, format!("field `config`: {e}")))?;
+        if stored != me.cfg {
+            return Err(err(&meta_path, "the stored specialist config differs from the requested one".into()));
+        }
+        me.counters = serde_json::from_value(meta["counters"].clone())
+            .map_err(|e| err(&meta_path, format!("field `counters`: {e}")))?;
+        let rng: RngState = serde_json::from_value(meta["rng"].clone())
+            .map_err(|e| err(&meta_path, format!("field `rng`: {e}")))?;
+        me.rng = rng.restore();
+        let record = |name: &str| {
+            ModuleRecord::from_bytes(Bytes::from_bytes_vec(read(name)?))
+                .map_err(|e| err(&dir.join(name), format!("{e:?}")))
+        };
+        me.actor = me
+            .actor
+            .try_load_record(record("actor.bpk")?)
+            .map_err(|e| err(&dir.join("actor.bpk"), format!("{e:?}")))?;
+        me.critic = me
+            .critic
+            .try_load_record(record("critic.bpk")?)
+            .map_err(|e| err(&dir.join("critic.bpk"), format!("{e:?}")))?;
+        me.target = me
+            .target
+            .try_load_record(record("target.bpk")?)
+            .map_err(|e| err(&dir.join("target.bpk"), format!("{e:?}")))?;
+        me.actor_opt = AdamConfig::new()
+            .with_epsilon(1e-8)
+            .init()
+            .from_bytes(Bytes::from_bytes_vec(read("actor_opt.bpk")?))
+            .map_err(|e| err(&dir.join("actor_opt.bpk"), format!("{e:?}")))?;
+        me.critic_opt = AdamConfig::new()
+            .with_epsilon(1e-8)
+            .init()
+            .from_bytes(Bytes::from_bytes_vec(read("critic_opt.bpk")?))
+            .map_err(|e| err(&dir.join("critic_opt.bpk"), format!("{e:?}")))?;
+        me.actor_eval = None;
+        Ok(me)
+    }
+}
+
+/// A ChaCha8 stream position, so a resumed run draws the same numbers it would have drawn.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct RngState {
+    /// The 32-byte seed.
+    pub seed: [u8; 32],
+    /// The stream id.
+    pub stream: u64,
+    /// The word position within the stream.
+    pub word_pos: u128,
+}
+
+impl RngState {
+    /// Capture `rng`'s position.
+    pub fn of(rng: &ChaCha8Rng) -> Self {
+        Self { seed: rng.get_seed(), stream: rng.get_stream(), word_pos: rng.get_word_pos() }
+    }
+
+    /// An RNG at this position.
+    pub fn restore(&self) -> ChaCha8Rng {
+        let mut rng = ChaCha8Rng::from_seed(self.seed);
+        rng.set_stream(self.stream);
+        rng.set_word_pos(self.word_pos);
+        rng
+    }
+}
+
+/// Map env-unit values of a C·d_a chunk to [−1, 1].
+pub fn normalise_chunk(x: &[f32], cfg: &SpecialistConfig) -> Vec<f32> {
+    let d = cfg.action_dim;
+    x.iter()
+        .enumerate()
+        .map(|(i, &v)| {
+            let (lo, hi) = (cfg.action_low[i % d], cfg.action_high[i % d]);
+            (2.0 * (v - lo) / (hi - lo) - 1.0).clamp(-1.0, 1.0)
+        })
+        .collect()
+}
+
+/// Map [−1, 1] values of a C·d_a chunk back to env units.
+pub fn denormalise_chunk(x: &[f32], cfg: &SpecialistConfig) -> Vec<f32> {
+    let d = cfg.action_dim;
+    x.iter()
+        .enumerate()
+        .map(|(i, &v)| {
+            let (lo, hi) = (cfg.action_low[i % d], cfg.action_high[i % d]);
+            lo + (v + 1.0) * 0.5 * (hi - lo)
+        })
+        .collect()
+}
