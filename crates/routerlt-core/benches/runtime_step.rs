@@ -35,7 +35,13 @@ impl Specialist for TrivialSpecialist {
     fn chunk_len(&self) -> usize {
         5
     }
-    fn act(&mut self, _z: &[f32], _q: &[f32], r: &ActionChunk, out: &mut ActionChunk) -> Result<(), ControllerError> {
+    fn act(
+        &mut self,
+        _z: &[f32],
+        _q: &[f32],
+        r: &ActionChunk,
+        out: &mut ActionChunk,
+    ) -> Result<(), ControllerError> {
         out.set_rows(r.as_slice());
         Ok(())
     }

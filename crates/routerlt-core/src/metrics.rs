@@ -80,7 +80,11 @@ pub fn average_precision(labels: &[bool], scores: &[f32]) -> Option<f64> {
     while i < order.len() {
         let s = scores[order[i]];
         while i < order.len() && (scores[order[i]] == s || (s.is_nan() && scores[order[i]].is_nan())) {
-            if labels[order[i]] { tp += 1 } else { fp += 1 }
+            if labels[order[i]] {
+                tp += 1
+            } else {
+                fp += 1
+            }
             i += 1;
         }
         let recall = tp as f64 / positives as f64;

@@ -110,7 +110,10 @@ impl ActionQueue {
     /// If the queue is not empty (Algorithm 1 refills only an empty queue) or `rows` is malformed.
     pub fn push_plan(&mut self, controller: ControllerId, created_at: u64, rows: &[f32], fallback: bool) -> u64 {
         assert!(self.is_empty(), "a plan may only be queued into an empty queue");
-        assert!(!rows.is_empty() && rows.len().is_multiple_of(self.action_dim), "plan rows must be a multiple of d_a");
+        assert!(
+            !rows.is_empty() && rows.len().is_multiple_of(self.action_dim),
+            "plan rows must be a multiple of d_a"
+        );
         let plan_id = self.next_plan_id;
         self.next_plan_id += 1;
         self.rows.clear();

@@ -1,8 +1,8 @@
 //! One episode through the runtime: the loop every evaluation, data collection and online-RL rollout shares.
 
 use crate::{
-    ControllerId, Controllers, Encoding, Env, EnvError, Observation, ResetOptions, Runtime, RuntimeError, StageFlags,
-    Step, StepInfo, StepOutput,
+    ControllerId, Controllers, Encoding, Env, EnvError, Observation, ResetOptions, Runtime, RuntimeError,
+    StageFlags, Step, StepInfo, StepOutput,
 };
 use std::fmt;
 

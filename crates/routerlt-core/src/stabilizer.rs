@@ -214,7 +214,8 @@ impl Stabilizer {
                 self.n_plus.len() + 1
             ));
         }
-        if let Some((i, p)) = posterior.iter().enumerate().find(|(_, p)| !p.is_finite() || !(0.0..=1.0).contains(*p))
+        if let Some((i, p)) =
+            posterior.iter().enumerate().find(|(_, p)| !p.is_finite() || !(0.0..=1.0).contains(*p))
         {
             return Err(format!("posterior value {i} = {p} is not a probability in [0, 1]"));
         }

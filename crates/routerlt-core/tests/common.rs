@@ -49,7 +49,13 @@ impl Specialist for ScriptedSpecialist {
     fn chunk_len(&self) -> usize {
         self.c
     }
-    fn act(&mut self, z: &[f32], _q: &[f32], r: &ActionChunk, out: &mut ActionChunk) -> Result<(), ControllerError> {
+    fn act(
+        &mut self,
+        z: &[f32],
+        _q: &[f32],
+        r: &ActionChunk,
+        out: &mut ActionChunk,
+    ) -> Result<(), ControllerError> {
         assert_eq!(r.len(), self.c, "the reference is the first C actions of the proposal");
         let mut rows = Vec::new();
         for i in 0..self.c {
