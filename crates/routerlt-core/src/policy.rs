@@ -60,6 +60,8 @@ impl std::error::Error for ControllerError {}
 pub trait Generalist {
     /// H, d_a, d_z.
     fn spec(&self) -> GeneralistSpec;
+    /// Start of an episode: reseed any sampling (e.g. flow-matching noise) so the same seed replays bitwise.
+    fn reset(&mut self, _seed: u64) {}
     /// Prefix pass + RL token: write z_t (and the prefix) for `obs` into `out`.
     fn encode(&mut self, obs: &Observation, out: &mut Encoding) -> Result<(), ControllerError>;
     /// Decode the H-step proposal from an encoding of the same observation into `out`.
@@ -75,6 +77,8 @@ pub trait Generalist {
 pub trait Specialist {
     /// C, the specialist's chunk length.
     fn chunk_len(&self) -> usize;
+    /// Start of an episode: reseed any sampling so the same seed replays bitwise.
+    fn reset(&mut self, _seed: u64) {}
     /// Write â^k_t (C rows) into `out`. `reference` is ã_t (C rows of the VLA proposal).
     fn act(
         &mut self,
@@ -104,6 +108,8 @@ pub struct SelectorInput<'a> {
 pub trait PhaseSelector {
     /// |𝒞| = M + 1.
     fn num_controllers(&self) -> usize;
+    /// Start of an episode (a selector with internal state clears it).
+    fn reset(&mut self) {}
     /// Write p_t (|𝒞| values summing to 1) into `out`. Non-finite values are tolerated by the runtime: they count
     /// as a below-exit decision for every specialist.
     fn posterior(&mut self, input: &SelectorInput<'_>, out: &mut [f32]);

@@ -78,6 +78,12 @@ pub fn run_episode(
 ) -> Result<EpisodeSummary, RolloutError> {
     let (mut obs, mut info) = env.reset(seed, opts).map_err(RolloutError::Env)?;
     rt.reset();
+    // Controllers reseed from the episode seed so an episode replays bitwise whatever ran before it.
+    ctl.generalist.reset(seed);
+    for (k, s) in ctl.specialists.iter_mut().enumerate() {
+        s.reset(seed.wrapping_mul(0x9E37_79B9_7F4A_7C15).wrapping_add(k as u64 + 1));
+    }
+    ctl.selector.reset();
     let mut sum = EpisodeSummary { seed, stages: info.stages, ..Default::default() };
     let mut prev = ControllerId::GENERALIST;
     loop {
