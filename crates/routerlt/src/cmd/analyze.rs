@@ -1,10 +1,72 @@
-//! `routerlt analyze --traces …`: routing analysis from episode traces.
+//! `routerlt analyze --traces …`: routing analysis from episode traces (paper §V "Routing analysis").
+//!
+//! Reads JSON-lines episode traces (DESIGN §5), maps each step's privileged phase through g (the critical phases
+//! in specialist order) and reports entry recall strict and with tolerance k, median entry delay,
+//! switches/episode, false entries strict and near-boundary, and the episodes whose critical phase never
+//! completes — as a table on stdout and as JSON.
+
+use anyhow::Context;
+use routerlt_core::EpisodeTrace;
+use routerlt_learn::router::{analyze_routing, episodes_from_trace};
+use std::io::BufReader;
+use std::path::PathBuf;
 
 /// Arguments of this command.
 #[derive(clap::Args, Debug)]
-pub struct Args {}
+pub struct Args {
+    /// Episode trace files (JSON lines, one record per executed step).
+    #[arg(long, num_args = 1.., required = true)]
+    pub traces: Vec<PathBuf>,
+    /// Critical phase names in specialist order (π_1 first); repeat or comma-separate. Default: `pickup`
+    /// (pick-place); cable-insertion is `--critical pickup,insertion`.
+    #[arg(long, value_delimiter = ',', default_value = "pickup")]
+    pub critical: Vec<String>,
+    /// Near-boundary tolerance k in control steps (the strict numbers, k = 0, are always reported too).
+    #[arg(long, default_value_t = 2)]
+    pub tolerance: usize,
+    /// Where to write the JSON (default: routing_analysis.json beside the first trace).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+}
 
 /// Run the command.
-pub fn run(_args: Args) -> anyhow::Result<()> {
-    anyhow::bail!("this stage is not built yet")
+pub fn run(args: Args) -> anyhow::Result<()> {
+    let mut episodes = Vec::new();
+    for path in &args.traces {
+        let f = match std::fs::File::open(path) {
+            Ok(f) => f,
+            Err(e) => crate::usage_bail!("cannot open trace {}: {e}", path.display()),
+        };
+        let trace = match EpisodeTrace::read_jsonl(&mut BufReader::new(f)) {
+            Ok(t) => t,
+            Err(e) => crate::usage_bail!("{}: {e}", path.display()),
+        };
+        match episodes_from_trace(&trace.records, &path.display().to_string()) {
+            Ok(eps) => episodes.extend(eps),
+            Err(e) => crate::usage_bail!("{e}"),
+        }
+    }
+    if episodes.is_empty() {
+        crate::usage_bail!("the traces hold no executed step");
+    }
+    let critical: Vec<String> =
+        args.critical.iter().map(|s| s.trim().to_string()).filter(|s| !s.is_empty()).collect();
+    let analysis = match analyze_routing(&episodes, &critical, args.tolerance) {
+        Ok(a) => a,
+        Err(e) => crate::usage_bail!("{e}"),
+    };
+    if analysis.episodes_without_phase_labels == analysis.episodes {
+        eprintln!("warning: no trace step carries a privileged_phase: there are no target intervals to score");
+    }
+    print!("{}", analysis.table());
+    let out = args.out.clone().unwrap_or_else(|| {
+        args.traces[0]
+            .parent()
+            .map(|p| p.join("routing_analysis.json"))
+            .unwrap_or_else(|| "routing_analysis.json".into())
+    });
+    let json = serde_json::to_vec_pretty(&analysis)?;
+    routerlt_data::write_atomic(&out, &json).with_context(|| format!("writing {}", out.display()))?;
+    println!("wrote {}", out.display());
+    Ok(())
 }

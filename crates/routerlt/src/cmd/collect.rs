@@ -1,4 +1,18 @@
 //! `routerlt collect …`: data collected under privileged routing.
+//!
+//! `collect routing` runs the frozen generalist (`RUN/vla` + `RUN/encoder`) and the frozen specialists
+//! (`RUN/specialist-<phase>`, one per critical phase, in specialist order) through core's runtime with the
+//! privileged selector, and stores z_t, ȳ_t = g(y_t) and y_t per step, split into train/validation by episode,
+//! in `RUN/routing`. The collection loop itself is `routerlt_learn::router::collect_routing`, generic over core's
+//! traits.
+
+use anyhow::Context;
+use indicatif::{ProgressBar, ProgressStyle};
+use routerlt_core::{Generalist, ReferenceSpecialist, ResetOptions, RuntimeConfig, Specialist, StabilizerParams};
+use routerlt_learn::router::{CollectOptions, collect_routing, write_routing_dataset};
+use routerlt_learn::vla::EmbeddedGeneralist;
+use routerlt_sim::{SimConfig, make_env};
+use std::path::PathBuf;
 
 /// Collection commands.
 #[derive(clap::Subcommand, Debug)]
@@ -9,9 +23,150 @@ pub enum Cmd {
 
 /// Arguments of `collect routing`.
 #[derive(clap::Args, Debug)]
-pub struct RoutingArgs {}
+pub struct RoutingArgs {
+    /// Run directory (reads RUN/vla, RUN/encoder, RUN/specialist-*; writes RUN/routing).
+    #[arg(long)]
+    pub run: PathBuf,
+    /// Episodes to collect (train + validation).
+    #[arg(long)]
+    pub episodes: usize,
+    /// Embedded env.
+    #[arg(long, default_value = "pick-place")]
+    pub env: String,
+    /// Task variant (e.g. the pick-place object); default: the env's own.
+    #[arg(long)]
+    pub task: Option<String>,
+    /// Episode i is reset with seed SEED + i.
+    #[arg(long, default_value_t = 1000)]
+    pub seed: u64,
+    /// Fraction of episodes kept for validation (a contiguous tail of seeds).
+    #[arg(long, default_value_t = 0.2)]
+    pub val_fraction: f64,
+    /// Δ_r: router query interval in control steps.
+    #[arg(long, default_value_t = 5)]
+    pub delta_r: usize,
+    /// C_VLA: actions executed per generalist proposal.
+    #[arg(long, default_value_t = 10)]
+    pub c_vla: usize,
+    /// C: specialist chunk length (and reference length).
+    #[arg(long, default_value_t = 10)]
+    pub c_spec: usize,
+    /// Use the generalist's own reference as every "specialist" (oracle self-route) instead of loading
+    /// RUN/specialist-*: collects the same labels without trained specialists.
+    #[arg(long)]
+    pub self_route: bool,
+    /// Camera size of the embedded env.
+    #[arg(long, default_value_t = 64)]
+    pub image_size: u32,
+}
 
 /// Run the command.
-pub fn run(_cmd: Cmd) -> anyhow::Result<()> {
-    anyhow::bail!("this stage is not built yet")
+pub fn run(cmd: Cmd) -> anyhow::Result<()> {
+    match cmd {
+        Cmd::Routing(a) => routing(a),
+    }
+}
+
+fn load_specialists(args: &RoutingArgs, critical: &[String]) -> anyhow::Result<Vec<Box<dyn Specialist>>> {
+    let mut out: Vec<Box<dyn Specialist>> = Vec::new();
+    for phase in critical {
+        if args.self_route {
+            out.push(Box::new(ReferenceSpecialist { chunk_len: args.c_spec }));
+            continue;
+        }
+        let dir = args.run.join(format!("specialist-{phase}"));
+        if !dir.exists() {
+            crate::usage_bail!(
+                "no specialist for critical phase {phase:?} at {} (train it with `routerlt train specialist`, or pass \
+                 --self-route to collect with the generalist's own reference)",
+                dir.display()
+            );
+        }
+        // The frozen-specialist deploy loader belongs to the specialist stage (issue 6) and is not in
+        // routerlt-learn yet; refuse rather than silently substitute something else.
+        anyhow::bail!(
+            "{}: loading a frozen specialist is not available in this build yet; pass --self-route to collect with \
+             the generalist's reference",
+            dir.display()
+        );
+    }
+    Ok(out)
+}
+
+fn routing(args: RoutingArgs) -> anyhow::Result<()> {
+    if args.episodes < 2 {
+        crate::usage_bail!(
+            "--episodes must be at least 2 (one training and one validation episode), got {}",
+            args.episodes
+        );
+    }
+    let sim_cfg = SimConfig { image_size: args.image_size, ..SimConfig::default() };
+    let mut env = match make_env(&args.env, &sim_cfg) {
+        Ok(e) => e,
+        Err(e) => crate::usage_bail!("{e}"),
+    };
+    let spec = env.spec().clone();
+    if spec.critical_phases.is_empty() {
+        crate::usage_bail!("env {} has no critical phase to route", spec.name);
+    }
+    let (vla_dir, enc_dir) = (args.run.join("vla"), args.run.join("encoder"));
+    for d in [&vla_dir, &enc_dir] {
+        if !d.join("config.json").exists() {
+            crate::usage_bail!("{} is missing (train stages 1 and 2 first)", d.display());
+        }
+    }
+    let mut generalist = EmbeddedGeneralist::load(&vla_dir, &enc_dir)
+        .with_context(|| format!("loading the generalist from {} + {}", vla_dir.display(), enc_dir.display()))?;
+    let mut owned = load_specialists(&args, &spec.critical_phases)?;
+    let mut specialists: Vec<&mut dyn Specialist> =
+        owned.iter_mut().map(|b| b.as_mut() as &mut dyn Specialist).collect();
+    let stride = (0.5 * f64::from(spec.control_hz)).round() as usize;
+    let stride = stride.div_ceil(args.delta_r).max(1) * args.delta_r;
+    let runtime = RuntimeConfig {
+        delta_r: args.delta_r,
+        c_vla: args.c_vla,
+        c_spec: args.c_spec,
+        window: 2,
+        stride,
+        latent_dim: generalist.spec().latent_dim,
+        eta: StabilizerParams::default(),
+        num_specialists: spec.critical_phases.len(),
+        action_low: spec.action_low.clone(),
+        action_high: spec.action_high.clone(),
+        hold_action: None,
+    };
+    let opts = CollectOptions {
+        episodes: args.episodes,
+        val_fraction: args.val_fraction,
+        seed: args.seed,
+        reset: ResetOptions { task: args.task.clone(), ..Default::default() },
+    };
+    let bar = ProgressBar::new(args.episodes as u64);
+    bar.set_style(
+        ProgressStyle::with_template("{prefix} [{bar:30}] {pos}/{len} episodes {msg}")
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    bar.set_prefix("routing");
+    let (mut steps, mut successes) = (0u64, 0u64);
+    let (meta, rows) =
+        collect_routing(env.as_mut(), &runtime, &mut generalist, &mut specialists, &opts, &mut |i, n, ok| {
+            steps += n;
+            successes += u64::from(ok);
+            bar.set_position(i as u64 + 1);
+            bar.set_message(format!("{steps} steps, {successes} successes"));
+        })
+        .map_err(|e| anyhow::anyhow!(e))?;
+    bar.finish_and_clear();
+    let out = args.run.join("routing");
+    write_routing_dataset(&out, &meta, &rows).map_err(|e| anyhow::anyhow!(e))?;
+    println!(
+        "routing dataset: {} episodes ({} train / {} val), {} steps, {} successes under privileged routing; wrote {}",
+        args.episodes,
+        meta.train_episodes,
+        meta.val_episodes,
+        rows.len(),
+        successes,
+        out.display()
+    );
+    Ok(())
 }
