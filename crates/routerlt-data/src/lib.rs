@@ -2,8 +2,12 @@
 //!
 //! * [`atomic`]: temp-file + fsync + rename writes for files and whole directories (used by every crate that
 //!   writes checkpoints, datasets or reports).
+//! * [`lerobot`]: a writer and reader for the LeRobotDataset v3.0 layout (parquet, PNG images).
 #![warn(missing_docs)]
 
 pub mod atomic;
+mod error;
+pub mod lerobot;
 
 pub use atomic::{AtomicDir, Existing, write_atomic, write_atomic_with, write_dir_atomic};
+pub use error::{DataError, Result};

@@ -122,8 +122,11 @@ impl Info {
         let path = root.join(INFO_PATH);
         let bytes = std::fs::read(&path).map_err(|e| {
             if e.kind() == std::io::ErrorKind::NotFound && root.join("meta/episodes.jsonl").exists() {
-                DataError::unsupported(&path, "missing, but meta/episodes.jsonl exists: this looks like a \
-                     LeRobotDataset v2.x; convert it with lerobot's convert_dataset_v21_to_v30")
+                DataError::unsupported(
+                    &path,
+                    "missing, but meta/episodes.jsonl exists: this looks like a \
+                     LeRobotDataset v2.x; convert it with lerobot's convert_dataset_v21_to_v30",
+                )
             } else {
                 DataError::io(&path, e)
             }
@@ -135,8 +138,10 @@ impl Info {
             Some(v) => {
                 return Err(DataError::unsupported(
                     &path,
-                    format!("codebase_version {v:?}; only {CODEBASE_VERSION:?} is read (convert v2.x datasets \
-                         with lerobot's convert_dataset_v21_to_v30)"),
+                    format!(
+                        "codebase_version {v:?}; only {CODEBASE_VERSION:?} is read (convert v2.x datasets \
+                         with lerobot's convert_dataset_v21_to_v30)"
+                    ),
                 ));
             }
             None => return Err(DataError::invalid(&path, "no string field \"codebase_version\"")),
@@ -150,8 +155,10 @@ impl Info {
         if let Some((name, _)) = self.features.iter().find(|(_, f)| f.dtype == "video") {
             return Err(DataError::unsupported(
                 path,
-                format!("feature {name:?} is video-backed (dtype \"video\", mp4 under videos/); only images stored \
-                     in parquet (dtype \"image\") are read — re-encode it with video=False"),
+                format!(
+                    "feature {name:?} is video-backed (dtype \"video\", mp4 under videos/); only images stored \
+                     in parquet (dtype \"image\") are read — re-encode it with video=False"
+                ),
             ));
         }
         if self.chunks_size == 0 {

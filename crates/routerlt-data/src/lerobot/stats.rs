@@ -5,7 +5,7 @@
 //! `numpy.quantile`); the dataset-level ones are aggregated from the episodes as LeRobot's `aggregate_stats` does
 //! (count-weighted mean, pooled variance, min of mins, count-weighted mean of quantiles), so memory does not grow
 //! with the dataset. Images: per-channel 256-bin histograms of `u8` values, reported in `[0, 1]` with shape
-//! `[3, 1, 1]`; histograms merge exactly, so image statistics are exact at the dataset level too.
+//! `[3, 1, 1]`; the writer merges them over the dataset, so image statistics are exact in `stats.json` too.
 
 use serde_json::{Value, json};
 
@@ -42,7 +42,7 @@ impl FeatureStats {
     /// Exact statistics of `rows` frames of `dim` components each (`values.len() == rows * dim`, row-major).
     /// Returns `None` for zero rows.
     pub fn of_rows(values: &[f64], dim: usize) -> Option<Self> {
-        if dim == 0 || values.is_empty() || values.len() % dim != 0 {
+        if dim == 0 || values.is_empty() || !values.len().is_multiple_of(dim) {
             return None;
         }
         let rows = values.len() / dim;
@@ -102,7 +102,8 @@ impl FeatureStats {
             };
             let sum: f64 = h.iter().enumerate().map(|(v, c)| v as f64 * *c as f64).sum();
             let mean = sum / n as f64;
-            let var = h.iter().enumerate().map(|(v, c)| (v as f64 - mean).powi(2) * *c as f64).sum::<f64>() / n as f64;
+            let var =
+                h.iter().enumerate().map(|(v, c)| (v as f64 - mean).powi(2) * *c as f64).sum::<f64>() / n as f64;
             s.min.push(value_at(0) / 255.0);
             s.max.push(value_at(n - 1) / 255.0);
             s.mean.push(mean / 255.0);
