@@ -1,1 +1,780 @@
-//! vla (in progress)
+//! Stage 1: the embedded SmolVLA-shaped generalist π_VLA, trained by behaviour cloning.
+//!
+//! # Architecture (SmolVLA's shape, sized for 2 CPU cores)
+//!
+//! ```text
+//! camera k (S×S RGB) ─► p×p patches ─► shared patch stem (Linear) ─► + position/camera embedding ─┐
+//! ℓ ─► word tokenizer (tokenizer.json) ─► one-hot ─► Linear ─► + position embedding ──────────────┤ prefix
+//! q_t ─► normalize ─► Linear ─► one state token ─────────────────────────────────────────────────┘ (L tokens)
+//!           │
+//!           ▼ transformer encoder (self-attention over the prefix) + LayerNorm  =  prefix tokens  [L, d]
+//!           │                                                        (what the RL-token encoder reads)
+//!           ▼
+//! action expert: H learned action queries (+ noisy actions and time for flow matching), a transformer decoder
+//! whose cross-attention reads the prefix tokens ─► Linear ─► ã^VLA_t  (H × d_a, un-normalized)
+//! ```
+//!
+//! The prefix pass ([`VlaModel::prefix`]) and the expert ([`VlaModel::expert`]) are separate calls, so a router
+//! decision and a refill on the same observation share one prefix pass: the prefix tokens travel in
+//! [`routerlt_core::Encoding::prefix`] and [`EmbeddedGeneralist::propose`] decodes from them.
+//!
+//! # Action head
+//!
+//! [`ActionHead::Flow`] is SmolVLA's flow matching (x_τ = τ·ε + (1−τ)·a, the expert predicts u = ε − a, and
+//! inference integrates from τ = 1 to 0 with `steps` Euler steps, 10 by default); [`ActionHead::Regression`]
+//! predicts the normalized chunk directly with a masked MSE. The default is chosen by measured task success (see
+//! the crate README / BENCHMARKS.md for the numbers).
+//!
+//! # Checkpoint
+//!
+//! `RUN/vla/` holds `config.json` ([`VlaConfig`], including the state/action normalization statistics),
+//! `model.safetensors` and `tokenizer.json` (see [`crate::checkpoint`]).
+
+mod data;
+mod generalist;
+mod init;
+
+pub use data::{DemoEpisode, DemoError, DemoFrame, DemoSet, frames_of, resize_rgb};
+pub use generalist::{EmbeddedGeneralist, GeneralistError};
+pub use init::seeded_init;
+
+use crate::checkpoint::{self, CheckpointError};
+use crate::tokenizer::Tokenizer;
+use burn::module::{Module, Param};
+use burn::nn::transformer::{
+    TransformerDecoder, TransformerDecoderConfig, TransformerDecoderInput, TransformerEncoder,
+    TransformerEncoderConfig, TransformerEncoderInput,
+};
+use burn::nn::{LayerNorm, LayerNormConfig, Linear, LinearConfig};
+use burn::optim::{AdamConfig, GradientsParams};
+use burn::tensor::{Device, Tensor, TensorData};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, StandardNormal};
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+
+/// Checkpoint kind written into `config.json`.
+pub const KIND: &str = "vla";
+/// File name of the tokenizer inside a VLA checkpoint folder.
+pub const TOKENIZER_FILE: &str = "tokenizer.json";
+
+/// How the action expert produces the chunk.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case", tag = "type", deny_unknown_fields)]
+pub enum ActionHead {
+    /// Direct regression of the normalized chunk (one expert pass).
+    Regression,
+    /// Flow matching, SmolVLA-style, integrated with `steps` Euler steps at inference.
+    Flow {
+        /// Euler steps (SmolVLA: 10).
+        steps: usize,
+    },
+}
+
+/// State and action normalization statistics (fitted on the training demonstrations).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Normalization {
+    /// Mean of q_t.
+    pub state_mean: Vec<f32>,
+    /// Std of q_t.
+    pub state_std: Vec<f32>,
+    /// Mean of a_t.
+    pub action_mean: Vec<f32>,
+    /// Std of a_t.
+    pub action_std: Vec<f32>,
+}
+
+/// Architecture and data layout of the generalist (stored as `config.json`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct VlaConfig {
+    /// Camera names, in observation order.
+    pub cameras: Vec<String>,
+    /// S: frames are resized to S×S before patching.
+    pub image_size: usize,
+    /// p: patch side (S must be a multiple of p).
+    pub patch: usize,
+    /// Dimension of q_t.
+    pub proprio_dim: usize,
+    /// d_a.
+    pub action_dim: usize,
+    /// H, the proposal horizon.
+    pub horizon: usize,
+    /// Token width d of the prefix and the expert.
+    pub d_model: usize,
+    /// Attention heads.
+    pub n_heads: usize,
+    /// Feed-forward width.
+    pub d_ff: usize,
+    /// Transformer layers over the prefix.
+    pub prefix_layers: usize,
+    /// Layers of the action expert.
+    pub expert_layers: usize,
+    /// Action head.
+    pub head: ActionHead,
+    /// Vocabulary size of the tokenizer (checked against `tokenizer.json`).
+    pub vocab_size: usize,
+    /// Language tokens per instruction (checked against `tokenizer.json`).
+    pub max_lang_tokens: usize,
+    /// Normalization statistics.
+    pub normalization: Normalization,
+}
+
+impl VlaConfig {
+    /// Patches per camera, (S/p)².
+    pub fn patches_per_camera(&self) -> usize {
+        (self.image_size / self.patch).pow(2)
+    }
+
+    /// Image tokens over all cameras.
+    pub fn image_tokens(&self) -> usize {
+        self.cameras.len() * self.patches_per_camera()
+    }
+
+    /// L, the prefix length: image tokens, language tokens, one state token.
+    pub fn prefix_len(&self) -> usize {
+        self.image_tokens() + self.max_lang_tokens + 1
+    }
+
+    /// Range of the language tokens inside the prefix (the RL-token encoder's image-only ablation drops it).
+    pub fn lang_range(&self) -> std::ops::Range<usize> {
+        self.image_tokens()..self.image_tokens() + self.max_lang_tokens
+    }
+
+    /// Values per patch, p²·3.
+    pub fn patch_dim(&self) -> usize {
+        self.patch * self.patch * 3
+    }
+
+    /// Check internal consistency; the message names the offending field.
+    pub fn validate(&self) -> Result<(), String> {
+        let pos = |v: usize, n: &str| if v == 0 { Err(format!("`{n}` must be ≥ 1")) } else { Ok(()) };
+        pos(self.image_size, "image_size")?;
+        pos(self.patch, "patch")?;
+        pos(self.proprio_dim, "proprio_dim")?;
+        pos(self.action_dim, "action_dim")?;
+        pos(self.horizon, "horizon")?;
+        pos(self.n_heads, "n_heads")?;
+        pos(self.d_ff, "d_ff")?;
+        pos(self.prefix_layers, "prefix_layers")?;
+        pos(self.expert_layers, "expert_layers")?;
+        pos(self.max_lang_tokens, "max_lang_tokens")?;
+        if self.cameras.is_empty() {
+            return Err("`cameras` must name at least one camera".into());
+        }
+        if !self.image_size.is_multiple_of(self.patch) {
+            return Err(format!("`image_size` {} is not a multiple of `patch` {}", self.image_size, self.patch));
+        }
+        if self.d_model == 0 || !self.d_model.is_multiple_of(self.n_heads) {
+            return Err(format!(
+                "`d_model` {} must be a positive multiple of `n_heads` {}",
+                self.d_model, self.n_heads
+            ));
+        }
+        if let ActionHead::Flow { steps: 0 } = self.head {
+            return Err("`head.steps` must be ≥ 1".into());
+        }
+        let n = &self.normalization;
+        if n.state_mean.len() != self.proprio_dim || n.state_std.len() != self.proprio_dim {
+            return Err("`normalization.state_*` must have `proprio_dim` values".into());
+        }
+        if n.action_mean.len() != self.action_dim || n.action_std.len() != self.action_dim {
+            return Err("`normalization.action_*` must have `action_dim` values".into());
+        }
+        if n.state_std.iter().chain(&n.action_std).any(|s| !(s.is_finite() && *s > 0.0)) {
+            return Err("`normalization.*_std` must be finite and > 0".into());
+        }
+        Ok(())
+    }
+}
+
+/// Model size presets.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Profile {
+    /// For tests: trains in seconds.
+    Tiny,
+    /// The benchmark's generalist (≤ 8 min of training on 2 cores).
+    Default,
+}
+
+/// Sizes of a [`Profile`]: (image_size, patch, d_model, n_heads, d_ff, prefix_layers, expert_layers).
+pub fn profile_sizes(p: Profile) -> (usize, usize, usize, usize, usize, usize, usize) {
+    match p {
+        Profile::Tiny => (16, 8, 32, 2, 64, 1, 1),
+        Profile::Default => (32, 8, 64, 4, 128, 2, 2),
+    }
+}
+
+/// The generalist's parameters (burn module).
+#[derive(Module, Debug)]
+pub struct VlaModel {
+    /// Shared patch stem: p²·3 → d.
+    pub patch_embed: Linear,
+    /// Position + camera embedding of the image tokens, [n_cam·(S/p)², d].
+    pub img_pos_emb: Param<Tensor<2>>,
+    /// Language token embedding (one-hot → d, no bias).
+    pub lang_embed: Linear,
+    /// Position embedding of the language tokens, [max_lang_tokens, d].
+    pub lang_pos_emb: Param<Tensor<2>>,
+    /// State token: normalized q_t → d.
+    pub state_embed: Linear,
+    /// Transformer over the prefix.
+    pub prefix_tf: TransformerEncoder,
+    /// Final norm of the prefix tokens.
+    pub prefix_norm: LayerNorm,
+    /// H learned action queries, [H, d].
+    pub action_query_emb: Param<Tensor<2>>,
+    /// Noisy action x_τ → d (flow head; unused input of zeros for regression).
+    pub action_in: Linear,
+    /// Flow time τ features → d.
+    pub time_in: Linear,
+    /// The action expert (self-attention over the chunk, cross-attention to the prefix).
+    pub expert_tf: TransformerDecoder,
+    /// d → d_a.
+    pub action_out: Linear,
+}
+
+/// Sinusoidal features of the flow time τ ∈ [0, 1] (width `d`).
+fn time_features(tau: &[f32], d: usize) -> Vec<f32> {
+    let half = d / 2;
+    let mut out = vec![0.0; tau.len() * d];
+    for (b, &t) in tau.iter().enumerate() {
+        for i in 0..half {
+            let f = (1000f32).powf(i as f32 / half.max(1) as f32);
+            out[b * d + i] = (t * f).sin();
+            out[b * d + half + i] = (t * f).cos();
+        }
+    }
+    out
+}
+
+impl VlaModel {
+    /// Fresh parameters for `cfg`, seeded.
+    pub fn new(cfg: &VlaConfig, seed: u64, device: &Device) -> Self {
+        let d = cfg.d_model;
+        let z = |shape: [usize; 2]| Param::from_tensor(Tensor::<2>::zeros(shape, device));
+        let m = Self {
+            patch_embed: LinearConfig::new(cfg.patch_dim(), d).init(device),
+            img_pos_emb: z([cfg.image_tokens(), d]),
+            lang_embed: LinearConfig::new(cfg.vocab_size, d).with_bias(false).init(device),
+            lang_pos_emb: z([cfg.max_lang_tokens, d]),
+            state_embed: LinearConfig::new(cfg.proprio_dim, d).init(device),
+            prefix_tf: TransformerEncoderConfig::new(d, cfg.d_ff, cfg.n_heads, cfg.prefix_layers)
+                .with_dropout(0.0)
+                .with_norm_first(true)
+                .init(device),
+            prefix_norm: LayerNormConfig::new(d).init(device),
+            action_query_emb: z([cfg.horizon, d]),
+            action_in: LinearConfig::new(cfg.action_dim, d).init(device),
+            time_in: LinearConfig::new(d, d).init(device),
+            expert_tf: TransformerDecoderConfig::new(d, cfg.d_ff, cfg.n_heads, cfg.expert_layers)
+                .with_dropout(0.0)
+                .with_norm_first(true)
+                .init(device),
+            action_out: LinearConfig::new(d, cfg.action_dim).init(device),
+        };
+        seeded_init(m, seed)
+    }
+
+    /// The prefix pass: `patches` [B, n_img, p²·3] (normalized pixels), `lang` [B, L_ℓ, V] one-hot, `state`
+    /// [B, q] normalized → prefix tokens [B, L, d].
+    pub fn prefix(&self, patches: Tensor<3>, lang: Tensor<3>, state: Tensor<2>) -> Tensor<3> {
+        let img = self.patch_embed.forward(patches) + self.img_pos_emb.val().unsqueeze::<3>();
+        let lang = self.lang_embed.forward(lang) + self.lang_pos_emb.val().unsqueeze::<3>();
+        let st = self.state_embed.forward(state).unsqueeze_dim::<3>(1);
+        let x = Tensor::cat(vec![img, lang, st], 1);
+        let x = self.prefix_tf.forward(TransformerEncoderInput::new(x));
+        self.prefix_norm.forward(x)
+    }
+
+    /// The action expert: prefix tokens [B, L, d], x_τ [B, H, d_a] (zeros for regression), τ-features [B, d] →
+    /// [B, H, d_a] (the normalized chunk for regression, the velocity u for flow matching).
+    pub fn expert(&self, prefix: Tensor<3>, x: Tensor<3>, time: Tensor<2>) -> Tensor<3> {
+        let q = self.action_query_emb.val().unsqueeze::<3>()
+            + self.action_in.forward(x)
+            + self.time_in.forward(time).unsqueeze_dim::<3>(1);
+        let h = self.expert_tf.forward(TransformerDecoderInput::new(q, prefix));
+        self.action_out.forward(h)
+    }
+}
+
+/// Host-side inputs for a batch, already normalized / patchified / one-hot.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct PrefixInput {
+    /// Batch size B.
+    pub batch: usize,
+    /// [B, n_img, p²·3].
+    pub patches: Vec<f32>,
+    /// [B, L_ℓ, V].
+    pub lang: Vec<f32>,
+    /// [B, q].
+    pub state: Vec<f32>,
+}
+
+impl PrefixInput {
+    /// Append one sample. `frames`: one S×S×3 u8 frame per camera; `tokens`: L_ℓ ids; `state`: raw q_t.
+    pub fn push(&mut self, cfg: &VlaConfig, frames: &[Vec<u8>], tokens: &[u32], state: &[f32]) {
+        let (s, p) = (cfg.image_size, cfg.patch);
+        let g = s / p;
+        for f in frames {
+            for py in 0..g {
+                for px in 0..g {
+                    for y in 0..p {
+                        for x in 0..p {
+                            let i = ((py * p + y) * s + px * p + x) * 3;
+                            for c in 0..3 {
+                                // Pixels to ~zero mean, unit-ish scale.
+                                self.patches.push((f32::from(f[i + c]) / 255.0 - 0.5) * 4.0);
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        let v = cfg.vocab_size;
+        for &t in tokens {
+            let start = self.lang.len();
+            self.lang.resize(start + v, 0.0);
+            self.lang[start + (t as usize).min(v - 1)] = 1.0;
+        }
+        let n = &cfg.normalization;
+        self.state.extend(state.iter().zip(&n.state_mean).zip(&n.state_std).map(|((q, m), s)| (q - m) / s));
+        self.batch += 1;
+    }
+
+    /// Move to tensors on `device`.
+    pub fn tensors(&self, cfg: &VlaConfig, device: &Device) -> (Tensor<3>, Tensor<3>, Tensor<2>) {
+        let b = self.batch;
+        (
+            Tensor::from_data(
+                TensorData::new(self.patches.clone(), [b, cfg.image_tokens(), cfg.patch_dim()]),
+                device,
+            ),
+            Tensor::from_data(TensorData::new(self.lang.clone(), [b, cfg.max_lang_tokens, cfg.vocab_size]), device),
+            Tensor::from_data(TensorData::new(self.state.clone(), [b, cfg.proprio_dim]), device),
+        )
+    }
+}
+
+/// Training hyper-parameters of stage 1.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct VlaTrainConfig {
+    /// Optimizer steps.
+    pub steps: usize,
+    /// Mini-batch size.
+    pub batch_size: usize,
+    /// Peak learning rate (Adam; linear warm-up over 5 % of the steps, cosine decay to 10 %).
+    pub lr: f64,
+    /// Seed of parameters, batches and flow noise.
+    pub seed: u64,
+}
+
+/// One point of the loss curve.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct LossPoint {
+    /// Optimizer step.
+    pub step: usize,
+    /// Training loss (mean over the steps since the previous point).
+    pub train: f32,
+    /// Held-out loss, when a validation set is given and evaluated at this point.
+    pub val: Option<f32>,
+}
+
+/// Outcome of [`train_vla`].
+#[derive(Debug)]
+pub struct TrainedVla {
+    /// The trained generalist (inference backend).
+    pub vla: Vla,
+    /// Loss curve.
+    pub curve: Vec<LossPoint>,
+    /// Training samples per second (wall clock of the optimizer loop).
+    pub samples_per_s: f64,
+}
+
+/// Build the prefix input and the target chunk for the given (episode, frame) samples.
+fn make_batch(
+    cfg: &VlaConfig,
+    tok: &Tokenizer,
+    demos: &DemoSet,
+    samples: &[(usize, usize)],
+) -> (PrefixInput, Vec<f32>, Vec<f32>) {
+    let (h, da) = (cfg.horizon, cfg.action_dim);
+    let n = &cfg.normalization;
+    let mut input = PrefixInput::default();
+    let mut actions = Vec::with_capacity(samples.len() * h * da);
+    let mut mask = Vec::with_capacity(samples.len() * h);
+    for &(e, t) in samples {
+        let ep = &demos.episodes[e];
+        let f = &ep.frames[t];
+        input.push(cfg, &f.images, &tok.encode(&ep.task), &f.state);
+        for k in 0..h {
+            // Past the episode end the chunk repeats the last action with mask 0 (LeRobot's action_is_pad).
+            let (j, m) = if t + k < ep.frames.len() { (t + k, 1.0) } else { (ep.frames.len() - 1, 0.0) };
+            let a = &ep.frames[j].action;
+            actions.extend(a.iter().zip(&n.action_mean).zip(&n.action_std).map(|((a, m), s)| (a - m) / s));
+            mask.push(m);
+        }
+    }
+    (input, actions, mask)
+}
+
+/// Loss of one batch: masked MSE of the regression chunk or of the flow velocity.
+fn batch_loss(
+    model: &VlaModel,
+    cfg: &VlaConfig,
+    input: &PrefixInput,
+    actions: Vec<f32>,
+    mask: Vec<f32>,
+    rng: &mut ChaCha8Rng,
+    device: &Device,
+) -> Tensor<1> {
+    let (b, h, da) = (input.batch, cfg.horizon, cfg.action_dim);
+    let (p, l, s) = input.tensors(cfg, device);
+    let prefix = model.prefix(p, l, s);
+    let target_a = Tensor::<3>::from_data(TensorData::new(actions.clone(), [b, h, da]), device);
+    let mask_t = Tensor::<3>::from_data(TensorData::new(mask.clone(), [b, h, 1]), device);
+    let (pred, target) = match cfg.head {
+        ActionHead::Regression => {
+            let x = Tensor::<3>::zeros([b, h, da], device);
+            let time = Tensor::<2>::zeros([b, cfg.d_model], device);
+            (model.expert(prefix, x, time), target_a)
+        }
+        ActionHead::Flow { .. } => {
+            // SmolVLA: τ ~ Beta-like skew towards noise; a uniform τ is what we can seed cheaply and works here.
+            let tau: Vec<f32> = (0..b).map(|_| rng.random_range(0.001f32..0.999)).collect();
+            let eps: Vec<f32> = (0..b * h * da).map(|_| StandardNormal.sample(rng)).collect();
+            let mut xt = vec![0.0; b * h * da];
+            let mut u = vec![0.0; b * h * da];
+            for i in 0..b * h * da {
+                let t = tau[i / (h * da)];
+                xt[i] = t * eps[i] + (1.0 - t) * actions[i];
+                u[i] = eps[i] - actions[i];
+            }
+            let x = Tensor::<3>::from_data(TensorData::new(xt, [b, h, da]), device);
+            let time =
+                Tensor::<2>::from_data(TensorData::new(time_features(&tau, cfg.d_model), [b, cfg.d_model]), device);
+            (model.expert(prefix, x, time), Tensor::<3>::from_data(TensorData::new(u, [b, h, da]), device))
+        }
+    };
+    let denom = (mask.iter().sum::<f32>() * da as f32).max(1.0);
+    ((pred - target).square() * mask_t).sum().div_scalar(denom)
+}
+
+fn lr_at(step: usize, total: usize, peak: f64) -> f64 {
+    let warm = (total / 20).max(1);
+    if step < warm {
+        return peak * (step + 1) as f64 / warm as f64;
+    }
+    let p = (step - warm) as f64 / (total - warm).max(1) as f64;
+    peak * (0.1 + 0.9 * 0.5 * (1.0 + (std::f64::consts::PI * p).cos()))
+}
+
+/// Train the generalist by behaviour cloning on `demos`. `val` (held-out episodes) is evaluated at every curve
+/// point. `progress(step, loss)` is called after every optimizer step (for a progress bar).
+pub fn train_vla(
+    arch: VlaConfig,
+    tokenizer: Tokenizer,
+    demos: &DemoSet,
+    val: Option<&DemoSet>,
+    tc: &VlaTrainConfig,
+    mut progress: impl FnMut(usize, f32),
+) -> Result<TrainedVla, String> {
+    arch.validate()?;
+    tokenizer.validate()?;
+    if tokenizer.vocab_size() != arch.vocab_size || tokenizer.max_len() != arch.max_lang_tokens {
+        return Err("tokenizer does not match `vocab_size` / `max_lang_tokens`".into());
+    }
+    let total = demos.num_frames();
+    if total == 0 || tc.batch_size == 0 || tc.steps == 0 {
+        return Err("need at least one demonstration frame, batch_size ≥ 1 and steps ≥ 1".into());
+    }
+    if demos.cameras != arch.cameras || demos.image_size != arch.image_size {
+        return Err("demonstrations were prepared for another camera layout or image size".into());
+    }
+    let device = Device::flex().autodiff();
+    let mut model = VlaModel::new(&arch, tc.seed, &device);
+    let mut optim =
+        AdamConfig::new().with_grad_clipping(Some(burn::grad_clipping::GradientClippingConfig::Norm(1.0))).init();
+    let mut rng = ChaCha8Rng::seed_from_u64(tc.seed ^ 0x5eed_0001);
+    let mut curve = Vec::new();
+    let every = (tc.steps / 50).max(1);
+    let mut acc = (0.0f64, 0usize);
+    let start = std::time::Instant::now();
+    for step in 0..tc.steps {
+        let samples: Vec<(usize, usize)> =
+            (0..tc.batch_size).map(|_| demos.locate(rng.random_range(0..total)).unwrap_or((0, 0))).collect();
+        let (input, actions, mask) = make_batch(&arch, &tokenizer, demos, &samples);
+        let loss = batch_loss(&model, &arch, &input, actions, mask, &mut rng, &device);
+        let lv: f32 = loss.clone().into_scalar::<f32>();
+        if !lv.is_finite() {
+            return Err(format!("training diverged at step {step} (loss {lv})"));
+        }
+        let grads = GradientsParams::from_grads(loss.backward(), &model);
+        model = optim.step(lr_at(step, tc.steps, tc.lr), model, grads);
+        acc.0 += f64::from(lv);
+        acc.1 += 1;
+        progress(step + 1, lv);
+        if (step + 1) % every == 0 || step + 1 == tc.steps {
+            let v = val.filter(|v| v.num_frames() > 0).map(|v| {
+                let m = model.valid();
+                eval_loss(&m, &arch, &tokenizer, v, tc.seed)
+            });
+            curve.push(LossPoint { step: step + 1, train: (acc.0 / acc.1 as f64) as f32, val: v });
+            acc = (0.0, 0);
+        }
+    }
+    let secs = start.elapsed().as_secs_f64();
+    let samples_per_s = (tc.steps * tc.batch_size) as f64 / secs.max(1e-9);
+    Ok(TrainedVla { vla: Vla { cfg: arch, tokenizer, model: model.valid() }, curve, samples_per_s })
+}
+
+/// Mean loss over (up to 512 seeded) frames of `demos` (inference backend, flow noise seeded).
+pub fn eval_loss(model: &VlaModel, cfg: &VlaConfig, tok: &Tokenizer, demos: &DemoSet, seed: u64) -> f32 {
+    let device = Device::flex();
+    let total = demos.num_frames();
+    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0xe7a1);
+    let n = total.min(512);
+    let stride = (total / n.max(1)).max(1);
+    let idx: Vec<(usize, usize)> = (0..n).filter_map(|i| demos.locate(i * stride)).collect();
+    let mut sum = 0.0f64;
+    let mut cnt = 0usize;
+    for chunk in idx.chunks(64) {
+        let (input, actions, mask) = make_batch(cfg, tok, demos, chunk);
+        let l = batch_loss(model, cfg, &input, actions, mask, &mut rng, &device).into_scalar::<f32>();
+        sum += f64::from(l) * chunk.len() as f64;
+        cnt += chunk.len();
+    }
+    (sum / cnt.max(1) as f64) as f32
+}
+
+/// A trained generalist ready for inference: config, tokenizer and weights on the CPU backend.
+#[derive(Debug, Clone)]
+pub struct Vla {
+    /// Architecture, layout and normalization.
+    pub cfg: VlaConfig,
+    /// ℓ tokenizer.
+    pub tokenizer: Tokenizer,
+    /// Weights (inference backend).
+    pub model: VlaModel,
+}
+
+impl Vla {
+    /// Write `dir/{config.json, model.safetensors, tokenizer.json}` atomically.
+    pub fn save(&self, dir: &Path) -> Result<(), CheckpointError> {
+        let tok = serde_json::to_vec_pretty(&self.tokenizer)
+            .map_err(|e| CheckpointError::Config { path: dir.join(TOKENIZER_FILE), message: e.to_string() })?;
+        checkpoint::save(
+            dir,
+            KIND,
+            &self.cfg,
+            &checkpoint::module_to_tensors(&self.model),
+            &[(TOKENIZER_FILE, tok)],
+        )
+    }
+
+    /// Load a checkpoint folder written by [`Self::save`]; config, tokenizer and every tensor shape are
+    /// validated.
+    pub fn load(dir: &Path) -> Result<Self, CheckpointError> {
+        let ck = checkpoint::load::<VlaConfig>(dir, KIND)?;
+        let cfg_path = dir.join(checkpoint::CONFIG_FILE);
+        ck.config.validate().map_err(|message| CheckpointError::Config { path: cfg_path.clone(), message })?;
+        let tok_path = dir.join(TOKENIZER_FILE);
+        let tokenizer: Tokenizer = serde_json::from_slice(&ck.read_extra(TOKENIZER_FILE)?)
+            .map_err(|e| CheckpointError::Config { path: tok_path.clone(), message: e.to_string() })?;
+        tokenizer.validate().map_err(|message| CheckpointError::Config { path: tok_path.clone(), message })?;
+        if tokenizer.vocab_size() != ck.config.vocab_size || tokenizer.max_len() != ck.config.max_lang_tokens {
+            return Err(CheckpointError::Config {
+                path: tok_path,
+                message: format!(
+                    "tokenizer has {} words × {} tokens, config.json says vocab_size {} × max_lang_tokens {}",
+                    tokenizer.vocab_size(),
+                    tokenizer.max_len(),
+                    ck.config.vocab_size,
+                    ck.config.max_lang_tokens
+                ),
+            });
+        }
+        let device = Device::flex();
+        let fresh = VlaModel::new(&ck.config, 0, &device);
+        let model = checkpoint::load_module(fresh, &ck.tensors, &ck.weights_path)?;
+        Ok(Self { cfg: ck.config, tokenizer, model })
+    }
+
+    /// Prefix input of one observation (resized frames, tokens, normalized state).
+    pub fn prefix_input(&self, frames: &[Vec<u8>], instruction: &str, state: &[f32]) -> PrefixInput {
+        let mut p = PrefixInput::default();
+        p.push(&self.cfg, frames, &self.tokenizer.encode(instruction), state);
+        p
+    }
+
+    /// Prefix tokens [B, L, d] of a batch.
+    pub fn prefix_tokens(&self, input: &PrefixInput) -> Tensor<3> {
+        let (p, l, s) = input.tensors(&self.cfg, &Device::flex());
+        self.model.prefix(p, l, s)
+    }
+
+    /// Decode the H-step chunk(s) (un-normalized, row-major [B, H, d_a]) from prefix tokens. `noise_seed` seeds
+    /// the flow head's initial noise (ignored by regression).
+    pub fn decode(&self, prefix: Tensor<3>, noise_seed: u64) -> Vec<f32> {
+        let device = Device::flex();
+        let [b, _, _] = prefix.dims();
+        let (h, da, d) = (self.cfg.horizon, self.cfg.action_dim, self.cfg.d_model);
+        let out = match self.cfg.head {
+            ActionHead::Regression => self.model.expert(
+                prefix,
+                Tensor::<3>::zeros([b, h, da], &device),
+                Tensor::<2>::zeros([b, d], &device),
+            ),
+            ActionHead::Flow { steps } => {
+                let mut rng = ChaCha8Rng::seed_from_u64(noise_seed);
+                let eps: Vec<f32> = (0..b * h * da).map(|_| StandardNormal.sample(&mut rng)).collect();
+                let mut x = Tensor::<3>::from_data(TensorData::new(eps, [b, h, da]), &device);
+                let dt = 1.0 / steps as f32;
+                for k in 0..steps {
+                    let tau = 1.0 - k as f32 * dt;
+                    let time =
+                        Tensor::<2>::from_data(TensorData::new(time_features(&vec![tau; b], d), [b, d]), &device);
+                    let u = self.model.expert(prefix.clone(), x.clone(), time);
+                    x = x - u.mul_scalar(dt);
+                }
+                x
+            }
+        };
+        let mut v = out.into_data().convert::<f32>().try_into_vec::<f32>().unwrap_or_default();
+        let n = &self.cfg.normalization;
+        for (i, a) in v.iter_mut().enumerate() {
+            let c = i % da;
+            *a = *a * n.action_std[c] + n.action_mean[c];
+        }
+        v
+    }
+}
+
+/// A [`VlaConfig`] for a data layout, with normalization fitted on `demos` and the tokenizer's vocabulary.
+pub fn config_for(
+    demos: &DemoSet,
+    tokenizer: &Tokenizer,
+    profile: Profile,
+    head: ActionHead,
+    horizon: usize,
+) -> VlaConfig {
+    let (image_size, patch, d_model, n_heads, d_ff, prefix_layers, expert_layers) = profile_sizes(profile);
+    let (state_mean, state_std, action_mean, action_std) = demos.stats();
+    VlaConfig {
+        cameras: demos.cameras.clone(),
+        image_size,
+        patch,
+        proprio_dim: demos.proprio_dim,
+        action_dim: demos.action_dim,
+        horizon,
+        d_model,
+        n_heads,
+        d_ff,
+        prefix_layers,
+        expert_layers,
+        head,
+        vocab_size: tokenizer.vocab_size(),
+        max_lang_tokens: tokenizer.max_len(),
+        normalization: Normalization { state_mean, state_std, action_mean, action_std },
+    }
+}
+
+#[cfg(test)]
+pub(crate) mod tests {
+    use super::*;
+
+    /// A synthetic demonstration set whose action depends on the image (a bright square's position), the state
+    /// and the instruction — so a model that ignores any of the three cannot fit it.
+    pub(crate) fn synthetic_demos(episodes: usize, len: usize, size: usize, seed: u64) -> DemoSet {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let mut set = DemoSet::new(vec!["agentview".into(), "wrist".into()], size, 3, 2);
+        for e in 0..episodes {
+            let task = if e % 2 == 0 { "pick up the butter" } else { "pick up the milk" };
+            let sign = if e % 2 == 0 { 1.0 } else { -1.0 };
+            let mut frames = Vec::new();
+            for _ in 0..len {
+                let cx = rng.random_range(0..size);
+                let mut img = vec![0u8; size * size * 3];
+                for y in 0..size {
+                    img[(y * size + cx) * 3] = 255;
+                }
+                let state: Vec<f32> = (0..3).map(|_| rng.random_range(-1.0f32..1.0)).collect();
+                let action = vec![sign * (cx as f32 / size as f32), state[0] * 0.5];
+                frames.push(DemoFrame { images: vec![img.clone(), img], state, action });
+            }
+            set.push(DemoEpisode { task: task.into(), frames }).unwrap();
+        }
+        set
+    }
+
+    pub(crate) fn tiny_vla(head: ActionHead, steps: usize, seed: u64) -> (TrainedVla, DemoSet) {
+        let demos = synthetic_demos(8, 12, 16, seed);
+        let tok = Tokenizer::build(demos.tasks(), None);
+        let cfg = config_for(&demos, &tok, Profile::Tiny, head, 4);
+        let tc = VlaTrainConfig { steps, batch_size: 16, lr: 3e-3, seed };
+        (train_vla(cfg, tok, &demos, None, &tc, |_, _| {}).unwrap(), demos)
+    }
+
+    #[test]
+    fn regression_head_learns_and_beats_the_mean() {
+        let (t, demos) = tiny_vla(ActionHead::Regression, 400, 1);
+        let first = t.curve.first().unwrap().train;
+        let last = t.curve.last().unwrap().train;
+        // Normalized targets: predicting the mean gives ≈ 1; learning must get clearly below it.
+        assert!(last < 0.5 * first.max(1.0), "loss {first} → {last}");
+        let l = eval_loss(&t.vla.model, &t.vla.cfg, &t.vla.tokenizer, &demos, 0);
+        assert!(l < 0.6, "train-set loss {l}");
+    }
+
+    #[test]
+    fn training_is_bitwise_deterministic() {
+        let (a, _) = tiny_vla(ActionHead::Flow { steps: 3 }, 5, 7);
+        let (b, _) = tiny_vla(ActionHead::Flow { steps: 3 }, 5, 7);
+        assert_eq!(checkpoint::module_to_tensors(&a.vla.model), checkpoint::module_to_tensors(&b.vla.model));
+        assert_eq!(a.curve, b.curve);
+    }
+
+    #[test]
+    fn save_load_round_trip_gives_identical_proposals() {
+        let (t, demos) = tiny_vla(ActionHead::Flow { steps: 4 }, 3, 3);
+        let dir = tempfile::tempdir().unwrap();
+        t.vla.save(&dir.path().join("vla")).unwrap();
+        let back = Vla::load(&dir.path().join("vla")).unwrap();
+        assert_eq!(back.cfg, t.vla.cfg);
+        let f = &demos.episodes[0].frames[0];
+        let pi = t.vla.prefix_input(&f.images, &demos.episodes[0].task, &f.state);
+        let a = t.vla.decode(t.vla.prefix_tokens(&pi), 5);
+        let b = back.decode(back.prefix_tokens(&pi), 5);
+        assert_eq!(a, b);
+        assert_eq!(a.len(), 4 * 2);
+        assert!(a.iter().all(|v| v.is_finite()));
+    }
+
+    #[test]
+    fn loading_with_mismatched_config_names_the_tensor() {
+        let (t, _) = tiny_vla(ActionHead::Regression, 1, 3);
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("vla");
+        t.vla.save(&p).unwrap();
+        let cfg_path = p.join("config.json");
+        let text = std::fs::read_to_string(&cfg_path).unwrap();
+        std::fs::write(&cfg_path, text.replace("\"horizon\": 4", "\"horizon\": 5")).unwrap();
+        let err = Vla::load(&p).unwrap_err().to_string();
+        assert!(err.contains("model.safetensors") && err.contains("action_query_emb"), "{err}");
+    }
+
+    #[test]
+    fn config_validation_names_fields() {
+        let (t, _) = tiny_vla(ActionHead::Regression, 1, 3);
+        let mut c = t.vla.cfg.clone();
+        c.patch = 5;
+        assert!(c.validate().unwrap_err().contains("patch"));
+        let mut c = t.vla.cfg.clone();
+        c.normalization.action_std[0] = 0.0;
+        assert!(c.validate().unwrap_err().contains("std"));
+    }
+}

@@ -1,0 +1,226 @@
+//! Behaviour-cloning data in memory: demonstration episodes at the model's image resolution, and seeded
+//! mini-batches of (images, state, instruction, action chunk + mask).
+//!
+//! Frames are stored already resized to the model resolution (`image_size²` per camera, u8 HWC): a 100-episode
+//! pick-place set is then tens of MB instead of the GB the full-resolution frames would take.
+
+use routerlt_core::Image;
+use std::fmt;
+
+/// One demonstration step: the observation the expert saw and the action it took.
+#[derive(Clone, Debug, PartialEq)]
+pub struct DemoFrame {
+    /// One `image_size × image_size × 3` u8 HWC frame per camera, in [`DemoSet::cameras`] order.
+    pub images: Vec<Vec<u8>>,
+    /// q_t.
+    pub state: Vec<f32>,
+    /// a_t.
+    pub action: Vec<f32>,
+}
+
+/// One demonstration episode.
+#[derive(Clone, Debug, PartialEq)]
+pub struct DemoEpisode {
+    /// ℓ.
+    pub task: String,
+    /// Frames in time order.
+    pub frames: Vec<DemoFrame>,
+}
+
+/// A set of demonstrations with a fixed layout.
+#[derive(Clone, Debug, PartialEq)]
+pub struct DemoSet {
+    /// Camera names, in frame order.
+    pub cameras: Vec<String>,
+    /// Side of the stored square frames.
+    pub image_size: usize,
+    /// Dimension of q_t.
+    pub proprio_dim: usize,
+    /// d_a.
+    pub action_dim: usize,
+    /// The episodes.
+    pub episodes: Vec<DemoEpisode>,
+}
+
+/// A malformed demonstration.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct DemoError(pub String);
+
+impl fmt::Display for DemoError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(&self.0)
+    }
+}
+
+impl std::error::Error for DemoError {}
+
+/// Area-average resize of an RGB frame to `size × size` (u8 HWC). Box filtering keeps thin objects visible at
+/// low resolution, which nearest-neighbour sampling would alias away.
+pub fn resize_rgb(rgb: &[u8], width: usize, height: usize, size: usize) -> Result<Vec<u8>, DemoError> {
+    if width == 0 || height == 0 || rgb.len() != width * height * 3 {
+        return Err(DemoError(format!("image buffer has {} bytes, expected {width}×{height}×3", rgb.len())));
+    }
+    let mut out = vec![0u8; size * size * 3];
+    for oy in 0..size {
+        let y0 = oy * height / size;
+        let y1 = ((oy + 1) * height / size).max(y0 + 1);
+        for ox in 0..size {
+            let x0 = ox * width / size;
+            let x1 = ((ox + 1) * width / size).max(x0 + 1);
+            let mut acc = [0u32; 3];
+            for y in y0..y1 {
+                for x in x0..x1 {
+                    let i = (y * width + x) * 3;
+                    for c in 0..3 {
+                        acc[c] += u32::from(rgb[i + c]);
+                    }
+                }
+            }
+            let n = ((y1 - y0) * (x1 - x0)) as u32;
+            for c in 0..3 {
+                out[(oy * size + ox) * 3 + c] = ((acc[c] + n / 2) / n) as u8;
+            }
+        }
+    }
+    Ok(out)
+}
+
+/// Resize one observation's camera frames to the model resolution. Cameras are matched by position (LeRobot's
+/// `observation.images.image`, `image2`, … are the env's cameras in [`routerlt_core::EnvSpec::cameras`] order);
+/// `cameras` gives the count and the names used in error messages.
+pub fn frames_of(images: &[Image], cameras: &[String], size: usize) -> Result<Vec<Vec<u8>>, DemoError> {
+    if images.len() != cameras.len() {
+        return Err(DemoError(format!(
+            "observation has {} cameras, the model expects {}",
+            images.len(),
+            cameras.len()
+        )));
+    }
+    images
+        .iter()
+        .zip(cameras)
+        .map(|(im, name)| {
+            resize_rgb(&im.rgb, im.width as usize, im.height as usize, size)
+                .map_err(|e| DemoError(format!("camera `{}` (model camera `{name}`): {e}", im.name)))
+        })
+        .collect()
+}
+
+impl DemoSet {
+    /// An empty set with the given layout.
+    pub fn new(cameras: Vec<String>, image_size: usize, proprio_dim: usize, action_dim: usize) -> Self {
+        Self { cameras, image_size, proprio_dim, action_dim, episodes: Vec::new() }
+    }
+
+    /// Append an episode after checking every frame against the layout.
+    pub fn push(&mut self, episode: DemoEpisode) -> Result<(), DemoError> {
+        let e = self.episodes.len();
+        if episode.frames.is_empty() {
+            return Err(DemoError(format!("episode {e} has no frames")));
+        }
+        let img = self.image_size * self.image_size * 3;
+        for (t, f) in episode.frames.iter().enumerate() {
+            if f.images.len() != self.cameras.len() || f.images.iter().any(|i| i.len() != img) {
+                return Err(DemoError(format!("episode {e} frame {t}: images do not match the camera layout")));
+            }
+            if f.state.len() != self.proprio_dim || f.action.len() != self.action_dim {
+                return Err(DemoError(format!(
+                    "episode {e} frame {t}: state/action have {}/{} values, expected {}/{}",
+                    f.state.len(),
+                    f.action.len(),
+                    self.proprio_dim,
+                    self.action_dim
+                )));
+            }
+            if f.state.iter().chain(&f.action).any(|v| !v.is_finite()) {
+                return Err(DemoError(format!("episode {e} frame {t}: non-finite state or action")));
+            }
+        }
+        self.episodes.push(episode);
+        Ok(())
+    }
+
+    /// Total number of frames (= training samples).
+    pub fn num_frames(&self) -> usize {
+        self.episodes.iter().map(|e| e.frames.len()).sum()
+    }
+
+    /// Every task string (with repeats), for building the tokenizer.
+    pub fn tasks(&self) -> impl Iterator<Item = &str> {
+        self.episodes.iter().map(|e| e.task.as_str())
+    }
+
+    /// (episode, frame) of the `i`-th frame in episode order.
+    pub fn locate(&self, mut i: usize) -> Option<(usize, usize)> {
+        for (e, ep) in self.episodes.iter().enumerate() {
+            if i < ep.frames.len() {
+                return Some((e, i));
+            }
+            i -= ep.frames.len();
+        }
+        None
+    }
+
+    /// Per-dimension mean and std of states and actions over every frame (std floored at 1e-3 so a constant
+    /// component does not blow up normalization).
+    pub fn stats(&self) -> (Vec<f32>, Vec<f32>, Vec<f32>, Vec<f32>) {
+        fn ms(rows: Vec<&[f32]>, d: usize) -> (Vec<f32>, Vec<f32>) {
+            let n = rows.len().max(1) as f64;
+            let mut m = vec![0f64; d];
+            for r in &rows {
+                for (a, &v) in m.iter_mut().zip(r.iter()) {
+                    *a += f64::from(v);
+                }
+            }
+            m.iter_mut().for_each(|a| *a /= n);
+            let mut s = vec![0f64; d];
+            for r in &rows {
+                for ((a, &v), mu) in s.iter_mut().zip(r.iter()).zip(&m) {
+                    *a += (f64::from(v) - mu).powi(2);
+                }
+            }
+            (m.iter().map(|&v| v as f32).collect(), s.iter().map(|&v| ((v / n).sqrt() as f32).max(1e-3)).collect())
+        }
+        let frames = || self.episodes.iter().flat_map(|e| e.frames.iter());
+        let (sm, ss) = ms(frames().map(|f| f.state.as_slice()).collect(), self.proprio_dim);
+        let (am, asd) = ms(frames().map(|f| f.action.as_slice()).collect(), self.action_dim);
+        (sm, ss, am, asd)
+    }
+
+    /// Split off the last `n` episodes (held-out validation).
+    pub fn split_tail(&mut self, n: usize) -> DemoSet {
+        let keep = self.episodes.len().saturating_sub(n);
+        let tail = self.episodes.split_off(keep);
+        DemoSet {
+            episodes: tail,
+            ..DemoSet::new(self.cameras.clone(), self.image_size, self.proprio_dim, self.action_dim)
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn resize_averages_boxes() {
+        // 2×2 → 1×1: the mean of four pixels, rounded.
+        let rgb = [0, 0, 0, 255, 255, 255, 0, 0, 0, 255, 255, 255];
+        assert_eq!(resize_rgb(&rgb, 2, 2, 1).unwrap(), vec![128, 128, 128]);
+        assert_eq!(resize_rgb(&rgb, 2, 2, 2).unwrap(), rgb.to_vec());
+        assert!(resize_rgb(&rgb[..5], 2, 2, 1).is_err());
+    }
+
+    #[test]
+    fn push_rejects_wrong_layout() {
+        let mut s = DemoSet::new(vec!["a".into()], 2, 1, 1);
+        let f = DemoFrame { images: vec![vec![0; 12]], state: vec![0.0], action: vec![0.0] };
+        s.push(DemoEpisode { task: "t".into(), frames: vec![f.clone()] }).unwrap();
+        let bad = DemoFrame { state: vec![0.0, 1.0], ..f.clone() };
+        assert!(s.push(DemoEpisode { task: "t".into(), frames: vec![bad] }).is_err());
+        let nan = DemoFrame { action: vec![f32::NAN], ..f };
+        assert!(s.push(DemoEpisode { task: "t".into(), frames: vec![nan] }).is_err());
+        assert_eq!(s.locate(0), Some((0, 0)));
+        assert_eq!(s.locate(1), None);
+    }
+}
