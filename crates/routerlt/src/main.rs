@@ -2,6 +2,7 @@
 //! on real LIBERO / SmolVLA).
 
 mod cmd;
+mod pipeline;
 
 use clap::{Parser, Subcommand};
 use std::process::ExitCode;

@@ -1,0 +1,308 @@
+//! `report.json` (DESIGN §5: raw counts first, everything else derivable) and `report.md` (tables beside the
+//! paper's numbers, clearly labelled as the paper's).
+
+use super::evaluate::{MethodEval, SpecialistRouting, failure_phases, routing_analysis, stage_names};
+use routerlt_core::ProvenanceReport;
+use routerlt_core::metrics::{self, MeanStd};
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+use std::fmt::Write as _;
+
+/// One method at one training seed.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct MethodReport {
+    /// DESIGN §5 method name.
+    pub method: String,
+    /// Training seed of the stack this method ran on.
+    pub seed: u64,
+    /// Evaluated episodes.
+    pub episodes: u64,
+    /// Full-task successes.
+    pub successes: u64,
+    /// Episodes reaching each stage.
+    pub stage_successes: BTreeMap<String, u64>,
+    /// Executed env steps over all episodes.
+    pub total_steps: u64,
+    /// Derived rates: success, each stage, successes_per_1000, conversion (cable).
+    pub rates: BTreeMap<String, f64>,
+    /// Wilson 95 % intervals of success and each stage.
+    pub wilson95: BTreeMap<String, [f64; 2]>,
+    /// Routing analysis per specialist.
+    pub routing: Vec<SpecialistRouting>,
+    /// Provenance audit of the method's traces.
+    pub provenance: ProvenanceSummary,
+    /// Failed episodes by the privileged phase they ended in.
+    pub failures_by_phase: BTreeMap<String, u64>,
+    /// Episode reset seeds, in evaluation order (identical across methods).
+    pub episode_seeds: Vec<u64>,
+    /// Mean switches per episode.
+    pub switches_per_episode: f64,
+    /// Fault steps over all episodes.
+    pub fault_steps: u64,
+}
+
+/// DESIGN §5 provenance block.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct ProvenanceSummary {
+    /// Episodes audited.
+    pub episodes_checked: u64,
+    /// Violations found (0 is the only acceptable value).
+    pub violations: u64,
+    /// The first few violations, for debugging.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub examples: Vec<String>,
+}
+
+impl From<&ProvenanceReport> for ProvenanceSummary {
+    fn from(p: &ProvenanceReport) -> Self {
+        Self {
+            episodes_checked: p.episodes_checked,
+            violations: p.violations.len() as u64,
+            examples: p.violations.iter().take(5).cloned().collect(),
+        }
+    }
+}
+
+/// The whole `report.json`.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct Report {
+    /// Task name.
+    pub task: String,
+    /// Profile (`demo`, `default`, `tiny`).
+    pub profile: String,
+    /// Protocol (cable-insertion: operator-aligned / autonomous).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub protocol: Option<String>,
+    /// One entry per method and seed.
+    pub methods: Vec<MethodReport>,
+    /// Isolated evaluations from standardized phase-entry states (cable-insertion).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub isolated: Vec<MethodReport>,
+}
+
+/// Build a method report from its evaluation.
+pub fn method_report(
+    task: &str,
+    method: &str,
+    seed: u64,
+    critical_phases: &[String],
+    eval: &MethodEval,
+    tolerance: usize,
+) -> MethodReport {
+    let eps = &eval.episodes;
+    let n = eps.len() as u64;
+    let successes = eps.iter().filter(|e| e.stages.success).count() as u64;
+    let total_steps = eps.iter().map(|e| e.steps).sum();
+    let mut r = MethodReport {
+        method: method.to_string(),
+        seed,
+        episodes: n,
+        successes,
+        total_steps,
+        routing: routing_analysis(eps, critical_phases, tolerance),
+        provenance: (&eval.provenance).into(),
+        failures_by_phase: failure_phases(eps),
+        episode_seeds: eps.iter().map(|e| e.seed).collect(),
+        switches_per_episode: if n == 0 {
+            0.0
+        } else {
+            eps.iter().map(|e| e.switches as f64).sum::<f64>() / n as f64
+        },
+        fault_steps: eps.iter().map(|e| e.fault_steps as u64).sum(),
+        ..Default::default()
+    };
+    let mut put = |name: &str, k: u64| {
+        r.rates.insert(name.to_string(), metrics::rate(k, n));
+        if let Some((lo, hi)) = metrics::wilson95(k, n) {
+            r.wilson95.insert(name.to_string(), [lo, hi]);
+        }
+    };
+    put("success", successes);
+    for (name, f) in stage_names(task) {
+        let k = eps.iter().filter(|e| f(&e.stages)).count() as u64;
+        put(name, k);
+        r.stage_successes.insert(name.to_string(), k);
+    }
+    r.rates.insert("successes_per_1000".into(), metrics::successes_per_1000(successes, total_steps));
+    if let (Some(&fix), Some(&ins)) = (r.stage_successes.get("fixture"), r.stage_successes.get("insertion")) {
+        r.rates.insert("conversion".into(), metrics::rate(ins, fix));
+    }
+    r
+}
+
+/// The paper's Table II (LIBERO-Object, SmolVLA), for side-by-side display: (full-task, pickup, per 1k steps).
+pub fn paper_table2(method: &str) -> Option<(&'static str, &'static str, &'static str)> {
+    Some(match method {
+        "vla@5" => ("82.50 ± 5.90", "90.00 ± 0.00", "4.65 ± 0.47"),
+        "vla@10" => ("85.00 ± 0.00", "85.00 ± 0.00", "4.97 ± 0.03"),
+        "oracle-self-route" => ("83.33 ± 0.00", "83.33 ± 0.00", "4.80 ± 0.00"),
+        "oracle-rlt" => ("91.11 ± 0.96", "92.22 ± 0.96", "5.56 ± 0.09"),
+        "routerlt" => ("92.22 ± 2.55", "92.78 ± 1.92", "5.68 ± 0.24"),
+        "routerlt-image-only" => ("90.56 ± 1.93", "92.22 ± 0.96", "5.48 ± 0.17"),
+        "full-trajectory-rl" => ("88.89 ± 1.92", "90.56 ± 0.96", "5.37 ± 0.13"),
+        _ => return None,
+    })
+}
+
+/// The paper's real-robot figures (Trossen, SmolVLA): (fixture %, insertion %, trials).
+pub fn paper_trossen(method: &str) -> Option<(&'static str, &'static str, &'static str)> {
+    Some(match method {
+        m if m.starts_with("vla@") => ("53.3", "6.7", "30"),
+        "oracle-rlt" => ("80.0", "33.3", "30"),
+        "routerlt" => ("65.0", "35.0", "20"),
+        _ => return None,
+    })
+}
+
+fn fmt_ms(m: Option<MeanStd>, scale: f64) -> String {
+    match m {
+        Some(MeanStd { mean, std: Some(s), .. }) => format!("{:.2} ± {:.2}", mean * scale, s * scale),
+        Some(MeanStd { mean, std: None, .. }) => format!("{:.2}", mean * scale),
+        None => "–".into(),
+    }
+}
+
+/// Methods in first-appearance order.
+fn method_names(reports: &[MethodReport]) -> Vec<String> {
+    let mut names: Vec<String> = Vec::new();
+    for r in reports {
+        if !names.contains(&r.method) {
+            names.push(r.method.clone());
+        }
+    }
+    names
+}
+
+/// Mean ± sample std over seeds of one rate.
+pub fn over_seeds(reports: &[MethodReport], method: &str, rate: &str) -> Option<MeanStd> {
+    let xs: Vec<f64> =
+        reports.iter().filter(|r| r.method == method).filter_map(|r| r.rates.get(rate).copied()).collect();
+    metrics::mean_std(&xs)
+}
+
+/// The pick-place table (ours beside the paper's).
+pub fn table2_markdown(reports: &[MethodReport]) -> String {
+    let mut s = String::new();
+    let seeds = reports.iter().map(|r| r.seed).collect::<std::collections::BTreeSet<_>>().len();
+    let _ = writeln!(
+        s,
+        "| Method | Full-task success (%) | Pickup success (%) | Successes / 1k steps | paper: full-task | paper: pickup | paper: / 1k |"
+    );
+    let _ = writeln!(s, "|---|---|---|---|---|---|---|");
+    for m in method_names(reports) {
+        let label = m.parse::<super::method::Method>().map(|x| x.label()).unwrap_or_else(|_| m.clone());
+        let (pf, pp, pk) = paper_table2(&m).unwrap_or(("–", "–", "–"));
+        let _ = writeln!(
+            s,
+            "| {label} | {} | {} | {} | {pf} | {pp} | {pk} |",
+            fmt_ms(over_seeds(reports, &m, "success"), 100.0),
+            fmt_ms(over_seeds(reports, &m, "pickup"), 100.0),
+            fmt_ms(over_seeds(reports, &m, "successes_per_1000"), 1.0),
+        );
+    }
+    let _ = writeln!(
+        s,
+        "\nOurs: mean ± sample std over {seeds} training seed(s), embedded benchmark. Paper: LIBERO-Object with SmolVLA (Table II), quoted for comparison only."
+    );
+    s
+}
+
+/// The cable-insertion table with Wilson intervals (ours beside the paper's).
+pub fn cable_markdown(reports: &[MethodReport]) -> String {
+    let mut s = String::new();
+    let _ = writeln!(
+        s,
+        "| Method | seed | trials | Pickup→fixture (%) [Wilson 95 %] | Final insertion (%) [Wilson 95 %] | Conversion (%) | paper: fixture | paper: insertion | paper: trials |"
+    );
+    let _ = writeln!(s, "|---|---|---|---|---|---|---|---|---|");
+    for r in reports {
+        let w = |k: &str| {
+            let rate = r.rates.get(k).copied().unwrap_or(0.0) * 100.0;
+            match r.wilson95.get(k) {
+                Some([lo, hi]) => format!("{rate:.1} [{:.1}, {:.1}]", lo * 100.0, hi * 100.0),
+                None => format!("{rate:.1}"),
+            }
+        };
+        let (pf, pi, pt) = paper_trossen(&r.method).unwrap_or(("–", "–", "–"));
+        let _ = writeln!(
+            s,
+            "| {} | {} | {} | {} | {} | {:.1} | {pf} | {pi} | {pt} |",
+            r.method,
+            r.seed,
+            r.episodes,
+            w("fixture"),
+            w("insertion"),
+            r.rates.get("conversion").copied().unwrap_or(0.0) * 100.0
+        );
+    }
+    let _ = writeln!(
+        s,
+        "\nPaper: real Trossen robot with SmolVLA, operator-aligned protocol, quoted for comparison only."
+    );
+    s
+}
+
+/// Routing-analysis table.
+pub fn routing_markdown(reports: &[MethodReport]) -> String {
+    let mut s = String::new();
+    let _ = writeln!(
+        s,
+        "| Method | seed | specialist | entry recall (strict / k) | median entry delay (steps) | switches / episode | false entries strict | false entries near-boundary | failed, phase never completed |"
+    );
+    let _ = writeln!(s, "|---|---|---|---|---|---|---|---|---|");
+    for r in reports {
+        for sr in &r.routing {
+            let rec = |x: Option<f64>| x.map_or("–".into(), |v| format!("{v:.3}"));
+            let _ = writeln!(
+                s,
+                "| {} | {} | π{} ({}) | {} / {} (k = {}) | {} | {:.2} | {} ({} episodes) | {} ({} episodes) | {} |",
+                r.method,
+                r.seed,
+                sr.controller.0,
+                sr.phase,
+                rec(sr.strict.entry_recall),
+                rec(sr.near_boundary.entry_recall),
+                sr.tolerance,
+                sr.near_boundary.median_entry_delay.map_or("–".into(), |d| format!("{d:.1}")),
+                r.switches_per_episode,
+                sr.strict.false_entries,
+                sr.strict.episodes_with_false_entry,
+                sr.near_boundary.false_entries,
+                sr.near_boundary.episodes_with_false_entry,
+                sr.never_completed,
+            );
+        }
+    }
+    s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::pipeline::evaluate::EpisodeRecord;
+    use routerlt_core::{ControllerId, StageFlags};
+
+    #[test]
+    fn counts_add_up() {
+        let ep = |success: bool, picked: bool, steps: u64| EpisodeRecord {
+            seed: steps,
+            steps,
+            stages: StageFlags { picked, success, ..Default::default() },
+            controllers: vec![ControllerId(0); steps as usize],
+            labels: vec![ControllerId(0); steps as usize],
+            ..Default::default()
+        };
+        let eval = MethodEval {
+            episodes: vec![ep(true, true, 100), ep(false, true, 300), ep(false, false, 300)],
+            ..Default::default()
+        };
+        let r = method_report("pick-place", "vla@10", 0, &["pickup".into()], &eval, 2);
+        assert_eq!((r.episodes, r.successes, r.total_steps), (3, 1, 700));
+        assert_eq!(r.stage_successes["pickup"], 2);
+        assert!((r.rates["successes_per_1000"] - 1000.0 / 700.0).abs() < 1e-12);
+        assert_eq!(r.routing[0].never_completed, 1);
+        assert_eq!(r.failures_by_phase.values().sum::<u64>(), 2);
+        let md = table2_markdown(&[r]);
+        assert!(md.contains("VLA@10") && md.contains("33.33"));
+    }
+}
