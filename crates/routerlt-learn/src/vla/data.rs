@@ -187,6 +187,47 @@ impl DemoSet {
         (sm, ss, am, asd)
     }
 
+    /// Read a LeRobotDataset v3.0 directory (`routerlt demos` output): every episode (or the first
+    /// `max_episodes`), frames decoded and resized to `image_size`. Cameras are the dataset's image keys in order.
+    pub fn from_lerobot(
+        root: &std::path::Path,
+        image_size: usize,
+        max_episodes: Option<usize>,
+        mut progress: impl FnMut(usize, usize),
+    ) -> Result<Self, DemoError> {
+        let err = |e: routerlt_data::DataError| DemoError(e.to_string());
+        let ds = routerlt_data::lerobot::LeRobotDataset::open(root).map_err(err)?;
+        let mut set = DemoSet::new(ds.image_keys().to_vec(), image_size, ds.state_dim(), ds.action_dim());
+        let metas: Vec<u64> = ds.episodes().iter().map(|m| m.episode_index).collect();
+        let n = max_episodes.unwrap_or(metas.len()).min(metas.len());
+        for (k, &e) in metas.iter().take(n).enumerate() {
+            let ep = ds.read_episode(e).map_err(err)?;
+            let task = ep
+                .task_index
+                .first()
+                .and_then(|&t| ds.tasks().get(t as usize))
+                .cloned()
+                .ok_or_else(|| DemoError(format!("{}: episode {e} has no task", root.display())))?;
+            let (sd, ad) = (ds.state_dim(), ds.action_dim());
+            let mut frames = Vec::with_capacity(ep.len);
+            for t in 0..ep.len {
+                let mut images = Vec::with_capacity(set.cameras.len());
+                for (c, &(h, w)) in ds.image_shapes().iter().enumerate() {
+                    let rgb = ep.decode_image(&ds, c, t).map_err(err)?;
+                    images.push(resize_rgb(&rgb, w, h, image_size)?);
+                }
+                frames.push(DemoFrame {
+                    images,
+                    state: ep.state[t * sd..(t + 1) * sd].to_vec(),
+                    action: ep.action[t * ad..(t + 1) * ad].to_vec(),
+                });
+            }
+            set.push(DemoEpisode { task, frames }).map_err(|e| DemoError(format!("{}: {e}", root.display())))?;
+            progress(k + 1, n);
+        }
+        Ok(set)
+    }
+
     /// Split off the last `n` episodes (held-out validation).
     pub fn split_tail(&mut self, n: usize) -> DemoSet {
         let keep = self.episodes.len().saturating_sub(n);

@@ -1,10 +1,134 @@
 //! `routerlt train encoder`: stage 2, the RL-token encoder.
+//!
+//! Runs the frozen generalist's prefix over the demonstration frames once (cached), trains E_φ with its parallel
+//! reconstruction decoder, drops the decoder and writes `OUT/{config.json, model.safetensors}` atomically, then
+//! `OUT/loss.{csv,svg}` and `OUT/metrics.json` with the held-out reconstruction MSE next to the mean-token
+//! predictor's.
+
+use super::train_vla::plot;
+use anyhow::Context;
+use indicatif::{ProgressBar, ProgressStyle};
+use routerlt_learn::encoder::{EncoderConfig, EncoderTrainConfig, FrozenEncoder, prefix_cache, train_encoder};
+use routerlt_learn::vla::{DemoSet, Vla};
+use std::path::PathBuf;
+use std::time::Instant;
 
 /// Arguments of this command.
 #[derive(clap::Args, Debug)]
-pub struct Args {}
+pub struct Args {
+    /// The trained generalist (RUN/vla).
+    #[arg(long)]
+    pub vla: PathBuf,
+    /// Demonstration dataset (LeRobotDataset v3.0 directory).
+    #[arg(long)]
+    pub data: PathBuf,
+    /// Output checkpoint folder (e.g. RUN/encoder).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// The image-only ablation: the encoder does not see the language tokens.
+    #[arg(long)]
+    pub image_only: bool,
+    /// d_z.
+    #[arg(long, default_value_t = 64)]
+    pub d_z: usize,
+    /// Optimizer steps.
+    #[arg(long, default_value_t = 2000)]
+    pub steps: usize,
+    /// Mini-batch size.
+    #[arg(long, default_value_t = 64)]
+    pub batch_size: usize,
+    /// Learning rate.
+    #[arg(long, default_value_t = 1e-3)]
+    pub lr: f64,
+    /// Seed.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Frames whose prefix is cached for training (evenly spaced over the dataset).
+    #[arg(long, default_value_t = 8000)]
+    pub max_frames: usize,
+    /// Held-out episodes (the last ones) for the reconstruction metric.
+    #[arg(long, default_value_t = 5)]
+    pub val_episodes: usize,
+}
 
 /// Run the command.
-pub fn run(_args: Args) -> anyhow::Result<()> {
-    anyhow::bail!("this stage is not built yet")
+pub fn run(args: Args) -> anyhow::Result<()> {
+    if args.d_z == 0 || args.steps == 0 || args.batch_size == 0 {
+        crate::usage_bail!("--d-z, --steps and --batch-size must be ≥ 1");
+    }
+    let vla =
+        Vla::load(&args.vla).with_context(|| format!("loading the generalist from {}", args.vla.display()))?;
+    let bar = ProgressBar::new(0).with_style(
+        ProgressStyle::with_template("{msg:12} [{bar:40}] {pos}/{len} {elapsed_precise} eta {eta}")
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    bar.set_message("loading");
+    let mut demos = match DemoSet::from_lerobot(&args.data, vla.cfg.image_size, None, |k, n| {
+        bar.set_length(n as u64);
+        bar.set_position(k as u64);
+    }) {
+        Ok(d) => d,
+        Err(e) => crate::usage_bail!("{}: {e}", args.data.display()),
+    };
+    if demos.cameras.len() != vla.cfg.cameras.len() || demos.proprio_dim != vla.cfg.proprio_dim {
+        crate::usage_bail!("{}: camera count / state dimension differ from the generalist's", args.data.display());
+    }
+    let val_n = args.val_episodes.min(demos.episodes.len().saturating_sub(1));
+    let val = (val_n > 0).then(|| demos.split_tail(val_n));
+    let mut cfg = EncoderConfig::for_vla(&vla, args.image_only, args.d_z);
+    if !args.d_z.is_multiple_of(cfg.n_heads) {
+        cfg.n_heads = 1;
+    }
+    bar.set_message("prefix cache");
+    let train_cache = prefix_cache(&vla, &cfg, &demos, args.max_frames);
+    let val_cache = val.as_ref().map(|v| prefix_cache(&vla, &cfg, v, 2000));
+    let tc = EncoderTrainConfig { steps: args.steps, batch_size: args.batch_size, lr: args.lr, seed: args.seed };
+    bar.set_message("training");
+    bar.set_length(args.steps as u64);
+    bar.set_position(0);
+    let t0 = Instant::now();
+    let trained = train_encoder(cfg, &train_cache, val_cache.as_ref(), &tc, |s, l| {
+        bar.set_position(s as u64);
+        if s % 10 == 0 {
+            bar.set_message(format!("mse {l:.4}"));
+        }
+    })
+    .map_err(|e| anyhow::anyhow!("training the encoder: {e}"))?;
+    let train_s = t0.elapsed().as_secs_f64();
+    bar.finish_and_clear();
+    let frozen = FrozenEncoder::new(trained.cfg.clone(), trained.encoder);
+    frozen.save(&args.out).with_context(|| format!("writing {}", args.out.display()))?;
+    let pts: Vec<(f64, f64)> = trained.curve.iter().map(|&(s, l)| (s as f64, f64::from(l))).collect();
+    let base = f64::from(trained.mean_token_mse);
+    let base_pts = vec![(0.0, base), (args.steps as f64, base)];
+    plot::loss_curve(
+        &args.out.join("loss"),
+        "RL-token encoder (reconstruction)",
+        &[
+            plot::Series { name: "train MSE", points: pts },
+            plot::Series { name: "mean-token MSE", points: base_pts },
+        ],
+    )?;
+    let metrics = serde_json::json!({
+        "image_only": args.image_only,
+        "d_z": args.d_z,
+        "train_frames": train_cache.n,
+        "eval_frames": val_cache.as_ref().map_or(train_cache.n, |c| c.n),
+        "eval_split": if val_cache.is_some() { "held-out episodes" } else { "training frames" },
+        "recon_mse": trained.recon_mse,
+        "mean_token_mse": trained.mean_token_mse,
+        "ratio": trained.recon_mse / trained.mean_token_mse.max(f32::MIN_POSITIVE),
+        "train_wall_s": train_s,
+    });
+    routerlt_data::write_atomic(args.out.join("metrics.json"), serde_json::to_string_pretty(&metrics)?.as_bytes())
+        .with_context(|| format!("writing {}", args.out.join("metrics.json").display()))?;
+    println!(
+        "encoder{}: reconstruction MSE {:.5} vs mean-token {:.5} ({:.1} % of it), {train_s:.1} s → {}",
+        if args.image_only { " (image-only)" } else { "" },
+        trained.recon_mse,
+        trained.mean_token_mse,
+        100.0 * trained.recon_mse / trained.mean_token_mse.max(f32::MIN_POSITIVE),
+        args.out.display()
+    );
+    Ok(())
 }
