@@ -250,7 +250,15 @@ impl CableInsertion {
 
     fn observation(&mut self) -> Observation {
         let s = self.scene.as_ref().expect("scene built by reset");
-        manip::observe(&self.cfg, &mut self.renderer, &s.world, &s.gripper, self.t, INSTRUCTION)
+        manip::observe(
+            &self.cfg,
+            &mut self.renderer,
+            &manip::agentview_close(),
+            &s.world,
+            &s.gripper,
+            self.t,
+            INSTRUCTION,
+        )
     }
 
     /// Operator-aligned handoff: the first time insertion begins, place the plug at a noisy pre-insertion pose.

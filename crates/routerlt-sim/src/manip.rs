@@ -45,7 +45,7 @@ pub fn apply_action(spec: &EnvSpec, w: &mut World, g: &mut Gripper, action: &[f3
     Ok(clamped)
 }
 
-/// The fixed agent-view camera.
+/// The fixed agent-view camera of pick-place (the whole table and the basket).
 pub fn agentview() -> Camera {
     Camera {
         eye: Vector::new(0.0, -0.62, 0.52),
@@ -55,13 +55,24 @@ pub fn agentview() -> Camera {
     }
 }
 
-/// The wrist camera, rigidly mounted behind the palm and looking down past the fingers.
+/// The fixed agent-view camera of cable-insertion: closer, since connector and port are centimetres across.
+pub fn agentview_close() -> Camera {
+    Camera {
+        eye: Vector::new(0.0, -0.36, 0.3),
+        target: Vector::new(0.02, 0.0, 0.03),
+        up: Vector::Z,
+        fov_y: 46f32.to_radians(),
+    }
+}
+
+/// The wrist camera, rigidly mounted beside the palm (below it, so the palm never fills the frame) and looking
+/// down between the fingers.
 pub fn wrist(tcp: Pose) -> Camera {
     Camera {
-        eye: tcp * Vector::new(0.0, -0.055, 0.11),
-        target: tcp * Vector::new(0.0, 0.0, -0.03),
-        up: tcp.rotation * Vector::X,
-        fov_y: 75f32.to_radians(),
+        eye: tcp * Vector::new(0.0, -0.075, 0.035),
+        target: tcp * Vector::new(0.0, 0.0, -0.015),
+        up: tcp.rotation * Vector::Z,
+        fov_y: 80f32.to_radians(),
     }
 }
 
@@ -69,6 +80,7 @@ pub fn wrist(tcp: Pose) -> Camera {
 pub fn observe(
     cfg: &SimConfig,
     r: &mut Renderer,
+    agent: &Camera,
     w: &World,
     g: &Gripper,
     t: u32,
@@ -76,7 +88,7 @@ pub fn observe(
 ) -> Observation {
     let images = if cfg.render {
         let s = cfg.image_size;
-        vec![r.render(w, &agentview(), s, CAMERAS[0]), r.render(w, &wrist(g.tcp(w)), s, CAMERAS[1])]
+        vec![r.render(w, agent, s, CAMERAS[0]), r.render(w, &wrist(g.tcp(w)), s, CAMERAS[1])]
     } else {
         vec![]
     };

@@ -312,7 +312,15 @@ impl PickPlace {
 
     fn observation(&mut self) -> Observation {
         let s = self.scene.as_ref().expect("scene built by reset");
-        manip::observe(&self.cfg, &mut self.renderer, &s.world, &s.gripper, self.t, &self.instruction)
+        manip::observe(
+            &self.cfg,
+            &mut self.renderer,
+            &manip::agentview(),
+            &s.world,
+            &s.gripper,
+            self.t,
+            &self.instruction,
+        )
     }
 
     /// The noise-free expert action (advances the expert's mode machine).

@@ -1,5 +1,10 @@
 //! `routerlt env …`: inspect the embedded environments.
 
+use anyhow::Context;
+use routerlt_core::ResetOptions;
+use routerlt_sim::{SimConfig, TASKS, make_env, render::encode_png_side_by_side};
+use std::path::PathBuf;
+
 /// `routerlt env` subcommands.
 #[derive(clap::Subcommand, Debug)]
 pub enum Cmd {
@@ -9,9 +14,68 @@ pub enum Cmd {
 
 /// Arguments of `env render`.
 #[derive(clap::Args, Debug)]
-pub struct RenderArgs {}
+pub struct RenderArgs {
+    /// Env name: pick-place or cable-insertion.
+    #[arg(long)]
+    pub task: String,
+    /// Episode seed.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Output PNG (both cameras side by side: agent view, then wrist).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Camera width and height in pixels.
+    #[arg(long, default_value_t = 64)]
+    pub size: u32,
+    /// Run the scripted expert this many steps before rendering (0 = the reset frame).
+    #[arg(long, default_value_t = 0)]
+    pub expert_steps: u32,
+    /// Reset option `protocol` (cable-insertion: operator-aligned | autonomous).
+    #[arg(long)]
+    pub protocol: Option<String>,
+    /// Reset option `entry_state` (pickup | insertion).
+    #[arg(long)]
+    pub entry_state: Option<String>,
+    /// Reset option `task` (pick-place: the target item, e.g. "tomato sauce").
+    #[arg(long)]
+    pub item: Option<String>,
+}
 
 /// Run the command.
-pub fn run(_cmd: Cmd) -> anyhow::Result<()> {
-    anyhow::bail!("this stage is not built yet")
+pub fn run(cmd: Cmd) -> anyhow::Result<()> {
+    match cmd {
+        Cmd::Render(a) => render(a),
+    }
+}
+
+fn render(a: RenderArgs) -> anyhow::Result<()> {
+    if !TASKS.contains(&a.task.as_str()) {
+        crate::usage_bail!("--task {:?}: unknown env; known: {}", a.task, TASKS.join(", "));
+    }
+    if a.size == 0 || a.size > 1024 {
+        crate::usage_bail!("--size {}: must be in 1..=1024", a.size);
+    }
+    let cfg = SimConfig { image_size: a.size, ..Default::default() };
+    let mut env = make_env(&a.task, &cfg)?;
+    if env.spec().cameras.is_empty() {
+        crate::usage_bail!("--task {}: this env has no cameras", a.task);
+    }
+    let opts =
+        ResetOptions { protocol: a.protocol, entry_state: a.entry_state, task: a.item, ..Default::default() };
+    let (mut obs, _) = match env.reset(a.seed, &opts) {
+        Ok(x) => x,
+        Err(e) => crate::usage_bail!("reset of {} failed: {e}", a.task),
+    };
+    for _ in 0..a.expert_steps {
+        let act = env.expert_action();
+        let s = env.step(&act)?;
+        obs = s.observation;
+        if s.terminated || s.truncated {
+            break;
+        }
+    }
+    let png = encode_png_side_by_side(&obs.images).map_err(|e| anyhow::anyhow!("encoding the PNG failed: {e}"))?;
+    routerlt_data::write_atomic(&a.out, &png).with_context(|| format!("writing {}", a.out.display()))?;
+    eprintln!("{} (seed {}, t {}): \"{}\" -> {}", a.task, a.seed, obs.t, obs.instruction, a.out.display());
+    Ok(())
 }
