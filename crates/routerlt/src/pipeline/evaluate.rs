@@ -51,13 +51,12 @@ pub struct MethodEval {
     pub provenance: ProvenanceReport,
 }
 
-/// Run `seeds` through `comps` under `cfg`. Traces go to `trace` as JSON lines (episode index = position).
+/// Run the `(seed, reset options)` episodes through `comps` under `cfg`, in order. Traces go to `trace` as JSON lines (episode index = position).
 pub fn evaluate(
     env: &mut dyn Env,
     comps: &mut Components,
     cfg: &RuntimeConfig,
-    seeds: &[u64],
-    opts: &ResetOptions,
+    episodes: &[(u64, ResetOptions)],
     mut trace: Option<&mut dyn Write>,
     pb: &ProgressBar,
 ) -> anyhow::Result<MethodEval> {
@@ -65,7 +64,8 @@ pub fn evaluate(
     let mut rt = Runtime::new(cfg.clone())?;
     let mut out = MethodEval::default();
     let mut all = EpisodeTrace::default();
-    for (i, &seed) in seeds.iter().enumerate() {
+    for (i, (seed, opts)) in episodes.iter().enumerate() {
+        let seed = *seed;
         let mut specs: Vec<&mut dyn Specialist> = comps.specialists.iter_mut().map(|b| b.as_mut() as _).collect();
         let mut ctl = Controllers {
             generalist: comps.generalist.as_mut(),

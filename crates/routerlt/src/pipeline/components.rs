@@ -1,0 +1,158 @@
+//! Building each method's components from a run directory. Methods differ only in what is plugged into the
+//! one runtime: the selector (constant, privileged, height rule, learned) and the specialist bank.
+//!
+//! Run-directory layout: `vla/`, `encoder/`, `encoder-image-only/`, `specialist-<phase>/`,
+//! `specialist-<phase>-image-only/`, `specialist-full/`, `router/`, `router-image-only/`.
+
+use super::evaluate::Components;
+use super::method::Method;
+use anyhow::Context;
+use routerlt_core::{
+    ConstantSelector, ControllerId, EnvSpec, PhaseSelector, PrivilegedSelector, ReferenceSpecialist, ResetOptions,
+    RuleSelector, RuntimeConfig, Specialist, StabilizerParams,
+};
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+
+/// The evaluation protocol of a task (paper §V).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Protocol {
+    /// C_VLA.
+    pub c_vla: usize,
+    /// C.
+    pub c_spec: usize,
+    /// Δ_r.
+    pub delta_r: usize,
+    /// W.
+    pub window: usize,
+    /// Δ in control steps (0.5 s).
+    pub stride: usize,
+    /// Near-boundary tolerance k of the routing analysis.
+    pub tolerance: usize,
+}
+
+impl Protocol {
+    /// Pick-place: C_VLA = 10, C = 5, Δ_r = 1, W = 2, Δ = 0.5 s; cable-insertion: C_VLA = 35, C = 10, Δ_r = 5.
+    pub fn for_task(task: &str, control_hz: f32) -> Self {
+        let stride = (0.5 * control_hz).round().max(1.0) as usize;
+        if task.starts_with("cable") {
+            let delta_r = 5;
+            Self {
+                c_vla: 35,
+                c_spec: 10,
+                delta_r,
+                window: 2,
+                stride: stride.div_ceil(delta_r) * delta_r,
+                tolerance: 2,
+            }
+        } else {
+            Self { c_vla: 10, c_spec: 5, delta_r: 1, window: 2, stride, tolerance: 2 }
+        }
+    }
+}
+
+/// The held-out evaluation episodes of a task: fixed seeds, fixed order, the same for every method.
+/// Pick-place cycles the paper's three objects (tomato sauce, butter, chocolate pudding).
+pub fn held_out_episodes(task: &str, n: usize, base_seed: u64, protocol: Option<&str>) -> Vec<(u64, ResetOptions)> {
+    const OBJECTS: [&str; 3] = ["tomato sauce", "butter", "chocolate pudding"];
+    (0..n)
+        .map(|i| {
+            let mut o = ResetOptions::default();
+            if task == "pick-place" {
+                o.task = Some(OBJECTS[i % OBJECTS.len()].to_string());
+            }
+            o.protocol = protocol.map(String::from);
+            (base_seed + i as u64, o)
+        })
+        .collect()
+}
+
+/// Folder of a trained specialist.
+pub fn specialist_dir(run: &Path, phase: &str, image_only: bool) -> PathBuf {
+    run.join(if image_only { format!("specialist-{phase}-image-only") } else { format!("specialist-{phase}") })
+}
+
+/// Load a trained specialist for deployment (deterministic mean action).
+pub fn load_specialist(dir: &Path) -> anyhow::Result<Box<dyn Specialist>> {
+    anyhow::bail!("loading specialists from {} is not built yet", dir.display())
+}
+
+fn oracle_selector(task: &str, spec: &EnvSpec) -> Box<dyn PhaseSelector> {
+    let m = spec.critical_phases.len() + 1;
+    if task.starts_with("cable") {
+        // The paper's cable oracle is the scripted end-effector-height rule, not the phase label.
+        Box::new(RuleSelector::new(m, |input| match input.privileged {
+            Some(info) => routerlt_sim::height_rule_controller(input.observation, info),
+            None => ControllerId::GENERALIST,
+        }))
+    } else {
+        Box::new(PrivilegedSelector::from_spec(spec))
+    }
+}
+
+/// Components and runtime configuration of `method` on `task` from `run`.
+pub fn build(
+    method: Method,
+    run: &Path,
+    task: &str,
+    spec: &EnvSpec,
+    proto: &Protocol,
+) -> anyhow::Result<(Components, RuntimeConfig)> {
+    let image_only = method == Method::RouterLtImageOnly;
+    let encoder = run.join(if image_only { "encoder-image-only" } else { "encoder" });
+    let generalist =
+        routerlt_learn::vla::EmbeddedGeneralist::load(&run.join("vla"), &encoder).with_context(|| {
+            format!("loading the generalist from {} and {}", run.join("vla").display(), encoder.display())
+        })?;
+    let d_z = routerlt_core::Generalist::spec(&generalist).latent_dim;
+    let phases = &spec.critical_phases;
+    let m = phases.len().max(1);
+    let oracle_eta = StabilizerParams { tau_enter: 0.5, tau_exit: 0.5, d_enter: 1, d_exit: 1, d_occ: 0 };
+    let mut cfg = RuntimeConfig {
+        delta_r: proto.delta_r,
+        c_vla: proto.c_vla,
+        c_spec: proto.c_spec,
+        window: proto.window,
+        stride: proto.stride,
+        latent_dim: d_z,
+        eta: oracle_eta,
+        num_specialists: m,
+        action_low: spec.action_low.clone(),
+        action_high: spec.action_high.clone(),
+        hold_action: None,
+    };
+    let reference_bank = || {
+        (0..m).map(|_| Box::new(ReferenceSpecialist { chunk_len: proto.c_spec }) as Box<dyn Specialist>).collect()
+    };
+    let trained_bank = |image_only: bool| -> anyhow::Result<Vec<Box<dyn Specialist>>> {
+        phases.iter().map(|p| load_specialist(&specialist_dir(run, p, image_only))).collect()
+    };
+    let (specialists, selector): (Vec<Box<dyn Specialist>>, Box<dyn PhaseSelector>) = match method {
+        Method::Vla(k) => {
+            cfg.c_vla = k;
+            (
+                reference_bank(),
+                Box::new(ConstantSelector { num_controllers: m + 1, controller: ControllerId::GENERALIST }),
+            )
+        }
+        Method::OracleSelfRoute => (reference_bank(), oracle_selector(task, spec)),
+        Method::OracleRlt => (trained_bank(false)?, oracle_selector(task, spec)),
+        Method::RouterLt | Method::RouterLtImageOnly => {
+            let dir = run.join(if image_only { "router-image-only" } else { "router" });
+            let (rcfg, selector) = routerlt_learn::router::load_router(&dir)
+                .map_err(|e| anyhow::anyhow!("{e}"))
+                .with_context(|| format!("loading the router from {}", dir.display()))?;
+            cfg.eta = rcfg.eta;
+            cfg.window = rcfg.w;
+            cfg.stride = rcfg.stride;
+            cfg.delta_r = rcfg.delta_r;
+            (trained_bank(image_only)?, Box::new(selector))
+        }
+        Method::FullTrajectoryRl => {
+            cfg.num_specialists = 1;
+            let spec = load_specialist(&run.join("specialist-full"))?;
+            (vec![spec], Box::new(ConstantSelector { num_controllers: 2, controller: ControllerId::specialist(0) }))
+        }
+    };
+    Ok((Components { generalist: Box::new(generalist), specialists, selector }, cfg))
+}
