@@ -27,7 +27,7 @@ impl Standardization {
 
     /// Fit on `latents` (`n · d_z` values, one latent per row). Accumulates in f64, population σ.
     pub fn fit(latents: &[f32], d_z: usize) -> Result<Self, RouterError> {
-        if d_z == 0 || latents.is_empty() || latents.len() % d_z != 0 {
+        if d_z == 0 || latents.is_empty() || !latents.len().is_multiple_of(d_z) {
             router_bail!(
                 "cannot fit standardization: {} values is not a non-empty set of d_z = {d_z} latents",
                 latents.len()

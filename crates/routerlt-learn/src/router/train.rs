@@ -14,7 +14,7 @@ use serde_json::json;
 use std::path::Path;
 
 /// Everything stage 4 is configured by.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct RouterTrainOptions {
     /// W, Δ, Δ_r.
     pub window: WindowSpec,
@@ -26,18 +26,6 @@ pub struct RouterTrainOptions {
     pub constraints: GridConstraints,
     /// Critical phase names in specialist order (recorded in `config.json`).
     pub critical_phases: Vec<String>,
-}
-
-impl Default for RouterTrainOptions {
-    fn default() -> Self {
-        Self {
-            window: WindowSpec::default(),
-            fit: FitConfig::default(),
-            grid: StabilizerGrid::default(),
-            constraints: GridConstraints::default(),
-            critical_phases: Vec::new(),
-        }
-    }
 }
 
 /// p_t at one validation decision.

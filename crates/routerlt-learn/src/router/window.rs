@@ -34,7 +34,7 @@ impl WindowSpec {
 
     /// Whether control step `t` is a router decision.
     pub fn is_decision(&self, t: u64) -> bool {
-        t % self.delta_r as u64 == 0
+        t.is_multiple_of(self.delta_r as u64)
     }
 
     /// Write the windows of one episode: `latents` holds the decision latents z_0, z_{Δ_r}, z_{2Δ_r}, … (`n · d_z`
@@ -42,7 +42,7 @@ impl WindowSpec {
     /// `j · W · d_z`, oldest member first.
     pub fn episode_windows(&self, latents: &[f32], d_z: usize, out: &mut Vec<f32>) -> Result<(), RouterError> {
         self.validate()?;
-        if d_z == 0 || latents.len() % d_z != 0 {
+        if d_z == 0 || !latents.len().is_multiple_of(d_z) {
             router_bail!("latent buffer of {} values is not a whole number of d_z = {d_z} latents", latents.len());
         }
         let n = latents.len() / d_z;
