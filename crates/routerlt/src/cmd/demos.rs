@@ -1,10 +1,222 @@
 //! `routerlt demos`: scripted expert demonstrations into a LeRobotDataset v3.0 directory.
+//!
+//! Every episode is recorded by default, successful or not, with its outcome in the episodes table's `success`
+//! column: failures are data too (for the router's labels, for analysing the expert) and dropping them is a
+//! loader-side decision. `--successes-only` keeps only successful episodes, which is what behaviour cloning
+//! usually trains on. The recorded action is the expert's action clamped to the env's bounds — exactly what the
+//! env executed. The `controller` column is 0: the scripted expert stands in for the generalist's
+//! demonstrator, not for any RL specialist.
+//!
+//! Episode `e` is reset with a seed drawn from `ChaCha8Rng(seed)`, so the same `--seed` reproduces the
+//! dataset bit for bit, and datasets with different seeds do not share episodes.
+
+use anyhow::Context;
+use indicatif::{ProgressBar, ProgressStyle};
+use rand::{RngCore, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use routerlt_core::{ControllerId, ResetOptions};
+use routerlt_data::Existing;
+use routerlt_data::lerobot::{DatasetConfig, DatasetSummary, DatasetWriter, FrameRecord};
+use routerlt_sim::{SimConfig, make_env};
+use std::path::PathBuf;
+
+/// Tasks with a scripted expert worth demonstrating.
+const DEMO_TASKS: &[&str] = &["pick-place", "cable-insertion"];
 
 /// Arguments of this command.
 #[derive(clap::Args, Debug)]
-pub struct Args {}
+pub struct Args {
+    /// Env: pick-place or cable-insertion.
+    #[arg(long)]
+    pub task: String,
+    /// Number of episodes to run (with --successes-only, fewer may be kept).
+    #[arg(long, default_value_t = 50)]
+    pub episodes: u32,
+    /// σ of the expert's Gaussian action noise (normalized action units).
+    #[arg(long, default_value_t = 0.0)]
+    pub noise: f32,
+    /// Seed of the episode seeds.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Output dataset directory (must not exist unless --force).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Camera width and height in pixels.
+    #[arg(long, default_value_t = 64)]
+    pub image_size: u32,
+    /// Keep only episodes that reached task success.
+    #[arg(long)]
+    pub successes_only: bool,
+    /// Replace an existing output directory.
+    #[arg(long)]
+    pub force: bool,
+    /// Reset option `task` (pick-place: the target item, e.g. "tomato sauce"; default: the env's choice per seed).
+    #[arg(long)]
+    pub item: Option<String>,
+    /// Reset option `protocol` (cable-insertion: operator-aligned | autonomous).
+    #[arg(long)]
+    pub protocol: Option<String>,
+    /// Hide the progress bar.
+    #[arg(long)]
+    pub quiet: bool,
+}
+
+/// What a collection run produced.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Collected {
+    /// Episodes run.
+    pub run: u32,
+    /// Of those, successful.
+    pub successes: u32,
+    /// The written dataset.
+    pub dataset: DatasetSummary,
+}
 
 /// Run the command.
-pub fn run(_args: Args) -> anyhow::Result<()> {
-    anyhow::bail!("this stage is not built yet")
+pub fn run(a: Args) -> anyhow::Result<()> {
+    if !DEMO_TASKS.contains(&a.task.as_str()) {
+        crate::usage_bail!("--task {:?}: expected one of {}", a.task, DEMO_TASKS.join(", "));
+    }
+    if a.episodes == 0 {
+        crate::usage_bail!("--episodes must be ≥ 1");
+    }
+    if !a.noise.is_finite() || a.noise < 0.0 {
+        crate::usage_bail!("--noise {}: must be finite and ≥ 0", a.noise);
+    }
+    if a.image_size == 0 || a.image_size > 1024 {
+        crate::usage_bail!("--image-size {}: must be in 1..=1024", a.image_size);
+    }
+    if !a.force && a.out.exists() {
+        crate::usage_bail!("--out {}: already exists (pass --force to replace it)", a.out.display());
+    }
+    let c = collect(&a)?;
+    let d = &c.dataset;
+    let rate = c.successes as f64 / c.run as f64;
+    println!("dataset      {}", d.root.display());
+    println!("episodes     {} kept of {} run", d.episodes, c.run);
+    println!("frames       {}", d.frames);
+    println!("success rate {:.1}% ({}/{})", 100.0 * rate, c.successes, c.run);
+    println!("size on disk {:.2} MiB in {} data file(s)", d.bytes_on_disk as f64 / (1024.0 * 1024.0), d.data_files);
+    Ok(())
+}
+
+/// Collect the episodes of `a` into `a.out` (the body of the command, callable from tests and the pipeline).
+pub fn collect(a: &Args) -> anyhow::Result<Collected> {
+    let sim = SimConfig { image_size: a.image_size, expert_noise: a.noise, ..Default::default() };
+    let mut env = make_env(&a.task, &sim)?;
+    let spec = env.spec().clone();
+    let config = DatasetConfig::from_spec(&spec)?;
+    let existing = if a.force { Existing::Replace } else { Existing::Fail };
+    let mut writer = DatasetWriter::create(&a.out, config, existing)
+        .with_context(|| format!("creating dataset {}", a.out.display()))?;
+    let opts = ResetOptions { task: a.item.clone(), protocol: a.protocol.clone(), ..Default::default() };
+
+    let bar = if a.quiet { ProgressBar::hidden() } else { ProgressBar::new(a.episodes as u64) };
+    bar.set_style(
+        ProgressStyle::with_template(
+            "{spinner} demos [{bar:30}] {pos}/{len} episodes {msg} ({elapsed}, eta {eta})",
+        )
+        .expect("static template")
+        .progress_chars("=> "),
+    );
+    let mut seeds = ChaCha8Rng::seed_from_u64(a.seed);
+    let (mut successes, mut frames) = (0u32, 0u64);
+    for e in 0..a.episodes {
+        let seed = seeds.next_u64();
+        let (mut obs, mut info) =
+            env.reset(seed, &opts).with_context(|| format!("reset of episode {e} (seed {seed})"))?;
+        let mut success = false;
+        loop {
+            let mut action = env.expert_action();
+            spec.clamp_action(&mut action);
+            let step = env.step(&action).with_context(|| format!("episode {e} step {}", obs.t))?;
+            let done = step.terminated || step.truncated;
+            writer.add_frame(&FrameRecord {
+                observation: &obs,
+                action: &action,
+                reward: step.reward,
+                done,
+                privileged_phase: info.privileged_phase,
+                controller: ControllerId::GENERALIST,
+            })?;
+            success |= step.info.stages.success;
+            frames += 1;
+            obs = step.observation;
+            info = step.info;
+            if done {
+                break;
+            }
+        }
+        successes += u32::from(success);
+        if a.successes_only && !success {
+            writer.discard_episode();
+        } else {
+            writer.end_episode(success)?;
+        }
+        bar.inc(1);
+        bar.set_message(format!("{frames} frames, success {successes}/{}", e + 1));
+    }
+    bar.finish_and_clear();
+    if writer.episodes().is_empty() {
+        anyhow::bail!("no successful episode among {} (nothing written to {})", a.episodes, a.out.display());
+    }
+    let dataset = writer.finish().with_context(|| format!("writing dataset {}", a.out.display()))?;
+    Ok(Collected { run: a.episodes, successes, dataset })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use routerlt_data::lerobot::LeRobotDataset;
+    use std::path::Path;
+
+    fn dir_size(p: &Path) -> std::io::Result<u64> {
+        let mut total = 0;
+        for e in std::fs::read_dir(p)? {
+            let e = e?;
+            let m = e.metadata()?;
+            total += if m.is_dir() { dir_size(&e.path())? } else { m.len() };
+        }
+        Ok(total)
+    }
+
+    fn args(out: PathBuf, episodes: u32) -> Args {
+        Args {
+            task: "pick-place".into(),
+            episodes,
+            noise: 0.0,
+            seed: 3,
+            out,
+            image_size: 16,
+            successes_only: false,
+            force: false,
+            item: None,
+            protocol: None,
+            quiet: true,
+        }
+    }
+
+    #[test]
+    fn one_expert_episode_is_recorded_and_reads_back() {
+        let d = tempfile::tempdir().unwrap();
+        let out = d.path().join("demos");
+        let c = collect(&args(out.clone(), 1)).unwrap();
+        let ds = LeRobotDataset::open(&out).unwrap();
+        assert_eq!(ds.info().total_frames, c.dataset.frames);
+        assert_eq!(ds.episodes()[0].success, Some(c.successes == 1));
+        assert_eq!(ds.image_keys().len(), 2);
+        let ep = ds.read_episode(0).unwrap();
+        assert_eq!(ep.done.as_ref().unwrap().last(), Some(&true));
+        assert!(ep.privileged_phase.as_ref().unwrap().iter().all(|p| *p >= 0), "pick-place labels every step");
+        assert_eq!(dir_size(&out).unwrap(), c.dataset.bytes_on_disk);
+    }
+
+    #[test]
+    fn bad_task_is_a_usage_error() {
+        let d = tempfile::tempdir().unwrap();
+        let mut a = args(d.path().join("x"), 1);
+        a.task = "pendulum".into();
+        let e = run(a).unwrap_err();
+        assert!(e.downcast_ref::<crate::cmd::UsageError>().is_some(), "{e}");
+    }
 }
