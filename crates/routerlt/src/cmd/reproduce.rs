@@ -1,10 +1,412 @@
-//! `routerlt reproduce`: the paper's experiments end to end.
+//! `routerlt reproduce --task pick-place|cable-insertion`: the paper's experiments end to end.
+//!
+//! Per training seed, into `RUN/seed<S>/`: demonstrations → generalist (BC) → RL-token encoders (image +
+//! language, and image only) → specialists (one per critical phase; the full-trajectory ablation; the image-only
+//! variant) → routing labels under privileged routing → routers → evaluation of every method on the same
+//! held-out episodes in the same order. Then `RUN/report.json`, `RUN/report.md` and plots. Every stage is cached
+//! by a hash of its configuration, so a re-run skips what is complete and a killed run resumes.
 
-/// Arguments of this command.
-#[derive(clap::Args, Debug)]
-pub struct Args {}
+use super::{collect, eval, train_encoder, train_router, train_specialist, train_vla};
+use crate::pipeline::components::Protocol;
+use crate::pipeline::method::Method;
+use crate::pipeline::report::{self, Report};
+use crate::pipeline::stages::StageRunner;
+use crate::usage_bail;
+use anyhow::Context;
+use serde::Serialize;
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+/// Budgets of a reproduction.
+#[derive(Clone, Debug, Serialize)]
+pub struct Profile {
+    /// Profile name.
+    pub name: String,
+    /// Expert demonstrations for BC.
+    pub demo_episodes: usize,
+    /// σ of the uniform demonstration noise.
+    pub demo_noise: f32,
+    /// Generalist size profile (`tiny` | `default`).
+    pub vla_profile: String,
+    /// Generalist gradient steps (None: the profile's default).
+    pub vla_steps: Option<usize>,
+    /// Encoder gradient steps.
+    pub encoder_steps: usize,
+    /// Online episodes per specialist.
+    pub specialist_episodes: usize,
+    /// Routing-label episodes.
+    pub routing_episodes: usize,
+    /// Router epochs.
+    pub router_epochs: usize,
+    /// Held-out evaluation episodes.
+    pub eval_episodes: usize,
+    /// Whether to run the image-only ablation (a second encoder, specialist and router).
+    pub image_only: bool,
+    /// Whether to run the full-trajectory ablation.
+    pub full_trajectory: bool,
+    /// Camera size.
+    pub image_size: u32,
+}
+
+impl Profile {
+    /// `tiny` (CI end-to-end test), `demo` (≤ 5 min), `default` (the paper's budgets).
+    pub fn named(name: &str) -> Option<Self> {
+        let base = Profile {
+            name: name.into(),
+            demo_episodes: 100,
+            demo_noise: 0.1,
+            vla_profile: "default".into(),
+            vla_steps: None,
+            encoder_steps: 2000,
+            specialist_episodes: 200,
+            routing_episodes: 60,
+            router_epochs: 100,
+            eval_episodes: 60,
+            image_only: true,
+            full_trajectory: true,
+            image_size: 64,
+        };
+        Some(match name {
+            "default" => base,
+            "demo" => Profile {
+                demo_episodes: 40,
+                vla_steps: Some(1500),
+                encoder_steps: 600,
+                specialist_episodes: 40,
+                routing_episodes: 20,
+                router_epochs: 60,
+                eval_episodes: 30,
+                image_only: false,
+                full_trajectory: false,
+                ..base
+            },
+            "tiny" => Profile {
+                demo_episodes: 4,
+                vla_profile: "tiny".into(),
+                vla_steps: Some(30),
+                encoder_steps: 30,
+                specialist_episodes: 2,
+                routing_episodes: 4,
+                router_epochs: 3,
+                eval_episodes: 2,
+                image_size: 32,
+                ..base
+            },
+            _ => return None,
+        })
+    }
+}
+
+/// Arguments of `routerlt reproduce`.
+#[derive(clap::Args, Debug, Clone)]
+pub struct Args {
+    /// pick-place | cable-insertion.
+    #[arg(long, default_value = "pick-place")]
+    pub task: String,
+    /// Training seeds (0 … N−1).
+    #[arg(long, default_value_t = 3)]
+    pub seeds: u64,
+    /// Budget profile: tiny | demo | default.
+    #[arg(long, default_value = "default")]
+    pub profile: String,
+    /// Run directory (default runs/<task>-<profile>).
+    #[arg(long)]
+    pub run: Option<PathBuf>,
+    /// Held-out evaluation episodes (overrides the profile).
+    #[arg(long)]
+    pub episodes: Option<usize>,
+    /// Cable-insertion protocols to evaluate (default both).
+    #[arg(long)]
+    pub protocol: Vec<String>,
+}
+
+/// What a reproduction produced.
+pub struct Outcome {
+    /// The run directory.
+    pub run: PathBuf,
+    /// The final report.
+    pub report: Report,
+}
+
+fn stage_seed(seed: u64, stage: u64) -> u64 {
+    seed.wrapping_mul(1_000_003).wrapping_add(stage * 7_919)
+}
+
+/// Run the whole pipeline.
+pub fn reproduce(args: &Args) -> anyhow::Result<Outcome> {
+    let Some(mut prof) = Profile::named(&args.profile) else {
+        usage_bail!("--profile {:?}: expected tiny, demo or default", args.profile)
+    };
+    if let Some(n) = args.episodes {
+        prof.eval_episodes = n;
+    }
+    if !routerlt_sim::TASKS.contains(&args.task.as_str()) || args.task == "pendulum" {
+        usage_bail!("--task {:?}: expected pick-place or cable-insertion", args.task);
+    }
+    let cable = args.task.starts_with("cable");
+    let run = args.run.clone().unwrap_or_else(|| PathBuf::from(format!("runs/{}-{}", args.task, prof.name)));
+    std::fs::create_dir_all(&run)?;
+    let started = Instant::now();
+    let env = routerlt_sim::make_env(&args.task, &routerlt_sim::SimConfig::default())?;
+    let spec = env.spec().clone();
+    drop(env);
+    let proto = Protocol::for_task(&args.task, spec.control_hz);
+    let protocols: Vec<Option<String>> = if !cable {
+        vec![None]
+    } else if args.protocol.is_empty() {
+        vec![Some("operator-aligned".into()), Some("autonomous".into())]
+    } else {
+        args.protocol.iter().cloned().map(Some).collect()
+    };
+    let mut all_timings = Vec::new();
+    for seed in 0..args.seeds {
+        let sd = run.join(format!("seed{seed}"));
+        let mut st = StageRunner::new(&sd)?;
+        println!("== seed {seed}: {}", sd.display());
+        train_seed(&mut st, args, &prof, &proto, &spec.critical_phases, seed)?;
+        // Evaluation.
+        for protocol in &protocols {
+            let tag = protocol.as_deref().map(|p| format!("-{p}")).unwrap_or_default();
+            let report_path = sd.join(format!("report{tag}.json"));
+            let mut methods =
+                vec![Method::Vla(10), Method::Vla(5), Method::OracleSelfRoute, Method::OracleRlt, Method::RouterLt];
+            if prof.image_only {
+                methods.push(Method::RouterLtImageOnly);
+            }
+            if prof.full_trajectory {
+                methods.push(Method::FullTrajectoryRl);
+            }
+            for m in methods {
+                let cfg = (m.to_string(), &prof.eval_episodes, protocol, &proto);
+                st.run(&format!("eval{tag}-{m}"), &cfg, |_| {
+                    let (m_run, method) = match m {
+                        Method::RouterLtImageOnly => (sd.join("image-only"), Method::RouterLt),
+                        other => (sd.clone(), other),
+                    };
+                    let a = eval_args(
+                        &m_run,
+                        method,
+                        &args.task,
+                        prof.eval_episodes,
+                        seed,
+                        protocol.clone(),
+                        None,
+                        prof.image_size,
+                    );
+                    let mut entry = eval::eval_into(&a, &report_path.with_extension("tmp.json"), false)?;
+                    entry.method = m.to_string();
+                    merge_entry(&report_path, &args.task, entry, false)
+                })?;
+            }
+            if cable {
+                // Isolated evaluations from standardized phase-entry states, router bypassed.
+                for (entry_state, method) in [
+                    ("pickup", Method::Vla(10)),
+                    ("pickup", Method::OracleRlt),
+                    ("insertion", Method::Vla(10)),
+                    ("insertion", Method::OracleRlt),
+                ] {
+                    let cfg = (entry_state, method.to_string(), &prof.eval_episodes, protocol);
+                    st.run(&format!("isolated{tag}-{entry_state}-{method}"), &cfg, |_| {
+                        let a = eval_args(
+                            &sd,
+                            method,
+                            &args.task,
+                            prof.eval_episodes,
+                            seed,
+                            protocol.clone(),
+                            Some(entry_state.into()),
+                            prof.image_size,
+                        );
+                        let entry = eval::eval_into(&a, &report_path.with_extension("tmp.json"), true)?;
+                        merge_entry(&report_path, &args.task, entry, true)
+                    })?;
+                }
+            }
+        }
+        all_timings.extend(st.timings.iter().map(|t| (seed, t.clone())));
+    }
+    // Aggregate over seeds and write the report.
+    let mut combined = Report { task: args.task.clone(), profile: prof.name.clone(), ..Default::default() };
+    let mut md = String::new();
+    let _ =
+        writeln!(md, "# RouteRLT reproduction — {} ({} profile, {} seed(s))\n", args.task, prof.name, args.seeds);
+    for protocol in &protocols {
+        let tag = protocol.as_deref().map(|p| format!("-{p}")).unwrap_or_default();
+        let mut per = Report {
+            task: args.task.clone(),
+            profile: prof.name.clone(),
+            protocol: protocol.clone(),
+            ..Default::default()
+        };
+        for seed in 0..args.seeds {
+            if let Some(r) = eval::read_report(&run.join(format!("seed{seed}")).join(format!("report{tag}.json")))?
+            {
+                per.methods.extend(r.methods);
+                per.isolated.extend(r.isolated);
+            }
+        }
+        write_markdown_section(&mut md, &per, protocol.as_deref(), cable, &run)?;
+        combined.methods.extend(per.methods.into_iter().map(|mut m| {
+            if let Some(p) = protocol {
+                m.method = format!("{}@{p}", m.method);
+            }
+            m
+        }));
+        combined.isolated.extend(per.isolated);
+    }
+    let _ = writeln!(
+        md,
+        "\n## Stage timings\n\n| seed | stage | ran | wall (s) | peak RSS (MiB) |\n|---|---|---|---|---|"
+    );
+    for (seed, t) in &all_timings {
+        let _ = writeln!(
+            md,
+            "| {seed} | {} | {} | {:.1} | {} |",
+            t.name,
+            t.ran,
+            t.seconds,
+            t.peak_rss_mib.map_or("–".into(), |m| format!("{m:.0}"))
+        );
+    }
+    let _ = writeln!(md, "\nTotal wall time of this invocation: {:.1} s.", started.elapsed().as_secs_f64());
+    routerlt_data::atomic::write_atomic(
+        &run.join("report.json"),
+        serde_json::to_string_pretty(&combined)?.as_bytes(),
+    )?;
+    routerlt_data::atomic::write_atomic(&run.join("report.md"), md.as_bytes())?;
+    Ok(Outcome { run, report: combined })
+}
+
+#[allow(clippy::too_many_arguments)]
+fn eval_args(
+    run: &Path,
+    method: Method,
+    task: &str,
+    episodes: usize,
+    seed: u64,
+    protocol: Option<String>,
+    entry_state: Option<String>,
+    image_size: u32,
+) -> eval::Args {
+    eval::Args {
+        run: run.to_path_buf(),
+        method: method.to_string(),
+        task: task.to_string(),
+        episodes,
+        episode_seed: 1_000_000,
+        seed,
+        protocol,
+        entry_state,
+        image_size,
+    }
+}
+
+fn merge_entry(path: &Path, task: &str, entry: report::MethodReport, isolated: bool) -> anyhow::Result<()> {
+    let mut r = eval::read_report(path)?.unwrap_or_else(|| Report { task: task.into(), ..Default::default() });
+    let list = if isolated { &mut r.isolated } else { &mut r.methods };
+    list.retain(|x| !(x.method == entry.method && x.seed == entry.seed));
+    list.push(entry);
+    routerlt_data::atomic::write_atomic(path, serde_json::to_string_pretty(&r)?.as_bytes())
+        .with_context(|| format!("writing {}", path.display()))
+}
+
+fn train_seed(
+    st: &mut StageRunner,
+    args: &Args,
+    prof: &Profile,
+    proto: &Protocol,
+    critical: &[String],
+    seed: u64,
+) -> anyhow::Result<()> {
+    let sd = st.dir().to_path_buf();
+    let demos = sd.join("demos");
+    let dcfg = (&args.task, prof.demo_episodes, prof.demo_noise, prof.image_size, seed);
+    st.run("demos", &dcfg, |out| collect_demos(&args.task, prof, stage_seed(seed, 1), out))?;
+    let vla_args = train_vla::Args {
+        data: demos.clone(),
+        out: sd.join("vla"),
+        profile: if prof.vla_profile == "tiny" {
+            train_vla::ProfileArg::Tiny
+        } else {
+            train_vla::ProfileArg::Default
+        },
+        head: train_vla::Head::Regression,
+        horizon: 50,
+        steps: prof.vla_steps,
+        batch_size: 32,
+        lr: 1e-3,
+        seed: stage_seed(seed, 2),
+        val_episodes: 0,
+        max_episodes: None,
+    };
+    let key = format!("{vla_args:?}");
+    st.run("vla", &(key, &dcfg), |_| train_vla::run(vla_args))?;
+    for image_only in [false, true] {
+        if image_only && !prof.image_only {
+            continue;
+        }
+        let name = if image_only { "encoder-image-only" } else { "encoder" };
+        let a = train_encoder::Args {
+            vla: sd.join("vla"),
+            data: demos.clone(),
+            out: sd.join(name),
+            image_only,
+            d_z: 64,
+            steps: prof.encoder_steps,
+            batch_size: 64,
+            lr: 1e-3,
+            seed: stage_seed(seed, 3),
+            max_frames: 8000,
+            val_episodes: 1.min(prof.demo_episodes.saturating_sub(1)),
+        };
+        let key = format!("{a:?}");
+        st.run(name, &(key, &dcfg), |_| train_encoder::run(a))?;
+    }
+    let _ = (proto, critical, collect::Cmd::Routing, train_router::run, train_specialist::run);
+    anyhow::bail!("specialist, routing and router stages are being wired")
+}
+
+/// Scripted expert demonstrations into a LeRobotDataset v3.0 folder (stage 0).
+fn collect_demos(task: &str, prof: &Profile, seed: u64, out: &Path) -> anyhow::Result<()> {
+    let _ = (task, prof, seed, out);
+    anyhow::bail!("the demos stage is being wired")
+}
+
+fn write_markdown_section(
+    md: &mut String,
+    per: &Report,
+    protocol: Option<&str>,
+    cable: bool,
+    run: &Path,
+) -> anyhow::Result<()> {
+    let _ = writeln!(md, "## {}\n", protocol.map_or("Main results".to_string(), |p| format!("Protocol: {p}")));
+    if cable {
+        md.push_str(&report::cable_markdown(&per.methods));
+        if !per.isolated.is_empty() {
+            let _ = writeln!(md, "\n### Isolated evaluations (standardized phase-entry states, router bypassed)\n");
+            md.push_str(&report::cable_markdown(&per.isolated));
+            let _ = writeln!(
+                md,
+                "\nPaper (real robot): π1 83.3 % vs SmolVLA@10 0.0 % on pickup; π2 62.1 % vs 8.0 % on insertion."
+            );
+        }
+    } else {
+        md.push_str(&report::table2_markdown(&per.methods));
+    }
+    let _ = writeln!(md, "\n### Routing analysis\n");
+    md.push_str(&report::routing_markdown(&per.methods));
+    let checked: u64 = per.methods.iter().chain(&per.isolated).map(|m| m.provenance.episodes_checked).sum();
+    let violations: u64 = per.methods.iter().chain(&per.isolated).map(|m| m.provenance.violations).sum();
+    let _ = writeln!(md, "\nProvenance audit: {checked} episodes checked, {violations} violations.\n");
+    let _ = run;
+    Ok(())
+}
 
 /// Run the command.
-pub fn run(_args: Args) -> anyhow::Result<()> {
-    anyhow::bail!("this stage is not built yet")
+pub fn run(args: Args) -> anyhow::Result<()> {
+    let out = reproduce(&args)?;
+    println!("report: {}", out.run.join("report.md").display());
+    Ok(())
 }
