@@ -1,0 +1,81 @@
+//! End to end on the tiny profile: every stage, every method, and the report's invariants.
+
+use std::process::Command;
+
+fn routerlt() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_routerlt"))
+}
+
+#[test]
+fn tiny_reproduction_report_is_consistent() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    let out = routerlt()
+        .args(["reproduce", "--task", "pick-place", "--seeds", "1", "--profile", "tiny", "--run"])
+        .arg(&run)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "reproduce failed:\n{}\n{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    let report: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(run.join("report.json")).unwrap()).unwrap();
+    assert_eq!(report["task"], "pick-place");
+    let methods = report["methods"].as_array().unwrap();
+    let names: Vec<&str> = methods.iter().map(|m| m["method"].as_str().unwrap()).collect();
+    for want in ["vla@5", "vla@10", "oracle-self-route", "oracle-rlt", "routerlt", "routerlt-image-only", "full-trajectory-rl"] {
+        assert!(names.contains(&want), "missing {want} in {names:?}");
+    }
+    let seeds0 = &methods[0]["episode_seeds"];
+    for m in methods {
+        let episodes = m["episodes"].as_u64().unwrap();
+        let successes = m["successes"].as_u64().unwrap();
+        assert!(episodes > 0 && successes <= episodes);
+        for (_, k) in m["stage_successes"].as_object().unwrap() {
+            assert!(k.as_u64().unwrap() <= episodes);
+        }
+        assert!(m["total_steps"].as_u64().unwrap() >= episodes, "every episode executes at least one step");
+        assert_eq!(&m["episode_seeds"], seeds0, "every method saw the same episodes in the same order");
+        assert_eq!(m["provenance"]["episodes_checked"].as_u64().unwrap(), episodes);
+        assert_eq!(m["provenance"]["violations"].as_u64().unwrap(), 0, "{}", m["method"]);
+        let rate = m["rates"]["success"].as_f64().unwrap();
+        assert!((rate - successes as f64 / episodes as f64).abs() < 1e-12);
+    }
+    let md = std::fs::read_to_string(run.join("report.md")).unwrap();
+    assert!(md.contains("paper") && md.contains("Provenance audit"));
+    // Re-running skips every completed stage.
+    let again = routerlt()
+        .args(["reproduce", "--task", "pick-place", "--seeds", "1", "--profile", "tiny", "--run"])
+        .arg(&run)
+        .output()
+        .unwrap();
+    assert!(again.status.success());
+    let md2 = std::fs::read_to_string(run.join("report.md")).unwrap();
+    assert!(!md2.contains("| true |"), "a cached re-run must not redo any stage:\n{md2}");
+}
+
+#[test]
+fn stabilize_cli_contract() {
+    let dir = tempfile::tempdir().unwrap();
+    let eta = dir.path().join("eta.json");
+    std::fs::write(&eta, r#"{"tau_enter":0.7,"tau_exit":0.3,"d_enter":2,"d_exit":1,"d_occ":0}"#).unwrap();
+    let mut child = routerlt()
+        .args(["stabilize", "--params"])
+        .arg(&eta)
+        .stdin(std::process::Stdio::piped())
+        .stdout(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    use std::io::Write;
+    child.stdin.take().unwrap().write_all(b"{\"p\": 0.9}\n{\"p\": 0.8}\n{\"p\": 0.1}\n").unwrap();
+    let out = child.wait_with_output().unwrap();
+    assert!(out.status.success());
+    let lines: Vec<serde_json::Value> =
+        String::from_utf8(out.stdout).unwrap().lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    assert_eq!(lines.len(), 3);
+    assert_eq!(lines[1]["phase"], "ACTIVE");
+    assert_eq!(lines[1]["controller"], 1);
+    assert_eq!(lines[2]["phase"], "POST");
+    // Bad η: exit code 2, the file is named.
+    std::fs::write(&eta, r#"{"tau_enter":0.2,"tau_exit":0.3,"d_enter":2,"d_exit":1,"d_occ":0}"#).unwrap();
+    let out = routerlt().args(["stabilize", "--params"]).arg(&eta).output().unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("eta.json"));
+}
