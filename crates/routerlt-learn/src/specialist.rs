@@ -6,6 +6,7 @@
 //! chunk-level transitions come from [`crate::replay`].
 
 pub mod config;
+pub mod known_answer;
 pub mod learner;
 pub mod nets;
 
