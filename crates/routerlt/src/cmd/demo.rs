@@ -1,7 +1,6 @@
-//! `routerlt demo`: the README's main command.
-//!
-//! Until the full pipeline lands this runs the Algorithm-1 runtime with scripted controllers on a toy episode
-//! and prints the ownership timeline, so the runtime contract can be seen end to end.
+//! `routerlt demo`: the README's main command — a quick profile of the pick-place reproduction (one seed, small
+//! budgets) that prints VLA@10 vs oracle-routed RLT vs RouteRLT with the routing analysis and the report's path.
+//! `--toy` instead runs Algorithm 1 with scripted controllers on a toy reach and prints the ownership timeline.
 
 use routerlt_core::{
     ActionChunk, ControllerError, ControllerId, Controllers, Encoding, Env, EnvError, EnvSpec, EpisodeTrace,
@@ -12,9 +11,15 @@ use routerlt_core::{
 /// Arguments of `routerlt demo`.
 #[derive(clap::Args, Debug)]
 pub struct Args {
-    /// Episode seed.
+    /// Episode seed (toy).
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// Run the scripted toy episode instead of the pipeline.
+    #[arg(long)]
+    pub toy: bool,
+    /// Run directory.
+    #[arg(long, default_value = "runs/demo")]
+    pub run: std::path::PathBuf,
 }
 
 /// A 1-D reach: bring x to rest within 5 mm of the goal; the last 5 cm are the precision-critical phase.
@@ -156,10 +161,29 @@ impl Specialist for FineSpecialist {
     }
 }
 
-/// Run the toy episode and print the ownership timeline.
+/// Run the command.
 pub fn run(args: Args) -> anyhow::Result<()> {
-    println!("routerlt demo — Algorithm 1 on a toy reach with scripted controllers (privileged routing).");
-    println!("Not built yet in this demo: the embedded physics benchmark pipeline (issues 3–8).\n");
+    if args.toy {
+        return toy(args);
+    }
+    println!("routerlt demo — quick pick-place reproduction (1 seed, demo budgets) into {}", args.run.display());
+    let r = super::reproduce::Args {
+        task: "pick-place".into(),
+        seeds: 1,
+        profile: "demo".into(),
+        run: Some(args.run.clone()),
+        episodes: None,
+        protocol: vec![],
+    };
+    let out = super::reproduce::reproduce(&r)?;
+    super::reproduce::print_summary(&out.report, &["vla@10", "oracle-rlt", "routerlt"]);
+    println!("report: {}", out.run.join("report.md").display());
+    Ok(())
+}
+
+/// The toy episode: Algorithm 1 with scripted controllers, printing the ownership timeline.
+fn toy(args: Args) -> anyhow::Result<()> {
+    println!("routerlt demo --toy — Algorithm 1 on a toy reach with scripted controllers (privileged routing).\n");
     let mut env = ToyReach::new();
     let (_, _) = env.reset(args.seed, &ResetOptions::default())?;
     let goal = env.goal;

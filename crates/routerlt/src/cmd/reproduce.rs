@@ -404,9 +404,45 @@ fn write_markdown_section(
     Ok(())
 }
 
+/// Print a terminal summary of the main methods (all methods when `only` is empty).
+pub fn print_summary(report: &Report, only: &[&str]) {
+    println!(
+        "\n{:<28} {:>7} {:>9} {:>9} {:>9} {:>8} {:>10}",
+        "method", "seeds", "success%", "pickup%", "per-1k", "recall", "switch/ep"
+    );
+    let mut names: Vec<&str> = Vec::new();
+    for m in &report.methods {
+        if !names.contains(&m.method.as_str()) && (only.is_empty() || only.iter().any(|o| m.method.starts_with(o)))
+        {
+            names.push(&m.method);
+        }
+    }
+    for name in names {
+        let rows: Vec<_> = report.methods.iter().filter(|m| m.method == name).collect();
+        let avg = |f: &dyn Fn(&report::MethodReport) -> Option<f64>| {
+            let v: Vec<f64> = rows.iter().filter_map(|r| f(r)).collect();
+            if v.is_empty() { f64::NAN } else { v.iter().sum::<f64>() / v.len() as f64 }
+        };
+        println!(
+            "{:<28} {:>7} {:>9.1} {:>9.1} {:>9.2} {:>8.3} {:>10.2}",
+            name,
+            rows.len(),
+            100.0 * avg(&|r| r.rates.get("success").copied()),
+            100.0 * avg(&|r| r.rates.get("pickup").copied()),
+            avg(&|r| r.rates.get("successes_per_1000").copied()),
+            avg(&|r| r.routing.first().and_then(|x| x.near_boundary.entry_recall)),
+            avg(&|r| Some(r.switches_per_episode)),
+        );
+    }
+    let checked: u64 = report.methods.iter().map(|m| m.provenance.episodes_checked).sum();
+    let bad: u64 = report.methods.iter().map(|m| m.provenance.violations).sum();
+    println!("provenance audit: {checked} episodes checked, {bad} violations");
+}
+
 /// Run the command.
 pub fn run(args: Args) -> anyhow::Result<()> {
     let out = reproduce(&args)?;
+    print_summary(&out.report, &[]);
     println!("report: {}", out.run.join("report.md").display());
     Ok(())
 }
