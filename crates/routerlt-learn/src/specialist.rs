@@ -9,9 +9,11 @@ pub mod config;
 pub mod known_answer;
 pub mod learner;
 pub mod nets;
+pub mod policy;
 
 pub use config::{ConfigError, Schedule, SpecialistConfig};
 pub use learner::{Learner, LearnerCounters, StateError, UpdateStats};
+pub use policy::RlSpecialist;
 
 use std::io::Write;
 use std::path::Path;

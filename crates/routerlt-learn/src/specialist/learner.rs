@@ -369,3 +369,91 @@ pub fn denormalise_chunk(x: &[f32], cfg: &SpecialistConfig) -> Vec<f32> {
         })
         .collect()
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::replay::{ReplayBuffer, Source, Transition};
+    use routerlt_core::ControllerId;
+
+    fn tiny() -> SpecialistConfig {
+        let mut cfg = SpecialistConfig::new(2, 1, 2, vec![-1.0], vec![1.0]);
+        cfg.actor_hidden = vec![16];
+        cfg.critic_hidden = vec![16];
+        cfg.batch_size = 8;
+        cfg.lambda_delta = 0.1;
+        cfg
+    }
+
+    fn buffer(cfg: &SpecialistConfig, reward: f32, done: bool) -> ReplayBuffer {
+        let mut b = ReplayBuffer::new(cfg.state_dim(), cfg.chunk_len, cfg.action_dim, 64);
+        for i in 0..16 {
+            let x = i as f32 / 16.0;
+            b.push(Transition {
+                t: i,
+                state: vec![x, -x, 0.5],
+                reference: vec![0.2, -0.2],
+                actions: vec![x - 0.5, 0.5 - x],
+                controllers: vec![ControllerId(1); 2],
+                rewards: vec![reward, 0.0],
+                done,
+                next_state: vec![x, x, 0.0],
+                next_reference: vec![0.0, 0.0],
+                source: Source::Online,
+            })
+            .unwrap();
+        }
+        b
+    }
+
+    #[test]
+    fn terminal_critic_regresses_to_the_realised_return() {
+        // done windows: y = r_0 + γ·0 exactly, so Q_1 must approach 1 whatever the bootstrap does.
+        let mut cfg = tiny();
+        cfg.critic_lr = 3e-3;
+        let buf = buffer(&cfg, 1.0, true);
+        let mut l = Learner::new(cfg.clone()).unwrap();
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let mut last = UpdateStats::default();
+        for _ in 0..300 {
+            let batch = buf.sample(8, &mut rng, cfg.gamma, &cfg.action_low, &cfg.action_high);
+            last = l.update(&batch);
+        }
+        assert!((last.q_mean - 1.0).abs() < 0.1, "Q_1 = {}", last.q_mean);
+        assert!(last.critic_loss < 0.02, "loss {}", last.critic_loss);
+        assert_eq!(l.counters(), LearnerCounters { critic_updates: 300, actor_updates: 150 });
+    }
+
+    #[test]
+    fn same_seed_is_bitwise_deterministic_and_resume_continues_exactly() {
+        let cfg = tiny();
+        let buf = buffer(&cfg, 0.5, false);
+        let run = |l: &mut Learner, rng: &mut ChaCha8Rng, n: usize| {
+            (0..n)
+                .map(|_| l.update(&buf.sample(8, rng, cfg.gamma, &cfg.action_low, &cfg.action_high)))
+                .collect::<Vec<_>>()
+        };
+        let mut a = Learner::new(cfg.clone()).unwrap();
+        let mut ra = ChaCha8Rng::seed_from_u64(9);
+        let first = run(&mut a, &mut ra, 6);
+        let dir = tempfile::tempdir().unwrap();
+        a.save_state(dir.path()).unwrap();
+        let cont_a = run(&mut a, &mut ra.clone(), 6);
+
+        let mut b = Learner::new(cfg.clone()).unwrap();
+        let mut rb = ChaCha8Rng::seed_from_u64(9);
+        assert_eq!(run(&mut b, &mut rb, 6), first);
+
+        let mut resumed = Learner::load_state(cfg.clone(), dir.path()).unwrap();
+        assert_eq!(resumed.counters(), LearnerCounters { critic_updates: 6, actor_updates: 3 });
+        let cont_r = run(&mut resumed, &mut rb, 6);
+        assert_eq!(cont_r, cont_a, "a resumed learner must continue bit for bit");
+        let s = [0.1, 0.2, 0.3];
+        assert_eq!(resumed.act_mean(&s, &[0.0, 0.0]), a.act_mean(&s, &[0.0, 0.0]));
+
+        let mut other = cfg;
+        other.gamma = 0.5;
+        let e = Learner::load_state(other, dir.path()).err().unwrap().to_string();
+        assert!(e.contains("learner.json"), "{e}");
+    }
+}

@@ -1,0 +1,148 @@
+//! The deployable specialist: the actor's mean μ(z, q, ã) as a [`routerlt_core::Specialist`], saved and loaded
+//! as `RUN/specialist-<phase>/` (`model.safetensors` + `config.json`, kind `"specialist"`).
+
+use super::config::SpecialistConfig;
+use super::learner::{denormalise_chunk, normalise_chunk};
+use super::nets::Actor;
+use crate::checkpoint::{self, CheckpointError};
+use burn::module::Module;
+use burn::tensor::{Device, Tensor, TensorData};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use routerlt_core::{ActionChunk, ControllerError, Specialist};
+use std::path::Path;
+
+/// The checkpoint kind of a specialist folder.
+pub const KIND: &str = "specialist";
+
+/// π_k at deployment: the deterministic mean action chunk (no exploration noise).
+pub struct RlSpecialist {
+    cfg: SpecialistConfig,
+    actor: Actor,
+    device: Device,
+    input: Vec<f32>,
+}
+
+impl RlSpecialist {
+    /// Wrap an (inference) actor with its config.
+    pub fn new(cfg: SpecialistConfig, actor: Actor) -> Self {
+        let device = Device::flex();
+        Self { actor: actor.valid(), cfg, device, input: Vec::new() }
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &SpecialistConfig {
+        &self.cfg
+    }
+
+    /// Write `dir` atomically (config + actor weights).
+    pub fn save(&self, dir: &Path) -> Result<(), CheckpointError> {
+        checkpoint::save(dir, KIND, &self.cfg, &checkpoint::module_to_tensors(&self.actor), &[])
+    }
+
+    /// Load `dir`; the config is validated and every actor tensor must be present with its shape.
+    pub fn load(dir: &Path) -> Result<Self, CheckpointError> {
+        let ckpt = checkpoint::load::<SpecialistConfig>(dir, KIND)?;
+        ckpt.config
+            .validate()
+            .map_err(|e| CheckpointError::Config { path: dir.join("config.json"), message: e.to_string() })?;
+        let device = Device::flex();
+        let fresh = Actor::new(&ckpt.config, &mut ChaCha8Rng::seed_from_u64(0), &device);
+        let actor = checkpoint::load_module(fresh, &ckpt.tensors, &ckpt.weights_path)?;
+        Ok(Self::new(ckpt.config, actor))
+    }
+}
+
+impl Specialist for RlSpecialist {
+    fn chunk_len(&self) -> usize {
+        self.cfg.chunk_len
+    }
+
+    fn act(
+        &mut self,
+        z: &[f32],
+        proprio: &[f32],
+        reference: &ActionChunk,
+        out: &mut ActionChunk,
+    ) -> Result<(), ControllerError> {
+        let cfg = &self.cfg;
+        if z.len() != cfg.latent_dim || proprio.len() != cfg.proprio_dim {
+            return Err(ControllerError(format!(
+                "specialist expects z of {} and q of {} values, got {} and {}",
+                cfg.latent_dim,
+                cfg.proprio_dim,
+                z.len(),
+                proprio.len()
+            )));
+        }
+        if reference.action_dim() != cfg.action_dim || reference.len() < cfg.chunk_len {
+            return Err(ControllerError(format!(
+                "specialist expects a reference of ≥ {} rows × {}, got {} × {}",
+                cfg.chunk_len,
+                cfg.action_dim,
+                reference.len(),
+                reference.action_dim()
+            )));
+        }
+        if !z.iter().chain(proprio).all(|v| v.is_finite()) || !reference.is_finite() {
+            return Err(ControllerError("specialist input is not finite".into()));
+        }
+        self.input.clear();
+        self.input.extend_from_slice(z);
+        self.input.extend_from_slice(proprio);
+        let s = Tensor::<2>::from_data(TensorData::new(self.input.clone(), [1, cfg.state_dim()]), &self.device);
+        let r = normalise_chunk(&reference.as_slice()[..cfg.chunk_dim()], cfg);
+        let r = Tensor::<2>::from_data(TensorData::new(r, [1, cfg.chunk_dim()]), &self.device);
+        let mu =
+            self.actor.mean(s, r).into_data().try_to_vec::<f32>().map_err(|e| ControllerError(format!("{e:?}")))?;
+        let chunk = denormalise_chunk(&mu, cfg);
+        if chunk.iter().any(|v| !v.is_finite()) {
+            return Err(ControllerError("specialist produced a non-finite action".into()));
+        }
+        *out = ActionChunk::new(cfg.action_dim, chunk).ok_or_else(|| ControllerError("bad chunk shape".into()))?;
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::specialist::Learner;
+
+    #[test]
+    fn save_load_round_trip_acts_identically_and_rejects_bad_input() {
+        let mut cfg = SpecialistConfig::new(3, 2, 2, vec![-1.0, -2.0], vec![1.0, 2.0]);
+        cfg.actor_hidden = vec![8];
+        cfg.critic_hidden = vec![8];
+        let mut learner = Learner::new(cfg.clone()).unwrap();
+        let mut a = RlSpecialist::new(cfg.clone(), learner.actor_snapshot());
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("specialist-pickup");
+        a.save(&p).unwrap();
+        let mut b = RlSpecialist::load(&p).unwrap();
+        let reference = ActionChunk::new(2, vec![0.1, 0.5, -0.2, 1.0, 0.0, 0.0]).unwrap();
+        let (mut oa, mut ob) = (ActionChunk::empty(2), ActionChunk::empty(2));
+        a.act(&[0.1, 0.2, 0.3], &[0.0, 1.0], &reference, &mut oa).unwrap();
+        b.act(&[0.1, 0.2, 0.3], &[0.0, 1.0], &reference, &mut ob).unwrap();
+        assert_eq!(oa, ob);
+        assert_eq!(oa.len(), 2);
+        // Within bounds (tanh-squashed mean).
+        assert!(oa.as_slice().chunks(2).all(|r| r[0].abs() <= 1.0 && r[1].abs() <= 2.0));
+        // Equal to the learner's own mean action.
+        assert_eq!(learner.act_mean(&[0.1, 0.2, 0.3, 0.0, 1.0], &reference.as_slice()[..4]), oa.as_slice());
+        assert!(a.act(&[0.1], &[0.0, 1.0], &reference, &mut oa).is_err());
+        assert!(a.act(&[0.1, 0.2, f32::NAN], &[0.0, 1.0], &reference, &mut oa).is_err());
+        // A checkpoint of another shape is rejected, naming the tensor's file.
+        let mut other = cfg.clone();
+        other.actor_hidden = vec![4];
+        let c = RlSpecialist::new(
+            other.clone(),
+            Actor::new(&other, &mut ChaCha8Rng::seed_from_u64(1), &Device::flex()),
+        );
+        c.save(&p).unwrap();
+        let tensors = crate::checkpoint::load::<SpecialistConfig>(&p, KIND).unwrap().tensors;
+        checkpoint::save(&p, KIND, &cfg, &tensors, &[]).unwrap();
+        let e = RlSpecialist::load(&p).err().unwrap().to_string();
+        assert!(e.contains("model.safetensors"), "{e}");
+    }
+}
