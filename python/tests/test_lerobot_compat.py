@@ -176,3 +176,17 @@ def test_stats(root, info, episodes):
             assert all(lo <= hi for lo, hi in zip(s["min"], s["max"])), name
     assert "stats/action/mean" in episodes.column_names
     assert "stats/observation.images.image/std" in episodes.column_names
+
+
+def test_hf_datasets_loads_images_as_pil(root, info):
+    """lerobot loads data files with `datasets.Dataset.from_parquet`: the schema's `huggingface` metadata must make
+    the image columns `Image()` features that decode to RGB images of the declared size."""
+    datasets = pytest.importorskip("datasets")
+    pytest.importorskip("PIL")
+    ds = datasets.Dataset.from_parquet(sorted(glob.glob(str(root / "data" / "*" / "*.parquet"))))
+    assert isinstance(ds.features["observation.images.image"], datasets.Image)
+    row = ds[0]
+    h, w, _ = info["features"]["observation.images.image"]["shape"]
+    img = row["observation.images.image"]
+    assert img.size == (w, h) and img.mode == "RGB"
+    assert len(row["observation.state"]) == info["features"]["observation.state"]["shape"][0]
