@@ -9,6 +9,7 @@ pub mod config;
 pub mod known_answer;
 pub mod learner;
 pub mod nets;
+pub mod online;
 pub mod policy;
 
 pub use config::{ConfigError, Schedule, SpecialistConfig};
