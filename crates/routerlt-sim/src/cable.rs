@@ -355,12 +355,17 @@ impl CableInsertion {
                 let floor = PORT_TOP - PORT_DEPTH;
                 let z = tcp.z + (floor - 0.001 - plug.z);
                 let mut a = move_to(w, g, Vector::new(tcp_over_port.x, tcp_over_port.y, z), port_yaw, 1.0, 0.5);
-                a[2] = a[2].max(-0.3);
+                a[2] = a[2].max(-0.2);
                 let progress = plug.z < self.insert_best - 0.0002;
                 self.insert_best = self.insert_best.min(plug.z);
                 let seated = plug.z < floor + 0.0015;
-                let next = if seated || stall >= 8 {
+                let entered = plug.z < PORT_TOP - 0.002;
+                let next = if seated || (entered && stall >= 8) {
                     Mode::Release(0)
+                } else if !entered && (hdist(plug, s.port) > 0.0003 || stall >= 4) {
+                    // Drifted off the axis before entering (or resting on the rim): back off and re-align.
+                    self.insert_best = f32::MAX;
+                    Mode::AlignPort
                 } else if progress {
                     Mode::Insert(0)
                 } else {
@@ -550,6 +555,27 @@ mod debug_tests {
             if s.terminated {
                 break;
             }
+        }
+    }
+}
+#[cfg(test)]
+mod debug_tests2 {
+    use super::*;
+    #[test]
+    #[ignore]
+    fn trace_jam() {
+        let ox: f32 = std::env::var("OX").ok().and_then(|s| s.parse().ok()).unwrap_or(0.002);
+        let oy: f32 = std::env::var("OY").ok().and_then(|s| s.parse().ok()).unwrap_or(0.0);
+        let mut e = CableInsertion::new(&SimConfig { render: false, ..Default::default() });
+        e.reset(0, &ResetOptions { entry_state: Some("insertion".into()), ..Default::default() }).unwrap();
+        e.place_held_connector([ox, oy], 0.0).unwrap();
+        for t in 0..15 {
+            let s = e.step(&[0.0, 0.0, -0.3, 0.0, 0.0, 0.0, 1.0]).unwrap();
+            let sc = e.scene.as_ref().unwrap();
+            let p = sc.world.pose(sc.connector);
+            let tcp = sc.gripper.tcp(&sc.world);
+            let up = p.rotation * Vector::Z;
+            println!("t{t} tcp-port {:.5?} plug-port {:.5?} up {:.3?} fing {:.4?} ins {}", tcp.translation - sc.port, p.translation - sc.port, up, &s.observation.proprio[6..], s.info.stages.inserted);
         }
     }
 }

@@ -1,5 +1,7 @@
-//! The parallel-jaw gripper: a kinematic palm driven by 7-D delta actions and two *dynamic* fingers on prismatic
-//! force motors. A grasp holds only through contact and Coulomb friction — there is no weld on command.
+//! The parallel-jaw gripper: a dynamic palm pulled by a force-limited Cartesian impedance (a stiff spring to a
+//! kinematic anchor that the 7-D delta actions move), and two *dynamic* fingers on prismatic force motors. A grasp
+//! holds only through contact and Coulomb friction — there is no weld on command. The arm's force limit matters:
+//! an infinitely strong kinematic palm would crush a connector through a port rim it should jam on.
 
 use crate::world::{self, GRIPPER, SUBSTEPS, Shape, World};
 use rapier3d::prelude::*;
@@ -33,8 +35,10 @@ pub struct GripperParams {
 pub struct Gripper {
     /// Parameters.
     pub p: GripperParams,
-    /// Kinematic palm; its origin is the tool centre point (TCP).
+    /// Dynamic palm; its origin is the tool centre point (TCP).
     pub palm: RigidBodyHandle,
+    /// Kinematic anchor the palm is sprung to (the commanded TCP pose).
+    pub anchor: RigidBodyHandle,
     /// Fingers: index 0 on the palm's −x side, 1 on +x.
     pub fingers: [RigidBodyHandle; 2],
     /// Finger colliders.
@@ -52,6 +56,17 @@ const FINGER_FRICTION: f32 = 1.2;
 /// Motor stiffness (N/m) and damping (N·s/m) of the finger position drive.
 const MOTOR_K: f32 = 3000.0;
 const MOTOR_C: f32 = 40.0;
+/// Furthest the anchor may lead the palm beyond one full step (m).
+const MAX_LEAD: f32 = 0.003;
+/// Relative squeeze-force change per metre of finger asymmetry (1 mm → 50 %).
+const SYNC_GAIN: f32 = 500.0;
+/// Relative squeeze-force change per m/s of asymmetry rate: ≈ critical damping of the synchronized pair.
+const SYNC_DAMPING: f32 = 4.0;
+/// Arm impedance: palm mass (kg), spring (N/m), damping (N·s/m, ≈ critical) and force limit per axis (N).
+const PALM_MASS: f32 = 1.0;
+const ARM_K: f32 = 8000.0;
+const ARM_C: f32 = 180.0;
+const ARM_MAX_FORCE: f32 = 30.0;
 
 impl Gripper {
     /// Build the gripper with its TCP at `tcp` (fingers open).
@@ -60,15 +75,26 @@ impl Gripper {
         let finger_top = p.finger_length - p.tcp_above_tips;
         let palm_local = Pose::translation(0.0, 0.0, finger_top + palm_hz);
         let palm_half = Vector::new(p.max_half_open + p.finger_thickness, p.finger_width / 2.0, palm_hz);
+        let palm_volume = 8.0 * palm_half.x * palm_half.y * palm_half.z;
         let (palm, _) = w.add(
-            RigidBodyBuilder::kinematic_position_based().pose(tcp),
+            // The arm compensates its own weight, so the palm carries no gravity.
+            RigidBodyBuilder::dynamic().pose(tcp).gravity_scale(0.0).can_sleep(false),
             Shape::Cuboid(palm_half),
             palm_local,
             GRIPPER,
             0.5,
-            1000.0,
+            PALM_MASS / palm_volume,
             PALM_COLOR,
         );
+        let anchor = w.phys.bodies.insert(RigidBodyBuilder::kinematic_position_based().pose(tcp));
+        let mut arm = GenericJointBuilder::new(JointAxesMask::ANG_AXES).contacts_enabled(false);
+        for axis in [JointAxis::LinX, JointAxis::LinY, JointAxis::LinZ] {
+            arm = arm
+                .motor_model(axis, MotorModel::ForceBased)
+                .motor_position(axis, 0.0, ARM_K, ARM_C)
+                .motor_max_force(axis, ARM_MAX_FORCE);
+        }
+        w.phys.impulse_joints.insert(anchor, palm, arm, true);
         let zc = finger_top - p.finger_length / 2.0;
         let half = Vector::new(p.finger_thickness / 2.0, p.finger_width / 2.0, p.finger_length / 2.0);
         let mut fingers = [palm; 2];
@@ -105,7 +131,7 @@ impl Gripper {
             fingers[i] = f;
             fcs[i] = c;
         }
-        Self { p, palm, fingers, finger_colliders: fcs, joints, target: tcp, start: tcp }
+        Self { p, palm, anchor, fingers, finger_colliders: fcs, joints, target: tcp, start: tcp }
     }
 
     /// TCP pose.
@@ -127,12 +153,17 @@ impl Gripper {
     /// Apply a clamped 7-D action: set the palm's target pose for this control step and the finger drive.
     /// The gripper component maps −1 → fully open, +1 → fully closed (squeezing at `max_force`).
     pub fn command(&mut self, w: &mut World, a: &[f32; 7]) {
-        let cur = self.tcp(w);
+        // Step the anchor (so a steady load such as a held part's weight is carried without a steady error), but
+        // keep it within `MAX_LEAD` of the palm: a blocked palm then pushes with a bounded force and does not jump
+        // when it comes free.
+        let anchor = w.pose(self.anchor);
+        let palm = self.tcp(w).translation;
         let dpos = Vector::new(a[0], a[1], a[2]) * self.p.dpos_scale;
         let drot = Vector::new(a[3], a[4], a[5]) * self.p.drot_scale;
-        let t = (cur.translation + dpos).clamp(self.p.ws_low, self.p.ws_high);
-        let r = (Rotation::from_scaled_axis(drot) * cur.rotation).normalize();
-        self.start = cur;
+        let lead = (anchor.translation + dpos - palm).clamp_length_max(MAX_LEAD + self.p.dpos_scale);
+        let t = (palm + lead).clamp(self.p.ws_low, self.p.ws_high);
+        let r = (Rotation::from_scaled_axis(drot) * anchor.rotation).normalize();
+        self.start = w.pose(self.anchor);
         self.target = Pose::from_parts(t, r);
         let open = self.p.max_half_open * (1.0 - a[6]) / 2.0;
         let d = open + self.p.finger_thickness / 2.0;
@@ -151,21 +182,41 @@ impl Gripper {
             self.start.translation.lerp(self.target.translation, s),
             self.start.rotation.slerp(self.target.rotation, s),
         );
-        w.phys.bodies[self.palm].set_next_kinematic_position(pose);
+        w.phys.bodies[self.anchor].set_next_kinematic_position(pose);
+        // A real parallel gripper is mechanically synchronized (one motor, symmetric linkage), so a held part stays
+        // centred. Two independent force-saturated motors are neutral to a sideways shift of the finger pair; shift
+        // the squeeze towards the finger that is further out to emulate the linkage, keeping the total force.
+        let o = self.finger_openings(w);
+        let palm = &w.phys.bodies[self.palm];
+        let x = palm.rotation() * Vector::X;
+        let vp = palm.linvel();
+        let rate: [f32; 2] = std::array::from_fn(|i| {
+            let sign = if i == 0 { -1.0 } else { 1.0 };
+            sign * (w.phys.bodies[self.fingers[i]].linvel() - vp).dot(x)
+        });
+        let mean = (o[0] + o[1]) / 2.0;
+        let mean_rate = (rate[0] + rate[1]) / 2.0;
+        for (i, j) in self.joints.into_iter().enumerate() {
+            let sync = SYNC_GAIN * (o[i] - mean) + SYNC_DAMPING * (rate[i] - mean_rate);
+            let f = self.p.max_force * (1.0 + sync).clamp(0.2, 1.8);
+            if let Some(joint) = w.phys.impulse_joints.get_mut(j, false) {
+                joint.data.set_motor_max_force(JointAxis::LinX, f);
+            }
+        }
     }
 
     /// Teleport the palm, and the fingers with it, to `tcp` (no sweep); velocities zeroed. Used only to construct
     /// reset and phase-entry states. Returns the rigid transform applied.
     pub fn teleport(&mut self, w: &mut World, tcp: Pose, carry: &[RigidBodyHandle]) -> Pose {
         let delta = tcp * self.tcp(w).inverse();
-        for &h in [self.palm].iter().chain(self.fingers.iter()).chain(carry) {
+        for &h in [self.palm, self.anchor].iter().chain(self.fingers.iter()).chain(carry) {
             let b = &mut w.phys.bodies[h];
             let np = delta * *b.position();
             b.set_position(np, true);
             b.set_linvel(Vector::ZERO, true);
             b.set_angvel(Vector::ZERO, true);
         }
-        w.phys.bodies[self.palm].set_next_kinematic_position(tcp);
+        w.phys.bodies[self.anchor].set_next_kinematic_position(tcp);
         self.start = tcp;
         self.target = tcp;
         delta

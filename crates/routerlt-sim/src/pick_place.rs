@@ -491,6 +491,17 @@ impl PickPlace {
     pub fn world(&self) -> Option<&World> {
         self.scene.as_ref().map(|s| &s.world)
     }
+
+    /// Whether either finger touches any item (privileged; lets a test stop a descent on contact, as a
+    /// force-limited arm would).
+    pub fn fingers_touch_items(&self) -> bool {
+        self.scene.as_ref().is_some_and(|s| s.items.iter().any(|&(_, _, c)| s.gripper.touches(&s.world, c)))
+    }
+
+    /// TCP height of a centred grasp on the target (privileged).
+    pub fn grasp_height(&self) -> Option<f32> {
+        self.scene.as_ref().map(|s| grasp_z(&s.items[0].0, s.rest_z))
+    }
 }
 
 #[cfg(test)]
