@@ -27,7 +27,7 @@ pub mod train;
 pub mod window;
 
 pub use analysis::{RoutingAnalysis, TraceEpisode, analyze_routing, episodes_from_trace};
-pub use collect::{CollectOptions, collect_routing, split_of};
+pub use collect::{CollectOptions, collect_routing, collect_routing_with, split_of};
 pub use dataset::{
     ROUTING_FORMAT, RoutingMeta, RoutingRow, RoutingSplits, Split, ValLayout, build_splits, read_routing_dataset,
     write_routing_dataset,

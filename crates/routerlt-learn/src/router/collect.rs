@@ -37,13 +37,29 @@ pub fn split_of(i: usize, episodes: usize, val_fraction: f64) -> Split {
     if i + n_val >= episodes { Split::Val } else { Split::Train }
 }
 
-/// Run the rollouts. `runtime` fixes Δ_r, C_VLA, C, W, Δ and the action bounds; its η and M are replaced by the
-/// privileged-routing values. `on_episode` sees (episode index, steps, success) for progress reporting.
+/// Run the rollouts under core's [`PrivilegedSelector`] (p_t = one-hot g(y_t)). `runtime` fixes Δ_r, C_VLA, C, W,
+/// Δ and the action bounds; its η and M are replaced by the privileged-routing values. `on_episode` sees
+/// (episode index, steps, success) for progress reporting.
 pub fn collect_routing(
     env: &mut dyn Env,
     runtime: &RuntimeConfig,
     generalist: &mut dyn Generalist,
     specialists: &mut [&mut dyn Specialist],
+    opts: &CollectOptions,
+    on_episode: &mut dyn FnMut(usize, u64, bool),
+) -> Result<(RoutingMeta, Vec<RoutingRow>), RouterError> {
+    let mut selector = PrivilegedSelector::from_spec(env.spec());
+    collect_routing_with(env, runtime, generalist, specialists, &mut selector, opts, on_episode)
+}
+
+/// [`collect_routing`] with another oracle selector (the cable task's privileged routing is the scripted
+/// end-effector-height rule). Labels are always ȳ_t = g(y_t) from the env's privileged phase.
+pub fn collect_routing_with(
+    env: &mut dyn Env,
+    runtime: &RuntimeConfig,
+    generalist: &mut dyn Generalist,
+    specialists: &mut [&mut dyn Specialist],
+    selector: &mut dyn PhaseSelector,
     opts: &CollectOptions,
     on_episode: &mut dyn FnMut(usize, u64, bool),
 ) -> Result<(RoutingMeta, Vec<RoutingRow>), RouterError> {
@@ -72,15 +88,18 @@ pub fn collect_routing(
     let d_z = generalist.spec().latent_dim;
     cfg.latent_dim = d_z;
     let mut rt = Runtime::new(cfg.clone()).map_err(|e| RouterError(format!("runtime config: {}", e.0)))?;
-    let mut selector = PrivilegedSelector::from_spec(&spec);
+    if selector.num_controllers() != specialists.len() + 1 {
+        router_bail!(
+            "the routing selector has {} controllers, the bank {}",
+            selector.num_controllers(),
+            specialists.len() + 1
+        );
+    }
     let mut rows = Vec::new();
     for i in 0..opts.episodes {
         let split = split_of(i, opts.episodes, opts.val_fraction);
-        let mut ctl = Controllers {
-            generalist: &mut *generalist,
-            specialists: &mut *specialists,
-            selector: &mut selector as &mut dyn PhaseSelector,
-        };
+        let mut ctl =
+            Controllers { generalist: &mut *generalist, specialists: &mut *specialists, selector: &mut *selector };
         let mut bad: Option<String> = None;
         let summary = run_episode(env, &mut rt, &mut ctl, opts.seed + i as u64, &opts.reset, &mut |ctx| {
             let t = ctx.output.t;

@@ -113,6 +113,15 @@ pub fn build_splits(
             }
             // z is only required where the runtime encoded o_t: at decisions (other rows may leave it empty).
             let decision = spec.is_decision(r.t);
+            if decision && r.z.is_empty() {
+                router_bail!(
+                    "routing episode {ep} step {}: no z_t recorded at this router decision (Δ_r = {}); the dataset's \
+                     latents are only fresh at its own collection decisions, so Δ_r must be a multiple of the \
+                     collection Δ_r",
+                    r.t,
+                    spec.delta_r
+                );
+            }
             if (decision || !r.z.is_empty()) && r.z.len() != d_z {
                 router_bail!("routing episode {ep} step {}: z has {} values, expected d_z = {d_z}", r.t, r.z.len());
             }

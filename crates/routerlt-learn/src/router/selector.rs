@@ -144,16 +144,10 @@ impl LearnedSelector {
             return &self.logits;
         }
         for (z, hid) in window.chunks_exact(d).zip(self.hidden_buf.chunks_exact_mut(h)) {
-            hid.copy_from_slice(&self.folded_bias);
-            // Input-major accumulation: the inner loop is an axpy over `hidden` contiguous outputs, which
-            // vectorizes without reassociating a reduction.
-            for (x, row) in z.iter().zip(self.folded_weight.chunks_exact(h)) {
-                for (a, wv) in hid.iter_mut().zip(row) {
-                    *a += x * wv;
-                }
-            }
-            for a in hid.iter_mut() {
-                *a = a.max(0.0);
+            if h == PAPER_HIDDEN {
+                project_fixed::<PAPER_HIDDEN>(z, &self.folded_weight, &self.folded_bias, hid);
+            } else {
+                project(z, &self.folded_weight, &self.folded_bias, hid);
             }
         }
         let o = self.weights.outputs;
@@ -198,6 +192,40 @@ impl PhaseSelector for LearnedSelector {
             return;
         }
         self.predict(input.window, out);
+    }
+}
+
+/// The paper's projection width; the deploy forward has a register-blocked path for it.
+const PAPER_HIDDEN: usize = 64;
+
+/// relu(b + zᵀW) for any width. Input-major accumulation: the inner loop is an axpy over contiguous outputs,
+/// which vectorizes without reassociating a reduction.
+fn project(z: &[f32], weight: &[f32], bias: &[f32], out: &mut [f32]) {
+    let h = out.len();
+    out.copy_from_slice(bias);
+    for (x, row) in z.iter().zip(weight.chunks_exact(h)) {
+        for (a, w) in out.iter_mut().zip(row) {
+            *a += x * w;
+        }
+    }
+    for a in out.iter_mut() {
+        *a = a.max(0.0);
+    }
+}
+
+/// [`project`] with the width known at compile time: the accumulator is a local array the compiler keeps in
+/// vector registers across the whole input loop instead of reloading and storing it for every input.
+fn project_fixed<const H: usize>(z: &[f32], weight: &[f32], bias: &[f32], out: &mut [f32]) {
+    let mut acc = [0.0f32; H];
+    acc.copy_from_slice(&bias[..H]);
+    for (x, row) in z.iter().zip(weight.chunks_exact(H)) {
+        let row: &[f32; H] = row.try_into().unwrap_or(&[0.0; H]);
+        for (a, w) in acc.iter_mut().zip(row) {
+            *a += x * w;
+        }
+    }
+    for (o, a) in out.iter_mut().zip(acc) {
+        *o = a.max(0.0);
     }
 }
 
@@ -273,6 +301,17 @@ mod tests {
         assert!((p.iter().sum::<f32>() - 1.0).abs() < 1e-6);
         s.predict(&[0.1, 0.2, 0.3], &mut p);
         assert!(p.iter().all(|v| v.is_nan()));
+    }
+
+    #[test]
+    fn fixed_width_projection_equals_generic() {
+        let z: Vec<f32> = (0..5).map(|i| i as f32 * 0.3 - 0.7).collect();
+        let w: Vec<f32> = (0..5 * 64).map(|i| ((i * 37) % 11) as f32 * 0.1 - 0.5).collect();
+        let b: Vec<f32> = (0..64).map(|i| (i % 3) as f32 * 0.2 - 0.2).collect();
+        let (mut x, mut y) = (vec![0.0; 64], vec![0.0; 64]);
+        project(&z, &w, &b, &mut x);
+        project_fixed::<64>(&z, &w, &b, &mut y);
+        assert_eq!(x, y);
     }
 
     #[test]

@@ -3,13 +3,17 @@
 //! `collect routing` runs the frozen generalist (`RUN/vla` + `RUN/encoder`) and the frozen specialists
 //! (`RUN/specialist-<phase>`, one per critical phase, in specialist order) through core's runtime with the
 //! privileged selector, and stores z_t, ȳ_t = g(y_t) and y_t per step, split into train/validation by episode,
-//! in `RUN/routing`. The collection loop itself is `routerlt_learn::router::collect_routing`, generic over core's
+//! in `RUN/routing`. Privileged routing is the phase label through g, except on cable-insertion where it is the
+//! paper's scripted end-effector-height rule (the labels are g(y_t) either way). The collection loop itself is `routerlt_learn::router::collect_routing`, generic over core's
 //! traits.
 
 use anyhow::Context;
 use indicatif::{ProgressBar, ProgressStyle};
-use routerlt_core::{Generalist, ReferenceSpecialist, ResetOptions, RuntimeConfig, Specialist, StabilizerParams};
-use routerlt_learn::router::{CollectOptions, collect_routing, write_routing_dataset};
+use routerlt_core::{
+    ControllerId, Generalist, PhaseSelector, PrivilegedSelector, ReferenceSpecialist, ResetOptions, RuleSelector,
+    RuntimeConfig, Specialist, StabilizerParams,
+};
+use routerlt_learn::router::{CollectOptions, collect_routing_with, write_routing_dataset};
 use routerlt_learn::vla::EmbeddedGeneralist;
 use routerlt_sim::{SimConfig, make_env};
 use std::path::PathBuf;
@@ -82,13 +86,8 @@ fn load_specialists(args: &RoutingArgs, critical: &[String]) -> anyhow::Result<V
                 dir.display()
             );
         }
-        // The frozen-specialist deploy loader belongs to the specialist stage (issue 6) and is not in
-        // routerlt-learn yet; refuse rather than silently substitute something else.
-        anyhow::bail!(
-            "{}: loading a frozen specialist is not available in this build yet; pass --self-route to collect with \
-             the generalist's reference",
-            dir.display()
-        );
+        // The frozen-specialist loader the evaluation uses, so collection and deployment run the same weights.
+        out.push(crate::pipeline::components::load_specialist(&dir)?);
     }
     Ok(out)
 }
@@ -148,14 +147,31 @@ fn routing(args: RoutingArgs) -> anyhow::Result<()> {
     );
     bar.set_prefix("routing");
     let (mut steps, mut successes) = (0u64, 0u64);
-    let (meta, rows) =
-        collect_routing(env.as_mut(), &runtime, &mut generalist, &mut specialists, &opts, &mut |i, n, ok| {
-            steps += n;
-            successes += u64::from(ok);
-            bar.set_position(i as u64 + 1);
-            bar.set_message(format!("{steps} steps, {successes} successes"));
-        })
-        .map_err(|e| anyhow::anyhow!(e))?;
+    let mut selector: Box<dyn PhaseSelector> = if spec.name.starts_with("cable") {
+        // The paper's privileged routing on the cable task is the scripted end-effector-height rule.
+        Box::new(RuleSelector::new(spec.critical_phases.len() + 1, |input| match input.privileged {
+            Some(info) => routerlt_sim::height_rule_controller(input.observation, info),
+            None => ControllerId::GENERALIST,
+        }))
+    } else {
+        Box::new(PrivilegedSelector::from_spec(&spec))
+    };
+    let mut on_episode = |i: usize, n: u64, ok: bool| {
+        steps += n;
+        successes += u64::from(ok);
+        bar.set_position(i as u64 + 1);
+        bar.set_message(format!("{steps} steps, {successes} successes"));
+    };
+    let (meta, rows) = collect_routing_with(
+        env.as_mut(),
+        &runtime,
+        &mut generalist,
+        &mut specialists,
+        selector.as_mut(),
+        &opts,
+        &mut on_episode,
+    )
+    .map_err(|e| anyhow::anyhow!(e))?;
     bar.finish_and_clear();
     let out = args.run.join("routing");
     write_routing_dataset(&out, &meta, &rows).map_err(|e| anyhow::anyhow!(e))?;
