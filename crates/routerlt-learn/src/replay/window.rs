@@ -99,7 +99,7 @@ impl ChunkWindower {
         }
         let pos = self.segment_pos.map_or(0, |p| p + 1);
         self.segment_pos = Some(pos);
-        if pos % self.cfg.anchor_stride == 0 {
+        if pos.is_multiple_of(self.cfg.anchor_stride) {
             self.open.push(Open {
                 t: step.t,
                 state: step.state.to_vec(),

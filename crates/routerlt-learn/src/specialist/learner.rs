@@ -164,7 +164,7 @@ impl Learner {
         self.counters.critic_updates += 1;
 
         // ---- Actor step.
-        if self.counters.critic_updates % self.cfg.critic_updates_per_actor as u64 == 0 {
+        if self.counters.critic_updates.is_multiple_of(u64::from(self.cfg.critic_updates_per_actor)) {
             stats.actor_loss = Some(self.actor_step(batch, &s, &mut stats));
         }
         // ---- Target critics.
