@@ -1,0 +1,250 @@
+//! Measure the generalist on the embedded benchmark (issue 5, the premise): VLA@K rollouts on held-out seeds.
+//!
+//! ```text
+//! # collect demos in memory with the scripted expert, train, save, evaluate
+//! cargo run --release -p routerlt-learn --example eval_vla -- --task pick-place --demos 100 --noise 0.1 \
+//!     --train-steps 3000 --save RUN/vla --episodes 60 --k 5,10
+//! # evaluate an existing checkpoint
+//! cargo run --release -p routerlt-learn --example eval_vla -- --task pick-place --vla RUN/vla --episodes 60 --k 10
+//! ```
+//!
+//! Prints full-task success, stage success (pickup; fixture arrival / insertion for cable-insertion), successes
+//! per 1,000 steps, and the histogram of the privileged phase each failed episode ended in. Demo seeds are
+//! `0..demos`; evaluation seeds are `1_000_000 + i` (held out, the same order for every K).
+
+use routerlt_core::{ResetOptions, StageFlags};
+use routerlt_learn::tokenizer::Tokenizer;
+use routerlt_learn::vla::{
+    ActionHead, DemoEpisode, DemoFrame, DemoSet, Profile, Vla, VlaTrainConfig, config_for, frames_of,
+    profile_sizes, train_vla,
+};
+use routerlt_sim::{SimConfig, make_env};
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+use std::time::Instant;
+
+struct Opts {
+    task: String,
+    vla: Option<PathBuf>,
+    save: Option<PathBuf>,
+    demos: usize,
+    noise: f32,
+    train_steps: usize,
+    batch: usize,
+    head: ActionHead,
+    profile: Profile,
+    episodes: usize,
+    ks: Vec<usize>,
+    seed: u64,
+}
+
+fn parse() -> Result<Opts, String> {
+    let mut o = Opts {
+        task: "pick-place".into(),
+        vla: None,
+        save: None,
+        demos: 100,
+        noise: 0.1,
+        train_steps: 3000,
+        batch: 32,
+        head: ActionHead::Regression,
+        profile: Profile::Default,
+        episodes: 60,
+        ks: vec![5, 10],
+        seed: 0,
+    };
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    let mut i = 0;
+    while i < args.len() {
+        let v = args.get(i + 1).cloned().ok_or_else(|| format!("{} needs a value", args[i]))?;
+        let num = |s: &str| s.parse::<usize>().map_err(|e| format!("{}: {e}", args[i]));
+        match args[i].as_str() {
+            "--task" => o.task = v,
+            "--vla" => o.vla = Some(v.into()),
+            "--save" => o.save = Some(v.into()),
+            "--demos" => o.demos = num(&v)?,
+            "--noise" => o.noise = v.parse().map_err(|e| format!("--noise: {e}"))?,
+            "--train-steps" => o.train_steps = num(&v)?,
+            "--batch" => o.batch = num(&v)?,
+            "--episodes" => o.episodes = num(&v)?,
+            "--seed" => o.seed = v.parse().map_err(|e| format!("--seed: {e}"))?,
+            "--head" => {
+                o.head = match v.as_str() {
+                    "regression" => ActionHead::Regression,
+                    "flow" => ActionHead::Flow { steps: 10 },
+                    _ => return Err("--head regression|flow".into()),
+                }
+            }
+            "--profile" => {
+                o.profile = match v.as_str() {
+                    "tiny" => Profile::Tiny,
+                    "default" => Profile::Default,
+                    _ => return Err("--profile tiny|default".into()),
+                }
+            }
+            "--k" => o.ks = v.split(',').map(num).collect::<Result<_, _>>()?,
+            a => return Err(format!("unknown argument {a}")),
+        }
+        i += 2;
+    }
+    Ok(o)
+}
+
+fn collect(o: &Opts, image_size: usize) -> Result<DemoSet, String> {
+    let cfg = SimConfig { expert_noise: o.noise, ..SimConfig::default() };
+    let mut env = make_env(&o.task, &cfg).map_err(|e| e.to_string())?;
+    let spec = env.spec().clone();
+    let cams: Vec<String> = spec.cameras.iter().map(|c| c.name.clone()).collect();
+    let mut set = DemoSet::new(cams.clone(), image_size, spec.proprio_dim, spec.action_dim);
+    let (mut ok, mut tried) = (0, 0);
+    let t0 = Instant::now();
+    let mut seed = 0u64;
+    while ok < o.demos && tried < o.demos * 3 {
+        let (mut obs, _) = env.reset(seed, &ResetOptions::default()).map_err(|e| e.to_string())?;
+        seed += 1;
+        tried += 1;
+        let mut frames = Vec::new();
+        let mut stages = StageFlags::default();
+        loop {
+            let a = env.expert_action();
+            let images = frames_of(&obs.images, &cams, image_size).map_err(|e| e.to_string())?;
+            frames.push(DemoFrame { images, state: obs.proprio.clone(), action: a.clone() });
+            let st = env.step(&a).map_err(|e| e.to_string())?;
+            stages = stages.union(st.info.stages);
+            obs = st.observation;
+            if st.terminated || st.truncated {
+                break;
+            }
+        }
+        // Demonstrations are the expert's successful episodes (as a teleoperated dataset would be).
+        if stages.success {
+            set.push(DemoEpisode { task: obs.instruction.clone(), frames }).map_err(|e| e.to_string())?;
+            ok += 1;
+        }
+    }
+    eprintln!(
+        "demos: {ok}/{tried} expert episodes succeeded (σ = {}), {} frames, {:.1} s",
+        o.noise,
+        set.num_frames(),
+        t0.elapsed().as_secs_f64()
+    );
+    Ok(set)
+}
+
+fn evaluate(o: &Opts, vla: &Vla, k: usize) -> Result<(), String> {
+    let mut env = make_env(&o.task, &SimConfig::default()).map_err(|e| e.to_string())?;
+    let spec = env.spec().clone();
+    let (h, da) = (vla.cfg.horizon, vla.cfg.action_dim);
+    let k = k.clamp(1, h);
+    let mut succ = 0;
+    let mut picked = 0;
+    let mut fixture = 0;
+    let mut inserted = 0;
+    let mut steps_total = 0u64;
+    let mut fail_phase: BTreeMap<String, usize> = BTreeMap::new();
+    let mut prefix_us = 0f64;
+    let mut calls = 0u64;
+    let t0 = Instant::now();
+    for i in 0..o.episodes {
+        let (mut obs, mut info) =
+            env.reset(1_000_000 + i as u64, &ResetOptions::default()).map_err(|e| e.to_string())?;
+        let mut stages = info.stages;
+        let mut queue: Vec<f32> = Vec::new();
+        let mut qi = 0;
+        loop {
+            if qi * da >= queue.len() {
+                let frames =
+                    frames_of(&obs.images, &vla.cfg.cameras, vla.cfg.image_size).map_err(|e| e.to_string())?;
+                let tc = Instant::now();
+                let p = vla.prefix_tokens(&vla.prefix_input(&frames, &obs.instruction, &obs.proprio));
+                let chunk = vla.decode(p, o.seed ^ obs.t);
+                prefix_us += tc.elapsed().as_secs_f64() * 1e6;
+                calls += 1;
+                queue = chunk[..k * da].to_vec();
+                qi = 0;
+            }
+            let a = queue[qi * da..(qi + 1) * da].to_vec();
+            qi += 1;
+            let st = env.step(&a).map_err(|e| e.to_string())?;
+            steps_total += 1;
+            stages = stages.union(st.info.stages);
+            obs = st.observation;
+            info = st.info;
+            if st.terminated || st.truncated {
+                break;
+            }
+        }
+        succ += usize::from(stages.success);
+        picked += usize::from(stages.picked);
+        fixture += usize::from(stages.at_fixture);
+        inserted += usize::from(stages.inserted);
+        if !stages.success {
+            let name = info
+                .privileged_phase
+                .and_then(|p| spec.phase_names.get(p as usize).cloned())
+                .unwrap_or_else(|| "none".into());
+            *fail_phase.entry(name).or_default() += 1;
+        }
+    }
+    let n = o.episodes.max(1) as f64;
+    println!(
+        "vla@{k} {}: success {succ}/{} ({:.1} %), pickup {picked} ({:.1} %), fixture {fixture} ({:.1} %), inserted {inserted} ({:.1} %), successes/1000 steps {:.2}, failure phases {:?}, {:.0} µs/proposal, {:.1} s",
+        o.task,
+        o.episodes,
+        100.0 * succ as f64 / n,
+        100.0 * picked as f64 / n,
+        100.0 * fixture as f64 / n,
+        100.0 * inserted as f64 / n,
+        1000.0 * succ as f64 / steps_total.max(1) as f64,
+        fail_phase,
+        prefix_us / calls.max(1) as f64,
+        t0.elapsed().as_secs_f64()
+    );
+    Ok(())
+}
+
+fn main() {
+    let o = match parse() {
+        Ok(o) => o,
+        Err(e) => {
+            eprintln!("error: {e}");
+            std::process::exit(2);
+        }
+    };
+    let result = (|| -> Result<(), String> {
+        let vla = match &o.vla {
+            Some(dir) => Vla::load(dir).map_err(|e| e.to_string())?,
+            None => {
+                let demos = collect(&o, profile_sizes(o.profile).0)?;
+                let tok = Tokenizer::build(demos.tasks(), None);
+                let cfg = config_for(&demos, &tok, o.profile, o.head, 50);
+                let tc = VlaTrainConfig { steps: o.train_steps, batch_size: o.batch, lr: 1e-3, seed: o.seed };
+                let t0 = Instant::now();
+                let every = (o.train_steps / 10).max(1);
+                let t = train_vla(cfg, tok, &demos, None, &tc, |s, l| {
+                    if s % every == 0 {
+                        eprintln!("step {s}: loss {l:.4}");
+                    }
+                })?;
+                eprintln!(
+                    "trained in {:.1} s, {:.0} samples/s, final loss {:?}",
+                    t0.elapsed().as_secs_f64(),
+                    t.samples_per_s,
+                    t.curve.last().map(|p| p.train)
+                );
+                if let Some(dir) = &o.save {
+                    t.vla.save(dir).map_err(|e| e.to_string())?;
+                }
+                t.vla
+            }
+        };
+        for &k in &o.ks {
+            evaluate(&o, &vla, k)?;
+        }
+        Ok(())
+    })();
+    if let Err(e) = result {
+        eprintln!("error: {e}");
+        std::process::exit(1);
+    }
+}
