@@ -188,6 +188,39 @@ fn unfinished_writer_leaves_no_dataset() {
 }
 
 #[test]
+fn discarded_episode_leaves_no_trace() {
+    let d = tempfile::tempdir().unwrap();
+    let root = d.path().join("ds");
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    let mut w = DatasetWriter::create(&root, config(4, 4), Existing::Fail).unwrap();
+    for (task, keep) in [("kept", true), ("dropped", false), ("kept too", true)] {
+        for t in 0..3 {
+            let o = obs(&mut rng, t, 4, 4, task);
+            let f = FrameRecord {
+                observation: &o,
+                action: &[0.0, t as f32],
+                reward: 0.0,
+                done: t == 2,
+                privileged_phase: None,
+                controller: ControllerId::GENERALIST,
+            };
+            w.add_frame(&f).unwrap();
+        }
+        if keep {
+            w.end_episode(true).unwrap();
+        } else {
+            w.discard_episode();
+        }
+    }
+    w.finish().unwrap();
+    let ds = LeRobotDataset::open(&root).unwrap();
+    assert_eq!(ds.episodes().len(), 2);
+    assert_eq!(ds.episodes()[1].from, 3, "indices stay contiguous after a discard");
+    assert_eq!(ds.episodes()[1].tasks, vec!["kept too".to_string()]);
+    assert_eq!(ds.tasks(), ["kept", "kept too"], "a discarded episode registers no task");
+}
+
+#[test]
 fn bad_frames_are_rejected_with_the_reason() {
     let d = tempfile::tempdir().unwrap();
     let mut rng = ChaCha8Rng::seed_from_u64(0);

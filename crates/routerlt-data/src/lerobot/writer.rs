@@ -184,6 +184,7 @@ pub struct FrameRecord<'a> {
 
 #[derive(Default)]
 struct EpisodeBuffer {
+    /// Index into `tasks` while buffering; the global task index once the episode is written.
     task_index: Vec<i64>,
     tasks: Vec<String>,
     images: Vec<Vec<Vec<u8>>>,
@@ -363,19 +364,15 @@ impl DatasetWriter {
             self.buf.images[i].push(png);
             self.buf.hist[i].add_rgb(&img.rgb);
         }
-        let task = match self.task_ids.get(&obs.instruction) {
-            Some(t) => *t,
+        // Tasks get their global index only when the episode is kept, so a discarded episode leaves no task.
+        let local = match self.buf.tasks.iter().position(|t| *t == obs.instruction) {
+            Some(i) => i,
             None => {
-                let t = self.tasks.len() as i64;
-                self.tasks.push(obs.instruction.clone());
-                self.task_ids.insert(obs.instruction.clone(), t);
-                t
+                self.buf.tasks.push(obs.instruction.clone());
+                self.buf.tasks.len() - 1
             }
         };
-        if !self.buf.tasks.contains(&obs.instruction) {
-            self.buf.tasks.push(obs.instruction.clone());
-        }
-        self.buf.task_index.push(task);
+        self.buf.task_index.push(local as i64);
         self.buf.state.extend_from_slice(&obs.proprio);
         self.buf.action.extend_from_slice(f.action);
         self.buf.phase.push(f.privileged_phase.map_or(-1, i64::from));
@@ -392,10 +389,23 @@ impl DatasetWriter {
 
     /// Write the buffered frames as the next episode. `success`: whether it reached task success.
     pub fn end_episode(&mut self, success: bool) -> Result<&EpisodeRecord> {
-        let buf = std::mem::take(&mut self.buf);
+        let mut buf = std::mem::take(&mut self.buf);
         let n = buf.len();
         if n == 0 {
             return Err(DataError::BadInput("end_episode with no frames".into()));
+        }
+        let global: Vec<i64> = buf
+            .tasks
+            .iter()
+            .map(|task| {
+                *self.task_ids.entry(task.clone()).or_insert_with(|| {
+                    self.tasks.push(task.clone());
+                    self.tasks.len() as i64 - 1
+                })
+            })
+            .collect();
+        for t in &mut buf.task_index {
+            *t = global[*t as usize];
         }
         let ep = self.episodes.len() as u64;
         let from = self.frames;

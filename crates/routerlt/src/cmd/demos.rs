@@ -212,6 +212,21 @@ mod tests {
     }
 
     #[test]
+    fn same_seed_gives_identical_dataset_files() {
+        let d = tempfile::tempdir().unwrap();
+        let (a, b) = (d.path().join("a"), d.path().join("b"));
+        let mut x = args(a.clone(), 2);
+        x.noise = 0.1;
+        collect(&x).unwrap();
+        x.out = b.clone();
+        collect(&x).unwrap();
+        for f in ["data/chunk-000/file-000.parquet", "meta/episodes/chunk-000/file-000.parquet", "meta/stats.json"]
+        {
+            assert_eq!(std::fs::read(a.join(f)).unwrap(), std::fs::read(b.join(f)).unwrap(), "{f}");
+        }
+    }
+
+    #[test]
     fn bad_task_is_a_usage_error() {
         let d = tempfile::tempdir().unwrap();
         let mut a = args(d.path().join("x"), 1);
