@@ -26,7 +26,7 @@ pub struct Args {
     #[arg(long, default_value_t = 60)]
     pub episodes: usize,
     /// Seed of the first held-out episode (episode i uses SEED + i).
-    #[arg(long, default_value_t = 1_000_000)]
+    #[arg(long, default_value_t = 1_000_000_000_000)]
     pub episode_seed: u64,
     /// Training seed of the stack in RUN (recorded in the report).
     #[arg(long, default_value_t = 0)]

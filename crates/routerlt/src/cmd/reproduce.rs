@@ -194,8 +194,7 @@ pub fn reproduce(args: &Args) -> anyhow::Result<Outcome> {
                         None,
                         prof.image_size,
                     );
-                    let mut entry = eval::eval_into(&a, &report_path.with_extension("tmp.json"), false)?;
-                    entry.method = m.to_string();
+                    let entry = eval::eval_into(&a, &report_path.with_extension("tmp.json"), false)?;
                     merge_entry(&report_path, &args.task, entry, false)
                 })?;
             }
@@ -295,7 +294,7 @@ fn eval_args(
         method: method.to_string(),
         task: task.to_string(),
         episodes,
-        episode_seed: 1_000_000,
+        episode_seed: 1_000_000_000_000,
         seed,
         protocol,
         entry_state,
@@ -364,14 +363,139 @@ fn train_seed(
         let key = format!("{a:?}");
         st.run(name, &(key, &dcfg), |_| train_encoder::run(a))?;
     }
-    let _ = (proto, critical, collect::Cmd::Routing, train_router::run, train_specialist::run);
-    anyhow::bail!("specialist, routing and router stages are being wired")
+    // The image-only ablation is a sibling run: the same generalist, the image-only encoder, and its own
+    // specialist, routing labels and router, so every downstream consumer of z_t sees the same representation.
+    let mut roots = vec![(sd.clone(), String::new())];
+    if prof.image_only {
+        let io = sd.join("image-only");
+        std::fs::create_dir_all(&io)?;
+        link(&io.join("vla"), Path::new("../vla"))?;
+        link(&io.join("encoder"), Path::new("../encoder-image-only"))?;
+        roots.push((io, "image-only/".into()));
+    }
+    let cable = args.task.starts_with("cable");
+    for (root, tag) in &roots {
+        for (k, phase) in critical.iter().enumerate() {
+            // λ_Δ: 25 for the cable pickup specialist π_1, 0 elsewhere (paper §V).
+            let lambda_delta = if cable && k == 0 { 25.0 } else { 0.0 };
+            let a = specialist_args(
+                args,
+                prof,
+                proto,
+                root,
+                phase,
+                false,
+                lambda_delta,
+                stage_seed(seed, 4 + k as u64),
+            );
+            let key = format!("{a:?}");
+            st.run(&format!("{tag}specialist-{phase}"), &key, |_| train_specialist::run(a))?;
+        }
+        if tag.is_empty() && prof.full_trajectory {
+            let a = specialist_args(args, prof, proto, root, &critical[0], true, 0.0, stage_seed(seed, 9));
+            let key = format!("{a:?}");
+            st.run("specialist-full-trajectory", &key, |_| train_specialist::run(a))?;
+        }
+        let c = collect::RoutingArgs {
+            run: root.clone(),
+            episodes: prof.routing_episodes,
+            env: args.task.clone(),
+            task: None,
+            seed: stage_seed(seed, 10),
+            val_fraction: 0.25,
+            delta_r: proto.delta_r,
+            c_vla: proto.c_vla,
+            c_spec: proto.c_spec,
+            self_route: false,
+            image_size: prof.image_size,
+        };
+        let key = format!("{c:?}");
+        st.run(&format!("{tag}routing"), &key, |_| collect::run(collect::Cmd::Routing(c)))?;
+        let r = train_router::Args {
+            run: root.clone(),
+            dataset: None,
+            window: proto.window,
+            stride_seconds: 0.5,
+            delta_r: Some(proto.delta_r),
+            epochs: prof.router_epochs,
+            batch_size: 256,
+            lr: 1e-3,
+            patience: 15,
+            seed: stage_seed(seed, 11),
+            grid: None,
+            recall_floor: 1.0,
+            false_entry_ceiling: 0.1,
+            tolerance: proto.tolerance,
+        };
+        let key = format!("{r:?}");
+        st.run(&format!("{tag}router"), &key, |_| train_router::run(r))?;
+    }
+    Ok(())
+}
+
+/// A relative symlink `at → target`, created once.
+fn link(at: &Path, target: &Path) -> anyhow::Result<()> {
+    if std::fs::symlink_metadata(at).is_ok() {
+        return Ok(());
+    }
+    std::os::unix::fs::symlink(target, at)
+        .with_context(|| format!("linking {} → {}", at.display(), target.display()))
+}
+
+#[allow(clippy::too_many_arguments)]
+fn specialist_args(
+    args: &Args,
+    prof: &Profile,
+    proto: &Protocol,
+    root: &Path,
+    phase: &str,
+    full_trajectory: bool,
+    lambda_delta: f32,
+    seed: u64,
+) -> train_specialist::Args {
+    let _ = lambda_delta;
+    train_specialist::Args {
+        task: args.task.clone(),
+        phase: phase.to_string(),
+        run: root.to_path_buf(),
+        episodes: prof.specialist_episodes as u32,
+        warmup_episodes: (prof.specialist_episodes as u32 / 10).max(1),
+        offline_updates: if prof.name == "tiny" { 20 } else { 2_000 },
+        utd: 5,
+        offline_fraction: 0.5,
+        chunk: proto.c_spec,
+        anchor_stride: 2,
+        c_vla: proto.c_vla,
+        delta_r: proto.delta_r,
+        hidden: if prof.name == "tiny" { 32 } else { 256 },
+        batch: if prof.name == "tiny" { 32 } else { 256 },
+        checkpoint_every: 1_000,
+        full_trajectory,
+        resume: false,
+        seed,
+    }
 }
 
 /// Scripted expert demonstrations into a LeRobotDataset v3.0 folder (stage 0).
 fn collect_demos(task: &str, prof: &Profile, seed: u64, out: &Path) -> anyhow::Result<()> {
-    let _ = (task, prof, seed, out);
-    anyhow::bail!("the demos stage is being wired")
+    let a = super::demos::Args {
+        task: task.to_string(),
+        episodes: prof.demo_episodes as u32,
+        noise: prof.demo_noise,
+        seed,
+        out: out.to_path_buf(),
+        image_size: prof.image_size,
+        successes_only: true,
+        force: true,
+        item: None,
+        protocol: None,
+        quiet: false,
+    };
+    let c = super::demos::collect(&a)?;
+    if c.successes == 0 {
+        anyhow::bail!("no successful demonstration among {} episodes (noise {})", c.run, prof.demo_noise);
+    }
+    Ok(())
 }
 
 fn write_markdown_section(

@@ -2,7 +2,8 @@
 //! one runtime: the selector (constant, privileged, height rule, learned) and the specialist bank.
 //!
 //! Run-directory layout: `vla/`, `encoder/`, `encoder-image-only/`, `specialist-<phase>/`,
-//! `specialist-<phase>-image-only/`, `specialist-full/`, `router/`, `router-image-only/`.
+//! `specialist-full-trajectory/`, `routing/`, `router/`; the image-only ablation is the sibling run `image-only/`
+//! (its own `encoder` → `../encoder-image-only`, specialists, routing labels and router).
 
 use super::evaluate::Components;
 use super::method::Method;
@@ -68,13 +69,16 @@ pub fn held_out_episodes(task: &str, n: usize, base_seed: u64, protocol: Option<
 }
 
 /// Folder of a trained specialist.
-pub fn specialist_dir(run: &Path, phase: &str, image_only: bool) -> PathBuf {
-    run.join(if image_only { format!("specialist-{phase}-image-only") } else { format!("specialist-{phase}") })
+pub fn specialist_dir(run: &Path, phase: &str) -> PathBuf {
+    run.join(format!("specialist-{phase}"))
 }
 
 /// Load a trained specialist for deployment (deterministic mean action).
 pub fn load_specialist(dir: &Path) -> anyhow::Result<Box<dyn Specialist>> {
-    anyhow::bail!("loading specialists from {} is not built yet", dir.display())
+    let s = routerlt_learn::specialist::RlSpecialist::load(dir)
+        .map_err(|e| anyhow::anyhow!("{e}"))
+        .with_context(|| format!("loading the specialist from {}", dir.display()))?;
+    Ok(Box::new(s))
 }
 
 fn oracle_selector(task: &str, spec: &EnvSpec) -> Box<dyn PhaseSelector> {
@@ -98,8 +102,10 @@ pub fn build(
     spec: &EnvSpec,
     proto: &Protocol,
 ) -> anyhow::Result<(Components, RuntimeConfig)> {
-    let image_only = method == Method::RouterLtImageOnly;
-    let encoder = run.join(if image_only { "encoder-image-only" } else { "encoder" });
+    if method == Method::RouterLtImageOnly {
+        return build(Method::RouterLt, &run.join("image-only"), task, spec, proto);
+    }
+    let encoder = run.join("encoder");
     let generalist =
         routerlt_learn::vla::EmbeddedGeneralist::load(&run.join("vla"), &encoder).with_context(|| {
             format!("loading the generalist from {} and {}", run.join("vla").display(), encoder.display())
@@ -124,8 +130,8 @@ pub fn build(
     let reference_bank = || {
         (0..m).map(|_| Box::new(ReferenceSpecialist { chunk_len: proto.c_spec }) as Box<dyn Specialist>).collect()
     };
-    let trained_bank = |image_only: bool| -> anyhow::Result<Vec<Box<dyn Specialist>>> {
-        phases.iter().map(|p| load_specialist(&specialist_dir(run, p, image_only))).collect()
+    let trained_bank = || -> anyhow::Result<Vec<Box<dyn Specialist>>> {
+        phases.iter().map(|p| load_specialist(&specialist_dir(run, p))).collect()
     };
     let (specialists, selector): (Vec<Box<dyn Specialist>>, Box<dyn PhaseSelector>) = match method {
         Method::Vla(k) => {
@@ -136,9 +142,9 @@ pub fn build(
             )
         }
         Method::OracleSelfRoute => (reference_bank(), oracle_selector(task, spec)),
-        Method::OracleRlt => (trained_bank(false)?, oracle_selector(task, spec)),
+        Method::OracleRlt => (trained_bank()?, oracle_selector(task, spec)),
         Method::RouterLt | Method::RouterLtImageOnly => {
-            let dir = run.join(if image_only { "router-image-only" } else { "router" });
+            let dir = run.join("router");
             let (rcfg, selector) = routerlt_learn::router::load_router(&dir)
                 .map_err(|e| anyhow::anyhow!("{e}"))
                 .with_context(|| format!("loading the router from {}", dir.display()))?;
@@ -146,11 +152,11 @@ pub fn build(
             cfg.window = rcfg.w;
             cfg.stride = rcfg.stride;
             cfg.delta_r = rcfg.delta_r;
-            (trained_bank(image_only)?, Box::new(selector))
+            (trained_bank()?, Box::new(selector))
         }
         Method::FullTrajectoryRl => {
             cfg.num_specialists = 1;
-            let spec = load_specialist(&run.join("specialist-full"))?;
+            let spec = load_specialist(&run.join("specialist-full-trajectory"))?;
             (vec![spec], Box::new(ConstantSelector { num_controllers: 2, controller: ControllerId::specialist(0) }))
         }
     };
