@@ -8,11 +8,15 @@
 //! cargo run --release -p routerlt-learn --example eval_vla -- --task pick-place --vla RUN/vla --episodes 60 --k 10
 //! ```
 //!
+//! `--encoder-steps N [--image-only true] [--save-encoder DIR]` then trains the RL-token encoder on the frozen
+//! generalist and prints its held-out reconstruction MSE next to the mean-token predictor's.
+//!
 //! Prints full-task success, stage success (pickup; fixture arrival / insertion for cable-insertion), successes
 //! per 1,000 steps, and the histogram of the privileged phase each failed episode ended in. Demo seeds are
 //! `0..demos`; evaluation seeds are `1_000_000 + i` (held out, the same order for every K).
 
 use routerlt_core::{ResetOptions, StageFlags};
+use routerlt_learn::encoder::{EncoderConfig, EncoderTrainConfig, FrozenEncoder, prefix_cache, train_encoder};
 use routerlt_learn::tokenizer::Tokenizer;
 use routerlt_learn::vla::{
     ActionHead, DemoEpisode, DemoFrame, DemoSet, Profile, Vla, VlaTrainConfig, config_for, frames_of,
@@ -36,6 +40,9 @@ struct Opts {
     episodes: usize,
     ks: Vec<usize>,
     seed: u64,
+    encoder_steps: usize,
+    image_only: bool,
+    save_encoder: Option<PathBuf>,
 }
 
 fn parse() -> Result<Opts, String> {
@@ -52,6 +59,9 @@ fn parse() -> Result<Opts, String> {
         episodes: 60,
         ks: vec![5, 10],
         seed: 0,
+        encoder_steps: 0,
+        image_only: false,
+        save_encoder: None,
     };
     let args: Vec<String> = std::env::args().skip(1).collect();
     let mut i = 0;
@@ -82,6 +92,9 @@ fn parse() -> Result<Opts, String> {
                     _ => return Err("--profile tiny|default".into()),
                 }
             }
+            "--encoder-steps" => o.encoder_steps = num(&v)?,
+            "--image-only" => o.image_only = v == "true",
+            "--save-encoder" => o.save_encoder = Some(v.into()),
             "--k" => o.ks = v.split(',').map(num).collect::<Result<_, _>>()?,
             a => return Err(format!("unknown argument {a}")),
         }
@@ -203,6 +216,35 @@ fn evaluate(o: &Opts, vla: &Vla, k: usize) -> Result<(), String> {
     Ok(())
 }
 
+/// Stage 2 on fresh expert demos: E_φ on the frozen VLA's prefix, reconstruction vs the mean-token predictor on
+/// the last 10 (held-out) episodes.
+fn train_rl_token(o: &Opts, vla: &Vla) -> Result<(), String> {
+    let mut demos = collect(o, vla.cfg.image_size)?;
+    let val = demos.split_tail(10);
+    let cfg = EncoderConfig::for_vla(vla, o.image_only, 64);
+    let t0 = Instant::now();
+    let train = prefix_cache(vla, &cfg, &demos, 8000);
+    let val = prefix_cache(vla, &cfg, &val, 2000);
+    let cache_s = t0.elapsed().as_secs_f64();
+    let tc = EncoderTrainConfig { steps: o.encoder_steps, batch_size: 64, lr: 1e-3, seed: o.seed };
+    let t1 = Instant::now();
+    let t = train_encoder(cfg, &train, Some(&val), &tc, |_, _| {})?;
+    println!(
+        "encoder (image_only = {}): held-out reconstruction MSE {:.5} vs mean-token {:.5} (ratio {:.3}); prefix cache {} frames in {cache_s:.1} s, {} steps in {:.1} s",
+        o.image_only,
+        t.recon_mse,
+        t.mean_token_mse,
+        t.recon_mse / t.mean_token_mse,
+        train.n,
+        o.encoder_steps,
+        t1.elapsed().as_secs_f64()
+    );
+    if let Some(dir) = &o.save_encoder {
+        FrozenEncoder::new(t.cfg, t.encoder).save(dir).map_err(|e| e.to_string())?;
+    }
+    Ok(())
+}
+
 fn main() {
     let o = match parse() {
         Ok(o) => o,
@@ -240,6 +282,9 @@ fn main() {
         };
         for &k in &o.ks {
             evaluate(&o, &vla, k)?;
+        }
+        if o.encoder_steps > 0 {
+            train_rl_token(&o, &vla)?;
         }
         Ok(())
     })();
