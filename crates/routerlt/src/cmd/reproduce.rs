@@ -169,24 +169,21 @@ pub fn reproduce(args: &Args) -> anyhow::Result<Outcome> {
         for protocol in &protocols {
             let tag = protocol.as_deref().map(|p| format!("-{p}")).unwrap_or_default();
             let report_path = sd.join(format!("report{tag}.json"));
-            let mut methods =
-                vec![Method::Vla(10), Method::Vla(5), Method::OracleSelfRoute, Method::OracleRlt, Method::RouterLt];
-            if prof.image_only {
-                methods.push(Method::RouterLtImageOnly);
-            }
-            if prof.full_trajectory {
-                methods.push(Method::FullTrajectoryRl);
-            }
+            let methods: Vec<Method> = Method::table_order()
+                .into_iter()
+                .filter(|m| match m {
+                    Method::RouterLtImageOnly => prof.image_only && !cable,
+                    Method::FullTrajectoryRl => prof.full_trajectory && !cable,
+                    Method::Vla(5) | Method::OracleSelfRoute => !cable,
+                    _ => true,
+                })
+                .collect();
             for m in methods {
                 let cfg = (m.to_string(), &prof.eval_episodes, protocol, &proto);
                 st.run(&format!("eval{tag}-{m}"), &cfg, |_| {
-                    let (m_run, method) = match m {
-                        Method::RouterLtImageOnly => (sd.join("image-only"), Method::RouterLt),
-                        other => (sd.clone(), other),
-                    };
                     let a = eval_args(
-                        &m_run,
-                        method,
+                        &sd,
+                        m,
                         &args.task,
                         prof.eval_episodes,
                         seed,
@@ -247,6 +244,7 @@ pub fn reproduce(args: &Args) -> anyhow::Result<Outcome> {
             }
         }
         write_markdown_section(&mut md, &per, protocol.as_deref(), cable, &run)?;
+        write_figures(&mut md, &per, &run, &tag, protocol.as_deref());
         combined.methods.extend(per.methods.into_iter().map(|mut m| {
             if let Some(p) = protocol {
                 m.method = format!("{}@{p}", m.method);
@@ -373,11 +371,10 @@ fn train_seed(
         link(&io.join("encoder"), Path::new("../encoder-image-only"))?;
         roots.push((io, "image-only/".into()));
     }
-    let cable = args.task.starts_with("cable");
     for (root, tag) in &roots {
         for (k, phase) in critical.iter().enumerate() {
             // λ_Δ: 25 for the cable pickup specialist π_1, 0 elsewhere (paper §V).
-            let lambda_delta = if cable && k == 0 { 25.0 } else { 0.0 };
+            let lambda_delta = if args.task.starts_with("cable") && k == 0 { 25.0 } else { 0.0 };
             let a = specialist_args(
                 args,
                 prof,
@@ -496,6 +493,53 @@ fn collect_demos(task: &str, prof: &Profile, seed: u64, out: &Path) -> anyhow::R
         anyhow::bail!("no successful demonstration among {} episodes (noise {})", c.run, prof.demo_noise);
     }
     Ok(())
+}
+
+/// Figures of one protocol; a figure that cannot be drawn is reported in the markdown, not fatal.
+fn write_figures(md: &mut String, per: &Report, run: &Path, tag: &str, protocol: Option<&str>) {
+    use crate::pipeline::figures;
+    let fig = run.join("figures");
+    if let Err(e) = std::fs::create_dir_all(&fig) {
+        let _ = writeln!(md, "\n(figures not written: {e})\n");
+        return;
+    }
+    let mut items: Vec<(String, anyhow::Result<Vec<PathBuf>>)> = vec![(
+        "Stage survival (Wilson 95 % whiskers)".into(),
+        figures::survival(per, &fig.join(format!("survival{tag}")), &format!("{} stage survival{tag}", per.task)),
+    )];
+    if per.methods.iter().any(|m| m.method == "routerlt") {
+        items.push((
+            "Controller ownership of a representative RouteRLT episode (frames at each switch in the PNG)".into(),
+            figures::timeline(
+                per,
+                &run.join("seed0"),
+                Method::RouterLt,
+                0,
+                protocol,
+                &fig.join(format!("timeline{tag}")),
+            ),
+        ));
+    }
+    if tag.is_empty() || tag == "-operator-aligned" {
+        items.push((
+            "Learning curves (seed 0)".into(),
+            figures::learning_curves(&run.join("seed0"), &fig.join("curves")),
+        ));
+    }
+    for (caption, res) in items {
+        match res {
+            Ok(files) => {
+                let _ = writeln!(md, "\n**{caption}**\n");
+                for f in files.iter().filter(|f| f.extension().is_some_and(|e| e == "png")) {
+                    let rel = f.strip_prefix(run).unwrap_or(f);
+                    let _ = writeln!(md, "![{caption}]({})", rel.display());
+                }
+            }
+            Err(e) => {
+                let _ = writeln!(md, "\n({caption}: not drawn: {e:#})");
+            }
+        }
+    }
 }
 
 fn write_markdown_section(

@@ -372,3 +372,62 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     );
     Ok(())
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn tiny() -> SpecialistConfig {
+        let mut cfg = SpecialistConfig::new(2, 1, 2, vec![-1.0], vec![1.0]);
+        cfg.actor_hidden = vec![8];
+        cfg.critic_hidden = vec![8];
+        cfg
+    }
+
+    #[test]
+    fn checkpoint_round_trip_and_interrupted_swap_falls_back_to_the_old_folder() {
+        let cfg = tiny();
+        let dir = tempfile::tempdir().unwrap();
+        let learner = Learner::new(cfg.clone()).unwrap();
+        let mut online = ReplayBuffer::new(3, 2, 1, 8);
+        online
+            .push(Transition {
+                t: 3,
+                state: vec![0.0, 1.0, 2.0],
+                reference: vec![0.1, 0.2],
+                actions: vec![0.5],
+                controllers: vec![ControllerId(1)],
+                rewards: vec![1.0],
+                done: true,
+                next_state: vec![1.0, 1.0, 1.0],
+                next_reference: vec![0.0, 0.0],
+                source: routerlt_learn::replay::Source::Online,
+            })
+            .unwrap();
+        let offline = ReplayBuffer::new(3, 2, 1, 8);
+        let rng = ChaCha8Rng::seed_from_u64(5);
+        let progress = Progress {
+            warmup_done: 2,
+            offline_done: true,
+            online_done: 7,
+            updates: 40,
+            rng: RngState::of(&rng),
+            curve: vec![],
+            wall_s: 1.5,
+        };
+        save_checkpoint(dir.path(), &learner, &offline, &online, &progress).unwrap();
+        let (_, off, on, p) = load_checkpoint(dir.path(), &cfg).unwrap();
+        assert_eq!((p.online_done, p.updates, p.rng), (7, 40, progress.rng));
+        assert_eq!(on, online);
+        assert_eq!(off, offline);
+        // A kill between the two renames leaves only `state.old`: resume must use it.
+        std::fs::rename(dir.path().join(STATE), dir.path().join("state.old")).unwrap();
+        let (_, _, on, _) = load_checkpoint(dir.path(), &cfg).unwrap();
+        assert_eq!(on, online);
+        // A different config is refused, naming the file.
+        let mut other = cfg;
+        other.gamma = 0.5;
+        let e = load_checkpoint(dir.path(), &other).err().unwrap().to_string();
+        assert!(e.contains("learner.json"), "{e}");
+    }
+}

@@ -46,11 +46,6 @@ impl Method {
             Method::FullTrajectoryRl => "Full-trajectory RL specialist".into(),
         }
     }
-
-    /// Whether the method needs trained specialists.
-    pub fn needs_specialists(self) -> bool {
-        matches!(self, Method::OracleRlt | Method::RouterLt | Method::RouterLtImageOnly | Method::FullTrajectoryRl)
-    }
 }
 
 impl fmt::Display for Method {

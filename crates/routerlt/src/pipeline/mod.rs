@@ -3,6 +3,7 @@
 
 pub mod components;
 pub mod evaluate;
+pub mod figures;
 pub mod method;
 pub mod plots;
 pub mod report;
