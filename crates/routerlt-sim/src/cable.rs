@@ -56,6 +56,8 @@ pub fn gripper_params() -> GripperParams {
         finger_length: 0.04,
         tcp_above_tips: 0.008,
         max_force: 12.0,
+        // A gentle arm: pushed harder, a connector resting on the rim pivots in the grasp and is forced in.
+        arm_max_force: 8.0,
         dpos_scale: 0.01,
         drot_scale: 0.1,
         ws_low: Vector::new(-0.3, -0.3, 0.01),
@@ -457,13 +459,13 @@ impl Env for CableInsertion {
         }
         self.protocol = protocol;
         self.build(seed);
-        self.noise_rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5eed_0f_e4be47);
-        self.handoff_rng = ChaCha8Rng::seed_from_u64(seed ^ 0x0a11_9e_d);
+        self.noise_rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5eed_0fe4_be47);
+        self.handoff_rng = ChaCha8Rng::seed_from_u64(seed ^ 0x00a1_19ed);
         match options.entry_state.as_deref() {
             None => {}
             Some("pickup") => {
                 self.run_expert_until_phase(1)?;
-                let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0xe4_7e_55);
+                let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x00e4_7e55);
                 let s = self.scene.as_mut().expect("built");
                 let tcp = s.gripper.tcp(&s.world);
                 let d = Vector::new(rng.random_range(-0.002..0.002), rng.random_range(-0.002..0.002), 0.0);
@@ -522,60 +524,5 @@ impl SimEnv for CableInsertion {
     fn expert_action(&mut self) -> Vec<f32> {
         let a = self.expert_clean();
         add_noise(a, self.cfg.expert_noise, &mut self.noise_rng)
-    }
-}
-
-#[cfg(test)]
-mod debug_tests {
-    use super::*;
-    #[test]
-    #[ignore]
-    fn trace_seed() {
-        let seed: u64 = std::env::var("SEED").ok().and_then(|s| s.parse().ok()).unwrap_or(0);
-        let mut e = CableInsertion::new(&SimConfig { render: false, ..Default::default() });
-        e.reset(seed, &ResetOptions::default()).unwrap();
-        for t in 0..200 {
-            let a = e.expert_action();
-            let s = e.step(&a).unwrap();
-            let sc = e.scene.as_ref().unwrap();
-            let p = sc.world.pose(sc.connector);
-            let tcp = sc.gripper.tcp(&sc.world);
-            let d = p.translation - sc.port;
-            println!(
-                "t{t} {:?} tcp {:.4?} plug-port {:.5?} cyaw {:.4} fing {:.4?} ph {:?} st {:?} a {:.2?}",
-                e.mode,
-                tcp.translation,
-                d,
-                yaw_of(p.rotation),
-                &s.observation.proprio[6..],
-                s.info.privileged_phase,
-                s.info.stages,
-                a
-            );
-            if s.terminated {
-                break;
-            }
-        }
-    }
-}
-#[cfg(test)]
-mod debug_tests2 {
-    use super::*;
-    #[test]
-    #[ignore]
-    fn trace_jam() {
-        let ox: f32 = std::env::var("OX").ok().and_then(|s| s.parse().ok()).unwrap_or(0.002);
-        let oy: f32 = std::env::var("OY").ok().and_then(|s| s.parse().ok()).unwrap_or(0.0);
-        let mut e = CableInsertion::new(&SimConfig { render: false, ..Default::default() });
-        e.reset(0, &ResetOptions { entry_state: Some("insertion".into()), ..Default::default() }).unwrap();
-        e.place_held_connector([ox, oy], 0.0).unwrap();
-        for t in 0..15 {
-            let s = e.step(&[0.0, 0.0, -0.3, 0.0, 0.0, 0.0, 1.0]).unwrap();
-            let sc = e.scene.as_ref().unwrap();
-            let p = sc.world.pose(sc.connector);
-            let tcp = sc.gripper.tcp(&sc.world);
-            let up = p.rotation * Vector::Z;
-            println!("t{t} tcp-port {:.5?} plug-port {:.5?} up {:.3?} fing {:.4?} ins {}", tcp.translation - sc.port, p.translation - sc.port, up, &s.observation.proprio[6..], s.info.stages.inserted);
-        }
     }
 }

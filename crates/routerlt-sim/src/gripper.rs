@@ -21,6 +21,8 @@ pub struct GripperParams {
     pub tcp_above_tips: f32,
     /// Maximum squeeze force per finger (N).
     pub max_force: f32,
+    /// Force limit of the arm's Cartesian impedance, per axis (N).
+    pub arm_max_force: f32,
     /// Translation per control step at |action| = 1 (m).
     pub dpos_scale: f32,
     /// Rotation per control step at |action| = 1 (rad).
@@ -62,11 +64,10 @@ const MAX_LEAD: f32 = 0.003;
 const SYNC_GAIN: f32 = 500.0;
 /// Relative squeeze-force change per m/s of asymmetry rate: ≈ critical damping of the synchronized pair.
 const SYNC_DAMPING: f32 = 4.0;
-/// Arm impedance: palm mass (kg), spring (N/m), damping (N·s/m, ≈ critical) and force limit per axis (N).
+/// Arm impedance: palm mass (kg), spring (N/m) and damping (N·s/m, ≈ critical).
 const PALM_MASS: f32 = 1.0;
 const ARM_K: f32 = 8000.0;
 const ARM_C: f32 = 180.0;
-const ARM_MAX_FORCE: f32 = 30.0;
 
 impl Gripper {
     /// Build the gripper with its TCP at `tcp` (fingers open).
@@ -92,7 +93,7 @@ impl Gripper {
             arm = arm
                 .motor_model(axis, MotorModel::ForceBased)
                 .motor_position(axis, 0.0, ARM_K, ARM_C)
-                .motor_max_force(axis, ARM_MAX_FORCE);
+                .motor_max_force(axis, p.arm_max_force);
         }
         w.phys.impulse_joints.insert(anchor, palm, arm, true);
         let zc = finger_top - p.finger_length / 2.0;

@@ -279,7 +279,7 @@ mod tests {
         for seed in 0..10 {
             e.reset(seed, &ResetOptions::default()).unwrap();
             let mut ret = 0.0;
-            let mut last = 0.0;
+            let mut last;
             loop {
                 let a = e.expert_action();
                 let s = e.step(&a).unwrap();

@@ -97,6 +97,7 @@ pub fn gripper_params() -> GripperParams {
         finger_length: 0.05,
         tcp_above_tips: 0.01,
         max_force: 15.0,
+        arm_max_force: 30.0,
         dpos_scale: 0.01,
         drot_scale: 0.1,
         ws_low: Vector::new(-0.35, -0.35, 0.0115),
@@ -247,7 +248,8 @@ impl PickPlace {
                     Vector::new(pos.x, pos.y, item.half_height()),
                     Rotation::from_rotation_z(yaw),
                 ))
-                .angular_damping(0.5);
+                // Rolling resistance: without it a can lying in the basket rocks between the walls for seconds.
+                .angular_damping(3.0);
             let (h, c) = w.add(body, item.shape, Pose::IDENTITY, OBJECTS, 0.9, 500.0, item.color);
             items.push((item, h, c));
         }
@@ -431,13 +433,13 @@ impl Env for PickPlace {
             return Err(EnvError::BadOption("init_state: pick-place has no low-dimensional state".into()));
         }
         self.build(seed, options)?;
-        self.noise_rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5eed_0f_e4be47);
+        self.noise_rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5eed_0fe4_be47);
         match options.entry_state.as_deref() {
             None => {}
             Some("pickup") => {
                 self.run_expert_until_phase(1)?;
                 // Standardized pickup entry: the expert's pre-grasp pose, perturbed so the specialist must align.
-                let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0xe4_7e_55);
+                let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x00e4_7e55);
                 let s = self.scene.as_mut().expect("built");
                 let tcp = s.gripper.tcp(&s.world);
                 let d = Vector::new(rng.random_range(-0.004..0.004), rng.random_range(-0.004..0.004), 0.0);
@@ -501,39 +503,5 @@ impl PickPlace {
     /// TCP height of a centred grasp on the target (privileged).
     pub fn grasp_height(&self) -> Option<f32> {
         self.scene.as_ref().map(|s| grasp_z(&s.items[0].0, s.rest_z))
-    }
-}
-
-#[cfg(test)]
-mod debug_tests {
-    use super::*;
-    #[test]
-    #[ignore]
-    fn trace_seed() {
-        let seed: u64 = std::env::var("SEED").ok().and_then(|s| s.parse().ok()).unwrap_or(0);
-        let mut e = PickPlace::new(&SimConfig { render: false, ..Default::default() });
-        e.reset(seed, &ResetOptions::default()).unwrap();
-        for t in 0..140 {
-            let a = e.expert_action();
-            let s = e.step(&a).unwrap();
-            let sc = e.scene.as_ref().unwrap();
-            let p = sc.world.pose(sc.items[0].1);
-            let tcp = sc.gripper.tcp(&sc.world);
-            let f0 = sc.world.pose(sc.gripper.fingers[0]).translation;
-            println!(
-                "t{t} {:?} tcp {:.4?} yaw {:.3} obj {:.4?} oyaw {:.3} fing {:.4?} f0 {:.4?} ph {:?}",
-                e.mode,
-                tcp.translation,
-                yaw_of(tcp.rotation),
-                p.translation,
-                yaw_of(p.rotation),
-                &s.observation.proprio[6..],
-                f0,
-                s.info.privileged_phase
-            );
-            if s.terminated {
-                break;
-            }
-        }
     }
 }
