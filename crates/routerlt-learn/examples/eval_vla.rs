@@ -43,6 +43,8 @@ struct Opts {
     encoder_steps: usize,
     image_only: bool,
     save_encoder: Option<PathBuf>,
+    eval_seed_base: u64,
+    debug: bool,
 }
 
 fn parse() -> Result<Opts, String> {
@@ -62,6 +64,8 @@ fn parse() -> Result<Opts, String> {
         encoder_steps: 0,
         image_only: false,
         save_encoder: None,
+        eval_seed_base: 1_000_000,
+        debug: false,
     };
     let args: Vec<String> = std::env::args().skip(1).collect();
     let mut i = 0;
@@ -92,6 +96,8 @@ fn parse() -> Result<Opts, String> {
                     _ => return Err("--profile tiny|default".into()),
                 }
             }
+            "--eval-seed-base" => o.eval_seed_base = v.parse().map_err(|e| format!("--eval-seed-base: {e}"))?,
+            "--debug" => o.debug = v == "true",
             "--encoder-steps" => o.encoder_steps = num(&v)?,
             "--image-only" => o.image_only = v == "true",
             "--save-encoder" => o.save_encoder = Some(v.into()),
@@ -160,7 +166,7 @@ fn evaluate(o: &Opts, vla: &Vla, k: usize) -> Result<(), String> {
     let t0 = Instant::now();
     for i in 0..o.episodes {
         let (mut obs, mut info) =
-            env.reset(1_000_000 + i as u64, &ResetOptions::default()).map_err(|e| e.to_string())?;
+            env.reset(o.eval_seed_base + i as u64, &ResetOptions::default()).map_err(|e| e.to_string())?;
         let mut stages = info.stages;
         let mut queue: Vec<f32> = Vec::new();
         let mut qi = 0;
@@ -173,6 +179,9 @@ fn evaluate(o: &Opts, vla: &Vla, k: usize) -> Result<(), String> {
                 let chunk = vla.decode(p, o.seed ^ obs.t);
                 prefix_us += tc.elapsed().as_secs_f64() * 1e6;
                 calls += 1;
+                if o.debug && i == 0 && obs.t < 30 {
+                    eprintln!("t={} proposal[0] {:?} expert {:?}", obs.t, &chunk[..da], env.expert_action());
+                }
                 queue = chunk[..k * da].to_vec();
                 qi = 0;
             }
