@@ -248,7 +248,7 @@ mod tests {
             let end = term.map_or(n, |e| (e + 1).min(n));
             for tr in &out {
                 // 1 ≤ L ≤ C, anchored on an owned step, aligned to Δ_b within its segment.
-                prop_assert!(tr.len() >= 1 && tr.len() <= c);
+                prop_assert!(!tr.is_empty() && tr.len() <= c);
                 prop_assert!(owned(tr.t));
                 prop_assert_eq!((tr.t - lo.min(hi)) % stride as u64, 0);
                 // Only executed, owned actions, consecutive from the anchor.
