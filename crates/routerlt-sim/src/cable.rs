@@ -349,7 +349,7 @@ impl CableInsertion {
             Mode::AlignPort => {
                 let z = tcp.z + (PORT_TOP + PRE_INSERT_CLEARANCE - plug.z);
                 let a = move_to(w, g, Vector::new(tcp_over_port.x, tcp_over_port.y, z), port_yaw, 1.0, 0.6);
-                let ok = hdist(plug, s.port) < 0.0002 && plug_to_port.abs() < 0.008;
+                let ok = hdist(plug, s.port) < 0.0003 && plug_to_port.abs() < 0.01;
                 (a, if ok { Mode::Insert(0) } else { Mode::AlignPort })
             }
             Mode::Insert(stall) => {
@@ -364,7 +364,7 @@ impl CableInsertion {
                 let entered = plug.z < PORT_TOP - 0.002;
                 let next = if seated || (entered && stall >= 8) {
                     Mode::Release(0)
-                } else if !entered && (hdist(plug, s.port) > 0.0003 || stall >= 4) {
+                } else if !entered && (hdist(plug, s.port) > 0.00045 || stall >= 4) {
                     // Drifted off the axis before entering (or resting on the rim): back off and re-align.
                     self.insert_best = f32::MAX;
                     Mode::AlignPort
