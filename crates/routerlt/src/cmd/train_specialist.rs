@@ -266,7 +266,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     };
     // Training episodes use seeds disjoint from evaluation's held-out seeds (those start at 1_000_000).
     let seed_of = |i: u32| args.seed.wrapping_mul(100_003).wrapping_add(u64::from(i));
+    // Warm-up does no updates, so it samples from nothing; its transitions are collected into `offline` after.
     let none = UpdatePlan { utd: 0, offline_fraction: args.offline_fraction, min_online: 1 };
+    let no_offline = ReplayBuffer::new(cfg.state_dim(), cfg.chunk_len, cfg.action_dim, 1);
     while progress.warmup_done < args.warmup_episodes {
         let out = run_phase_episode(
             env.as_mut() as &mut dyn Env,
@@ -279,7 +281,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             args.anchor_stride,
             seed_of(progress.warmup_done),
             &mut rng,
-            &offline.clone(),
+            &no_offline,
             &mut online,
             none,
             true,
