@@ -10,6 +10,21 @@
 //! - `pendulum` — gymnasium `Pendulum-v1`, exactly.
 //!
 //! Every env also carries a privileged scripted expert ([`SimEnv::expert_action`]) used to record demonstrations.
+//!
+//! ## Manipulation conventions (pick-place, cable-insertion)
+//! - World in metres, z up, table top at z = 0; rapier `length_unit` 0.01, Coulomb friction, 240 Hz physics,
+//!   12 substeps per 20 Hz control step (see [`world`]).
+//! - Action (7-D, each in [−1, 1]): Δpos (3) × 1 cm per step, Δrot (3, world-frame axis-angle) × 0.1 rad per
+//!   step, gripper (1): −1 fully open … +1 fully closed (squeezing at the finger force limit). Out-of-range
+//!   components are **clamped** and reported in `StepInfo::action_clamped`; a wrong length or a NaN/Inf is an
+//!   `EnvError`. The palm follows the commanded pose through a force-limited Cartesian impedance and the fingers
+//!   are dynamic bodies on prismatic force motors ([`gripper`]): grasps hold by friction only.
+//! - Proprio (8-D): TCP position (3), axis-angle of the palm rotation (3, zero = pointing down), finger
+//!   half-openings (2, m).
+//! - Cameras: `agentview` (fixed) and `wrist` (on the palm), RGB, `SimConfig::image_size` square, drawn by a small
+//!   deterministic rasterizer ([`render`]).
+//! - Reward: 1 on the success step, else 0; terminated on success or when the target leaves the table;
+//!   truncated at the 300-step horizon.
 #![warn(missing_docs)]
 
 pub mod cable;
@@ -57,7 +72,8 @@ pub enum SimError {
 /// An embedded env with a privileged scripted expert.
 pub trait SimEnv: Env + Send {
     /// The scripted expert's action for the current state: reads privileged simulator state, is smooth over time
-    /// (so it chunks well) and adds Gaussian noise of σ = [`SimConfig::expert_noise`].
+    /// (saturated proportional control, so it chunks well) and adds white Gaussian noise of
+    /// σ = [`SimConfig::expert_noise`] per component and step (seeded from the episode seed), then clamps.
     fn expert_action(&mut self) -> Vec<f32>;
 }
 
