@@ -68,7 +68,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         bar.set_position(k as u64);
     }) {
         Ok(d) => d,
-        Err(e) => crate::usage_bail!("{}: {e}", args.data.display()),
+        Err(e) => crate::usage_bail!("reading demonstrations: {e}"),
     };
     if demos.cameras.len() != vla.cfg.cameras.len() || demos.proprio_dim != vla.cfg.proprio_dim {
         crate::usage_bail!("{}: camera count / state dimension differ from the generalist's", args.data.display());

@@ -99,7 +99,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         bar.set_position(k as u64);
     }) {
         Ok(d) => d,
-        Err(e) => crate::usage_bail!("{}: {e}", args.data.display()),
+        Err(e) => crate::usage_bail!("reading demonstrations: {e}"),
     };
     if demos.episodes.len() <= args.val_episodes {
         crate::usage_bail!(
