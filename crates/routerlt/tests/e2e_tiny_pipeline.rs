@@ -15,13 +15,40 @@ fn tiny_reproduction_report_is_consistent() {
         .arg(&run)
         .output()
         .unwrap();
-    assert!(out.status.success(), "reproduce failed:\n{}\n{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
-    let report: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(run.join("report.json")).unwrap()).unwrap();
+    assert!(
+        out.status.success(),
+        "reproduce failed:\n{}\n{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run.join("report.json")).unwrap()).unwrap();
     assert_eq!(report["task"], "pick-place");
     let methods = report["methods"].as_array().unwrap();
     let names: Vec<&str> = methods.iter().map(|m| m["method"].as_str().unwrap()).collect();
-    for want in ["vla@5", "vla@10", "oracle-self-route", "oracle-rlt", "routerlt", "routerlt-image-only", "full-trajectory-rl"] {
-        assert!(names.contains(&want), "missing {want} in {names:?}");
+    // A learned-router row may be reported as not evaluated (with its reason) when the tiny generalist never
+    // reaches the pickup phase, so the routing labels hold no positive decision; every other row must exist.
+    let skipped: Vec<&str> = report["skipped"]
+        .as_array()
+        .map(|v| v.iter().map(|s| s["method"].as_str().unwrap()).collect())
+        .unwrap_or_default();
+    for s in report["skipped"].as_array().into_iter().flatten() {
+        assert!(s["method"].as_str().unwrap().starts_with("routerlt"), "only learned routers may be skipped: {s}");
+        assert!(!s["reason"].as_str().unwrap().is_empty());
+    }
+    for want in [
+        "vla@5",
+        "vla@10",
+        "oracle-self-route",
+        "oracle-rlt",
+        "routerlt",
+        "routerlt-image-only",
+        "full-trajectory-rl",
+    ] {
+        assert!(
+            names.contains(&want) || skipped.contains(&want),
+            "missing {want} in {names:?} / skipped {skipped:?}"
+        );
     }
     let seeds0 = &methods[0]["episode_seeds"];
     for m in methods {

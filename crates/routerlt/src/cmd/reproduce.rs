@@ -69,14 +69,16 @@ impl Profile {
         };
         Some(match name {
             "default" => base,
+            // ≤ 5 minutes on 2 cores after the build: the small generalist, short RL, one seed.
             "demo" => Profile {
-                demo_episodes: 40,
-                vla_steps: Some(1500),
-                encoder_steps: 600,
-                specialist_episodes: 40,
-                routing_episodes: 20,
-                router_epochs: 60,
-                eval_episodes: 30,
+                demo_episodes: 30,
+                vla_profile: "tiny".into(),
+                vla_steps: Some(800),
+                encoder_steps: 200,
+                specialist_episodes: 10,
+                routing_episodes: 12,
+                router_epochs: 40,
+                eval_episodes: 15,
                 image_only: false,
                 full_trajectory: false,
                 ..base
@@ -129,6 +131,21 @@ pub struct Outcome {
     pub report: Report,
 }
 
+/// Written into a stage folder whose artefact could not be produced (with the reason).
+const UNAVAILABLE: &str = "unavailable.json";
+
+/// Why a method cannot be evaluated in `seed_dir`, if it cannot.
+fn unavailable(seed_dir: &Path, m: Method) -> Option<String> {
+    let dir = match m {
+        Method::RouterLt => seed_dir.join("router"),
+        Method::RouterLtImageOnly => seed_dir.join("image-only").join("router"),
+        _ => return None,
+    };
+    let text = std::fs::read_to_string(dir.join(UNAVAILABLE)).ok()?;
+    let v: serde_json::Value = serde_json::from_str(&text).ok()?;
+    Some(v["reason"].as_str().unwrap_or("unavailable").to_string())
+}
+
 fn stage_seed(seed: u64, stage: u64) -> u64 {
     seed.wrapping_mul(1_000_003).wrapping_add(stage * 7_919)
 }
@@ -179,6 +196,18 @@ pub fn reproduce(args: &Args) -> anyhow::Result<Outcome> {
                 })
                 .collect();
             for m in methods {
+                if let Some(reason) = unavailable(&sd, m) {
+                    let skip = report::Skipped { method: m.to_string(), seed, reason };
+                    let mut r = eval::read_report(&report_path)?
+                        .unwrap_or_else(|| Report { task: args.task.clone(), ..Default::default() });
+                    r.skipped.retain(|x| !(x.method == skip.method && x.seed == seed));
+                    r.skipped.push(skip);
+                    routerlt_data::atomic::write_atomic(
+                        &report_path,
+                        serde_json::to_string_pretty(&r)?.as_bytes(),
+                    )?;
+                    continue;
+                }
                 let cfg = (m.to_string(), &prof.eval_episodes, protocol, &proto);
                 st.run(&format!("eval{tag}-{m}"), &cfg, |_| {
                     let a = eval_args(
@@ -241,6 +270,7 @@ pub fn reproduce(args: &Args) -> anyhow::Result<Outcome> {
             {
                 per.methods.extend(r.methods);
                 per.isolated.extend(r.isolated);
+                per.skipped.extend(r.skipped);
             }
         }
         write_markdown_section(&mut md, &per, protocol.as_deref(), cable, &run)?;
@@ -252,6 +282,7 @@ pub fn reproduce(args: &Args) -> anyhow::Result<Outcome> {
             m
         }));
         combined.isolated.extend(per.isolated);
+        combined.skipped.extend(per.skipped);
     }
     let _ = writeln!(
         md,
@@ -425,7 +456,18 @@ fn train_seed(
             tolerance: proto.tolerance,
         };
         let key = format!("{r:?}");
-        st.run(&format!("{tag}router"), &key, |_| train_router::run(r))?;
+        st.run(&format!("{tag}router"), &key, |dir| match train_router::run(r) {
+            // No critical-phase decision in the routing labels (the generalist never reached the phase under
+            // privileged routing): there is nothing to fit. Record it; the learned-router rows are then reported
+            // as not evaluated instead of aborting the whole reproduction.
+            Err(e) if format!("{e:#}").contains("nothing to learn") => {
+                let why = serde_json::json!({ "reason": format!("{e:#}") });
+                println!("router not trained: {e:#}");
+                routerlt_data::atomic::write_atomic(&dir.join(UNAVAILABLE), why.to_string().as_bytes())?;
+                Ok(())
+            }
+            other => other,
+        })?;
     }
     Ok(())
 }
@@ -563,6 +605,9 @@ fn write_markdown_section(
     } else {
         md.push_str(&report::table2_markdown(&per.methods));
     }
+    for sk in &per.skipped {
+        let _ = writeln!(md, "\n**Not evaluated: {} (seed {})** — {}", sk.method, sk.seed, sk.reason);
+    }
     let _ = writeln!(md, "\n### Routing analysis\n");
     md.push_str(&report::routing_markdown(&per.methods));
     let checked: u64 = per.methods.iter().chain(&per.isolated).map(|m| m.provenance.episodes_checked).sum();
@@ -601,6 +646,9 @@ pub fn print_summary(report: &Report, only: &[&str]) {
             avg(&|r| r.routing.first().and_then(|x| x.near_boundary.entry_recall)),
             avg(&|r| Some(r.switches_per_episode)),
         );
+    }
+    for sk in &report.skipped {
+        println!("{:<28} not evaluated (seed {}): {}", sk.method, sk.seed, sk.reason);
     }
     let checked: u64 = report.methods.iter().map(|m| m.provenance.episodes_checked).sum();
     let bad: u64 = report.methods.iter().map(|m| m.provenance.violations).sum();

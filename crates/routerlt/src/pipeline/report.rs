@@ -78,6 +78,20 @@ pub struct Report {
     /// Isolated evaluations from standardized phase-entry states (cable-insertion).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub isolated: Vec<MethodReport>,
+    /// Methods that could not be evaluated, with the reason (e.g. no router: no critical-phase labels).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub skipped: Vec<Skipped>,
+}
+
+/// A method that could not be evaluated at one seed.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct Skipped {
+    /// Method name.
+    pub method: String,
+    /// Training seed.
+    pub seed: u64,
+    /// Why.
+    pub reason: String,
 }
 
 /// Build a method report from its evaluation.
