@@ -20,7 +20,7 @@ fn update_batch256(bencher: divan::Bencher, (ds, c, da): (usize, usize, usize)) 
     let mut learner = Learner::new(cfg.clone()).unwrap();
     let mut rng = ChaCha8Rng::seed_from_u64(0);
     let mut buf = ReplayBuffer::new(ds, c, da, 4096);
-    let mut v = |n: usize, rng: &mut ChaCha8Rng| (0..n).map(|_| rng.random_range(-1.0f32..1.0)).collect::<Vec<_>>();
+    let v = |n: usize, rng: &mut ChaCha8Rng| (0..n).map(|_| rng.random_range(-1.0f32..1.0)).collect::<Vec<_>>();
     for t in 0..4096 {
         let tr = Transition {
             t,

@@ -300,10 +300,10 @@ pub fn reproduce(args: &Args) -> anyhow::Result<Outcome> {
     }
     let _ = writeln!(md, "\nTotal wall time of this invocation: {:.1} s.", started.elapsed().as_secs_f64());
     routerlt_data::atomic::write_atomic(
-        &run.join("report.json"),
+        run.join("report.json"),
         serde_json::to_string_pretty(&combined)?.as_bytes(),
     )?;
-    routerlt_data::atomic::write_atomic(&run.join("report.md"), md.as_bytes())?;
+    routerlt_data::atomic::write_atomic(run.join("report.md"), md.as_bytes())?;
     Ok(Outcome { run, report: combined })
 }
 
@@ -463,7 +463,7 @@ fn train_seed(
             Err(e) if format!("{e:#}").contains("nothing to learn") => {
                 let why = serde_json::json!({ "reason": format!("{e:#}") });
                 println!("router not trained: {e:#}");
-                routerlt_data::atomic::write_atomic(&dir.join(UNAVAILABLE), why.to_string().as_bytes())?;
+                routerlt_data::atomic::write_atomic(dir.join(UNAVAILABLE), why.to_string().as_bytes())?;
                 Ok(())
             }
             other => other,
@@ -492,7 +492,6 @@ fn specialist_args(
     lambda_delta: f32,
     seed: u64,
 ) -> train_specialist::Args {
-    let _ = lambda_delta;
     train_specialist::Args {
         task: args.task.clone(),
         phase: phase.to_string(),
@@ -510,6 +509,7 @@ fn specialist_args(
         batch: if prof.name == "tiny" { 32 } else { 256 },
         checkpoint_every: 1_000,
         full_trajectory,
+        lambda_delta,
         resume: false,
         seed,
     }

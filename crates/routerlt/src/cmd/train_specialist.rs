@@ -76,6 +76,9 @@ pub struct Args {
     /// Full-trajectory ablation: the RL policy owns every step, task-success reward.
     #[arg(long)]
     pub full_trajectory: bool,
+    /// λ_Δ, weight of the temporal-smoothness penalty L_Δ (the paper: 25 for the cable pickup π_1, else 0).
+    #[arg(long, default_value_t = 0.0)]
+    pub lambda_delta: f32,
     /// Continue from the last checkpoint in RUN/specialist-<phase>.train/.
     #[arg(long)]
     pub resume: bool,
@@ -219,6 +222,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     cfg.critic_hidden = vec![args.hidden; 2];
     cfg.batch_size = args.batch;
     cfg.seed = args.seed;
+    cfg.lambda_delta = args.lambda_delta;
     cfg.validate()?;
 
     let name = if args.full_trajectory { "full-trajectory".to_string() } else { args.phase.clone() };

@@ -162,11 +162,14 @@ pub fn phase_completed(phase: &str, s: &StageFlags) -> bool {
     }
 }
 
+/// Reads one stage flag.
+pub type StageFlag = fn(&StageFlags) -> bool;
+
 /// Per-task stage names and how to read them from the flags (report keys).
-pub fn stage_names(task: &str) -> Vec<(&'static str, fn(&StageFlags) -> bool)> {
-    let pickup: fn(&StageFlags) -> bool = |s| s.picked;
-    let fixture: fn(&StageFlags) -> bool = |s| s.at_fixture;
-    let inserted: fn(&StageFlags) -> bool = |s| s.inserted;
+pub fn stage_names(task: &str) -> Vec<(&'static str, StageFlag)> {
+    let pickup: StageFlag = |s| s.picked;
+    let fixture: StageFlag = |s| s.at_fixture;
+    let inserted: StageFlag = |s| s.inserted;
     if task.starts_with("cable") {
         vec![("pickup", pickup), ("fixture", fixture), ("insertion", inserted)]
     } else {

@@ -84,7 +84,7 @@ impl StageRunner {
             let marker =
                 serde_json::json!({ "stage": name, "config_hash": config_hash(config)?, "config": config });
             routerlt_data::atomic::write_atomic(
-                &dir.join(MARKER),
+                dir.join(MARKER),
                 serde_json::to_string_pretty(&marker)?.as_bytes(),
             )
             .with_context(|| format!("writing {}", dir.join(MARKER).display()))?;
