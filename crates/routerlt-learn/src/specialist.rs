@@ -16,19 +16,6 @@ pub use config::{ConfigError, Schedule, SpecialistConfig};
 pub use learner::{Learner, LearnerCounters, StateError, UpdateStats};
 pub use policy::RlSpecialist;
 
-use std::io::Write;
-use std::path::Path;
-
-/// Write `bytes` to `path` atomically: a temp file in the same directory, fsync, then rename, so a kill -9
-/// leaves either the old file or the new one.
-pub fn atomic_write(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
-    let dir = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
-    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
-    let tmp = dir.join(format!(".{name}.tmp{}", std::process::id()));
-    {
-        let mut f = std::fs::File::create(&tmp)?;
-        f.write_all(bytes)?;
-        f.sync_all()?;
-    }
-    std::fs::rename(&tmp, path)
-}
+/// Write `bytes` to `path` atomically (temp file, fsync, rename): the project-wide
+/// [`routerlt_data::write_atomic`], re-exported where the learner's state files are written.
+pub use routerlt_data::write_atomic as atomic_write;
