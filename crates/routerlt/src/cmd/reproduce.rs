@@ -25,8 +25,11 @@ pub struct Profile {
     pub name: String,
     /// Expert demonstrations for BC.
     pub demo_episodes: usize,
-    /// σ of the uniform demonstration noise.
+    /// σ of the uniform demonstration noise on pick-place.
     pub demo_noise: f32,
+    /// σ on cable-insertion: the 1 mm port tolerates far less white action noise (σ 0.05 already fails every
+    /// expert episode), so the demonstrations there are cleaner.
+    pub cable_demo_noise: f32,
     /// Generalist size profile (`tiny` | `default`).
     pub vla_profile: String,
     /// Generalist gradient steps (None: the profile's default).
@@ -56,6 +59,7 @@ impl Profile {
             name: name.into(),
             demo_episodes: 100,
             demo_noise: 0.1,
+            cable_demo_noise: 0.01,
             vla_profile: "default".into(),
             vla_steps: None,
             encoder_steps: 2000,
@@ -282,7 +286,12 @@ pub fn reproduce(args: &Args) -> anyhow::Result<Outcome> {
             m
         }));
         combined.isolated.extend(per.isolated);
-        combined.skipped.extend(per.skipped);
+        combined.skipped.extend(per.skipped.into_iter().map(|mut s| {
+            if let Some(p) = protocol {
+                s.method = format!("{}@{p}", s.method);
+            }
+            s
+        }));
     }
     let _ = writeln!(
         md,
@@ -349,9 +358,13 @@ fn train_seed(
     seed: u64,
 ) -> anyhow::Result<()> {
     let sd = st.dir().to_path_buf();
+    // The ablations belong to Table II (pick-place); the cable experiment compares VLA, oracle-RLT and RouteRLT.
+    let pick_place = !args.task.starts_with("cable");
+    let (with_image_only, with_full) = (prof.image_only && pick_place, prof.full_trajectory && pick_place);
     let demos = sd.join("demos");
-    let dcfg = (&args.task, prof.demo_episodes, prof.demo_noise, prof.image_size, seed);
-    st.run("demos", &dcfg, |out| collect_demos(&args.task, prof, stage_seed(seed, 1), out))?;
+    let noise = if args.task.starts_with("cable") { prof.cable_demo_noise } else { prof.demo_noise };
+    let dcfg = (&args.task, prof.demo_episodes, noise, prof.image_size, seed);
+    st.run("demos", &dcfg, |out| collect_demos(&args.task, prof, noise, stage_seed(seed, 1), out))?;
     let vla_args = train_vla::Args {
         data: demos.clone(),
         out: sd.join("vla"),
@@ -372,7 +385,7 @@ fn train_seed(
     let key = format!("{vla_args:?}");
     st.run("vla", &(key, &dcfg), |_| train_vla::run(vla_args))?;
     for image_only in [false, true] {
-        if image_only && !prof.image_only {
+        if image_only && !with_image_only {
             continue;
         }
         let name = if image_only { "encoder-image-only" } else { "encoder" };
@@ -395,7 +408,7 @@ fn train_seed(
     // The image-only ablation is a sibling run: the same generalist, the image-only encoder, and its own
     // specialist, routing labels and router, so every downstream consumer of z_t sees the same representation.
     let mut roots = vec![(sd.clone(), String::new())];
-    if prof.image_only {
+    if with_image_only {
         let io = sd.join("image-only");
         std::fs::create_dir_all(&io)?;
         link(&io.join("vla"), Path::new("../vla"))?;
@@ -419,7 +432,7 @@ fn train_seed(
             let key = format!("{a:?}");
             st.run(&format!("{tag}specialist-{phase}"), &key, |_| train_specialist::run(a))?;
         }
-        if tag.is_empty() && prof.full_trajectory {
+        if tag.is_empty() && with_full {
             let a = specialist_args(args, prof, proto, root, &critical[0], true, 0.0, stage_seed(seed, 9));
             let key = format!("{a:?}");
             st.run("specialist-full-trajectory", &key, |_| train_specialist::run(a))?;
@@ -460,7 +473,7 @@ fn train_seed(
             // No critical-phase decision in the routing labels (the generalist never reached the phase under
             // privileged routing): there is nothing to fit. Record it; the learned-router rows are then reported
             // as not evaluated instead of aborting the whole reproduction.
-            Err(e) if format!("{e:#}").contains("nothing to learn") => {
+            Err(e) if format!("{e:#}").contains("training split has no decision labelled") => {
                 let why = serde_json::json!({ "reason": format!("{e:#}") });
                 println!("router not trained: {e:#}");
                 routerlt_data::atomic::write_atomic(dir.join(UNAVAILABLE), why.to_string().as_bytes())?;
@@ -516,11 +529,11 @@ fn specialist_args(
 }
 
 /// Scripted expert demonstrations into a LeRobotDataset v3.0 folder (stage 0).
-fn collect_demos(task: &str, prof: &Profile, seed: u64, out: &Path) -> anyhow::Result<()> {
+fn collect_demos(task: &str, prof: &Profile, noise: f32, seed: u64, out: &Path) -> anyhow::Result<()> {
     let a = super::demos::Args {
         task: task.to_string(),
         episodes: prof.demo_episodes as u32,
-        noise: prof.demo_noise,
+        noise,
         seed,
         out: out.to_path_buf(),
         image_size: prof.image_size,
@@ -532,7 +545,7 @@ fn collect_demos(task: &str, prof: &Profile, seed: u64, out: &Path) -> anyhow::R
     };
     let c = super::demos::collect(&a)?;
     if c.successes == 0 {
-        anyhow::bail!("no successful demonstration among {} episodes (noise {})", c.run, prof.demo_noise);
+        anyhow::bail!("no successful demonstration among {} episodes (noise {noise})", c.run);
     }
     Ok(())
 }

@@ -160,6 +160,9 @@ pub fn paper_table2(method: &str) -> Option<(&'static str, &'static str, &'stati
 
 /// The paper's real-robot figures (Trossen, SmolVLA): (fixture %, insertion %, trials).
 pub fn paper_trossen(method: &str) -> Option<(&'static str, &'static str, &'static str)> {
+    if method.contains("-entry-") {
+        return None; // isolated evaluations: the paper's figures are quoted under that table
+    }
     Some(match method {
         m if m.starts_with("vla@") => ("53.3", "6.7", "30"),
         "oracle-rlt" => ("80.0", "33.3", "30"),
@@ -226,9 +229,9 @@ pub fn cable_markdown(reports: &[MethodReport]) -> String {
     let mut s = String::new();
     let _ = writeln!(
         s,
-        "| Method | seed | trials | Pickup→fixture (%) [Wilson 95 %] | Final insertion (%) [Wilson 95 %] | Conversion (%) | paper: fixture | paper: insertion | paper: trials |"
+        "| Method | seed | trials | Pickup (%) [Wilson 95 %] | Pickup→fixture (%) [Wilson 95 %] | Final insertion (%) [Wilson 95 %] | Conversion (%) | paper: fixture | paper: insertion | paper: trials |"
     );
-    let _ = writeln!(s, "|---|---|---|---|---|---|---|---|---|");
+    let _ = writeln!(s, "|---|---|---|---|---|---|---|---|---|---|");
     for r in reports {
         let w = |k: &str| {
             let rate = r.rates.get(k).copied().unwrap_or(0.0) * 100.0;
@@ -240,10 +243,11 @@ pub fn cable_markdown(reports: &[MethodReport]) -> String {
         let (pf, pi, pt) = paper_trossen(&r.method).unwrap_or(("–", "–", "–"));
         let _ = writeln!(
             s,
-            "| {} | {} | {} | {} | {} | {:.1} | {pf} | {pi} | {pt} |",
+            "| {} | {} | {} | {} | {} | {} | {:.1} | {pf} | {pi} | {pt} |",
             r.method,
             r.seed,
             r.episodes,
+            w("pickup"),
             w("fixture"),
             w("insertion"),
             r.rates.get("conversion").copied().unwrap_or(0.0) * 100.0
