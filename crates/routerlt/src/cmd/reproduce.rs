@@ -225,6 +225,7 @@ pub fn reproduce(args: &Args) -> anyhow::Result<Outcome> {
                         prof.image_size,
                     );
                     let entry = eval::eval_into(&a, &report_path.with_extension("tmp.json"), false)?;
+                    let _ = std::fs::remove_file(report_path.with_extension("tmp.json"));
                     merge_entry(&report_path, &args.task, entry, false)
                 })?;
             }
@@ -249,6 +250,7 @@ pub fn reproduce(args: &Args) -> anyhow::Result<Outcome> {
                             prof.image_size,
                         );
                         let entry = eval::eval_into(&a, &report_path.with_extension("tmp.json"), true)?;
+                        let _ = std::fs::remove_file(report_path.with_extension("tmp.json"));
                         merge_entry(&report_path, &args.task, entry, true)
                     })?;
                 }
@@ -473,7 +475,7 @@ fn train_seed(
             // No critical-phase decision in the routing labels (the generalist never reached the phase under
             // privileged routing): there is nothing to fit. Record it; the learned-router rows are then reported
             // as not evaluated instead of aborting the whole reproduction.
-            Err(e) if format!("{e:#}").contains("training split has no decision labelled") => {
+            Err(e) if format!("{e:#}").contains("split has no decision labelled") => {
                 let why = serde_json::json!({ "reason": format!("{e:#}") });
                 println!("router not trained: {e:#}");
                 routerlt_data::atomic::write_atomic(dir.join(UNAVAILABLE), why.to_string().as_bytes())?;
@@ -630,6 +632,11 @@ fn write_markdown_section(
     Ok(())
 }
 
+/// A table cell: `–` where the value is undefined (e.g. entry recall without any target interval).
+fn cell(v: f64, digits: usize) -> String {
+    if v.is_finite() { format!("{v:.digits$}") } else { "–".into() }
+}
+
 /// Print a terminal summary of the main methods (all methods when `only` is empty).
 pub fn print_summary(report: &Report, only: &[&str]) {
     println!(
@@ -650,14 +657,14 @@ pub fn print_summary(report: &Report, only: &[&str]) {
             if v.is_empty() { f64::NAN } else { v.iter().sum::<f64>() / v.len() as f64 }
         };
         println!(
-            "{:<28} {:>7} {:>9.1} {:>9.1} {:>9.2} {:>8.3} {:>10.2}",
+            "{:<28} {:>7} {:>9} {:>9} {:>9} {:>8} {:>10}",
             name,
             rows.len(),
-            100.0 * avg(&|r| r.rates.get("success").copied()),
-            100.0 * avg(&|r| r.rates.get("pickup").copied()),
-            avg(&|r| r.rates.get("successes_per_1000").copied()),
-            avg(&|r| r.routing.first().and_then(|x| x.near_boundary.entry_recall)),
-            avg(&|r| Some(r.switches_per_episode)),
+            cell(100.0 * avg(&|r| r.rates.get("success").copied()), 1),
+            cell(100.0 * avg(&|r| r.rates.get("pickup").copied()), 1),
+            cell(avg(&|r| r.rates.get("successes_per_1000").copied()), 2),
+            cell(avg(&|r| r.routing.first().and_then(|x| x.near_boundary.entry_recall)), 3),
+            cell(avg(&|r| Some(r.switches_per_episode)), 2),
         );
     }
     for sk in &report.skipped {

@@ -55,22 +55,25 @@ pub fn timeline(
     let spec = env.spec().clone();
     let proto = Protocol::for_task(&report.task, spec.control_hz);
     let episodes = held_out_episodes(&report.task, entry.episode_seeds.len(), entry.episode_seeds[0], protocol);
-    // Traces tell which episode succeeded without re-running them all.
+    // The traces tell which episode to show without re-running them all: the first success, else the first
+    // episode in which a specialist held control, else episode 0.
     let trace_path = run_seed_dir.join("traces").join(format!("{name}-seed{seed}.jsonl"));
-    let pick = std::fs::read_to_string(&trace_path)
-        .ok()
-        .and_then(|t| {
-            let mut last_ok = None;
-            for l in t.lines() {
-                let v: serde_json::Value = serde_json::from_str(l).ok()?;
-                if v["done"].as_bool() == Some(true) && v["reward"].as_f64().unwrap_or(0.0) > 0.0 {
-                    last_ok = v["episode"].as_u64();
-                    break;
-                }
+    let (mut first_success, mut first_switch) = (None, None);
+    if let Ok(t) = std::fs::read_to_string(&trace_path) {
+        for v in t.lines().filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok()) {
+            let ep = v["episode"].as_u64();
+            if first_switch.is_none() && v["controller"].as_u64().unwrap_or(0) != 0 {
+                first_switch = ep;
             }
-            last_ok
-        })
-        .unwrap_or(0) as usize;
+            if first_success.is_none()
+                && v["done"].as_bool() == Some(true)
+                && v["reward"].as_f64().unwrap_or(0.0) > 0.0
+            {
+                first_success = ep;
+            }
+        }
+    }
+    let pick = first_success.or(first_switch).unwrap_or(0) as usize;
     let (seed_ep, opts) = episodes[pick.min(episodes.len() - 1)].clone();
     let (mut comps, cfg) = build(method, run_seed_dir, &report.task, &spec, &proto)?;
     let mut rt = Runtime::new(cfg)?;

@@ -193,12 +193,14 @@ fn draw_timeline<DB: DrawingBackend>(
     for f in frames {
         bars.draw(&PathElement::new(vec![(xp(f.t), 6), (xp(f.t), 96)], BLACK.stroke_width(1))).map_err(e)?;
     }
-    bars.draw(&Text::new(
-        format!("t = 0 … {} steps; colours: VLA, π1, π2", controllers.len()),
-        (x0, 112),
-        ("sans-serif", 12),
-    ))
-    .map_err(e)?;
+    bars.draw(&Text::new(format!("t = 0 … {} steps", controllers.len()), (x0, 112), ("sans-serif", 12)))
+        .map_err(e)?;
+    for (i, name) in ["VLA", "π1", "π2"].iter().enumerate() {
+        let x = x0 + 160 + i as i32 * 70;
+        let c = controller_color(ControllerId(i as u8));
+        bars.draw(&Rectangle::new([(x, 112), (x + 12, 124)], c.filled())).map_err(e)?;
+        bars.draw(&Text::new(name.to_string(), (x + 16, 112), ("sans-serif", 12))).map_err(e)?;
+    }
     // Frames are blitted in the PNG only: an SVG would need one element per pixel.
     if png {
         let size = 96u32;
