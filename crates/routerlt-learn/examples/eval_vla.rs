@@ -45,6 +45,7 @@ struct Opts {
     save_encoder: Option<PathBuf>,
     eval_seed_base: u64,
     debug: bool,
+    lr: f64,
 }
 
 fn parse() -> Result<Opts, String> {
@@ -66,6 +67,7 @@ fn parse() -> Result<Opts, String> {
         save_encoder: None,
         eval_seed_base: 1_000_000,
         debug: false,
+        lr: 1e-3,
     };
     let args: Vec<String> = std::env::args().skip(1).collect();
     let mut i = 0;
@@ -98,6 +100,7 @@ fn parse() -> Result<Opts, String> {
             }
             "--eval-seed-base" => o.eval_seed_base = v.parse().map_err(|e| format!("--eval-seed-base: {e}"))?,
             "--debug" => o.debug = v == "true",
+            "--lr" => o.lr = v.parse().map_err(|e| format!("--lr: {e}"))?,
             "--encoder-steps" => o.encoder_steps = num(&v)?,
             "--image-only" => o.image_only = v == "true",
             "--save-encoder" => o.save_encoder = Some(v.into()),
@@ -136,6 +139,22 @@ fn collect(o: &Opts, image_size: usize) -> Result<DemoSet, String> {
             }
         }
         // Demonstrations are the expert's successful episodes (as a teleoperated dataset would be).
+        if o.debug && ok < 4 {
+            for (c, im) in frames[0].images.iter().enumerate() {
+                let m = im.iter().map(|&v| f64::from(v)).sum::<f64>() / im.len() as f64;
+                let sd = (im.iter().map(|&v| (f64::from(v) - m).powi(2)).sum::<f64>() / im.len() as f64).sqrt();
+                let diff = frames[0].images[c]
+                    .iter()
+                    .zip(&frames[frames.len() / 2].images[c])
+                    .filter(|(a, b)| a != b)
+                    .count();
+                eprintln!(
+                    "demo {ok} `{}` camera {c}: mean {m:.1} sd {sd:.1}, {diff} bytes differ from mid-episode; action[0] {:?}",
+                    obs.instruction,
+                    &frames[0].action[..3]
+                );
+            }
+        }
         if stages.success {
             set.push(DemoEpisode { task: obs.instruction.clone(), frames }).map_err(|e| e.to_string())?;
             ok += 1;
@@ -269,7 +288,7 @@ fn main() {
                 let demos = collect(&o, profile_sizes(o.profile).0)?;
                 let tok = Tokenizer::build(demos.tasks(), None);
                 let cfg = config_for(&demos, &tok, o.profile, o.head, 50);
-                let tc = VlaTrainConfig { steps: o.train_steps, batch_size: o.batch, lr: 1e-3, seed: o.seed };
+                let tc = VlaTrainConfig { steps: o.train_steps, batch_size: o.batch, lr: o.lr, seed: o.seed };
                 let t0 = Instant::now();
                 let every = (o.train_steps / 10).max(1);
                 let t = train_vla(cfg, tok, &demos, None, &tc, |s, l| {
