@@ -4,7 +4,7 @@
 use crate::pipeline::components::{Protocol, build, held_out_episodes};
 use crate::pipeline::evaluate::evaluate;
 use crate::pipeline::method::Method;
-use crate::pipeline::report::{Report, method_report};
+use crate::pipeline::report::{MethodReport, Report, method_report};
 use crate::usage_bail;
 use anyhow::Context;
 use indicatif::{ProgressBar, ProgressStyle};
@@ -42,12 +42,8 @@ pub struct Args {
     pub image_size: u32,
 }
 
-/// Evaluate and record; returns the method's report entry.
-pub fn eval_into(
-    args: &Args,
-    report_path: &Path,
-    isolated: bool,
-) -> anyhow::Result<crate::pipeline::report::MethodReport> {
+/// Evaluate a method on the held-out episodes (traces go to `RUN/traces/`); returns its report entry.
+pub fn evaluate_method(args: &Args) -> anyhow::Result<MethodReport> {
     let method: Method = match args.method.parse() {
         Ok(m) => m,
         Err(e) => usage_bail!("--method: {e}"),
@@ -80,15 +76,24 @@ pub fn eval_into(
     let eval = evaluate(env.as_mut(), &mut comps, &rt_cfg, &episodes, Some(&mut trace), &pb)?;
     pb.finish();
     let name = format!("{method}{suffix}");
-    let entry = method_report(&args.task, &name, args.seed, &spec.critical_phases, &eval, proto.tolerance);
-    let mut report =
-        read_report(report_path)?.unwrap_or_else(|| Report { task: args.task.clone(), ..Default::default() });
-    let list = if isolated { &mut report.isolated } else { &mut report.methods };
-    list.retain(|r| !(r.method == entry.method && r.seed == entry.seed));
-    list.push(entry.clone());
-    routerlt_data::atomic::write_atomic(report_path, serde_json::to_string_pretty(&report)?.as_bytes())
-        .with_context(|| format!("writing {}", report_path.display()))?;
-    Ok(entry)
+    Ok(method_report(&args.task, &name, args.seed, &spec.critical_phases, &eval, proto.tolerance))
+}
+
+/// Read-modify-write `report.json` atomically (created for `task` if missing).
+pub fn update_report(path: &Path, task: &str, f: impl FnOnce(&mut Report)) -> anyhow::Result<()> {
+    let mut r = read_report(path)?.unwrap_or_else(|| Report { task: task.into(), ..Default::default() });
+    f(&mut r);
+    routerlt_data::atomic::write_atomic(path, serde_json::to_string_pretty(&r)?.as_bytes())
+        .with_context(|| format!("writing {}", path.display()))
+}
+
+/// Put `entry` into the report at `path`, replacing an earlier entry of the same method and seed.
+pub fn merge_entry(path: &Path, task: &str, entry: MethodReport, isolated: bool) -> anyhow::Result<()> {
+    update_report(path, task, |r| {
+        let list = if isolated { &mut r.isolated } else { &mut r.methods };
+        list.retain(|x| !(x.method == entry.method && x.seed == entry.seed));
+        list.push(entry);
+    })
 }
 
 /// Read `report.json` if it exists.
@@ -103,7 +108,8 @@ pub fn read_report(path: &Path) -> anyhow::Result<Option<Report>> {
 /// Run the command.
 pub fn run(args: Args) -> anyhow::Result<()> {
     let report = args.run.join("report.json");
-    let r = eval_into(&args, &report, args.entry_state.is_some())?;
+    let r = evaluate_method(&args)?;
+    merge_entry(&report, &args.task, r.clone(), args.entry_state.is_some())?;
     println!(
         "{}: success {}/{} ({:.1} %), stages {:?}, {:.2} successes / 1k steps, provenance {} episodes, {} violations",
         r.method,

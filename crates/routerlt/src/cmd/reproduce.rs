@@ -202,14 +202,10 @@ pub fn reproduce(args: &Args) -> anyhow::Result<Outcome> {
             for m in methods {
                 if let Some(reason) = unavailable(&sd, m) {
                     let skip = report::Skipped { method: m.to_string(), seed, reason };
-                    let mut r = eval::read_report(&report_path)?
-                        .unwrap_or_else(|| Report { task: args.task.clone(), ..Default::default() });
-                    r.skipped.retain(|x| !(x.method == skip.method && x.seed == seed));
-                    r.skipped.push(skip);
-                    routerlt_data::atomic::write_atomic(
-                        &report_path,
-                        serde_json::to_string_pretty(&r)?.as_bytes(),
-                    )?;
+                    eval::update_report(&report_path, &args.task, |r| {
+                        r.skipped.retain(|x| !(x.method == skip.method && x.seed == seed));
+                        r.skipped.push(skip);
+                    })?;
                     continue;
                 }
                 let cfg = (m.to_string(), &prof.eval_episodes, protocol, &proto);
@@ -224,9 +220,7 @@ pub fn reproduce(args: &Args) -> anyhow::Result<Outcome> {
                         None,
                         prof.image_size,
                     );
-                    let entry = eval::eval_into(&a, &report_path.with_extension("tmp.json"), false)?;
-                    let _ = std::fs::remove_file(report_path.with_extension("tmp.json"));
-                    merge_entry(&report_path, &args.task, entry, false)
+                    eval::merge_entry(&report_path, &args.task, eval::evaluate_method(&a)?, false)
                 })?;
             }
             if cable {
@@ -249,9 +243,7 @@ pub fn reproduce(args: &Args) -> anyhow::Result<Outcome> {
                             Some(entry_state.into()),
                             prof.image_size,
                         );
-                        let entry = eval::eval_into(&a, &report_path.with_extension("tmp.json"), true)?;
-                        let _ = std::fs::remove_file(report_path.with_extension("tmp.json"));
-                        merge_entry(&report_path, &args.task, entry, true)
+                        eval::merge_entry(&report_path, &args.task, eval::evaluate_method(&a)?, true)
                     })?;
                 }
             }
@@ -279,7 +271,7 @@ pub fn reproduce(args: &Args) -> anyhow::Result<Outcome> {
                 per.skipped.extend(r.skipped);
             }
         }
-        write_markdown_section(&mut md, &per, protocol.as_deref(), cable, &run)?;
+        write_markdown_section(&mut md, &per, protocol.as_deref(), cable);
         write_figures(&mut md, &per, &run, &tag, protocol.as_deref());
         combined.methods.extend(per.methods.into_iter().map(|mut m| {
             if let Some(p) = protocol {
@@ -340,15 +332,6 @@ fn eval_args(
         entry_state,
         image_size,
     }
-}
-
-fn merge_entry(path: &Path, task: &str, entry: report::MethodReport, isolated: bool) -> anyhow::Result<()> {
-    let mut r = eval::read_report(path)?.unwrap_or_else(|| Report { task: task.into(), ..Default::default() });
-    let list = if isolated { &mut r.isolated } else { &mut r.methods };
-    list.retain(|x| !(x.method == entry.method && x.seed == entry.seed));
-    list.push(entry);
-    routerlt_data::atomic::write_atomic(path, serde_json::to_string_pretty(&r)?.as_bytes())
-        .with_context(|| format!("writing {}", path.display()))
 }
 
 fn train_seed(
@@ -599,13 +582,7 @@ fn write_figures(md: &mut String, per: &Report, run: &Path, tag: &str, protocol:
     }
 }
 
-fn write_markdown_section(
-    md: &mut String,
-    per: &Report,
-    protocol: Option<&str>,
-    cable: bool,
-    run: &Path,
-) -> anyhow::Result<()> {
+fn write_markdown_section(md: &mut String, per: &Report, protocol: Option<&str>, cable: bool) {
     let _ = writeln!(md, "## {}\n", protocol.map_or("Main results".to_string(), |p| format!("Protocol: {p}")));
     if cable {
         md.push_str(&report::cable_markdown(&per.methods));
@@ -628,8 +605,6 @@ fn write_markdown_section(
     let checked: u64 = per.methods.iter().chain(&per.isolated).map(|m| m.provenance.episodes_checked).sum();
     let violations: u64 = per.methods.iter().chain(&per.isolated).map(|m| m.provenance.violations).sum();
     let _ = writeln!(md, "\nProvenance audit: {checked} episodes checked, {violations} violations.\n");
-    let _ = run;
-    Ok(())
 }
 
 /// A table cell: `–` where the value is undefined (e.g. entry recall without any target interval).

@@ -169,7 +169,7 @@ fn draw_timeline<DB: DrawingBackend>(
     labels: &[ControllerId],
     frames: &[SwitchFrame],
 ) -> Res {
-    let (w, h) = root.dim_in_pixel();
+    let (w, _) = root.dim_in_pixel();
     let top = root.titled(title, ("sans-serif", 18)).map_err(e)?;
     let (bars, thumbs) = top.split_vertically(140);
     let n = controllers.len().max(1) as f64;
@@ -223,7 +223,6 @@ fn draw_timeline<DB: DrawingBackend>(
             thumbs.draw(&Text::new(format!("t={} → {}", f.t, f.to), (x, 6), ("sans-serif", 12))).map_err(e)?;
         }
     } else {
-        let _ = h;
         thumbs
             .draw(&Text::new("camera frames at each switch: see the PNG", (10, 10), ("sans-serif", 12)))
             .map_err(e)?;
