@@ -30,15 +30,9 @@ pub struct RenderArgs {
     /// Run the scripted expert this many steps before rendering (0 = the reset frame).
     #[arg(long, default_value_t = 0)]
     pub expert_steps: u32,
-    /// Reset option `protocol` (cable-insertion: operator-aligned | autonomous).
-    #[arg(long)]
-    pub protocol: Option<String>,
-    /// Reset option `entry_state` (pickup | insertion).
-    #[arg(long)]
-    pub entry_state: Option<String>,
-    /// Reset option `task` (pick-place: the target item, e.g. "tomato sauce").
-    #[arg(long)]
-    pub item: Option<String>,
+    /// Reset options.
+    #[command(flatten)]
+    pub reset: ResetArgs,
 }
 
 /// Run the command.
@@ -60,8 +54,7 @@ fn render(a: RenderArgs) -> anyhow::Result<()> {
     if env.spec().cameras.is_empty() {
         crate::usage_bail!("--task {}: this env has no cameras", a.task);
     }
-    let opts =
-        ResetOptions { protocol: a.protocol, entry_state: a.entry_state, task: a.item, ..Default::default() };
+    let opts = a.reset.options();
     let (mut obs, _) = match env.reset(a.seed, &opts) {
         Ok(x) => x,
         Err(e) => crate::usage_bail!("reset of {} failed: {e}", a.task),
@@ -78,4 +71,30 @@ fn render(a: RenderArgs) -> anyhow::Result<()> {
     routerlt_data::write_atomic(&a.out, &png).with_context(|| format!("writing {}", a.out.display()))?;
     eprintln!("{} (seed {}, t {}): \"{}\" -> {}", a.task, a.seed, obs.t, obs.instruction, a.out.display());
     Ok(())
+}
+
+/// The reset options every env command accepts (`--protocol`, `--entry-state`, `--item`).
+#[derive(clap::Args, Debug, Clone, Default)]
+pub struct ResetArgs {
+    /// Reset option `protocol` (cable-insertion: operator-aligned | autonomous).
+    #[arg(long)]
+    pub protocol: Option<String>,
+    /// Reset option `entry_state` (pickup | insertion).
+    #[arg(long)]
+    pub entry_state: Option<String>,
+    /// Reset option `task` (pick-place: the target item, e.g. "tomato sauce").
+    #[arg(long)]
+    pub item: Option<String>,
+}
+
+impl ResetArgs {
+    /// As core's [`ResetOptions`].
+    pub fn options(&self) -> ResetOptions {
+        ResetOptions {
+            protocol: self.protocol.clone(),
+            entry_state: self.entry_state.clone(),
+            task: self.item.clone(),
+            ..Default::default()
+        }
+    }
 }

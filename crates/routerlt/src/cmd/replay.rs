@@ -25,15 +25,9 @@ pub struct Args {
     /// JSON-lines action file, or `-` for stdin.
     #[arg(long)]
     pub actions: String,
-    /// Reset option `protocol` (cable-insertion: operator-aligned | autonomous).
-    #[arg(long)]
-    pub protocol: Option<String>,
-    /// Reset option `entry_state` (pickup | insertion).
-    #[arg(long)]
-    pub entry_state: Option<String>,
-    /// Reset option `task` (pick-place: the target item).
-    #[arg(long)]
-    pub item: Option<String>,
+    /// Reset options.
+    #[command(flatten)]
+    pub reset: super::env::ResetArgs,
     /// Render the cameras while replaying (slower; off by default since the output has no images).
     #[arg(long)]
     pub render: bool,
@@ -80,13 +74,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let init_state = args.init_state.as_deref().map(parse_state).transpose()?;
     let cfg = SimConfig { render: args.render, ..Default::default() };
     let mut env = make_env(&args.env, &cfg)?;
-    let opts = ResetOptions {
-        init_state,
-        protocol: args.protocol,
-        entry_state: args.entry_state,
-        task: args.item,
-        ..Default::default()
-    };
+    let opts = ResetOptions { init_state, ..args.reset.options() };
     if let Err(e) = env.reset(args.seed, &opts) {
         crate::usage_bail!("reset of {} failed: {e}", args.env);
     }
