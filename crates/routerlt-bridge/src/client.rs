@@ -60,6 +60,18 @@ impl ClientConfig {
     }
 }
 
+/// Split a CLI endpoint `KIND:ADDR` (`libero:127.0.0.1:50061`, `smolvla:` or bare `smolvla` for the loopback
+/// default) into the address, requiring `KIND` to be `kind`. The error names the flag's expected form.
+pub fn parse_endpoint(s: &str, kind: &str) -> Result<String, BridgeError> {
+    let (k, addr) = s.split_once(':').unwrap_or((s, ""));
+    if k != kind {
+        return Err(BridgeError::Config(format!(
+            "endpoint {s:?}: expected {kind}:HOST:PORT (or {kind}: for the default)"
+        )));
+    }
+    Ok(addr.to_string())
+}
+
 /// Why a bridge call failed.
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub enum BridgeError {
@@ -197,6 +209,14 @@ mod tests {
         assert_eq!(ClientConfig::generalist("").uri(), "http://127.0.0.1:50062");
         assert_eq!(ClientConfig::env("10.0.0.2:7").uri(), "http://10.0.0.2:7");
         assert_eq!(ClientConfig::env("http://h:1").uri(), "http://h:1");
+    }
+
+    #[test]
+    fn endpoints_parse_with_loopback_default() {
+        assert_eq!(parse_endpoint("libero:10.1.1.1:9", "libero").unwrap(), "10.1.1.1:9");
+        assert_eq!(parse_endpoint("libero", "libero").unwrap(), "");
+        assert_eq!(parse_endpoint("smolvla:", "smolvla").unwrap(), "");
+        assert!(parse_endpoint("mujoco:1:2", "libero").unwrap_err().to_string().contains("libero:HOST:PORT"));
     }
 
     #[test]

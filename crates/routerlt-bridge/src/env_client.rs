@@ -94,6 +94,26 @@ impl RemoteEnv {
         &self.conn.cfg.addr
     }
 
+    /// The server's scripted expert action for the current state of the live episode (privileged; for recording
+    /// demonstrations). An env without an expert answers with a handshake-class error saying so.
+    pub fn expert_action(&mut self) -> Result<Vec<f32>, EnvError> {
+        let Some((id, t)) = self.episode else { return Err(EnvError::NotRunning) };
+        let deadline = self.conn.cfg.call_timeout;
+        let req = Conn::request(pb::ExpertRequest { episode_id: id }, deadline);
+        let r = self
+            .conn
+            .call("env Expert", deadline, self.client.expert(req))
+            .map_err(|e| EnvError::Backend(format!("expert action at step {t} of remote episode {id}: {e}")))?;
+        if r.action.len() != self.spec.action_dim || r.action.iter().any(|v| !v.is_finite()) {
+            return Err(EnvError::Backend(format!(
+                "expert action at step {t} has {} values (or a non-finite one), action_dim is {}",
+                r.action.len(),
+                self.spec.action_dim
+            )));
+        }
+        Ok(r.action)
+    }
+
     fn backend(&self, e: BridgeError) -> EnvError {
         EnvError::Backend(e.to_string())
     }

@@ -32,7 +32,7 @@ pub mod pb {
 /// The bridge protocol version this crate speaks; the handshake refuses any other.
 pub const PROTOCOL_VERSION: u32 = 1;
 
-pub use client::{BridgeError, ClientConfig, DEFAULT_ENV_ADDR, DEFAULT_GENERALIST_ADDR};
+pub use client::{BridgeError, ClientConfig, DEFAULT_ENV_ADDR, DEFAULT_GENERALIST_ADDR, parse_endpoint};
 pub use convert::WireError;
 pub use env_client::{EnvExpectation, RemoteEnv};
 pub use generalist_client::{MeanPool, PrefixEncoder, RemoteGeneralist, check_compatible};

@@ -137,6 +137,10 @@ impl EnvService for EnvServer {
         }
         Ok(Response::new(convert::step_to_pb(&step)))
     }
+
+    async fn expert(&self, _req: Request<pb::ExpertRequest>) -> Result<Response<pb::ExpertResponse>, Status> {
+        Err(Status::unimplemented("this env server has no scripted expert"))
+    }
 }
 
 struct GenState {

@@ -61,6 +61,8 @@ fn step_before_reset_and_bad_actions_are_errors_not_panics() {
     remote.reset(1, &butter()).unwrap();
     assert_eq!(remote.step(&[0.0; 3]), Err(EnvError::ActionLength { expected: 7, got: 3 }));
     assert_eq!(remote.step(&[0.0, f32::NAN, 0., 0., 0., 0., 0.]), Err(EnvError::NonFiniteAction { index: 1 }));
+    let e = remote.expert_action().unwrap_err().to_string();
+    assert!(e.contains("no scripted expert"), "{e}");
     let bad = ResetOptions { task: Some("a unicorn".into()), ..Default::default() };
     assert!(matches!(remote.reset(1, &bad), Err(EnvError::BadOption(_))), "{:?}", remote.reset(1, &bad));
 }
