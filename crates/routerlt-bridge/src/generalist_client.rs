@@ -152,6 +152,12 @@ impl RemoteGeneralist {
         })
     }
 
+    /// Replace the prefix encoder (e.g. once the handshake told the prefix width).
+    pub fn with_encoder(mut self, encoder: Box<dyn PrefixEncoder + Send>) -> Self {
+        self.encoder = encoder;
+        self
+    }
+
     /// The server's generalist spec (cameras, state dim, prefix width).
     pub fn remote_spec(&self) -> &pb::GeneralistSpec {
         &self.spec

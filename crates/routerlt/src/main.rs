@@ -27,7 +27,7 @@ enum Command {
     /// Replay a JSON-lines action sequence in an env and print one JSON line per step.
     Replay(cmd::replay::Args),
     /// Collect scripted expert demonstrations into a LeRobotDataset v3.0 directory.
-    Demos(cmd::demos::Args),
+    Demos(cmd::demos::CliArgs),
     /// Training stages 1–4.
     #[command(subcommand)]
     Train(cmd::train::Cmd),
@@ -35,7 +35,7 @@ enum Command {
     #[command(subcommand)]
     Collect(cmd::collect::Cmd),
     /// Evaluate a method on held-out episodes.
-    Eval(cmd::eval::Args),
+    Eval(cmd::eval::CliArgs),
     /// Routing analysis from episode traces.
     Analyze(cmd::analyze::Args),
     /// Run the paper's experiment end to end (all stages, every baseline, report).
@@ -52,10 +52,10 @@ fn main() -> ExitCode {
         Command::Stabilize(a) => cmd::stabilize::run(a),
         Command::Env(c) => cmd::env::run(c),
         Command::Replay(a) => cmd::replay::run(a),
-        Command::Demos(a) => cmd::demos::run(a),
+        Command::Demos(a) => cmd::demos::run_cli(a),
         Command::Train(c) => cmd::train::run(c),
         Command::Collect(c) => cmd::collect::run(c),
-        Command::Eval(a) => cmd::eval::run(a),
+        Command::Eval(a) => cmd::eval::run_cli(a),
         Command::Analyze(a) => cmd::analyze::run(a),
         Command::Reproduce(a) => cmd::reproduce::run(a),
         Command::Bench(c) => cmd::bench::run(c),

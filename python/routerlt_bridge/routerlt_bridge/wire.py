@@ -123,10 +123,11 @@ def obs_from_pb(m: pb.Observation, cameras: Sequence[Camera], state_dim: int) ->
 
 def info_to_pb(i: Info) -> pb.StepInfo:
     m = pb.StepInfo(
-        stages=pb.StageFlags(picked=i.picked, at_fixture=i.at_fixture, inserted=i.inserted, success=i.success),
+        stages=pb.StageFlags(picked=bool(i.picked), at_fixture=bool(i.at_fixture), inserted=bool(i.inserted),
+                             success=bool(i.success)),
         state=[] if i.state is None else list(map(float, i.state)),
         has_state=i.state is not None,
-        action_clamped=i.action_clamped,
+        action_clamped=bool(i.action_clamped),
     )
     if i.privileged_phase is not None:
         m.privileged_phase = int(i.privileged_phase)

@@ -9,15 +9,19 @@
 //!
 //! Episode `e` is reset with a seed drawn from `ChaCha8Rng(seed)`, so the same `--seed` reproduces the
 //! dataset bit for bit, and datasets with different seeds do not share episodes.
+//!
+//! `--env libero:ADDR` records from a remote scene (real LIBERO through the bridge) instead, with the server's
+//! privileged scripted expert (`EnvService.Expert`); `--max-steps` caps an episode (the last frame is then
+//! marked done), which keeps a CI check of a slow renderer short.
 
 use anyhow::Context;
 use indicatif::{ProgressBar, ProgressStyle};
 use rand::{RngCore, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use routerlt_core::{ControllerId, ResetOptions};
+use routerlt_core::{ControllerId, Env, EnvError, ResetOptions};
 use routerlt_data::Existing;
 use routerlt_data::lerobot::{DatasetConfig, DatasetSummary, DatasetWriter, FrameRecord};
-use routerlt_sim::{SimConfig, make_env};
+use routerlt_sim::{SimConfig, SimEnv, make_env};
 use std::path::PathBuf;
 
 /// Tasks with a scripted expert worth demonstrating.
@@ -27,7 +31,7 @@ const DEMO_TASKS: &[&str] = &["pick-place", "cable-insertion"];
 #[derive(clap::Args, Debug)]
 pub struct Args {
     /// Env: pick-place or cable-insertion.
-    #[arg(long)]
+    #[arg(long, default_value = "pick-place")]
     pub task: String,
     /// Number of episodes to run (with --successes-only, fewer may be kept).
     #[arg(long, default_value_t = 50)]
@@ -61,6 +65,26 @@ pub struct Args {
     pub quiet: bool,
 }
 
+/// The command line of `routerlt demos`: the embedded-benchmark arguments plus the bridge's.
+#[derive(clap::Args, Debug)]
+pub struct CliArgs {
+    #[command(flatten)]
+    pub base: Args,
+    #[command(flatten)]
+    pub remote: RemoteArgs,
+}
+
+/// Recording from a remote env through the bridge.
+#[derive(clap::Args, Debug, Clone, Default)]
+pub struct RemoteArgs {
+    /// Record from a remote env instead of the embedded one: `libero:HOST:PORT` (`libero:` = loopback default).
+    #[arg(long)]
+    pub env: Option<String>,
+    /// Stop an episode after this many steps (0 = the env's horizon).
+    #[arg(long, default_value_t = 0)]
+    pub max_steps: u64,
+}
+
 /// What a collection run produced.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Collected {
@@ -72,9 +96,10 @@ pub struct Collected {
     pub dataset: DatasetSummary,
 }
 
-/// Run the command.
-pub fn run(a: Args) -> anyhow::Result<()> {
-    if !DEMO_TASKS.contains(&a.task.as_str()) {
+/// Run the command (embedded or remote env).
+pub fn run_cli(cli: CliArgs) -> anyhow::Result<()> {
+    let (a, remote) = (&cli.base, &cli.remote);
+    if remote.env.is_none() && !DEMO_TASKS.contains(&a.task.as_str()) {
         crate::usage_bail!("--task {:?}: expected one of {}", a.task, DEMO_TASKS.join(", "));
     }
     if a.episodes == 0 {
@@ -89,7 +114,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     if !a.force && a.out.exists() {
         crate::usage_bail!("--out {}: already exists (pass --force to replace it)", a.out.display());
     }
-    let c = collect(&a)?;
+    let c = collect_from(a, remote)?;
     let d = &c.dataset;
     let rate = c.successes as f64 / c.run as f64;
     println!("dataset      {}", d.root.display());
@@ -100,11 +125,54 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// Where demonstrations come from: the embedded sim or a remote env with a server-side scripted expert.
+enum Source {
+    Sim(Box<dyn SimEnv>),
+    Remote(Box<routerlt_bridge::RemoteEnv>),
+}
+
+impl Source {
+    fn env(&mut self) -> &mut dyn Env {
+        match self {
+            Self::Sim(e) => e.as_mut(),
+            Self::Remote(e) => e.as_mut(),
+        }
+    }
+
+    fn expert_action(&mut self) -> Result<Vec<f32>, EnvError> {
+        match self {
+            Self::Sim(e) => Ok(e.expert_action()),
+            Self::Remote(e) => e.expert_action(),
+        }
+    }
+}
+
+/// Connect to `--env libero:ADDR`.
+pub fn connect_remote_env(endpoint: &str) -> anyhow::Result<routerlt_bridge::RemoteEnv> {
+    let addr = match routerlt_bridge::parse_endpoint(endpoint, "libero") {
+        Ok(a) => a,
+        Err(e) => crate::usage_bail!("--env: {e}"),
+    };
+    let cfg = routerlt_bridge::ClientConfig::env(&addr);
+    let what = cfg.addr.clone();
+    routerlt_bridge::RemoteEnv::connect(cfg).with_context(|| format!("connecting to the env server at {what}"))
+}
+
 /// Collect the episodes of `a` into `a.out` (the body of the command, callable from tests and the pipeline).
 pub fn collect(a: &Args) -> anyhow::Result<Collected> {
-    let sim = SimConfig { image_size: a.image_size, expert_noise: a.noise, ..Default::default() };
-    let mut env = make_env(&a.task, &sim)?;
-    let spec = env.spec().clone();
+    collect_from(a, &RemoteArgs::default())
+}
+
+/// [`collect`] from the embedded env or, with `remote.env`, from a remote one.
+pub fn collect_from(a: &Args, remote: &RemoteArgs) -> anyhow::Result<Collected> {
+    let mut source = match &remote.env {
+        Some(endpoint) => Source::Remote(Box::new(connect_remote_env(endpoint)?)),
+        None => {
+            let sim = SimConfig { image_size: a.image_size, expert_noise: a.noise, ..Default::default() };
+            Source::Sim(make_env(&a.task, &sim)?)
+        }
+    };
+    let spec = source.env().spec().clone();
     let config = DatasetConfig::from_spec(&spec)?;
     let existing = if a.force { Existing::Replace } else { Existing::Fail };
     let mut writer = DatasetWriter::create(&a.out, config, existing)
@@ -124,13 +192,14 @@ pub fn collect(a: &Args) -> anyhow::Result<Collected> {
     for e in 0..a.episodes {
         let seed = seeds.next_u64();
         let (mut obs, mut info) =
-            env.reset(seed, &opts).with_context(|| format!("reset of episode {e} (seed {seed})"))?;
+            source.env().reset(seed, &opts).with_context(|| format!("reset of episode {e} (seed {seed})"))?;
         let mut success = false;
         loop {
-            let mut action = env.expert_action();
+            let mut action = source.expert_action().with_context(|| format!("episode {e} step {}", obs.t))?;
             spec.clamp_action(&mut action);
-            let step = env.step(&action).with_context(|| format!("episode {e} step {}", obs.t))?;
-            let done = step.terminated || step.truncated;
+            let step = source.env().step(&action).with_context(|| format!("episode {e} step {}", obs.t))?;
+            let capped = remote.max_steps > 0 && obs.t + 1 >= remote.max_steps;
+            let done = step.terminated || step.truncated || capped;
             writer.add_frame(&FrameRecord {
                 observation: &obs,
                 action: &action,
@@ -231,7 +300,7 @@ mod tests {
         let d = tempfile::tempdir().unwrap();
         let mut a = args(d.path().join("x"), 1);
         a.task = "pendulum".into();
-        let e = run(a).unwrap_err();
+        let e = run_cli(CliArgs { base: a, remote: RemoteArgs::default() }).unwrap_err();
         assert!(e.downcast_ref::<crate::cmd::UsageError>().is_some(), "{e}");
     }
 }

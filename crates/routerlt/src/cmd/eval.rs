@@ -1,8 +1,14 @@
 //! `routerlt eval --run RUN --method M`: evaluate a method on the held-out episodes of a task and append its
 //! entry to `RUN/report.json`, with the episode traces in `RUN/traces/<method>-seed<S>.jsonl`.
+//!
+//! `--env libero:ADDR` evaluates on a remote scene (real LIBERO-Object through the bridge: the pick-place
+//! protocol and the same held-out item cycle) and `--generalist smolvla:ADDR` routes a remote SmolVLA. A remote
+//! generalist carries no trained RL-token encoder or specialists of this run, so with it only the methods that
+//! need neither are available (`vla@K`, `oracle-self-route`; z_t is then the mean prefix token, which nothing
+//! reads). Its late or failed calls are runtime faults, recorded in the trace.
 
 use crate::pipeline::components::{Protocol, build, held_out_episodes};
-use crate::pipeline::evaluate::evaluate;
+use crate::pipeline::evaluate::{Components, evaluate};
 use crate::pipeline::method::Method;
 use crate::pipeline::report::{MethodReport, Report, method_report};
 use crate::usage_bail;
@@ -42,21 +48,123 @@ pub struct Args {
     pub image_size: u32,
 }
 
+/// The command line of `routerlt eval`: the embedded-benchmark arguments plus the bridge's.
+#[derive(clap::Args, Debug, Clone)]
+pub struct CliArgs {
+    #[command(flatten)]
+    pub base: Args,
+    #[command(flatten)]
+    pub remote: RemoteArgs,
+}
+
+/// Evaluating on a remote env and/or with a remote generalist through the bridge.
+#[derive(clap::Args, Debug, Clone, Default)]
+pub struct RemoteArgs {
+    /// Evaluate on a remote env instead: `libero:HOST:PORT` (`libero:` = the loopback default).
+    #[arg(long)]
+    pub env: Option<String>,
+    /// Route a remote generalist instead of RUN's: `smolvla:HOST:PORT` (`smolvla:` = the loopback default).
+    #[arg(long)]
+    pub generalist: Option<String>,
+    /// Deadline of one remote generalist call in milliseconds (0 = 10 s); a later answer is a fault.
+    #[arg(long, default_value_t = 10_000)]
+    pub generalist_deadline_ms: u64,
+}
+
+/// Components of `method` around a remote generalist: the constant or privileged selector with a
+/// reference-replaying bank (the methods that need no trained component of the run).
+fn remote_components(
+    method: Method,
+    spec: &routerlt_core::EnvSpec,
+    proto: &Protocol,
+    generalist: routerlt_bridge::RemoteGeneralist,
+) -> anyhow::Result<(Components, routerlt_core::RuntimeConfig)> {
+    use routerlt_core::{ConstantSelector, ControllerId, PhaseSelector, PrivilegedSelector, ReferenceSpecialist};
+    let m = spec.critical_phases.len().max(1);
+    let (c_vla, selector): (usize, Box<dyn PhaseSelector>) = match method {
+        Method::Vla(k) => {
+            (k, Box::new(ConstantSelector { num_controllers: m + 1, controller: ControllerId::GENERALIST }))
+        }
+        Method::OracleSelfRoute => (proto.c_vla, Box::new(PrivilegedSelector::from_spec(spec))),
+        other => usage_bail!(
+            "--method {other} needs an RL-token encoder and specialists trained on the remote generalist's prefix; \
+             with --generalist only vla@K and oracle-self-route are available"
+        ),
+    };
+    let cfg = routerlt_core::RuntimeConfig {
+        delta_r: proto.delta_r,
+        c_vla,
+        c_spec: proto.c_spec,
+        window: proto.window,
+        stride: proto.stride,
+        latent_dim: routerlt_core::Generalist::spec(&generalist).latent_dim,
+        eta: routerlt_core::StabilizerParams { tau_enter: 0.5, tau_exit: 0.5, d_enter: 1, d_exit: 1, d_occ: 0 },
+        num_specialists: m,
+        action_low: spec.action_low.clone(),
+        action_high: spec.action_high.clone(),
+        hold_action: None,
+    };
+    let specialists = (0..m)
+        .map(|_| Box::new(ReferenceSpecialist { chunk_len: proto.c_spec }) as Box<dyn routerlt_core::Specialist>)
+        .collect();
+    Ok((Components { generalist: Box::new(generalist), specialists, selector }, cfg))
+}
+
+/// Connect to `--generalist smolvla:ADDR` and check it fits the env.
+fn connect_generalist(
+    endpoint: &str,
+    deadline_ms: u64,
+    spec: &routerlt_core::EnvSpec,
+) -> anyhow::Result<routerlt_bridge::RemoteGeneralist> {
+    let addr = match routerlt_bridge::parse_endpoint(endpoint, "smolvla") {
+        Ok(a) => a,
+        Err(e) => usage_bail!("--generalist: {e}"),
+    };
+    let mut cfg = routerlt_bridge::ClientConfig::generalist(&addr);
+    cfg.call_timeout = std::time::Duration::from_millis(if deadline_ms == 0 { 10_000 } else { deadline_ms });
+    let what = cfg.addr.clone();
+    // The prefix width is only known after the handshake: connect with a placeholder, then attach the encoder.
+    let g = routerlt_bridge::RemoteGeneralist::connect(cfg, Box::new(routerlt_bridge::MeanPool { dim: 0 }))
+        .with_context(|| format!("connecting to the generalist server at {what}"))?;
+    routerlt_bridge::check_compatible(g.remote_spec(), spec)?;
+    let dim = g.remote_spec().prefix_dim as usize;
+    Ok(g.with_encoder(Box::new(routerlt_bridge::MeanPool { dim })))
+}
+
 /// Evaluate a method on the held-out episodes (traces go to `RUN/traces/`); returns its report entry.
 pub fn evaluate_method(args: &Args) -> anyhow::Result<MethodReport> {
+    evaluate_method_on(args, &RemoteArgs::default())
+}
+
+/// [`evaluate_method`] on the embedded env or, per `remote`, on a remote env and/or with a remote generalist.
+pub fn evaluate_method_on(args: &Args, remote: &RemoteArgs) -> anyhow::Result<MethodReport> {
     let method: Method = match args.method.parse() {
         Ok(m) => m,
         Err(e) => usage_bail!("--method: {e}"),
     };
-    let cfg = routerlt_sim::SimConfig { image_size: args.image_size, ..Default::default() };
-    let mut env = match routerlt_sim::make_env(&args.task, &cfg) {
-        Ok(e) => e,
-        Err(e) => usage_bail!("--task: {e}"),
+    let mut env: Box<dyn routerlt_core::Env> = match &remote.env {
+        Some(endpoint) => Box::new(super::demos::connect_remote_env(endpoint)?),
+        None => {
+            let cfg = routerlt_sim::SimConfig { image_size: args.image_size, ..Default::default() };
+            match routerlt_sim::make_env(&args.task, &cfg) {
+                Ok(e) => e,
+                Err(e) => usage_bail!("--task: {e}"),
+            }
+        }
     };
     let spec = env.spec().clone();
-    let proto = Protocol::for_task(&args.task, spec.control_hz);
-    let (mut comps, rt_cfg) = build(method, &args.run, &args.task, &spec, &proto)?;
-    let mut episodes = held_out_episodes(&args.task, args.episodes, args.episode_seed, args.protocol.as_deref());
+    // LIBERO-Object is the pick-place analogue: same protocol, same held-out item cycle.
+    let task = if remote.env.is_some() { "pick-place" } else { args.task.as_str() };
+    let report_task = if remote.env.is_some() { spec.name.as_str() } else { args.task.as_str() };
+    let proto = Protocol::for_task(task, spec.control_hz);
+    let (mut comps, rt_cfg) = match &remote.generalist {
+        Some(endpoint) => {
+            let g = connect_generalist(endpoint, remote.generalist_deadline_ms, &spec)?;
+            remote_components(method, &spec, &proto, g)?
+        }
+        None => build(method, &args.run, task, &spec, &proto)?,
+    };
+    let mut episodes = held_out_episodes(task, args.episodes, args.episode_seed, args.protocol.as_deref());
     for (_, o) in &mut episodes {
         o.entry_state.clone_from(&args.entry_state);
     }
@@ -76,7 +184,7 @@ pub fn evaluate_method(args: &Args) -> anyhow::Result<MethodReport> {
     let eval = evaluate(env.as_mut(), &mut comps, &rt_cfg, &episodes, Some(&mut trace), &pb)?;
     pb.finish();
     let name = format!("{method}{suffix}");
-    Ok(method_report(&args.task, &name, args.seed, &spec.critical_phases, &eval, proto.tolerance))
+    Ok(method_report(report_task, &name, args.seed, &spec.critical_phases, &eval, proto.tolerance))
 }
 
 /// Read-modify-write `report.json` atomically (created for `task` if missing).
@@ -105,11 +213,14 @@ pub fn read_report(path: &Path) -> anyhow::Result<Option<Report>> {
     }
 }
 
-/// Run the command.
-pub fn run(args: Args) -> anyhow::Result<()> {
+/// Run the command (embedded or remote).
+pub fn run_cli(cli: CliArgs) -> anyhow::Result<()> {
+    let (args, remote) = (&cli.base, &cli.remote);
     let report = args.run.join("report.json");
-    let r = evaluate_method(&args)?;
-    merge_entry(&report, &args.task, r.clone(), args.entry_state.is_some())?;
+    let r = evaluate_method_on(args, remote)?;
+    // A remote scene's report is keyed by where it ran (the env endpoint), not by an embedded task name.
+    let task = remote.env.clone().unwrap_or_else(|| args.task.clone());
+    merge_entry(&report, &task, r.clone(), args.entry_state.is_some())?;
     println!(
         "{}: success {}/{} ({:.1} %), stages {:?}, {:.2} successes / 1k steps, provenance {} episodes, {} violations",
         r.method,
@@ -123,4 +234,81 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     );
     println!("report: {}", report.display());
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use routerlt_bridge::{ServeOptions, pb, serve_env, serve_generalist};
+    use routerlt_core::{
+        ActionChunk, ControllerError, Encoding, Generalist, GeneralistSpec, Observation, PrefixTokens,
+    };
+
+    /// A generalist that always proposes "close the gripper and hold still".
+    struct Still;
+
+    impl Generalist for Still {
+        fn spec(&self) -> GeneralistSpec {
+            GeneralistSpec { horizon: 10, action_dim: 7, latent_dim: 4 }
+        }
+        fn encode(&mut self, _o: &Observation, out: &mut Encoding) -> Result<(), ControllerError> {
+            out.prefix = PrefixTokens { len: 2, dim: 4, data: vec![0.5; 8] };
+            Ok(())
+        }
+        fn propose(
+            &mut self,
+            _o: &Observation,
+            _e: &Encoding,
+            out: &mut ActionChunk,
+        ) -> Result<(), ControllerError> {
+            *out = ActionChunk::repeat(&[0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0], 10);
+            Ok(())
+        }
+    }
+
+    #[test]
+    fn eval_against_a_remote_env_and_generalist_writes_report_and_traces() {
+        let sim = routerlt_sim::SimConfig { image_size: 16, ..Default::default() };
+        let env = serve_env(routerlt_sim::make_env("pick-place", &sim).unwrap(), &ServeOptions::default()).unwrap();
+        let cams =
+            ["agentview", "wrist"].map(|n| pb::CameraSpec { name: n.into(), width: 16, height: 16 }).to_vec();
+        let spec = pb::GeneralistSpec {
+            name: "still".into(),
+            horizon: 10,
+            action_dim: 7,
+            prefix_dim: 4,
+            max_prefix_len: 8,
+            cameras: cams,
+            state_dim: 8,
+        };
+        let g = serve_generalist(Box::new(Still), spec, &ServeOptions::default()).unwrap();
+        let run = tempfile::tempdir().unwrap();
+        let args = Args {
+            run: run.path().to_path_buf(),
+            method: "vla@10".into(),
+            task: "ignored".into(),
+            episodes: 1,
+            episode_seed: 1_000_000_000_000,
+            seed: 0,
+            protocol: None,
+            entry_state: None,
+            image_size: 16,
+        };
+        let remote = RemoteArgs {
+            env: Some(format!("libero:{}", env.addr())),
+            generalist: Some(format!("smolvla:{}", g.addr())),
+            generalist_deadline_ms: 5_000,
+        };
+        run_cli(CliArgs { base: args.clone(), remote: remote.clone() }).unwrap();
+        let report = read_report(&run.path().join("report.json")).unwrap().unwrap();
+        assert_eq!(report.methods.len(), 1);
+        let m = &report.methods[0];
+        assert_eq!((m.method.as_str(), m.episodes, m.provenance.violations), ("vla@10", 1, 0));
+        assert!(m.total_steps > 0);
+        let trace = std::fs::read_to_string(run.path().join("traces/vla@10-seed0.jsonl")).unwrap();
+        assert_eq!(trace.lines().count() as u64, m.total_steps);
+        // Learned methods need components trained on the remote prefix: refused with a usage error.
+        let e = evaluate_method_on(&Args { method: "routerlt".into(), ..args }, &remote).unwrap_err();
+        assert!(e.downcast_ref::<crate::cmd::UsageError>().is_some(), "{e}");
+    }
 }
