@@ -3,6 +3,11 @@
 //! The gripper opens to 70 mm and every item is 56–62 mm across its grasp axis, so a grasp tolerates only 4–7 mm
 //! of lateral error (and a few degrees of yaw for boxes): a finger that lands on the item cannot close around it.
 //! Approach and transport, by contrast, tolerate centimetres. That asymmetry is physical, not scripted.
+//!
+//! Scenes follow LIBERO-Object's init-state distribution: each of the ten tasks (target items) has one fixed
+//! layout — which distractors, where, the basket — and an episode seed perturbs it by ±2.5 cm and ±0.3 rad per
+//! item ([`INIT_JITTER_POS`], [`INIT_JITTER_YAW`]). Reset option `extra.layout = "random"` draws a fresh layout
+//! every episode instead (items anywhere in a 34 × 24 cm region, any yaw), a much harder generalization test.
 
 use crate::gripper::{Gripper, GripperParams};
 use crate::manip::{self, add_noise, hdist, move_to};
@@ -79,6 +84,19 @@ pub const MAX_STEPS: u32 = 300;
 pub const NUM_ITEMS: usize = 3;
 /// Lift (m) above rest that, while pinched, counts as "picked".
 pub const PICK_LIFT: f32 = 0.05;
+
+/// Seed base of the per-task nominal layouts (`layout=libero`).
+const LAYOUT_SEED: u64 = 0x11be_7000;
+/// The nominal layout of each task (index into the layout generator; `extra.layout_seed` overrides it). Chosen
+/// as LIBERO's scenes are designed: the first layout, per task, on which the scripted expert succeeds in ≥ 18 of 20
+/// perturbed init states (`cargo run --release -p routerlt-sim --example layout_scan`).
+const TASK_LAYOUTS: [u64; 10] = [0, 0, 1, 0, 0, 0, 0, 0, 0, 0];
+/// Init-state perturbation of item positions around the task's layout (m, uniform per axis). LIBERO's init states
+/// move objects by a few centimetres: enough that a policy must look, little enough that reaching the item is
+/// the easy part and the 4–7 mm grasp is the hard one.
+pub const INIT_JITTER_POS: f32 = 0.025;
+/// Init-state perturbation of item yaw (rad, uniform).
+pub const INIT_JITTER_YAW: f32 = 0.3;
 
 /// Control steps without a two-finger contact after which the item no longer counts as held.
 const HOLD_GAP: u32 = 3;
@@ -191,6 +209,13 @@ impl PickPlace {
 
     fn build(&mut self, seed: u64, options: &ResetOptions) -> Result<(), EnvError> {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let random_layout = match options.extra.get("layout").map(String::as_str) {
+            None | Some("libero") => false,
+            Some("random") => true,
+            Some(other) => {
+                return Err(EnvError::BadOption(format!("layout {other:?}: expected \"libero\" or \"random\"")));
+            }
+        };
         let target = match &options.task {
             Some(name) => ITEMS.iter().position(|i| i.name == name).ok_or_else(|| {
                 let known: Vec<_> = ITEMS.iter().map(|i| i.name).collect();
@@ -201,16 +226,28 @@ impl PickPlace {
             })?,
             None => rng.random_range(0..ITEMS.len()),
         };
+        // The nominal scene: LIBERO fixes one layout per task and its init states only perturb it, so the scene
+        // generator is seeded by the task; `layout=random` draws a new one every episode instead.
+        let layout = match options.extra.get("layout_seed") {
+            Some(v) => v.parse::<u64>().map_err(|e| EnvError::BadOption(format!("layout_seed {v:?}: {e}")))?,
+            None => TASK_LAYOUTS[target],
+        };
+        let mut lay = if random_layout {
+            rng.clone()
+        } else {
+            ChaCha8Rng::seed_from_u64(LAYOUT_SEED + 1000 * target as u64 + layout)
+        };
         let mut chosen = vec![target];
         while chosen.len() < NUM_ITEMS {
-            let k = rng.random_range(0..ITEMS.len());
+            let k = lay.random_range(0..ITEMS.len());
             if !chosen.contains(&k) {
                 chosen.push(k);
             }
         }
+        let jitter = |rng: &mut ChaCha8Rng, r: f32| if random_layout { 0.0 } else { rng.random_range(-r..r) };
         let mut w = World::new();
         w.fixed_box(Vector::new(0.0, 0.0, -0.02), Vector::new(0.45, 0.45, 0.02), 0.6, [0.62, 0.46, 0.3]);
-        let basket = Vector::new(rng.random_range(-0.08..0.08), 0.2, 0.0);
+        let basket = Vector::new(lay.random_range(-0.08..0.08) + jitter(&mut rng, INIT_JITTER_POS / 2.0), 0.2, 0.0);
         let wall_c = [0.55, 0.35, 0.65];
         w.fixed_box(
             basket + Vector::new(0.0, 0.0, BASKET_FLOOR / 2.0),
@@ -228,6 +265,8 @@ impl PickPlace {
         ] {
             w.fixed_box(basket + Vector::new(dx, dy, hz), Vector::new(hx, hy, hz), 0.6, wall_c);
         }
+        // Nominal spacing leaves room for both items' jitter.
+        let spacing = if random_layout { 0.135 } else { 0.135 + 2.0 * INIT_JITTER_POS };
         let mut placed: Vec<Vector> = Vec::new();
         let mut items = Vec::new();
         for &k in &chosen {
@@ -235,14 +274,16 @@ impl PickPlace {
             let mut pos;
             let mut tries = 0;
             loop {
-                pos = Vector::new(rng.random_range(-0.17..0.17), rng.random_range(-0.2..0.04), 0.0);
+                pos = Vector::new(lay.random_range(-0.17..0.17), lay.random_range(-0.2..0.04), 0.0);
                 tries += 1;
-                if placed.iter().all(|p| hdist(*p, pos) > 0.135) || tries > 200 {
+                if placed.iter().all(|p| hdist(*p, pos) > spacing) || tries > 200 {
                     break;
                 }
             }
             placed.push(pos);
-            let yaw = rng.random_range(-std::f32::consts::PI..std::f32::consts::PI);
+            let yaw =
+                lay.random_range(-std::f32::consts::PI..std::f32::consts::PI) + jitter(&mut rng, INIT_JITTER_YAW);
+            let pos = pos + Vector::new(jitter(&mut rng, INIT_JITTER_POS), jitter(&mut rng, INIT_JITTER_POS), 0.0);
             let body = RigidBodyBuilder::dynamic()
                 .pose(Pose::from_parts(
                     Vector::new(pos.x, pos.y, item.half_height()),

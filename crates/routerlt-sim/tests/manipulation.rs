@@ -262,3 +262,34 @@ fn entry_states_start_in_their_phase() {
     }
     assert!(done);
 }
+
+/// LIBERO-style init states: one nominal layout per task, perturbed by at most the jitter per episode; another
+/// task is another layout; `layout=random` is not tied to the task; unknown layouts are refused.
+#[test]
+fn pick_place_layouts_are_per_task_and_init_states_only_perturb_them() {
+    let mut e = PickPlace::new(&no_render());
+    let target_xy = |e: &mut PickPlace, seed: u64, item: &str, layout: Option<&str>| {
+        let mut o = ResetOptions { task: Some(item.into()), ..Default::default() };
+        if let Some(l) = layout {
+            o.extra.insert("layout".into(), l.into());
+        }
+        e.reset(seed, &o).unwrap();
+        let p = e.target_pose().unwrap().translation;
+        (p.x, p.y)
+    };
+    let r = pick_place::INIT_JITTER_POS * 2.0_f32.sqrt() * 2.0 + 1e-3;
+    let a: Vec<_> = (0..8).map(|s| target_xy(&mut e, s, "ketchup", None)).collect();
+    for p in &a[1..] {
+        assert!(((p.0 - a[0].0).powi(2) + (p.1 - a[0].1).powi(2)).sqrt() <= r, "{p:?} vs {:?}", a[0]);
+    }
+    assert!(a.windows(2).any(|w| w[0] != w[1]), "init states must differ");
+    let b = target_xy(&mut e, 0, "milk", None);
+    let spread =
+        |v: &[(f32, f32)]| v.iter().map(|p| (p.0 - v[0].0).abs().max((p.1 - v[0].1).abs())).fold(0.0, f32::max);
+    let rand: Vec<_> = (0..8).map(|s| target_xy(&mut e, s, "ketchup", Some("random"))).collect();
+    assert!(spread(&rand) > r, "random layouts must move the target beyond the jitter");
+    assert!(a[0] != b);
+    let mut bad = ResetOptions::default();
+    bad.extra.insert("layout".into(), "lab".into());
+    assert!(matches!(e.reset(0, &bad), Err(EnvError::BadOption(m)) if m.contains("layout")));
+}
