@@ -100,10 +100,20 @@ impl RemoteEnv {
         let Some((id, t)) = self.episode else { return Err(EnvError::NotRunning) };
         let deadline = self.conn.cfg.call_timeout;
         let req = Conn::request(pb::ExpertRequest { episode_id: id }, deadline);
-        let r = self
-            .conn
-            .call("env Expert", deadline, self.client.expert(req))
-            .map_err(|e| EnvError::Backend(format!("expert action at step {t} of remote episode {id}: {e}")))?;
+        let r = match self.conn.call("env Expert", deadline, self.client.expert(req)) {
+            Ok(r) => r,
+            Err(e) if e.is_transport() => {
+                self.episode = None;
+                self.redial = true;
+                return Err(EnvError::Backend(format!(
+                    "expert action at step {t} of remote episode {id} failed, the episode is lost (reset to start \
+                     another): {e}"
+                )));
+            }
+            Err(e) => {
+                return Err(EnvError::Backend(format!("expert action at step {t} of remote episode {id}: {e}")));
+            }
+        };
         if r.action.len() != self.spec.action_dim || r.action.iter().any(|v| !v.is_finite()) {
             return Err(EnvError::Backend(format!(
                 "expert action at step {t} has {} values (or a non-finite one), action_dim is {}",
