@@ -525,4 +525,9 @@ impl SimEnv for CableInsertion {
         let a = self.expert_clean();
         add_noise(a, self.cfg.expert_noise, &mut self.noise_rng)
     }
+
+    fn expert_action_pair(&mut self) -> (Vec<f32>, Vec<f32>) {
+        let a = self.expert_clean();
+        (a.to_vec(), add_noise(a, self.cfg.expert_noise, &mut self.noise_rng))
+    }
 }

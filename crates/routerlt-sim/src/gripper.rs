@@ -166,7 +166,10 @@ impl Gripper {
         let r = (Rotation::from_scaled_axis(drot) * anchor.rotation).normalize();
         self.start = w.pose(self.anchor);
         self.target = Pose::from_parts(t, r);
-        let open = self.p.max_half_open * (1.0 - a[6]) / 2.0;
+        // Binary gripper (a₆ > 0 closes, otherwise fully open), as LIBERO evaluations binarize the gripper action:
+        // with a proportional opening a policy's −0.8 instead of −1 narrows the 70 mm jaw to 63 mm, which no
+        // longer passes over a 62 mm item — a failure of the action's amplitude, not of the grasp's precision.
+        let open = if a[6] > 0.0 { 0.0 } else { self.p.max_half_open };
         let d = open + self.p.finger_thickness / 2.0;
         for j in self.joints {
             if let Some(joint) = w.phys.impulse_joints.get_mut(j, true) {

@@ -75,6 +75,15 @@ pub trait SimEnv: Env + Send {
     /// (saturated proportional control, so it chunks well) and adds white Gaussian noise of
     /// σ = [`SimConfig::expert_noise`] per component and step (seeded from the episode seed), then clamps.
     fn expert_action(&mut self) -> Vec<f32>;
+
+    /// DART-style demonstration step: `(label, executed)` — the expert's noise-free action as the label and the
+    /// noisy one to execute. Executing the noise makes the demonstrations visit perturbed states; labelling the
+    /// clean action shows the expert's correction from them instead of the noise. Envs whose expert has no
+    /// separate clean action return the noisy one twice.
+    fn expert_action_pair(&mut self) -> (Vec<f32>, Vec<f32>) {
+        let a = self.expert_action();
+        (a.clone(), a)
+    }
 }
 
 /// Build an embedded env by name (one of [`TASKS`]).

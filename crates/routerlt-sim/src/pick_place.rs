@@ -90,7 +90,7 @@ const LAYOUT_SEED: u64 = 0x11be_7000;
 /// The nominal layout of each task (index into the layout generator; `extra.layout_seed` overrides it). Chosen
 /// as LIBERO's scenes are designed: the first layout, per task, on which the scripted expert succeeds in ≥ 18 of 20
 /// perturbed init states (`cargo run --release -p routerlt-sim --example layout_scan`).
-const TASK_LAYOUTS: [u64; 10] = [0, 0, 1, 0, 0, 0, 0, 0, 0, 0];
+const TASK_LAYOUTS: [u64; 10] = [1, 0, 1, 0, 0, 0, 0, 0, 0, 0];
 /// Init-state perturbation of item positions around the task's layout (m, uniform per axis). LIBERO's init states
 /// move objects by a few centimetres: enough that a policy must look, little enough that reaching the item is
 /// the easy part and the 4–7 mm grasp is the hard one.
@@ -525,6 +525,11 @@ impl SimEnv for PickPlace {
     fn expert_action(&mut self) -> Vec<f32> {
         let a = self.expert_clean();
         add_noise(a, self.cfg.expert_noise, &mut self.noise_rng)
+    }
+
+    fn expert_action_pair(&mut self) -> (Vec<f32>, Vec<f32>) {
+        let a = self.expert_clean();
+        (a.to_vec(), add_noise(a, self.cfg.expert_noise, &mut self.noise_rng))
     }
 }
 
