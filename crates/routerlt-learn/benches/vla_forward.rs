@@ -9,7 +9,8 @@ use routerlt_core::{ActionChunk, Encoding, Generalist, Image, Observation};
 use routerlt_learn::encoder::{EncoderConfig, FrozenEncoder, RlTokenEncoder};
 use routerlt_learn::tokenizer::Tokenizer;
 use routerlt_learn::vla::{
-    ActionHead, EmbeddedGeneralist, Normalization, Profile, Vla, VlaConfig, VlaModel, profile_sizes,
+    ActionHead, EmbeddedGeneralist, Normalization, Profile, Vla, VlaConfig, VlaModel, profile_keypoints,
+    profile_sizes,
 };
 
 fn generalist(head: ActionHead) -> (EmbeddedGeneralist, Observation) {
@@ -19,6 +20,7 @@ fn generalist(head: ActionHead) -> (EmbeddedGeneralist, Observation) {
         cameras: vec!["agentview".into(), "wrist".into()],
         image_size,
         patch,
+        keypoints: profile_keypoints(Profile::Default),
         proprio_dim: 8,
         action_dim: 7,
         horizon: 50,

@@ -46,6 +46,7 @@ struct Opts {
     eval_seed_base: u64,
     debug: bool,
     lr: f64,
+    dart: bool,
 }
 
 fn parse() -> Result<Opts, String> {
@@ -68,6 +69,7 @@ fn parse() -> Result<Opts, String> {
         eval_seed_base: 1_000_000,
         debug: false,
         lr: 1e-3,
+        dart: false,
     };
     let args: Vec<String> = std::env::args().skip(1).collect();
     let mut i = 0;
@@ -100,6 +102,7 @@ fn parse() -> Result<Opts, String> {
             }
             "--eval-seed-base" => o.eval_seed_base = v.parse().map_err(|e| format!("--eval-seed-base: {e}"))?,
             "--debug" => o.debug = v == "true",
+            "--dart" => o.dart = v == "true",
             "--lr" => o.lr = v.parse().map_err(|e| format!("--lr: {e}"))?,
             "--encoder-steps" => o.encoder_steps = num(&v)?,
             "--image-only" => o.image_only = v == "true",
@@ -128,9 +131,14 @@ fn collect(o: &Opts, image_size: usize) -> Result<DemoSet, String> {
         let mut frames = Vec::new();
         let mut stages = StageFlags::default();
         loop {
-            let a = env.expert_action();
+            let (label, a) = if o.dart {
+                env.expert_action_pair()
+            } else {
+                let a = env.expert_action();
+                (a.clone(), a)
+            };
             let images = frames_of(&obs.images, &cams, image_size).map_err(|e| e.to_string())?;
-            frames.push(DemoFrame { images, state: obs.proprio.clone(), action: a.clone() });
+            frames.push(DemoFrame { images, state: obs.proprio.clone(), action: label });
             let st = env.step(&a).map_err(|e| e.to_string())?;
             stages = stages.union(st.info.stages);
             obs = st.observation;
@@ -273,6 +281,28 @@ fn train_rl_token(o: &Opts, vla: &Vla) -> Result<(), String> {
     Ok(())
 }
 
+/// RMSE per action dimension of the first proposed action against the demonstrated one, over up to 300 training
+/// frames: whether BC fits what the policy executes first (the chunk-averaged loss hides it).
+fn first_action_fit(vla: &Vla, demos: &DemoSet) {
+    let da = vla.cfg.action_dim;
+    let total = demos.num_frames();
+    let stride = (total / 300).max(1);
+    let mut se = vec![0f64; da];
+    let mut n = 0usize;
+    for i in (0..total).step_by(stride) {
+        let Some((e, t)) = demos.locate(i) else { continue };
+        let ep = &demos.episodes[e];
+        let f = &ep.frames[t];
+        let chunk = vla.decode(vla.prefix_tokens(&vla.prefix_input(&f.images, &ep.task, &f.state)), 0);
+        for c in 0..da {
+            se[c] += f64::from(chunk[c] - f.action[c]).powi(2);
+        }
+        n += 1;
+    }
+    let rmse: Vec<String> = se.iter().map(|s| format!("{:.3}", (s / n.max(1) as f64).sqrt())).collect();
+    eprintln!("first-action RMSE per dim on {n} training frames: [{}]", rmse.join(", "));
+}
+
 fn main() {
     let o = match parse() {
         Ok(o) => o,
@@ -302,6 +332,9 @@ fn main() {
                     t.samples_per_s,
                     t.curve.last().map(|p| p.train)
                 );
+                if o.debug {
+                    first_action_fit(&t.vla, &demos);
+                }
                 if let Some(dir) = &o.save {
                     t.vla.save(dir).map_err(|e| e.to_string())?;
                 }

@@ -448,7 +448,7 @@ mod tests {
 
     #[test]
     fn reconstruction_beats_the_mean_token_predictor() {
-        let (_, enc, _) = setup(false, 250);
+        let (_, enc, _) = setup(false, 500);
         assert!(
             enc.recon_mse < 0.8 * enc.mean_token_mse,
             "recon {} vs mean-token {}",

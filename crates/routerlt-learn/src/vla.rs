@@ -96,6 +96,8 @@ pub struct VlaConfig {
     pub image_size: usize,
     /// p: patch side (S must be a multiple of p).
     pub patch: usize,
+    /// K: spatial-softmax keypoint tokens per camera.
+    pub keypoints: usize,
     /// Dimension of q_t.
     pub proprio_dim: usize,
     /// d_a.
@@ -128,9 +130,14 @@ impl VlaConfig {
         (self.image_size / self.patch).pow(2)
     }
 
-    /// Image tokens over all cameras.
-    pub fn image_tokens(&self) -> usize {
+    /// Patch tokens over all cameras.
+    pub fn patch_tokens(&self) -> usize {
         self.cameras.len() * self.patches_per_camera()
+    }
+
+    /// Image tokens over all cameras: the patch tokens, then the keypoint tokens.
+    pub fn image_tokens(&self) -> usize {
+        self.cameras.len() * (self.patches_per_camera() + self.keypoints)
     }
 
     /// L, the prefix length: image tokens, language tokens, one state token.
@@ -161,6 +168,7 @@ impl VlaConfig {
         pos(self.prefix_layers, "prefix_layers")?;
         pos(self.expert_layers, "expert_layers")?;
         pos(self.max_lang_tokens, "max_lang_tokens")?;
+        pos(self.keypoints, "keypoints")?;
         if self.cameras.is_empty() {
             return Err("`cameras` must name at least one camera".into());
         }
@@ -200,6 +208,14 @@ pub enum Profile {
     Default,
 }
 
+/// Keypoint tokens per camera of a [`Profile`].
+pub fn profile_keypoints(p: Profile) -> usize {
+    match p {
+        Profile::Tiny => 4,
+        Profile::Default => 8,
+    }
+}
+
 /// Sizes of a [`Profile`]: (image_size, patch, d_model, n_heads, d_ff, prefix_layers, expert_layers).
 pub fn profile_sizes(p: Profile) -> (usize, usize, usize, usize, usize, usize, usize) {
     match p {
@@ -211,10 +227,24 @@ pub fn profile_sizes(p: Profile) -> (usize, usize, usize, usize, usize, usize, u
 /// The generalist's parameters (burn module).
 #[derive(Module, Debug)]
 pub struct VlaModel {
-    /// Shared patch stem: p²·3 → d.
+    /// Shared patch stem, first layer: p²·3 → d.
     pub patch_embed: Linear,
-    /// Position + camera embedding of the image tokens, [n_cam·(S/p)², d].
+    /// FiLM of the patch stem by the instruction: mean language embedding → (γ, β), 2·d.
+    pub patch_film: Linear,
+    /// Shared patch stem, second layer: d → d.
+    pub patch_out: Linear,
+    /// Position + camera embedding of the patch tokens, [n_cam·(S/p)², d].
     pub img_pos_emb: Param<Tensor<2>>,
+    /// Keypoint stem: per-pixel RGB → hidden (a 1×1 convolution).
+    pub kp_in: Linear,
+    /// FiLM of the keypoint stem's hidden layer by the instruction.
+    pub kp_film: Linear,
+    /// Hidden → one spatial-softmax logit map per keypoint.
+    pub kp_logits: Linear,
+    /// Expected (x, y) of a keypoint → d.
+    pub kp_embed: Linear,
+    /// Identity of each (camera, keypoint) token, [n_cam·K, d].
+    pub kp_cam_emb: Param<Tensor<2>>,
     /// Language token embedding (one-hot → d, no bias).
     pub lang_embed: Linear,
     /// Position embedding of the language tokens, [max_lang_tokens, d].
@@ -237,6 +267,27 @@ pub struct VlaModel {
     pub action_out: Linear,
 }
 
+/// Hidden width of the per-pixel keypoint stem.
+const KP_HIDDEN: usize = 32;
+
+/// Image-plane coordinates in [−1, 1] of every pixel in the patch order of [`PrefixInput::push`] (patch row, patch
+/// column, row inside, column inside), `[g²·p², 2]` as (x, y).
+fn pixel_coords(g: usize, p: usize) -> Vec<f32> {
+    let s = (g * p) as f32;
+    let mut out = Vec::with_capacity(g * g * p * p * 2);
+    for py in 0..g {
+        for px in 0..g {
+            for y in 0..p {
+                for x in 0..p {
+                    out.push(((px * p + x) as f32 + 0.5) / s * 2.0 - 1.0);
+                    out.push(((py * p + y) as f32 + 0.5) / s * 2.0 - 1.0);
+                }
+            }
+        }
+    }
+    out
+}
+
 /// Sinusoidal features of the flow time τ ∈ [0, 1] (width `d`).
 fn time_features(tau: &[f32], d: usize) -> Vec<f32> {
     let half = d / 2;
@@ -251,6 +302,47 @@ fn time_features(tau: &[f32], d: usize) -> Vec<f32> {
     out
 }
 
+/// Initial value of the image tokens' position + camera table, [n_cam·(S/p)², d]: the first half of the channels
+/// carries a fixed 2-D sine/cosine code of the patch's grid cell (x then y, d/8 frequencies kπ each), the second half
+/// a seeded per-camera code. Where the target item is drives the whole approach; with ViT's N(0, 0.02²) start the
+/// prefix sees no position at all until the table has grown, which a 2-core training budget cannot wait for.
+fn image_position_code(cfg: &VlaConfig, seed: u64) -> Vec<f32> {
+    let d = cfg.d_model;
+    let g = cfg.image_size / cfg.patch;
+    let freqs = (d / 8).max(1);
+    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0xca3e_7a00);
+    let mut out = Vec::with_capacity(cfg.patch_tokens() * d);
+    for _ in &cfg.cameras {
+        let cam: Vec<f32> =
+            (0..d - d / 2).map(|_| 0.5 * Distribution::<f32>::sample(&StandardNormal, &mut rng)).collect();
+        for py in 0..g {
+            for px in 0..g {
+                let mut row = vec![0.0f32; d];
+                for (axis, pos) in [(0, px), (1, py)] {
+                    let u = (pos as f32 + 0.5) / g as f32;
+                    for f in 0..freqs {
+                        let w = std::f32::consts::PI * (f + 1) as f32 * u;
+                        let base = axis * 2 * freqs + 2 * f;
+                        if base + 1 < d / 2 {
+                            row[base] = w.sin();
+                            row[base + 1] = w.cos();
+                        }
+                    }
+                }
+                row[d / 2..].copy_from_slice(&cam);
+                out.extend(row);
+            }
+        }
+    }
+    out
+}
+
+/// Weight of horizon step k in the behaviour-cloning loss, 1 / (1 + k/10): the first C_VLA actions are the ones a
+/// chunked policy executes open-loop, the tail is replanned before it runs.
+pub fn horizon_weight(k: usize) -> f32 {
+    1.0 / (1.0 + k as f32 / 10.0)
+}
+
 impl VlaModel {
     /// Fresh parameters for `cfg`, seeded.
     pub fn new(cfg: &VlaConfig, seed: u64, device: &Device) -> Self {
@@ -258,7 +350,14 @@ impl VlaModel {
         let z = |shape: [usize; 2]| Param::from_tensor(Tensor::<2>::zeros(shape, device));
         let m = Self {
             patch_embed: LinearConfig::new(cfg.patch_dim(), d).init(device),
-            img_pos_emb: z([cfg.image_tokens(), d]),
+            patch_film: LinearConfig::new(d, 2 * d).init(device),
+            patch_out: LinearConfig::new(d, d).init(device),
+            img_pos_emb: z([cfg.patch_tokens(), d]),
+            kp_in: LinearConfig::new(3, KP_HIDDEN).init(device),
+            kp_film: LinearConfig::new(d, 2 * KP_HIDDEN).init(device),
+            kp_logits: LinearConfig::new(KP_HIDDEN, cfg.keypoints).init(device),
+            kp_embed: LinearConfig::new(2, d).init(device),
+            kp_cam_emb: z([cfg.cameras.len() * cfg.keypoints, d]),
             lang_embed: LinearConfig::new(cfg.vocab_size, d).with_bias(false).init(device),
             lang_pos_emb: z([cfg.max_lang_tokens, d]),
             state_embed: LinearConfig::new(cfg.proprio_dim, d).init(device),
@@ -276,18 +375,68 @@ impl VlaModel {
                 .init(device),
             action_out: LinearConfig::new(d, cfg.action_dim).init(device),
         };
-        seeded_init(m, seed)
+        let mut m = seeded_init(m, seed);
+        m.img_pos_emb = Param::from_tensor(Tensor::<2>::from_data(
+            TensorData::new(image_position_code(cfg, seed), [cfg.patch_tokens(), d]),
+            device,
+        ));
+        m
     }
 
     /// The prefix pass: `patches` [B, n_img, p²·3] (normalized pixels), `lang` [B, L_ℓ, V] one-hot, `state`
     /// [B, q] normalized → prefix tokens [B, L, d].
+    ///
+    /// The patch stem is a two-layer MLP whose hidden layer is FiLM-modulated by the instruction (RT-1's
+    /// language-conditioned image tokenizer): "is this patch the named item" becomes a per-patch feature, so the
+    /// prefix transformer only has to find and read out *where* it is. With a purely linear stem the 2-core
+    /// training budget never fitted the approach of 100 demonstrations (first-action RMSE 0.2 on x/y).
     pub fn prefix(&self, patches: Tensor<3>, lang: Tensor<3>, state: Tensor<2>) -> Tensor<3> {
-        let img = self.patch_embed.forward(patches) + self.img_pos_emb.val().unsqueeze::<3>();
-        let lang = self.lang_embed.forward(lang) + self.lang_pos_emb.val().unsqueeze::<3>();
+        let words = self.lang_embed.forward(lang);
+        let lang_mean = words.clone().mean_dim(1); // [B, 1, d]
+        let patches_kp = patches.clone();
+        let mut film = self.patch_film.forward(lang_mean.clone()).chunk(2, 2); // 2 × [B, 1, d]
+        let beta = film.pop().unwrap_or_else(|| unreachable!("chunk(2) of an even width"));
+        let gamma = film.pop().unwrap_or_else(|| unreachable!("chunk(2) of an even width"));
+        let h = self.patch_embed.forward(patches);
+        let h = burn::tensor::activation::gelu(h.clone() + h * gamma + beta);
+        let img = self.patch_out.forward(h) + self.img_pos_emb.val().unsqueeze::<3>();
+        let kp = self.keypoint_tokens(patches_kp, &lang_mean);
+        let lang = words + self.lang_pos_emb.val().unsqueeze::<3>();
         let st = self.state_embed.forward(state).unsqueeze_dim::<3>(1);
-        let x = Tensor::cat(vec![img, lang, st], 1);
+        let x = Tensor::cat(vec![img, kp, lang, st], 1);
         let x = self.prefix_tf.forward(TransformerEncoderInput::new(x));
         self.prefix_norm.forward(x)
+    }
+
+    /// Spatial-softmax keypoint tokens (deep visuomotor policies' keypoint layer): a language-FiLMed per-pixel
+    /// MLP scores every pixel, a softmax over each camera's pixels turns each score map into an expected (x, y),
+    /// and each point becomes one token. Patch tokens place an item to within a patch (a quarter of the view at
+    /// S = 32); the expectation is sub-pixel, which is what reaching a 3 cm pre-grasp window from the agent view
+    /// needs.
+    fn keypoint_tokens(&self, patches: Tensor<3>, lang_mean: &Tensor<3>) -> Tensor<3> {
+        let [b, n_patch, pd] = patches.dims();
+        let n_tok = self.kp_cam_emb.dims()[0];
+        let k = self.kp_logits.weight.dims()[1];
+        // Shapes are fixed by the config (validated at construction and load): K ≥ 1, one row per camera·K.
+        let n_cam = (n_tok / k).max(1);
+        let p = ((pd / 3) as f64).sqrt().round() as usize;
+        let g = ((n_patch / n_cam) as f64).sqrt().round() as usize;
+        let npx = g * g * p * p;
+        let device = patches.device();
+        let pix = patches.reshape([b, n_cam, npx, 3]);
+        let mut film = self.kp_film.forward(lang_mean.clone()).unsqueeze_dim::<4>(1).chunk(2, 3); // [B,1,1,m]
+        let beta = film.pop().unwrap_or_else(|| unreachable!("chunk(2) of an even width"));
+        let gamma = film.pop().unwrap_or_else(|| unreachable!("chunk(2) of an even width"));
+        let h = self.kp_in.forward(pix);
+        let h = burn::tensor::activation::gelu(h.clone() + h * gamma + beta);
+        let w = burn::tensor::activation::softmax(self.kp_logits.forward(h), 2); // [B, n_cam, npx, K]
+        let coords = Tensor::<2>::from_data(TensorData::new(pixel_coords(g, p), [npx, 2]), &device);
+        let cx = coords.clone().narrow(1, 0, 1).reshape([1, 1, npx, 1]);
+        let cy = coords.narrow(1, 1, 1).reshape([1, 1, npx, 1]);
+        let ex = (w.clone() * cx).sum_dim(2).swap_dims(2, 3); // [B, n_cam, K, 1]
+        let ey = (w * cy).sum_dim(2).swap_dims(2, 3);
+        let xy = Tensor::cat(vec![ex, ey], 3).reshape([b, n_cam * k, 2]);
+        self.kp_embed.forward(xy) + self.kp_cam_emb.val().unsqueeze::<3>()
     }
 
     /// The action expert: prefix tokens [B, L, d], x_τ [B, H, d_a] (zeros for regression), τ-features [B, d] →
@@ -350,7 +499,7 @@ impl PrefixInput {
         let b = self.batch;
         (
             Tensor::from_data(
-                TensorData::new(self.patches.clone(), [b, cfg.image_tokens(), cfg.patch_dim()]),
+                TensorData::new(self.patches.clone(), [b, cfg.patch_tokens(), cfg.patch_dim()]),
                 device,
             ),
             Tensor::from_data(TensorData::new(self.lang.clone(), [b, cfg.max_lang_tokens, cfg.vocab_size]), device),
@@ -413,7 +562,8 @@ fn make_batch(
         input.push(cfg, &f.images, &tok.encode(&ep.task), &f.state);
         for k in 0..h {
             // Past the episode end the chunk repeats the last action with mask 0 (LeRobot's action_is_pad).
-            let (j, m) = if t + k < ep.frames.len() { (t + k, 1.0) } else { (ep.frames.len() - 1, 0.0) };
+            let (j, m) =
+                if t + k < ep.frames.len() { (t + k, horizon_weight(k)) } else { (ep.frames.len() - 1, 0.0) };
             let a = &ep.frames[j].action;
             actions.extend(a.iter().zip(&n.action_mean).zip(&n.action_std).map(|((a, m), s)| (a - m) / s));
             mask.push(m);
@@ -422,7 +572,8 @@ fn make_batch(
     (input, actions, mask)
 }
 
-/// Loss of one batch: masked MSE of the regression chunk or of the flow velocity.
+/// Loss of one batch: masked, horizon-weighted MSE of the regression chunk or of the flow velocity (`mask`
+/// holds [`horizon_weight`] for real steps and 0 past the episode end).
 fn batch_loss(
     model: &VlaModel,
     cfg: &VlaConfig,
@@ -668,6 +819,7 @@ pub fn config_for(
         cameras: demos.cameras.clone(),
         image_size,
         patch,
+        keypoints: profile_keypoints(profile),
         proprio_dim: demos.proprio_dim,
         action_dim: demos.action_dim,
         horizon,
@@ -728,6 +880,32 @@ pub(crate) mod tests {
         assert!(last < 0.5 * first.max(1.0), "loss {first} → {last}");
         let l = eval_loss(&t.vla.model, &t.vla.cfg, &t.vla.tokenizer, &demos, 0);
         assert!(l < 0.6, "train-set loss {l}");
+    }
+
+    #[test]
+    fn pixel_coordinates_follow_the_patch_order_of_push() {
+        // g = 2 patches of p = 2 pixels per side: S = 4, pixel centres at ±0.25, ±0.75.
+        let c = pixel_coords(2, 2);
+        assert_eq!(c.len(), 16 * 2);
+        assert_eq!((c[0], c[1]), (-0.75, -0.75)); // patch (0, 0), pixel (0, 0)
+        assert_eq!((c[2], c[3]), (-0.25, -0.75)); // patch (0, 0), pixel (0, 1)
+        assert_eq!((c[8], c[9]), (0.25, -0.75)); // patch (0, 1), pixel (0, 0)
+        assert_eq!((c[30], c[31]), (0.75, 0.75)); // patch (1, 1), pixel (1, 1)
+    }
+
+    #[test]
+    fn position_code_tells_every_patch_and_camera_apart() {
+        let (t, _) = tiny_vla(ActionHead::Regression, 1, 3);
+        let cfg = &t.vla.cfg;
+        let code = image_position_code(cfg, 0);
+        let rows: Vec<&[f32]> = code.chunks(cfg.d_model).collect();
+        assert_eq!(rows.len(), cfg.patch_tokens());
+        for i in 0..rows.len() {
+            for j in i + 1..rows.len() {
+                assert!(rows[i] != rows[j], "patch tokens {i} and {j} share a code");
+            }
+        }
+        assert!((0..40).all(|k| horizon_weight(k + 1) < horizon_weight(k)) && horizon_weight(0) == 1.0);
     }
 
     #[test]

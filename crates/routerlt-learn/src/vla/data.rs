@@ -161,8 +161,9 @@ impl DemoSet {
         None
     }
 
-    /// Per-dimension mean and std of states and actions over every frame (std floored at 1e-3 so a constant
-    /// component does not blow up normalization).
+    /// Per-dimension mean and std of states and actions over every frame. The std is floored at 1e-2: a component
+    /// that is constant up to solver jitter (the palm-tilt correction of the manipulation experts, ~1e-4) would
+    /// otherwise be scaled up into unit-variance noise that the loss spends its capacity on.
     pub fn stats(&self) -> (Vec<f32>, Vec<f32>, Vec<f32>, Vec<f32>) {
         fn ms(rows: Vec<&[f32]>, d: usize) -> (Vec<f32>, Vec<f32>) {
             let n = rows.len().max(1) as f64;
@@ -179,7 +180,7 @@ impl DemoSet {
                     *a += (f64::from(v) - mu).powi(2);
                 }
             }
-            (m.iter().map(|&v| v as f32).collect(), s.iter().map(|&v| ((v / n).sqrt() as f32).max(1e-3)).collect())
+            (m.iter().map(|&v| v as f32).collect(), s.iter().map(|&v| ((v / n).sqrt() as f32).max(1e-2)).collect())
         }
         let frames = || self.episodes.iter().flat_map(|e| e.frames.iter());
         let (sm, ss) = ms(frames().map(|f| f.state.as_slice()).collect(), self.proprio_dim);
