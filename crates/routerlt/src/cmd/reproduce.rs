@@ -38,6 +38,8 @@ pub struct Profile {
     pub encoder_steps: usize,
     /// Online episodes per specialist.
     pub specialist_episodes: usize,
+    /// Online critic-update budget per specialist (the phase specialists and the full-trajectory ablation alike).
+    pub specialist_max_updates: u64,
     /// Routing-label episodes.
     pub routing_episodes: usize,
     /// Router epochs.
@@ -64,6 +66,7 @@ impl Profile {
             vla_steps: None,
             encoder_steps: 2000,
             specialist_episodes: 200,
+            specialist_max_updates: 10_000,
             routing_episodes: 60,
             router_epochs: 100,
             eval_episodes: 60,
@@ -508,6 +511,7 @@ fn specialist_args(
         checkpoint_every: 1_000,
         full_trajectory,
         lambda_delta,
+        max_updates: prof.specialist_max_updates,
         resume: false,
         seed,
     }

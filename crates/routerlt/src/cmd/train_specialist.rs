@@ -79,6 +79,11 @@ pub struct Args {
     /// λ_Δ, weight of the temporal-smoothness penalty L_Δ (the paper: 25 for the cable pickup π_1, else 0).
     #[arg(long, default_value_t = 0.0)]
     pub lambda_delta: f32,
+    /// Budget of online critic updates (0 = unlimited): past it the remaining episodes still run and are recorded
+    /// but update nothing. Gives the phase specialist and the full-trajectory ablation the same compute (the
+    /// ablation owns ~15× more steps per episode, so at a fixed UTD it would get ~15× more updates).
+    #[arg(long, default_value_t = 0)]
+    pub max_updates: u64,
     /// Continue from the last checkpoint in RUN/specialist-<phase>.train/.
     #[arg(long)]
     pub resume: bool,
@@ -320,8 +325,11 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         ckpt(&learner, &offline, &online, &mut progress, &rng)?;
         last_ckpt = progress.updates;
     }
-    let plan = UpdatePlan { utd: args.utd, offline_fraction: args.offline_fraction, min_online: 1 };
+    let online_start = progress.updates.min(u64::from(args.offline_updates));
     while progress.online_done < args.episodes {
+        let spent = progress.updates.saturating_sub(online_start);
+        let utd = if args.max_updates > 0 && spent >= args.max_updates { 0 } else { args.utd };
+        let plan = UpdatePlan { utd, offline_fraction: args.offline_fraction, min_online: 1 };
         let out = run_phase_episode(
             env.as_mut() as &mut dyn Env,
             &mut rt,
