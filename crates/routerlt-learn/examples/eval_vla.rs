@@ -206,8 +206,16 @@ fn evaluate(o: &Opts, vla: &Vla, k: usize) -> Result<(), String> {
                 let chunk = vla.decode(p, o.seed ^ obs.t);
                 prefix_us += tc.elapsed().as_secs_f64() * 1e6;
                 calls += 1;
-                if o.debug && i == 0 && obs.t < 30 {
-                    eprintln!("t={} proposal[0] {:?} expert {:?}", obs.t, &chunk[..da], env.expert_action());
+                if o.debug && i < 2 && obs.t < 200 {
+                    let r = |v: &[f32]| v.iter().map(|x| format!("{x:+.2}")).collect::<Vec<_>>().join(" ");
+                    eprintln!(
+                        "ep {i} t={:3} phase {:?} tcp [{}] proposal[0] [{}] expert [{}]",
+                        obs.t,
+                        info.privileged_phase,
+                        r(&obs.proprio[..3]),
+                        r(&chunk[..da]),
+                        r(&env.expert_action())
+                    );
                 }
                 queue = chunk[..k * da].to_vec();
                 qi = 0;

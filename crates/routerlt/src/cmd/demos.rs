@@ -63,6 +63,10 @@ pub struct Args {
     /// Hide the progress bar.
     #[arg(long)]
     pub quiet: bool,
+    /// DART demonstrations: execute the noisy expert action but record the expert's noise-free action as
+    /// `action`, so the dataset shows corrections from perturbed states rather than the noise itself.
+    #[arg(long)]
+    pub dart: bool,
 }
 
 /// The command line of `routerlt demos`: the embedded-benchmark arguments plus the bridge's.
@@ -139,10 +143,19 @@ impl Source {
         }
     }
 
-    fn expert_action(&mut self) -> Result<Vec<f32>, EnvError> {
+    /// `(label, executed)`: with `dart` the embedded expert's clean action labels the frame while its noisy one
+    /// is executed; otherwise both are the (noisy) expert action. A remote expert has no clean/noisy split.
+    fn expert_action(&mut self, dart: bool) -> Result<(Vec<f32>, Vec<f32>), EnvError> {
         match self {
-            Self::Sim(e) => Ok(e.expert_action()),
-            Self::Remote(e) => e.expert_action(),
+            Self::Sim(e) if dart => Ok(e.expert_action_pair()),
+            Self::Sim(e) => {
+                let a = e.expert_action();
+                Ok((a.clone(), a))
+            }
+            Self::Remote(e) => {
+                let a = e.expert_action()?;
+                Ok((a.clone(), a))
+            }
         }
     }
 }
@@ -195,14 +208,16 @@ pub fn collect_from(a: &Args, remote: &RemoteArgs) -> anyhow::Result<Collected> 
             source.env().reset(seed, &opts).with_context(|| format!("reset of episode {e} (seed {seed})"))?;
         let mut success = false;
         loop {
-            let mut action = source.expert_action().with_context(|| format!("episode {e} step {}", obs.t))?;
+            let (mut label, mut action) =
+                source.expert_action(a.dart).with_context(|| format!("episode {e} step {}", obs.t))?;
+            spec.clamp_action(&mut label);
             spec.clamp_action(&mut action);
             let step = source.env().step(&action).with_context(|| format!("episode {e} step {}", obs.t))?;
             let capped = remote.max_steps > 0 && obs.t + 1 >= remote.max_steps;
             let done = step.terminated || step.truncated || capped;
             writer.add_frame(&FrameRecord {
                 observation: &obs,
-                action: &action,
+                action: &label,
                 reward: step.reward,
                 done,
                 privileged_phase: info.privileged_phase,
@@ -262,6 +277,7 @@ mod tests {
             item: None,
             protocol: None,
             quiet: true,
+            dart: false,
         }
     }
 

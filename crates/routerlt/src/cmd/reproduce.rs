@@ -25,8 +25,10 @@ pub struct Profile {
     pub name: String,
     /// Expert demonstrations for BC.
     pub demo_episodes: usize,
-    /// σ of the uniform demonstration noise on pick-place.
+    /// σ of the Gaussian demonstration noise on pick-place.
     pub demo_noise: f32,
+    /// DART demonstrations (noisy execution, clean labels).
+    pub dart: bool,
     /// σ on cable-insertion: the 1 mm port tolerates far less white action noise (σ 0.05 already fails every
     /// expert episode), so the demonstrations there are cleaner.
     pub cable_demo_noise: f32,
@@ -40,6 +42,12 @@ pub struct Profile {
     pub specialist_episodes: usize,
     /// Online critic-update budget per specialist (the phase specialists and the full-trajectory ablation alike).
     pub specialist_max_updates: u64,
+    /// Offline critic updates per specialist before online fine-tuning.
+    pub specialist_offline_updates: u32,
+    /// Hidden width of the specialists' actor and critics.
+    pub specialist_hidden: usize,
+    /// Specialist mini-batch size.
+    pub specialist_batch: usize,
     /// Routing-label episodes.
     pub routing_episodes: usize,
     /// Router epochs.
@@ -60,13 +68,17 @@ impl Profile {
         let base = Profile {
             name: name.into(),
             demo_episodes: 100,
-            demo_noise: 0.1,
+            demo_noise: 0.15,
+            dart: true,
             cable_demo_noise: 0.01,
             vla_profile: "default".into(),
             vla_steps: None,
             encoder_steps: 2000,
             specialist_episodes: 200,
             specialist_max_updates: 10_000,
+            specialist_offline_updates: 2_000,
+            specialist_hidden: 256,
+            specialist_batch: 256,
             routing_episodes: 60,
             router_epochs: 100,
             eval_episodes: 60,
@@ -78,20 +90,26 @@ impl Profile {
             "default" => base,
             // ≤ 5 minutes on 2 cores after the build: the small generalist, short RL, one seed.
             "demo" => Profile {
-                demo_episodes: 30,
-                vla_profile: "tiny".into(),
-                vla_steps: Some(800),
-                encoder_steps: 200,
-                specialist_episodes: 10,
-                routing_episodes: 12,
+                demo_episodes: 60,
+                vla_steps: Some(1000),
+                encoder_steps: 300,
+                specialist_episodes: 20,
+                specialist_max_updates: 1_500,
+                specialist_offline_updates: 300,
+                specialist_hidden: 128,
+                specialist_batch: 128,
+                routing_episodes: 16,
                 router_epochs: 40,
-                eval_episodes: 15,
+                eval_episodes: 20,
                 image_only: false,
                 full_trajectory: false,
                 ..base
             },
             "tiny" => Profile {
                 demo_episodes: 4,
+                specialist_offline_updates: 20,
+                specialist_hidden: 32,
+                specialist_batch: 32,
                 vla_profile: "tiny".into(),
                 vla_steps: Some(30),
                 encoder_steps: 30,
@@ -499,15 +517,15 @@ fn specialist_args(
         run: root.to_path_buf(),
         episodes: prof.specialist_episodes as u32,
         warmup_episodes: (prof.specialist_episodes as u32 / 10).max(1),
-        offline_updates: if prof.name == "tiny" { 20 } else { 2_000 },
+        offline_updates: prof.specialist_offline_updates,
         utd: 5,
         offline_fraction: 0.5,
         chunk: proto.c_spec,
         anchor_stride: 2,
         c_vla: proto.c_vla,
         delta_r: proto.delta_r,
-        hidden: if prof.name == "tiny" { 32 } else { 256 },
-        batch: if prof.name == "tiny" { 32 } else { 256 },
+        hidden: prof.specialist_hidden,
+        batch: prof.specialist_batch,
         checkpoint_every: 1_000,
         full_trajectory,
         lambda_delta,
@@ -531,6 +549,7 @@ fn collect_demos(task: &str, prof: &Profile, noise: f32, seed: u64, out: &Path) 
         item: None,
         protocol: None,
         quiet: false,
+        dart: prof.dart,
     };
     let c = super::demos::collect(&a)?;
     if c.successes == 0 {
