@@ -36,6 +36,8 @@ pub struct Profile {
     pub vla_profile: String,
     /// Generalist gradient steps (None: the profile's default).
     pub vla_steps: Option<usize>,
+    /// Generalist peak learning rate.
+    pub vla_lr: f64,
     /// Encoder gradient steps.
     pub encoder_steps: usize,
     /// Online episodes per specialist.
@@ -72,7 +74,10 @@ impl Profile {
             dart: true,
             cable_demo_noise: 0.01,
             vla_profile: "default".into(),
-            vla_steps: None,
+            // 6000 steps at lr 2e-3 doubled held-out success over 3000 at 1e-3 (VLA@5 22/60 vs 14/60); it takes
+            // ≈ 13 min on 2 cores, over the 8 min, until training gets faster.
+            vla_steps: Some(6000),
+            vla_lr: 2e-3,
             encoder_steps: 2000,
             specialist_episodes: 200,
             specialist_max_updates: 10_000,
@@ -92,6 +97,7 @@ impl Profile {
             "demo" => Profile {
                 demo_episodes: 60,
                 vla_steps: Some(1000),
+                vla_lr: 1e-3,
                 encoder_steps: 300,
                 specialist_episodes: 20,
                 specialist_max_updates: 1_500,
@@ -383,7 +389,7 @@ fn train_seed(
         horizon: 50,
         steps: prof.vla_steps,
         batch_size: 32,
-        lr: 1e-3,
+        lr: prof.vla_lr,
         seed: stage_seed(seed, 2),
         val_episodes: 0,
         max_episodes: None,
