@@ -288,6 +288,15 @@ fn pixel_coords(g: usize, p: usize) -> Vec<f32> {
     out
 }
 
+/// GELU(h + γ ⊙ h + β) with (γ, β) the two halves of `film`'s last axis (FiLM around the identity, so an
+/// untrained conditioner leaves the stem a plain MLP). `film` broadcasts over `h`'s middle axes.
+fn film_gelu<const D: usize>(h: Tensor<D>, film: Tensor<D>) -> Tensor<D> {
+    let mut halves = film.chunk(2, D - 1);
+    let beta = halves.pop().unwrap_or_else(|| unreachable!("chunk(2) of an even width"));
+    let gamma = halves.pop().unwrap_or_else(|| unreachable!("chunk(2) of an even width"));
+    burn::tensor::activation::gelu(h.clone() + h * gamma + beta)
+}
+
 /// Sinusoidal features of the flow time τ ∈ [0, 1] (width `d`).
 fn time_features(tau: &[f32], d: usize) -> Vec<f32> {
     let half = d / 2;
@@ -388,17 +397,13 @@ impl VlaModel {
     ///
     /// The patch stem is a two-layer MLP whose hidden layer is FiLM-modulated by the instruction (RT-1's
     /// language-conditioned image tokenizer): "is this patch the named item" becomes a per-patch feature, so the
-    /// prefix transformer only has to find and read out *where* it is. With a purely linear stem the 2-core
-    /// training budget never fitted the approach of 100 demonstrations (first-action RMSE 0.2 on x/y).
+    /// prefix transformer only has to find and read out *where* it is. Measured (BENCHMARKS.md, issue-5 table) it
+    /// is neutral on its own: first-action RMSE on x/y stayed ≈ 0.2 with and without it at 100 demonstrations.
     pub fn prefix(&self, patches: Tensor<3>, lang: Tensor<3>, state: Tensor<2>) -> Tensor<3> {
         let words = self.lang_embed.forward(lang);
         let lang_mean = words.clone().mean_dim(1); // [B, 1, d]
         let patches_kp = patches.clone();
-        let mut film = self.patch_film.forward(lang_mean.clone()).chunk(2, 2); // 2 × [B, 1, d]
-        let beta = film.pop().unwrap_or_else(|| unreachable!("chunk(2) of an even width"));
-        let gamma = film.pop().unwrap_or_else(|| unreachable!("chunk(2) of an even width"));
-        let h = self.patch_embed.forward(patches);
-        let h = burn::tensor::activation::gelu(h.clone() + h * gamma + beta);
+        let h = film_gelu(self.patch_embed.forward(patches), self.patch_film.forward(lang_mean.clone()));
         let img = self.patch_out.forward(h) + self.img_pos_emb.val().unsqueeze::<3>();
         let kp = self.keypoint_tokens(patches_kp, &lang_mean);
         let lang = words + self.lang_pos_emb.val().unsqueeze::<3>();
@@ -412,7 +417,8 @@ impl VlaModel {
     /// MLP scores every pixel, a softmax over each camera's pixels turns each score map into an expected (x, y),
     /// and each point becomes one token. Patch tokens place an item to within a patch (a quarter of the view at
     /// S = 32); the expectation is sub-pixel, which is what reaching a 3 cm pre-grasp window from the agent view
-    /// needs.
+    /// needs. Alone it did not move held-out success on random layouts (1/60 either way, BENCHMARKS.md); it is kept
+    /// as the localization path the later task and data changes were measured with.
     fn keypoint_tokens(&self, patches: Tensor<3>, lang_mean: &Tensor<3>) -> Tensor<3> {
         let [b, n_patch, pd] = patches.dims();
         let n_tok = self.kp_cam_emb.dims()[0];
@@ -424,11 +430,7 @@ impl VlaModel {
         let npx = g * g * p * p;
         let device = patches.device();
         let pix = patches.reshape([b, n_cam, npx, 3]);
-        let mut film = self.kp_film.forward(lang_mean.clone()).unsqueeze_dim::<4>(1).chunk(2, 3); // [B,1,1,m]
-        let beta = film.pop().unwrap_or_else(|| unreachable!("chunk(2) of an even width"));
-        let gamma = film.pop().unwrap_or_else(|| unreachable!("chunk(2) of an even width"));
-        let h = self.kp_in.forward(pix);
-        let h = burn::tensor::activation::gelu(h.clone() + h * gamma + beta);
+        let h = film_gelu(self.kp_in.forward(pix), self.kp_film.forward(lang_mean.clone()).unsqueeze_dim::<4>(1));
         let w = burn::tensor::activation::softmax(self.kp_logits.forward(h), 2); // [B, n_cam, npx, K]
         let coords = Tensor::<2>::from_data(TensorData::new(pixel_coords(g, p), [npx, 2]), &device);
         let cx = coords.clone().narrow(1, 0, 1).reshape([1, 1, npx, 1]);
