@@ -232,8 +232,10 @@ impl PickPlace {
             Some(v) => v.parse::<u64>().map_err(|e| EnvError::BadOption(format!("layout_seed {v:?}: {e}")))?,
             None => TASK_LAYOUTS[target],
         };
+        // A random layout gets its own stream: a clone of `rng` would replay the layout's draws as the gripper's
+        // start pose below.
         let mut lay = if random_layout {
-            rng.clone()
+            ChaCha8Rng::seed_from_u64(seed ^ 0x7a4d_0e1a_4017)
         } else {
             ChaCha8Rng::seed_from_u64(LAYOUT_SEED + 1000 * target as u64 + layout)
         };
