@@ -188,6 +188,8 @@ fn evaluate(o: &Opts, vla: &Vla, k: usize) -> Result<(), String> {
     let mut inserted = 0;
     let mut steps_total = 0u64;
     let mut fail_phase: BTreeMap<String, usize> = BTreeMap::new();
+    // Closest horizontal TCP–target approach (cm) of each failed episode, from pick-place's `info.state`.
+    let mut fail_closest: Vec<f64> = Vec::new();
     let mut prefix_us = 0f64;
     let mut calls = 0u64;
     let t0 = Instant::now();
@@ -195,6 +197,8 @@ fn evaluate(o: &Opts, vla: &Vla, k: usize) -> Result<(), String> {
         let (mut obs, mut info) =
             env.reset(o.eval_seed_base + i as u64, &ResetOptions::default()).map_err(|e| e.to_string())?;
         let mut stages = info.stages;
+        let mut closest = f64::INFINITY;
+        let mut furthest = info.privileged_phase;
         let mut queue: Vec<f32> = Vec::new();
         let mut qi = 0;
         loop {
@@ -227,6 +231,10 @@ fn evaluate(o: &Opts, vla: &Vla, k: usize) -> Result<(), String> {
             stages = stages.union(st.info.stages);
             obs = st.observation;
             info = st.info;
+            furthest = furthest.max(info.privileged_phase);
+            if let Some(x) = info.state.as_deref().filter(|x| x.len() >= 7) {
+                closest = closest.min(((x[0] - x[4]).powi(2) + (x[1] - x[5]).powi(2)).sqrt() * 100.0);
+            }
             if st.terminated || st.truncated {
                 break;
             }
@@ -236,12 +244,22 @@ fn evaluate(o: &Opts, vla: &Vla, k: usize) -> Result<(), String> {
         fixture += usize::from(stages.at_fixture);
         inserted += usize::from(stages.inserted);
         if !stages.success {
-            let name = info
-                .privileged_phase
-                .and_then(|p| spec.phase_names.get(p as usize).cloned())
-                .unwrap_or_else(|| "none".into());
+            // A failure happens in the furthest phase reached (the report's `failures_by_phase`).
+            let name =
+                furthest.and_then(|p| spec.phase_names.get(p as usize).cloned()).unwrap_or_else(|| "none".into());
             *fail_phase.entry(name).or_default() += 1;
+            if closest.is_finite() {
+                fail_closest.push(closest);
+            }
         }
+    }
+    if !fail_closest.is_empty() {
+        let bins = [(0.0, 1.0), (1.0, 3.0), (3.0, 6.0), (6.0, 10.0), (10.0, f64::INFINITY)];
+        let counts: Vec<String> = bins
+            .iter()
+            .map(|&(a, b)| format!("[{a},{b}) cm: {}", fail_closest.iter().filter(|&&c| c >= a && c < b).count()))
+            .collect();
+        println!("failed episodes, closest horizontal TCP–target approach: {}", counts.join(", "));
     }
     let n = o.episodes.max(1) as f64;
     println!(

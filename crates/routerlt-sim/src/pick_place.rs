@@ -352,7 +352,22 @@ impl PickPlace {
 
     fn info(&self, clamped: bool) -> StepInfo {
         let (stages, phase, _) = self.flags_and_phase();
-        StepInfo { privileged_phase: Some(phase), stages, state: None, action_clamped: clamped }
+        StepInfo {
+            privileged_phase: Some(phase),
+            stages,
+            state: Some(self.target_state()),
+            action_clamped: clamped,
+        }
+    }
+
+    /// `info.state`: the target item's position (m) and yaw (rad), then the TCP position — what an analysis of
+    /// *where* a policy missed needs (closest approach, lateral grasp error), never an input of a policy.
+    fn target_state(&self) -> Vec<f64> {
+        let s = self.scene.as_ref().expect("scene built by reset");
+        let p = s.world.pose(s.items[0].1);
+        let tcp = s.gripper.tcp(&s.world).translation;
+        let t = p.translation;
+        [t.x, t.y, t.z, yaw_of(p.rotation), tcp.x, tcp.y, tcp.z].iter().map(|&v| f64::from(v)).collect()
     }
 
     fn observation(&mut self) -> Observation {
@@ -518,7 +533,12 @@ impl Env for PickPlace {
             reward: if stages.success { 1.0 } else { 0.0 },
             terminated,
             truncated,
-            info: StepInfo { privileged_phase: Some(phase), stages, state: None, action_clamped: clamped },
+            info: StepInfo {
+                privileged_phase: Some(phase),
+                stages,
+                state: Some(self.target_state()),
+                action_clamped: clamped,
+            },
         })
     }
 }

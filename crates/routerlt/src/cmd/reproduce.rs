@@ -626,6 +626,8 @@ fn write_markdown_section(md: &mut String, per: &Report, protocol: Option<&str>,
     } else {
         md.push_str(&report::table2_markdown(&per.methods));
     }
+    let _ = writeln!(md, "\n### Where failures happen\n");
+    md.push_str(&report::failures_markdown(&per.methods));
     for sk in &per.skipped {
         let _ = writeln!(md, "\n**Not evaluated: {} (seed {})** — {}", sk.method, sk.seed, sk.reason);
     }

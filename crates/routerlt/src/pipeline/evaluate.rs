@@ -40,6 +40,9 @@ pub struct EpisodeRecord {
     pub labels: Vec<ControllerId>,
     /// Privileged phase name at the last step.
     pub final_phase: Option<String>,
+    /// The furthest privileged phase reached (phases are ordered): where a failed episode failed. An arm that
+    /// reached the item, missed the grasp and rose again ends in "approach" but failed in "pickup".
+    pub furthest_phase: Option<String>,
 }
 
 /// All episodes of one method.
@@ -73,6 +76,7 @@ pub fn evaluate(
             selector: comps.selector.as_mut(),
         };
         let mut rec = EpisodeRecord { seed, ..Default::default() };
+        let mut furthest: Option<u32> = None;
         let mut ep_trace = EpisodeTrace::default();
         let summary = run_episode(env, &mut rt, &mut ctl, seed, opts, &mut |ctx| {
             let phase = ctx.info.privileged_phase;
@@ -80,6 +84,10 @@ pub fn evaluate(
             rec.labels.push(phase.map_or(ControllerId::GENERALIST, |p| spec.controller_of_phase(p)));
             let name = phase.and_then(|p| spec.phase_names.get(p as usize).cloned());
             rec.final_phase.clone_from(&name);
+            if phase.is_some_and(|p| furthest.is_none_or(|f| p > f)) {
+                furthest = phase;
+                rec.furthest_phase.clone_from(&name);
+            }
             ep_trace.push(TraceRecord::new(
                 i as u64,
                 ctx.output,
@@ -177,11 +185,20 @@ pub fn stage_names(task: &str) -> Vec<(&'static str, StageFlag)> {
     }
 }
 
-/// Histogram of the privileged phase in which failed episodes ended.
+/// Histogram of the phase in which failed episodes failed: the furthest privileged phase each reached.
 pub fn failure_phases(episodes: &[EpisodeRecord]) -> BTreeMap<String, u64> {
+    phase_histogram(episodes, |e| &e.furthest_phase)
+}
+
+/// Histogram of the privileged phase in which failed episodes ended (the last step's phase).
+pub fn final_phases(episodes: &[EpisodeRecord]) -> BTreeMap<String, u64> {
+    phase_histogram(episodes, |e| &e.final_phase)
+}
+
+fn phase_histogram(episodes: &[EpisodeRecord], f: fn(&EpisodeRecord) -> &Option<String>) -> BTreeMap<String, u64> {
     let mut h = BTreeMap::new();
     for e in episodes.iter().filter(|e| !e.stages.success) {
-        *h.entry(e.final_phase.clone().unwrap_or_else(|| "none".into())).or_insert(0) += 1;
+        *h.entry(f(e).clone().unwrap_or_else(|| "none".into())).or_insert(0) += 1;
     }
     h
 }

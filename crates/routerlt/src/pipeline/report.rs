@@ -1,7 +1,7 @@
 //! `report.json` (DESIGN §5: raw counts first, everything else derivable) and `report.md` (tables beside the
 //! paper's numbers, clearly labelled as the paper's).
 
-use super::evaluate::{MethodEval, SpecialistRouting, failure_phases, routing_analysis, stage_names};
+use super::evaluate::{MethodEval, SpecialistRouting, failure_phases, final_phases, routing_analysis, stage_names};
 use routerlt_core::ProvenanceReport;
 use routerlt_core::metrics::{self, MeanStd};
 use serde::{Deserialize, Serialize};
@@ -31,8 +31,11 @@ pub struct MethodReport {
     pub routing: Vec<SpecialistRouting>,
     /// Provenance audit of the method's traces.
     pub provenance: ProvenanceSummary,
-    /// Failed episodes by the privileged phase they ended in.
+    /// Failed episodes by the phase they failed in: the furthest privileged phase each reached.
     pub failures_by_phase: BTreeMap<String, u64>,
+    /// Failed episodes by the privileged phase of their last step.
+    #[serde(default)]
+    pub failures_by_final_phase: BTreeMap<String, u64>,
     /// Episode reset seeds, in evaluation order (identical across methods).
     pub episode_seeds: Vec<u64>,
     /// Mean switches per episode.
@@ -116,6 +119,7 @@ pub fn method_report(
         routing: routing_analysis(eps, critical_phases, tolerance),
         provenance: (&eval.provenance).into(),
         failures_by_phase: failure_phases(eps),
+        failures_by_final_phase: final_phases(eps),
         episode_seeds: eps.iter().map(|e| e.seed).collect(),
         switches_per_episode: if n == 0 {
             0.0
@@ -224,6 +228,37 @@ pub fn table2_markdown(reports: &[MethodReport]) -> String {
     s
 }
 
+/// Where the failures happen: failed episodes per method (summed over seeds) by the furthest privileged phase they
+/// reached — the issue-5 premise is that most VLA failures are pickup failures.
+pub fn failures_markdown(reports: &[MethodReport]) -> String {
+    let mut s = String::new();
+    let _ =
+        writeln!(s, "| Method | failed episodes | by the furthest phase reached | by the phase of the last step |");
+    let _ = writeln!(s, "|---|---|---|---|");
+    let fmt = |h: &BTreeMap<String, u64>| {
+        if h.is_empty() {
+            "–".to_string()
+        } else {
+            h.iter().map(|(k, n)| format!("{k} {n}")).collect::<Vec<_>>().join(", ")
+        }
+    };
+    for m in method_names(reports) {
+        let label = m.parse::<super::method::Method>().map(|x| x.label()).unwrap_or_else(|_| m.clone());
+        let (mut furthest, mut last, mut failed) = (BTreeMap::new(), BTreeMap::new(), 0u64);
+        for r in reports.iter().filter(|r| r.method == m) {
+            failed += r.episodes.saturating_sub(r.successes);
+            for (k, n) in &r.failures_by_phase {
+                *furthest.entry(k.clone()).or_insert(0) += n;
+            }
+            for (k, n) in &r.failures_by_final_phase {
+                *last.entry(k.clone()).or_insert(0) += n;
+            }
+        }
+        let _ = writeln!(s, "| {label} | {failed} | {} | {} |", fmt(&furthest), fmt(&last));
+    }
+    s
+}
+
 /// The cable-insertion table with Wilson intervals (ours beside the paper's).
 pub fn cable_markdown(reports: &[MethodReport]) -> String {
     let mut s = String::new();
@@ -320,7 +355,26 @@ mod tests {
         assert!((r.rates["successes_per_1000"] - 1000.0 / 700.0).abs() < 1e-12);
         assert_eq!(r.routing[0].never_completed, 1);
         assert_eq!(r.failures_by_phase.values().sum::<u64>(), 2);
-        let md = table2_markdown(&[r]);
+        let md = table2_markdown(&[r.clone()]);
         assert!(md.contains("VLA@10") && md.contains("33.33"));
+        assert!(failures_markdown(&[r]).contains("| VLA@10 | 2 |"));
+    }
+
+    #[test]
+    fn a_missed_grasp_that_rises_again_is_a_pickup_failure() {
+        let ep = |furthest: &str, last: &str| EpisodeRecord {
+            steps: 300,
+            furthest_phase: Some(furthest.into()),
+            final_phase: Some(last.into()),
+            ..Default::default()
+        };
+        let eval = MethodEval {
+            episodes: vec![ep("pickup", "approach"), ep("approach", "approach"), ep("transport", "pickup")],
+            ..Default::default()
+        };
+        let r = method_report("pick-place", "vla@10", 0, &["pickup".into()], &eval, 2);
+        let h = |v: &[(&str, u64)]| v.iter().map(|(k, n)| (k.to_string(), *n)).collect::<BTreeMap<_, _>>();
+        assert_eq!(r.failures_by_phase, h(&[("approach", 1), ("pickup", 1), ("transport", 1)]));
+        assert_eq!(r.failures_by_final_phase, h(&[("approach", 2), ("pickup", 1)]));
     }
 }
