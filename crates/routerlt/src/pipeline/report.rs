@@ -355,7 +355,7 @@ mod tests {
         assert!((r.rates["successes_per_1000"] - 1000.0 / 700.0).abs() < 1e-12);
         assert_eq!(r.routing[0].never_completed, 1);
         assert_eq!(r.failures_by_phase.values().sum::<u64>(), 2);
-        let md = table2_markdown(&[r.clone()]);
+        let md = table2_markdown(std::slice::from_ref(&r));
         assert!(md.contains("VLA@10") && md.contains("33.33"));
         assert!(failures_markdown(&[r]).contains("| VLA@10 | 2 |"));
     }
