@@ -93,12 +93,13 @@ impl Profile {
         };
         Some(match name {
             "default" => base,
-            // ≤ 5 minutes on 2 cores after the build: the small generalist, short RL, one seed.
+            // ≤ 5 minutes on 2 cores after the build: the small generalist, short RL, one seed. With 300 encoder
+            // steps it took 321 s on an idle machine (encoder 64 s); 150 steps buy back the overrun.
             "demo" => Profile {
                 demo_episodes: 60,
                 vla_steps: Some(1000),
                 vla_lr: 1e-3,
-                encoder_steps: 300,
+                encoder_steps: 150,
                 specialist_episodes: 20,
                 specialist_max_updates: 1_500,
                 specialist_offline_updates: 300,
