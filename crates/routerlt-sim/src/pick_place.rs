@@ -364,7 +364,7 @@ impl PickPlace {
     /// *where* a policy missed needs (closest approach, lateral grasp error), never an input of a policy.
     fn target_state(&self) -> Vec<f64> {
         let s = self.scene.as_ref().expect("scene built by reset");
-        let p = s.world.pose(s.items[0].1);
+        let p = self.target_pose().expect("scene built by reset");
         let tcp = s.gripper.tcp(&s.world).translation;
         let t = p.translation;
         [t.x, t.y, t.z, yaw_of(p.rotation), tcp.x, tcp.y, tcp.z].iter().map(|&v| f64::from(v)).collect()

@@ -266,6 +266,25 @@ fn entry_states_start_in_their_phase() {
 /// LIBERO-style init states: one nominal layout per task, perturbed by at most the jitter per episode; another
 /// task is another layout; `layout=random` is not tied to the task; unknown layouts are refused.
 #[test]
+fn pick_place_state_is_the_target_pose_then_the_tcp() {
+    let mut e = PickPlace::new(&no_render());
+    let (obs, info) = e.reset(3, &ResetOptions::default()).unwrap();
+    let check = |state: &Option<Vec<f64>>, e: &PickPlace, tcp: &[f32]| {
+        let x = state.as_ref().expect("pick-place exposes its state");
+        let p = e.target_pose().unwrap().translation;
+        assert_eq!(x.len(), 7);
+        assert_eq!(&x[..3], &[f64::from(p.x), f64::from(p.y), f64::from(p.z)]);
+        for (a, b) in x[4..].iter().zip(tcp) {
+            assert!((a - f64::from(*b)).abs() < 1e-6, "TCP {a} vs proprio {b}");
+        }
+    };
+    check(&info.state, &e, &obs.proprio[..3]);
+    let a = e.expert_action();
+    let s = e.step(&a).unwrap();
+    check(&s.info.state, &e, &s.observation.proprio[..3]);
+}
+
+#[test]
 fn pick_place_layouts_are_per_task_and_init_states_only_perturb_them() {
     let mut e = PickPlace::new(&no_render());
     let target_xy = |e: &mut PickPlace, seed: u64, item: &str, layout: Option<&str>| {
