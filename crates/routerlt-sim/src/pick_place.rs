@@ -352,6 +352,10 @@ impl PickPlace {
 
     fn info(&self, clamped: bool) -> StepInfo {
         let (stages, phase, _) = self.flags_and_phase();
+        self.step_info(stages, phase, clamped)
+    }
+
+    fn step_info(&self, stages: StageFlags, phase: u32, clamped: bool) -> StepInfo {
         StepInfo {
             privileged_phase: Some(phase),
             stages,
@@ -533,12 +537,7 @@ impl Env for PickPlace {
             reward: if stages.success { 1.0 } else { 0.0 },
             terminated,
             truncated,
-            info: StepInfo {
-                privileged_phase: Some(phase),
-                stages,
-                state: Some(self.target_state()),
-                action_clamped: clamped,
-            },
+            info: self.step_info(stages, phase, clamped),
         })
     }
 }

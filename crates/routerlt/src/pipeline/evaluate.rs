@@ -84,10 +84,7 @@ pub fn evaluate(
             rec.labels.push(phase.map_or(ControllerId::GENERALIST, |p| spec.controller_of_phase(p)));
             let name = phase.and_then(|p| spec.phase_names.get(p as usize).cloned());
             rec.final_phase.clone_from(&name);
-            if phase.is_some_and(|p| furthest.is_none_or(|f| p > f)) {
-                furthest = phase;
-                rec.furthest_phase.clone_from(&name);
-            }
+            furthest = furthest.max(phase);
             ep_trace.push(TraceRecord::new(
                 i as u64,
                 ctx.output,
@@ -99,6 +96,7 @@ pub fn evaluate(
             ));
             true
         })?;
+        rec.furthest_phase = furthest.and_then(|p| spec.phase_names.get(p as usize).cloned());
         rec.steps = summary.steps;
         rec.stages = summary.stages;
         rec.switches = summary.switches;
