@@ -19,8 +19,8 @@ use routerlt_core::{ResetOptions, StageFlags};
 use routerlt_learn::encoder::{EncoderConfig, EncoderTrainConfig, FrozenEncoder, prefix_cache, train_encoder};
 use routerlt_learn::tokenizer::Tokenizer;
 use routerlt_learn::vla::{
-    ActionHead, DemoEpisode, DemoFrame, DemoSet, Profile, Vla, VlaTrainConfig, config_for, frames_of,
-    profile_sizes, train_vla,
+    ActionHead, DemoEpisode, DemoFrame, DemoSet, Profile, Vla, VlaTrainConfig, config_for, dagger_rollout,
+    frames_of, profile_sizes, train_vla, train_vla_from,
 };
 use routerlt_sim::{SimConfig, make_env};
 use std::collections::BTreeMap;
@@ -47,6 +47,11 @@ struct Opts {
     debug: bool,
     lr: f64,
     dart: bool,
+    priv_state: bool,
+    /// (S, p) overriding the profile's.
+    image: Option<(usize, usize)>,
+    /// DAgger: rounds, episodes per round, fine-tuning steps per round.
+    dagger: (usize, usize, usize),
 }
 
 fn parse() -> Result<Opts, String> {
@@ -70,6 +75,9 @@ fn parse() -> Result<Opts, String> {
         debug: false,
         lr: 1e-3,
         dart: false,
+        priv_state: false,
+        image: None,
+        dagger: (0, 100, 3000),
     };
     let args: Vec<String> = std::env::args().skip(1).collect();
     let mut i = 0;
@@ -103,6 +111,14 @@ fn parse() -> Result<Opts, String> {
             "--eval-seed-base" => o.eval_seed_base = v.parse().map_err(|e| format!("--eval-seed-base: {e}"))?,
             "--debug" => o.debug = v == "true",
             "--dart" => o.dart = v == "true",
+            "--priv-state" => o.priv_state = v == "true",
+            "--dagger-rounds" => o.dagger.0 = num(&v)?,
+            "--dagger-episodes" => o.dagger.1 = num(&v)?,
+            "--dagger-steps" => o.dagger.2 = num(&v)?,
+            "--image" => {
+                let (a, b) = v.split_once('/').ok_or("--image S/p")?;
+                o.image = Some((num(a)?, num(b)?));
+            }
             "--lr" => o.lr = v.parse().map_err(|e| format!("--lr: {e}"))?,
             "--encoder-steps" => o.encoder_steps = num(&v)?,
             "--image-only" => o.image_only = v == "true",
@@ -112,7 +128,21 @@ fn parse() -> Result<Opts, String> {
         }
         i += 2;
     }
+    if o.priv_state && o.dagger.0 > 0 {
+        return Err("--priv-state is a perception diagnostic; DAgger rollouts use the plain q_t".into());
+    }
     Ok(o)
+}
+
+/// q_t as the policy sees it: with `--priv-state true` (a diagnostic, never a benchmark row) pick-place's target
+/// x/y from `info.state` are appended, so perception is bypassed and only control is learned.
+fn policy_state(o: &Opts, proprio: &[f32], info: &routerlt_core::StepInfo) -> Vec<f32> {
+    let mut q = proprio.to_vec();
+    if o.priv_state {
+        let x = info.state.as_deref().unwrap_or(&[]);
+        q.extend([x.first().copied().unwrap_or(0.0) as f32, x.get(1).copied().unwrap_or(0.0) as f32]);
+    }
+    q
 }
 
 fn collect(o: &Opts, image_size: usize) -> Result<DemoSet, String> {
@@ -120,12 +150,13 @@ fn collect(o: &Opts, image_size: usize) -> Result<DemoSet, String> {
     let mut env = make_env(&o.task, &cfg).map_err(|e| e.to_string())?;
     let spec = env.spec().clone();
     let cams: Vec<String> = spec.cameras.iter().map(|c| c.name.clone()).collect();
-    let mut set = DemoSet::new(cams.clone(), image_size, spec.proprio_dim, spec.action_dim);
+    let q_dim = spec.proprio_dim + if o.priv_state { 2 } else { 0 };
+    let mut set = DemoSet::new(cams.clone(), image_size, q_dim, spec.action_dim);
     let (mut ok, mut tried) = (0, 0);
     let t0 = Instant::now();
     let mut seed = 0u64;
     while ok < o.demos && tried < o.demos * 3 {
-        let (mut obs, _) = env.reset(seed, &ResetOptions::default()).map_err(|e| e.to_string())?;
+        let (mut obs, mut info) = env.reset(seed, &ResetOptions::default()).map_err(|e| e.to_string())?;
         seed += 1;
         tried += 1;
         let mut frames = Vec::new();
@@ -138,10 +169,11 @@ fn collect(o: &Opts, image_size: usize) -> Result<DemoSet, String> {
                 (a.clone(), a)
             };
             let images = frames_of(&obs.images, &cams, image_size).map_err(|e| e.to_string())?;
-            frames.push(DemoFrame { images, state: obs.proprio.clone(), action: label });
+            frames.push(DemoFrame { images, state: policy_state(o, &obs.proprio, &info), action: label });
             let st = env.step(&a).map_err(|e| e.to_string())?;
             stages = stages.union(st.info.stages);
             obs = st.observation;
+            info = st.info;
             if st.terminated || st.truncated {
                 break;
             }
@@ -177,6 +209,22 @@ fn collect(o: &Opts, image_size: usize) -> Result<DemoSet, String> {
     Ok(set)
 }
 
+/// One DAgger round: the generalist drives (VLA@10, on seeds no demo or evaluation uses) and the noise-free
+/// expert labels every visited state; every episode joins the training set, failed ones included.
+fn collect_dagger(o: &Opts, vla: &Vla, set: &mut DemoSet, round: usize) -> Result<usize, String> {
+    let mut env = make_env(&o.task, &SimConfig::default()).map_err(|e| e.to_string())?;
+    let (mut added, mut succ) = (0, 0);
+    for i in 0..o.dagger.1 {
+        let seed = 2_000_000 + (round * 10_000 + i) as u64;
+        let r = dagger_rollout(vla, env.as_mut(), |e| e.expert_action(), seed, 200, 10)?;
+        succ += usize::from(r.success);
+        added += r.episode.frames.len();
+        set.push(r.episode).map_err(|e| e.to_string())?;
+    }
+    eprintln!("dagger round {round}: the generalist succeeded in {succ}/{} of its own rollouts", o.dagger.1);
+    Ok(added)
+}
+
 fn evaluate(o: &Opts, vla: &Vla, k: usize) -> Result<(), String> {
     let mut env = make_env(&o.task, &SimConfig::default()).map_err(|e| e.to_string())?;
     let spec = env.spec().clone();
@@ -206,7 +254,8 @@ fn evaluate(o: &Opts, vla: &Vla, k: usize) -> Result<(), String> {
                 let frames =
                     frames_of(&obs.images, &vla.cfg.cameras, vla.cfg.image_size).map_err(|e| e.to_string())?;
                 let tc = Instant::now();
-                let p = vla.prefix_tokens(&vla.prefix_input(&frames, &obs.instruction, &obs.proprio));
+                let q = policy_state(o, &obs.proprio, &info);
+                let p = vla.prefix_tokens(&vla.prefix_input(&frames, &obs.instruction, &q));
                 let chunk = vla.decode(p, o.seed ^ obs.t);
                 prefix_us += tc.elapsed().as_secs_f64() * 1e6;
                 calls += 1;
@@ -341,9 +390,12 @@ fn main() {
         let vla = match &o.vla {
             Some(dir) => Vla::load(dir).map_err(|e| e.to_string())?,
             None => {
-                let demos = collect(&o, profile_sizes(o.profile).0)?;
+                let sizes = profile_sizes(o.profile);
+                let (s, p) = o.image.unwrap_or((sizes.0, sizes.1));
+                let mut demos = collect(&o, s)?;
                 let tok = Tokenizer::build(demos.tasks(), None);
-                let cfg = config_for(&demos, &tok, o.profile, o.head, 50);
+                let mut cfg = config_for(&demos, &tok, o.profile, o.head, 50);
+                (cfg.image_size, cfg.patch) = (s, p);
                 let tc = VlaTrainConfig { steps: o.train_steps, batch_size: o.batch, lr: o.lr, seed: o.seed };
                 let t0 = Instant::now();
                 let every = (o.train_steps / 10).max(1);
@@ -358,6 +410,31 @@ fn main() {
                     t.samples_per_s,
                     t.curve.last().map(|p| p.train)
                 );
+                let mut t = t;
+                for round in 0..o.dagger.0 {
+                    let td = Instant::now();
+                    let added = collect_dagger(&o, &t.vla, &mut demos, round)?;
+                    let tc2 = VlaTrainConfig { steps: o.dagger.2, seed: o.seed + 1 + round as u64, ..tc.clone() };
+                    let every = (tc2.steps / 5).max(1);
+                    t = train_vla_from(
+                        t.vla.cfg.clone(),
+                        t.vla.tokenizer.clone(),
+                        Some(&t.vla.model),
+                        &demos,
+                        None,
+                        &tc2,
+                        |s, l| {
+                            if s % every == 0 || s == 1 {
+                                eprintln!("dagger {round} step {s}: loss {l:.4}");
+                            }
+                        },
+                    )?;
+                    eprintln!(
+                        "dagger round {round}: {added} frames added ({} in all), {:.1} s",
+                        demos.num_frames(),
+                        td.elapsed().as_secs_f64()
+                    );
+                }
                 if o.debug {
                     first_action_fit(&t.vla, &demos);
                 }

@@ -30,10 +30,12 @@
 //! `RUN/vla/` holds `config.json` ([`VlaConfig`], including the state/action normalization statistics),
 //! `model.safetensors` and `tokenizer.json` (see [`crate::checkpoint`]).
 
+mod dagger;
 mod data;
 mod generalist;
 mod init;
 
+pub use dagger::{DaggerRollout, dagger_rollout};
 pub use data::{DemoEpisode, DemoError, DemoFrame, DemoSet, frames_of, resize_rgb};
 pub use generalist::{EmbeddedGeneralist, GeneralistError};
 pub use init::seeded_init;
@@ -634,6 +636,20 @@ pub fn train_vla(
     demos: &DemoSet,
     val: Option<&DemoSet>,
     tc: &VlaTrainConfig,
+    progress: impl FnMut(usize, f32),
+) -> Result<TrainedVla, String> {
+    train_vla_from(arch, tokenizer, None, demos, val, tc, progress)
+}
+
+/// [`train_vla`] continuing from `init`'s weights (a fresh optimizer and learning-rate schedule): the DAgger
+/// rounds of stage 1 fine-tune the previous round's generalist on the aggregated data.
+pub fn train_vla_from(
+    arch: VlaConfig,
+    tokenizer: Tokenizer,
+    init: Option<&VlaModel>,
+    demos: &DemoSet,
+    val: Option<&DemoSet>,
+    tc: &VlaTrainConfig,
     mut progress: impl FnMut(usize, f32),
 ) -> Result<TrainedVla, String> {
     arch.validate()?;
@@ -650,6 +666,9 @@ pub fn train_vla(
     }
     let device = Device::flex().autodiff();
     let mut model = VlaModel::new(&arch, tc.seed, &device);
+    if let Some(init) = init {
+        model = model.load_record(init.clone().into_record());
+    }
     let mut optim =
         AdamConfig::new().with_grad_clipping(Some(burn::grad_clipping::GradientClippingConfig::Norm(1.0))).init();
     let mut rng = ChaCha8Rng::seed_from_u64(tc.seed ^ 0x5eed_0001);

@@ -292,6 +292,11 @@ impl CableInsertion {
         if !held && matches!(self.mode, Mode::Lift | Mode::Transport | Mode::Lower | Mode::AlignPort) {
             self.mode = Mode::Approach;
         }
+        // Labelling another policy's states (DAgger): a connector pinched while the expert still thinks it is
+        // approaching was grasped by that policy, so the expert carries on from the lift.
+        if matches!(self.mode, Mode::Approach | Mode::Align | Mode::Descend) && g.pinches(w, s.housing) {
+            self.mode = Mode::Lift;
+        }
         // Palm yaw that turns the plug square onto the port's (mod 90°).
         let plug_to_port = nearest_mod(0.0, conn_yaw, std::f32::consts::FRAC_PI_2) - conn_yaw;
         let port_yaw = palm_yaw + plug_to_port;

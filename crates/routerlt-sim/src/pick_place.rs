@@ -410,6 +410,12 @@ impl PickPlace {
         if lost {
             self.mode = Mode::Approach;
         }
+        // Labelling another policy's states (DAgger): an item pinched while the expert still thinks it is
+        // approaching was grasped by that policy, so the expert carries on from the lift.
+        if matches!(self.mode, Mode::Approach | Mode::Descend) && g.pinches(w, c) && held {
+            self.grasp_offset = rel;
+            self.mode = Mode::Lift;
+        }
         let (a, next) = match self.mode {
             Mode::Approach => {
                 // Climb first when low, so the fingers never sweep through other items.

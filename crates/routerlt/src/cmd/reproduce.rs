@@ -38,6 +38,12 @@ pub struct Profile {
     pub vla_steps: Option<usize>,
     /// Generalist peak learning rate.
     pub vla_lr: f64,
+    /// DAgger rounds after behaviour cloning (pick-place; 0: plain BC).
+    pub vla_dagger_rounds: usize,
+    /// Expert-labelled generalist rollouts per DAgger round.
+    pub vla_dagger_episodes: usize,
+    /// Fine-tuning steps per DAgger round.
+    pub vla_dagger_steps: usize,
     /// Encoder gradient steps.
     pub encoder_steps: usize,
     /// Online episodes per specialist.
@@ -78,6 +84,9 @@ impl Profile {
             // ≈ 13 min on 2 cores, over the 8 min, until training gets faster.
             vla_steps: Some(6000),
             vla_lr: 2e-3,
+            vla_dagger_rounds: 0,
+            vla_dagger_episodes: 100,
+            vla_dagger_steps: 3000,
             encoder_steps: 2000,
             specialist_episodes: 200,
             specialist_max_updates: 10_000,
@@ -394,6 +403,11 @@ fn train_seed(
         seed: stage_seed(seed, 2),
         val_episodes: 0,
         max_episodes: None,
+        dagger_rounds: prof.vla_dagger_rounds,
+        dagger_episodes: prof.vla_dagger_episodes,
+        dagger_steps: Some(prof.vla_dagger_steps),
+        task: Some(args.task.clone()),
+        c_vla: 10,
     };
     let key = format!("{vla_args:?}");
     st.run("vla", &(key, &dcfg), |_| train_vla::run(vla_args))?;

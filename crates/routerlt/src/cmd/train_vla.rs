@@ -3,14 +3,19 @@
 //! Reads a LeRobotDataset v3.0 directory of demonstrations, builds the word tokenizer from its tasks, fits the
 //! normalization statistics, trains the SmolVLA-shaped generalist and writes `OUT/{config.json,
 //! model.safetensors, tokenizer.json}` atomically, then `OUT/loss.{csv,svg}` and `OUT/train_report.json`
-//! (samples/s, wall time, final losses).
+//! (samples/s, wall time, final losses). With `--dagger-rounds R` the trained generalist is then rolled out on the
+//! embedded `--task`, the scripted expert labels what it visits, and it is fine-tuned on the aggregate, R times
+//! (see [`dagger`]).
 
+pub mod dagger;
 pub mod plot;
 
 use anyhow::Context;
 use indicatif::{ProgressBar, ProgressStyle};
 use routerlt_learn::tokenizer::Tokenizer;
-use routerlt_learn::vla::{ActionHead, DemoSet, Profile, VlaTrainConfig, config_for, profile_sizes, train_vla};
+use routerlt_learn::vla::{
+    ActionHead, DemoSet, LossPoint, Profile, VlaTrainConfig, config_for, profile_sizes, train_vla, train_vla_from,
+};
 use std::path::PathBuf;
 use std::time::Instant;
 
@@ -68,6 +73,21 @@ pub struct Args {
     /// Use only the first N episodes of the dataset.
     #[arg(long)]
     pub max_episodes: Option<usize>,
+    /// DAgger rounds after behaviour cloning (0: plain BC). Needs `--task`.
+    #[arg(long, default_value_t = 0)]
+    pub dagger_rounds: usize,
+    /// Generalist rollouts labelled by the expert per DAgger round.
+    #[arg(long, default_value_t = 100)]
+    pub dagger_episodes: usize,
+    /// Fine-tuning steps per DAgger round (default: `--steps`).
+    #[arg(long)]
+    pub dagger_steps: Option<usize>,
+    /// Embedded task of the DAgger rollouts (pick-place | cable-insertion).
+    #[arg(long)]
+    pub task: Option<String>,
+    /// Actions of each proposal the DAgger rollouts execute (C_VLA).
+    #[arg(long, default_value_t = 10)]
+    pub c_vla: usize,
 }
 
 /// Run the command.
@@ -84,9 +104,25 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         Head::Flow => ActionHead::Flow { steps: 10 },
     };
     let steps = args.steps.unwrap_or(if profile == Profile::Tiny { 60 } else { 3000 });
-    if steps == 0 {
-        crate::usage_bail!("--steps must be ≥ 1");
+    let dagger_steps = args.dagger_steps.unwrap_or(steps);
+    if steps == 0 || dagger_steps == 0 {
+        crate::usage_bail!("--steps and --dagger-steps must be ≥ 1");
     }
+    let dagger = match (args.dagger_rounds, &args.task) {
+        (0, _) => None,
+        (_, None) => crate::usage_bail!("--dagger-rounds needs --task (the embedded env the rollouts run on)"),
+        (_, Some(task)) if args.dagger_episodes == 0 || args.c_vla == 0 => {
+            crate::usage_bail!("--dagger-episodes and --c-vla must be ≥ 1 (task {task})")
+        }
+        (_, Some(task)) => Some(dagger::DaggerConfig {
+            task: task.clone(),
+            episodes: args.dagger_episodes,
+            max_steps: 200,
+            c_vla: args.c_vla,
+            image_size: 64,
+            seed_base: 2_000_000_000 + args.seed * 1_000_000,
+        }),
+    };
     let image_size = profile_sizes(profile).0;
     let t0 = Instant::now();
     let bar = ProgressBar::new(0).with_style(
@@ -118,13 +154,53 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     bar.set_length(steps as u64);
     bar.set_position(0);
     let t1 = Instant::now();
-    let trained = train_vla(cfg, tokenizer, &demos, val.as_ref(), &tc, |s, l| {
+    let progress = |s: usize, l: f32| {
         bar.set_position(s as u64);
-        if s % 10 == 0 {
+        if s.is_multiple_of(10) {
             bar.set_message(format!("loss {l:.4}"));
         }
-    })
-    .map_err(|e| anyhow::anyhow!("training the generalist: {e}"))?;
+    };
+    let mut trained = train_vla(cfg, tokenizer, &demos, val.as_ref(), &tc, progress)
+        .map_err(|e| anyhow::anyhow!("training the generalist: {e}"))?;
+    let mut curve = trained.curve.clone();
+    let mut rounds = Vec::new();
+    let mut samples_per_s = vec![trained.samples_per_s];
+    for round in 0..dagger.as_ref().map_or(0, |_| args.dagger_rounds) {
+        let Some(dc) = dagger.as_ref() else { break };
+        bar.set_message(format!("dagger {round}"));
+        let stats = dagger::collect_round(&trained.vla, dc, round, &mut demos, &bar)?;
+        bar.set_message(format!("tune {round}"));
+        bar.set_length(dagger_steps as u64);
+        bar.set_position(0);
+        let tc_r =
+            VlaTrainConfig { steps: dagger_steps, seed: args.seed.wrapping_add(1 + round as u64), ..tc.clone() };
+        let v = &trained.vla;
+        let next = train_vla_from(
+            v.cfg.clone(),
+            v.tokenizer.clone(),
+            Some(&v.model),
+            &demos,
+            val.as_ref(),
+            &tc_r,
+            progress,
+        )
+        .map_err(|e| anyhow::anyhow!("fine-tuning the generalist (DAgger round {round}): {e}"))?;
+        let offset = curve.last().map_or(0, |p| p.step);
+        curve.extend(next.curve.iter().map(|p| LossPoint { step: p.step + offset, ..*p }));
+        samples_per_s.push(next.samples_per_s);
+        bar.println(format!(
+            "DAgger round {round}: the generalist completed {}/{} of its rollouts; {} labelled frames added ({} in all)",
+            stats.successes,
+            stats.episodes,
+            stats.frames,
+            demos.num_frames()
+        ));
+        rounds.push(stats);
+        trained = next;
+    }
+    trained.curve = curve;
+    trained.samples_per_s = samples_per_s.iter().sum::<f64>() / samples_per_s.len() as f64;
+    let steps = steps + rounds.len() * dagger_steps;
     let train_s = t1.elapsed().as_secs_f64();
     bar.finish_and_clear();
     trained.vla.save(&args.out).with_context(|| format!("writing {}", args.out.display()))?;
@@ -154,6 +230,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         "load_wall_s": load_s,
         "final_train_loss": last.map(|p| p.train),
         "final_val_loss": last.and_then(|p| p.val),
+        "dagger": dagger.as_ref().map(|d| serde_json::json!({ "config": d, "rounds": rounds })),
     });
     routerlt_data::write_atomic(
         args.out.join("train_report.json"),
