@@ -47,6 +47,14 @@ impl Schedule {
         }
     }
 
+    /// The same schedule with every value multiplied by `k` (the CLI's `--lambda-q-scale`).
+    pub fn scaled(self, k: f32) -> Self {
+        match self {
+            Self::Constant { value } => Self::Constant { value: value * k },
+            Self::Linear { from, to, start, end } => Self::Linear { from: from * k, to: to * k, start, end },
+        }
+    }
+
     fn validate(&self, name: &str) -> Result<(), ConfigError> {
         match *self {
             Self::Constant { value } if !value.is_finite() => {
@@ -254,6 +262,9 @@ mod tests {
 
     #[test]
     fn zero_length_ramp_is_a_step() {
+        let lin = Schedule::Linear { from: 2.0, to: 4.0, start: 10, end: 20 };
+        assert_eq!(lin.scaled(0.5).at(15), 1.5);
+        assert_eq!(Schedule::Constant { value: 3.0 }.scaled(0.0).at(7), 0.0);
         let s = Schedule::Linear { from: 1.0, to: 0.0, start: 5, end: 5 };
         assert_eq!(s.at(5), 1.0);
         assert_eq!(s.at(6), 0.0);

@@ -446,7 +446,7 @@ fn train_seed(
         for (k, phase) in critical.iter().enumerate() {
             // λ_Δ: 25 for the cable pickup specialist π_1, 0 elsewhere (paper §V).
             let lambda_delta = if args.task.starts_with("cable") && k == 0 { 25.0 } else { 0.0 };
-            let a = specialist_args(
+            let mut a = specialist_args(
                 args,
                 prof,
                 proto,
@@ -456,6 +456,11 @@ fn train_seed(
                 lambda_delta,
                 stage_seed(seed, 4 + k as u64),
             );
+            // The cable generalist reaches the fixture in few full episodes (7 % in the default run), which left
+            // π_2 with 310 owned steps in 200 episodes: it practises from the standardized insertion entry instead.
+            if args.task.starts_with("cable") && phase == "insertion" {
+                a.entry_state = Some(phase.clone());
+            }
             let key = format!("{a:?}");
             st.run(&format!("{tag}specialist-{phase}"), &key, |_| train_specialist::run(a))?;
         }
@@ -550,6 +555,9 @@ fn specialist_args(
         checkpoint_every: 1_000,
         full_trajectory,
         lambda_delta,
+        lambda_q_scale: 1.0,
+        action_std: None,
+        entry_state: None,
         max_updates: prof.specialist_max_updates,
         resume: false,
         seed,

@@ -79,11 +79,23 @@ pub struct Args {
     /// λ_Δ, weight of the temporal-smoothness penalty L_Δ (the paper: 25 for the cable pickup π_1, else 0).
     #[arg(long, default_value_t = 0.0)]
     pub lambda_delta: f32,
+    /// Multiplies the λ_Q(n) schedule (0: the actor only imitates the reference — a diagnostic that the
+    /// specialist machinery reproduces its reference at chunk length C).
+    #[arg(long, default_value_t = 1.0)]
+    pub lambda_q_scale: f32,
+    /// σ of the actor's fixed Gaussian, normalized action units.
+    #[arg(long)]
+    pub action_std: Option<f32>,
     /// Budget of online critic updates (0 = unlimited): past it the remaining episodes still run and are recorded
     /// but update nothing. Gives the phase specialist and the full-trajectory ablation the same compute (the
     /// ablation owns ~15× more steps per episode, so at a fixed UTD it would get ~15× more updates).
     #[arg(long, default_value_t = 0)]
     pub max_updates: u64,
+    /// Start every warm-up and online episode from the env's standardized entry state of this phase (reset option
+    /// `entry_state`, e.g. `insertion`) instead of a full reset: phase-local practice for a phase the generalist
+    /// rarely reaches on its own (cable insertion: 7 % of full episodes get to the fixture).
+    #[arg(long)]
+    pub entry_state: Option<String>,
     /// Continue from the last checkpoint in RUN/specialist-<phase>.train/.
     #[arg(long)]
     pub resume: bool,
@@ -228,6 +240,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     cfg.batch_size = args.batch;
     cfg.seed = args.seed;
     cfg.lambda_delta = args.lambda_delta;
+    cfg.lambda_q = cfg.lambda_q.scaled(args.lambda_q_scale);
+    if let Some(s) = args.action_std {
+        cfg.action_std = s;
+    }
     cfg.validate()?;
 
     let name = if args.full_trajectory { "full-trajectory".to_string() } else { args.phase.clone() };
@@ -255,8 +271,12 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         )
     };
     let mut rng = progress.rng.restore();
-    let task =
-        PhaseTask { controller, phase, full_trajectory: args.full_trajectory, reset: ResetOptions::default() };
+    let task = PhaseTask {
+        controller,
+        phase,
+        full_trajectory: args.full_trajectory,
+        reset: ResetOptions { entry_state: args.entry_state.clone(), ..ResetOptions::default() },
+    };
     let started = std::time::Instant::now();
     let wall0 = progress.wall_s;
     let total = u64::from(args.warmup_episodes + args.episodes);
