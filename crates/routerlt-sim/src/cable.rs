@@ -292,9 +292,10 @@ impl CableInsertion {
         if !held && matches!(self.mode, Mode::Lift | Mode::Transport | Mode::Lower | Mode::AlignPort) {
             self.mode = Mode::Approach;
         }
-        // Labelling another policy's states (DAgger): a connector pinched while the expert still thinks it is
-        // approaching was grasped by that policy, so the expert carries on from the lift.
-        if matches!(self.mode, Mode::Approach | Mode::Align | Mode::Descend) && g.pinches(w, s.housing) {
+        // Labelling another policy's states (DAgger): a connector gripped while the expert still thinks it is
+        // approaching was grasped by that policy, so the expert carries on from the lift. (Its own approach keeps
+        // the fingers fully open, so its own demonstrations never take this branch.)
+        if matches!(self.mode, Mode::Approach | Mode::Align | Mode::Descend) && g.closed_on(w, s.housing) {
             self.mode = Mode::Lift;
         }
         // Palm yaw that turns the plug square onto the port's (mod 90°).

@@ -239,6 +239,12 @@ impl Gripper {
         self.finger_colliders.iter().all(|&f| w.touching(f, c))
     }
 
+    /// Whether both fingers touch collider `c` and both have closed in from the full opening by more than 2 mm:
+    /// a grasp that somebody commanded, not an item that drifted between open fingers.
+    pub fn closed_on(&self, w: &World, c: ColliderHandle) -> bool {
+        self.pinches(w, c) && self.finger_openings(w).iter().all(|&o| o < self.p.max_half_open - 0.002)
+    }
+
     /// Whether either finger touches collider `c`.
     pub fn touches(&self, w: &World, c: ColliderHandle) -> bool {
         self.finger_colliders.iter().any(|&f| w.touching(f, c))

@@ -410,9 +410,10 @@ impl PickPlace {
         if lost {
             self.mode = Mode::Approach;
         }
-        // Labelling another policy's states (DAgger): an item pinched while the expert still thinks it is
-        // approaching was grasped by that policy, so the expert carries on from the lift.
-        if matches!(self.mode, Mode::Approach | Mode::Descend) && g.pinches(w, c) && held {
+        // Labelling another policy's states (DAgger): an item gripped while the expert still thinks it is
+        // approaching was grasped by that policy, so the expert carries on from the lift. (Its own approach keeps
+        // the fingers fully open, so its own demonstrations never take this branch.)
+        if matches!(self.mode, Mode::Approach | Mode::Descend) && g.closed_on(w, c) {
             self.grasp_offset = rel;
             self.mode = Mode::Lift;
         }

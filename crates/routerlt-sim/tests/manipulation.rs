@@ -106,6 +106,28 @@ fn grasp_attempt(offset_x: f32) -> bool {
     picked
 }
 
+/// DAgger labels another policy's states: once *that* policy has closed the gripper on the item (here a scripted
+/// grasp the expert never saw), the expert must carry on lifting, not tell it to open and re-approach.
+#[test]
+fn the_expert_lifts_an_item_another_policy_has_gripped() {
+    let mut e = PickPlace::new(&no_render());
+    e.reset(0, &ResetOptions { task: Some("alphabet soup".into()), ..Default::default() }).unwrap();
+    e.place_gripper_at_grasp([0.0, 0.0], 0.05).unwrap();
+    let grasp = e.grasp_height().unwrap();
+    for _ in 0..20 {
+        let s = e.step(&[0.0, 0.0, -0.3, 0.0, 0.0, 0.0, -1.0]).unwrap();
+        if e.fingers_touch_items() || s.observation.proprio[2] <= grasp + 0.0005 {
+            break;
+        }
+    }
+    for _ in 0..6 {
+        e.step(&[0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]).unwrap();
+    }
+    let label = e.expert_action();
+    assert!(label[6] > 0.0, "the expert keeps the grip closed: {label:?}");
+    assert!(label[2] > 0.0, "and lifts: {label:?}");
+}
+
 #[test]
 fn centred_grasp_lifts_the_item() {
     assert!(grasp_attempt(0.0));
