@@ -649,6 +649,8 @@ fn write_markdown_section(md: &mut String, per: &Report, protocol: Option<&str>,
     } else {
         md.push_str(&report::table2_markdown(&per.methods));
     }
+    let _ = writeln!(md, "\n### The paper's claims on this run\n");
+    md.push_str(&report::claims_markdown(&per.methods, cable));
     let _ = writeln!(md, "\n### Where failures happen\n");
     md.push_str(&report::failures_markdown(&per.methods));
     for sk in &per.skipped {

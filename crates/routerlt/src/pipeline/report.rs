@@ -295,6 +295,61 @@ pub fn cable_markdown(reports: &[MethodReport]) -> String {
     s
 }
 
+/// The paper's headline claims, checked on this run's numbers (means over seeds): issue 8 asks the report to say
+/// where ours differ. Pick-place: RouteRLT ≥ oracle-routed RLT − 1 pp, ≥ VLA@10 + 5 pp, and the most successes per
+/// 1,000 steps. Cable-insertion: RouteRLT's final insertion ≥ 3× VLA@10's (a 0 % vs 0 % tie does not count).
+pub fn claims_markdown(reports: &[MethodReport], cable: bool) -> String {
+    let mean = |m: &str, rate: &str| over_seeds(reports, m, rate).map(|x| x.mean * 100.0);
+    let pct = |v: Option<f64>| v.map_or("not evaluated".to_string(), |v| format!("{v:.1} %"));
+    let verdict = |ok: Option<bool>| match ok {
+        Some(true) => "yes",
+        Some(false) => "**no**",
+        None => "–",
+    };
+    let mut rows: Vec<(String, String, &str)> = Vec::new();
+    let route = mean("routerlt", if cable { "insertion" } else { "success" });
+    let vla = mean("vla@10", if cable { "insertion" } else { "success" });
+    if cable {
+        let ok = route.zip(vla).map(|(r, v)| r > 0.0 && r >= 3.0 * v);
+        rows.push((
+            "RouteRLT final insertion ≥ 3× VLA@10 (paper: 35.0 vs 6.7 %)".into(),
+            format!("RouteRLT {} vs VLA@10 {}", pct(route), pct(vla)),
+            verdict(ok),
+        ));
+    } else {
+        let oracle = mean("oracle-rlt", "success");
+        rows.push((
+            "RouteRLT ≥ oracle-routed RLT − 1 pp (paper: 92.2 vs 91.1 %)".into(),
+            format!("RouteRLT {} vs oracle-routed RLT {}", pct(route), pct(oracle)),
+            verdict(route.zip(oracle).map(|(r, o)| r >= o - 1.0)),
+        ));
+        rows.push((
+            "RouteRLT ≥ VLA@10 + 5 pp (paper: 92.2 vs 85.0 %)".into(),
+            format!("RouteRLT {} vs VLA@10 {}", pct(route), pct(vla)),
+            verdict(route.zip(vla).map(|(r, v)| r >= v + 5.0)),
+        ));
+        let per_k = |m: &str| over_seeds(reports, m, "successes_per_1000").map(|x| x.mean);
+        let best = method_names(reports)
+            .into_iter()
+            .filter_map(|m| per_k(&m).map(|v| (m, v)))
+            .max_by(|a, b| a.1.total_cmp(&b.1));
+        let ours = per_k("routerlt");
+        rows.push((
+            "RouteRLT has the most successes per 1,000 steps (paper: 5.68)".into(),
+            match (&best, ours) {
+                (Some((m, v)), Some(o)) => format!("RouteRLT {o:.2}; highest {m} {v:.2}"),
+                _ => "RouteRLT not evaluated".into(),
+            },
+            verdict(best.zip(ours).map(|((_, v), o)| o >= v)),
+        ));
+    }
+    let mut s = String::from("| The paper's claim | This run | Holds? |\n|---|---|---|\n");
+    for (claim, ours, ok) in rows {
+        let _ = writeln!(s, "| {claim} | {ours} | {ok} |");
+    }
+    s
+}
+
 /// Routing-analysis table.
 pub fn routing_markdown(reports: &[MethodReport]) -> String {
     let mut s = String::new();
@@ -358,6 +413,30 @@ mod tests {
         let md = table2_markdown(std::slice::from_ref(&r));
         assert!(md.contains("VLA@10") && md.contains("33.33"));
         assert!(failures_markdown(&[r]).contains("| VLA@10 | 2 |"));
+    }
+
+    #[test]
+    fn the_papers_claims_are_checked_against_this_runs_numbers() {
+        let r = |method: &str, success: f64, per_k: f64, insertion: f64| MethodReport {
+            method: method.into(),
+            rates: [("success", success), ("successes_per_1000", per_k), ("insertion", insertion)]
+                .into_iter()
+                .map(|(k, v)| (k.to_string(), v))
+                .collect(),
+            ..Default::default()
+        };
+        let pick =
+            [r("vla@10", 0.233, 0.97, 0.0), r("oracle-rlt", 0.217, 0.85, 0.0), r("routerlt", 0.15, 0.56, 0.0)];
+        let md = claims_markdown(&pick, false);
+        assert_eq!(md.matches("**no**").count(), 3, "{md}");
+        assert!(md.contains("RouteRLT 15.0 % vs oracle-routed RLT 21.7 %") && md.contains("highest vla@10 0.97"));
+        let good = [r("vla@10", 0.80, 4.0, 0.0), r("oracle-rlt", 0.90, 5.0, 0.0), r("routerlt", 0.895, 5.5, 0.0)];
+        assert_eq!(claims_markdown(&good, false).matches("| yes |").count(), 3);
+        let tie = [r("vla@10", 0.0, 0.0, 0.0), r("routerlt", 0.0, 0.0, 0.0)];
+        assert!(claims_markdown(&tie, true).contains("**no**"), "0 % vs 0 % does not show a 3× gain");
+        let cable = [r("vla@10", 0.0, 0.0, 0.067), r("routerlt", 0.0, 0.0, 0.35)];
+        assert!(claims_markdown(&cable, true).contains("| yes |"));
+        assert!(claims_markdown(&pick[..1], false).contains("not evaluated"));
     }
 
     #[test]
