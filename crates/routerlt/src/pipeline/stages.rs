@@ -1,6 +1,9 @@
 //! Cached, resumable stages. Each stage writes into `RUN/<name>/` and, when it completes, a marker
-//! `RUN/<name>/.stage.json` holding the SHA-256 of its configuration. A re-run skips a stage whose marker matches
-//! its configuration; a killed or reconfigured stage is redone from scratch (its folder is cleared first).
+//! `RUN/<name>/.stage.json` holding its key: the SHA-256 of its configuration *and of the keys of every stage the
+//! runner went through before it*. A re-run skips a stage whose marker matches; a killed or reconfigured stage is
+//! redone from scratch (its folder is cleared first), and so is everything after it — a retrained generalist
+//! invalidates the encoder, specialists, routing data and evaluations built on it. (Keying a stage by its own
+//! configuration alone once let a re-run report evaluations of specialists it had just replaced.)
 
 use anyhow::Context;
 use serde::Serialize;
@@ -28,6 +31,8 @@ pub struct StageRunner {
     run_dir: PathBuf,
     /// Timings in execution order.
     pub timings: Vec<StageTiming>,
+    /// Key of the last stage gone through (run or cached); empty before the first.
+    lineage: String,
 }
 
 /// SHA-256 of a configuration's JSON.
@@ -48,7 +53,7 @@ impl StageRunner {
     /// A runner over `run_dir` (created if missing).
     pub fn new(run_dir: &Path) -> anyhow::Result<Self> {
         std::fs::create_dir_all(run_dir).with_context(|| format!("creating {}", run_dir.display()))?;
-        Ok(Self { run_dir: run_dir.to_path_buf(), timings: Vec::new() })
+        Ok(Self { run_dir: run_dir.to_path_buf(), timings: Vec::new(), lineage: String::new() })
     }
 
     /// The run directory.
@@ -56,12 +61,17 @@ impl StageRunner {
         &self.run_dir
     }
 
-    /// Whether stage `name` completed with this configuration.
+    /// The key a stage with `config` gets at this point of the run: its configuration after everything upstream.
+    fn stage_key<T: Serialize>(&self, config: &T) -> anyhow::Result<String> {
+        config_hash(&(config, &self.lineage))
+    }
+
+    /// Whether stage `name` completed with this configuration after the same upstream stages.
     pub fn is_complete<T: Serialize>(&self, name: &str, config: &T) -> anyhow::Result<bool> {
         let marker = self.run_dir.join(name).join(MARKER);
         let Ok(text) = std::fs::read_to_string(&marker) else { return Ok(false) };
         let v: serde_json::Value = serde_json::from_str(&text).unwrap_or_default();
-        Ok(v.get("config_hash").and_then(|h| h.as_str()) == Some(config_hash(config)?.as_str()))
+        Ok(v.get("stage_key").and_then(|h| h.as_str()) == Some(self.stage_key(config)?.as_str()))
     }
 
     /// Run stage `name` unless it already completed with `config`. `f` gets the stage folder (fresh when it runs).
@@ -73,6 +83,7 @@ impl StageRunner {
     ) -> anyhow::Result<bool> {
         let dir = self.run_dir.join(name);
         let start = Instant::now();
+        let key = self.stage_key(config)?;
         let ran = if self.is_complete(name, config)? {
             false
         } else {
@@ -81,8 +92,13 @@ impl StageRunner {
             }
             std::fs::create_dir_all(&dir)?;
             f(&dir).with_context(|| format!("stage {name}"))?;
-            let marker =
-                serde_json::json!({ "stage": name, "config_hash": config_hash(config)?, "config": config });
+            let marker = serde_json::json!({
+                "stage": name,
+                "stage_key": key,
+                "upstream_key": self.lineage,
+                "config_hash": config_hash(config)?,
+                "config": config,
+            });
             routerlt_data::atomic::write_atomic(
                 dir.join(MARKER),
                 serde_json::to_string_pretty(&marker)?.as_bytes(),
@@ -90,6 +106,7 @@ impl StageRunner {
             .with_context(|| format!("writing {}", dir.join(MARKER).display()))?;
             true
         };
+        self.lineage = key;
         self.timings.push(StageTiming {
             name: name.to_string(),
             ran,
@@ -107,33 +124,66 @@ mod tests {
     #[test]
     fn stages_are_cached_by_config_hash() {
         let dir = tempfile::tempdir().unwrap();
-        let mut r = StageRunner::new(dir.path()).unwrap();
+        // Every re-run is a fresh runner over the same folder, as a re-invoked `reproduce` is.
+        let runner = || StageRunner::new(dir.path()).unwrap();
         let mut calls = 0;
         assert!(
-            r.run("a", &1u32, |d| {
-                calls += 1;
-                std::fs::write(d.join("x"), "1").map_err(Into::into)
-            })
-            .unwrap()
+            runner()
+                .run("a", &1u32, |d| {
+                    calls += 1;
+                    std::fs::write(d.join("x"), "1").map_err(Into::into)
+                })
+                .unwrap()
         );
         assert!(
-            !r.run("a", &1u32, |_| {
-                calls += 1;
-                Ok(())
-            })
-            .unwrap()
+            !runner()
+                .run("a", &1u32, |_| {
+                    calls += 1;
+                    Ok(())
+                })
+                .unwrap()
         );
         assert!(
-            r.run("a", &2u32, |d| {
-                calls += 1;
-                assert!(!d.join("x").exists());
-                Ok(())
-            })
-            .unwrap()
+            runner()
+                .run("a", &2u32, |d| {
+                    calls += 1;
+                    assert!(!d.join("x").exists());
+                    Ok(())
+                })
+                .unwrap()
         );
         assert_eq!(calls, 2);
         // A stage that fails leaves no marker and is redone.
+        let mut r = runner();
         assert!(r.run("b", &0u32, |_| anyhow::bail!("killed")).is_err());
-        assert!(!r.is_complete("b", &0u32).unwrap());
+        assert!(!runner().is_complete("b", &0u32).unwrap());
+    }
+
+    /// Regression: a re-run that retrained an upstream stage (the cable specialists) kept the cached evaluations
+    /// of the old ones, because each stage was keyed by its own configuration only.
+    #[test]
+    fn regression_a_redone_stage_invalidates_every_later_stage() {
+        let dir = tempfile::tempdir().unwrap();
+        let pass = |up: u32, calls: &mut Vec<&'static str>| {
+            let mut r = StageRunner::new(dir.path()).unwrap();
+            r.run("train", &up, |_| {
+                calls.push("train");
+                Ok(())
+            })
+            .unwrap();
+            r.run("eval", &7u32, |_| {
+                calls.push("eval");
+                Ok(())
+            })
+            .unwrap();
+        };
+        let mut calls = Vec::new();
+        pass(1, &mut calls);
+        pass(1, &mut calls);
+        assert_eq!(calls, ["train", "eval"], "an unchanged run is all cached");
+        pass(2, &mut calls);
+        assert_eq!(calls, ["train", "eval", "train", "eval"], "the eval of a retrained model is redone");
+        pass(2, &mut calls);
+        assert_eq!(calls.len(), 4);
     }
 }
