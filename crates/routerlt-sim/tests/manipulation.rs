@@ -84,8 +84,8 @@ fn connector_offset_by_2_mm_jams_on_the_rim() {
 }
 
 /// Descend onto the target with a lateral offset along the closing axis, stopping on finger contact (as a
-/// force-limited arm would), close, lift 8 cm. Returns whether the item was picked.
-fn grasp_attempt(offset_x: f32) -> bool {
+/// force-limited arm would), and close: a grasp scripted by hand, not by the expert.
+fn scripted_close(offset_x: f32) -> PickPlace {
     let mut e = PickPlace::new(&no_render());
     e.reset(0, &ResetOptions { task: Some("alphabet soup".into()), ..Default::default() }).unwrap();
     e.place_gripper_at_grasp([offset_x, 0.0], 0.05).unwrap();
@@ -99,6 +99,12 @@ fn grasp_attempt(offset_x: f32) -> bool {
     for _ in 0..6 {
         e.step(&[0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]).unwrap();
     }
+    e
+}
+
+/// [`scripted_close`], then lift 8 cm. Returns whether the item was picked.
+fn grasp_attempt(offset_x: f32) -> bool {
+    let mut e = scripted_close(offset_x);
     let mut picked = false;
     for _ in 0..8 {
         picked |= e.step(&[0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]).unwrap().info.stages.picked;
@@ -110,19 +116,7 @@ fn grasp_attempt(offset_x: f32) -> bool {
 /// grasp the expert never saw), the expert must carry on lifting, not tell it to open and re-approach.
 #[test]
 fn the_expert_lifts_an_item_another_policy_has_gripped() {
-    let mut e = PickPlace::new(&no_render());
-    e.reset(0, &ResetOptions { task: Some("alphabet soup".into()), ..Default::default() }).unwrap();
-    e.place_gripper_at_grasp([0.0, 0.0], 0.05).unwrap();
-    let grasp = e.grasp_height().unwrap();
-    for _ in 0..20 {
-        let s = e.step(&[0.0, 0.0, -0.3, 0.0, 0.0, 0.0, -1.0]).unwrap();
-        if e.fingers_touch_items() || s.observation.proprio[2] <= grasp + 0.0005 {
-            break;
-        }
-    }
-    for _ in 0..6 {
-        e.step(&[0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]).unwrap();
-    }
+    let mut e = scripted_close(0.0);
     let label = e.expert_action();
     assert!(label[6] > 0.0, "the expert keeps the grip closed: {label:?}");
     assert!(label[2] > 0.0, "and lifts: {label:?}");
