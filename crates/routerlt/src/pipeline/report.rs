@@ -337,7 +337,10 @@ pub fn claims_markdown(reports: &[MethodReport], cable: bool) -> String {
         rows.push((
             "RouteRLT has the most successes per 1,000 steps (paper: 5.68)".into(),
             match (&best, ours) {
-                (Some((m, v)), Some(o)) => format!("RouteRLT {o:.2}; highest {m} {v:.2}"),
+                (Some((m, v)), Some(o)) => {
+                    let label = m.parse::<super::method::Method>().map(|x| x.label()).unwrap_or_else(|_| m.clone());
+                    format!("RouteRLT {o:.2}; highest {label} {v:.2}")
+                }
                 _ => "RouteRLT not evaluated".into(),
             },
             verdict(best.zip(ours).map(|((_, v), o)| o >= v)),
@@ -429,7 +432,7 @@ mod tests {
             [r("vla@10", 0.233, 0.97, 0.0), r("oracle-rlt", 0.217, 0.85, 0.0), r("routerlt", 0.15, 0.56, 0.0)];
         let md = claims_markdown(&pick, false);
         assert_eq!(md.matches("**no**").count(), 3, "{md}");
-        assert!(md.contains("RouteRLT 15.0 % vs oracle-routed RLT 21.7 %") && md.contains("highest vla@10 0.97"));
+        assert!(md.contains("RouteRLT 15.0 % vs oracle-routed RLT 21.7 %") && md.contains("highest VLA@10 0.97"));
         let good = [r("vla@10", 0.80, 4.0, 0.0), r("oracle-rlt", 0.90, 5.0, 0.0), r("routerlt", 0.895, 5.5, 0.0)];
         assert_eq!(claims_markdown(&good, false).matches("| yes |").count(), 3);
         let tie = [r("vla@10", 0.0, 0.0, 0.0), r("routerlt", 0.0, 0.0, 0.0)];
