@@ -165,38 +165,42 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let mut curve = trained.curve.clone();
     let mut rounds = Vec::new();
     let mut samples_per_s = vec![trained.samples_per_s];
-    for round in 0..dagger.as_ref().map_or(0, |_| args.dagger_rounds) {
-        let Some(dc) = dagger.as_ref() else { break };
-        bar.set_message(format!("dagger {round}"));
-        let stats = dagger::collect_round(&trained.vla, dc, round, &mut demos, &bar)?;
-        bar.set_message(format!("tune {round}"));
-        bar.set_length(dagger_steps as u64);
-        bar.set_position(0);
-        let tc_r =
-            VlaTrainConfig { steps: dagger_steps, seed: args.seed.wrapping_add(1 + round as u64), ..tc.clone() };
-        let v = &trained.vla;
-        let next = train_vla_from(
-            v.cfg.clone(),
-            v.tokenizer.clone(),
-            Some(&v.model),
-            &demos,
-            val.as_ref(),
-            &tc_r,
-            progress,
-        )
-        .map_err(|e| anyhow::anyhow!("fine-tuning the generalist (DAgger round {round}): {e}"))?;
-        let offset = curve.last().map_or(0, |p| p.step);
-        curve.extend(next.curve.iter().map(|p| LossPoint { step: p.step + offset, ..*p }));
-        samples_per_s.push(next.samples_per_s);
-        bar.println(format!(
-            "DAgger round {round}: the generalist completed {}/{} of its rollouts; {} labelled frames added ({} in all)",
-            stats.successes,
-            stats.episodes,
-            stats.frames,
-            demos.num_frames()
-        ));
-        rounds.push(stats);
-        trained = next;
+    if let Some(dc) = &dagger {
+        for round in 0..args.dagger_rounds {
+            bar.set_message(format!("dagger {round}"));
+            let stats = dagger::collect_round(&trained.vla, dc, round, &mut demos, &bar)?;
+            bar.set_message(format!("tune {round}"));
+            bar.set_length(dagger_steps as u64);
+            bar.set_position(0);
+            let tc_r = VlaTrainConfig {
+                steps: dagger_steps,
+                seed: args.seed.wrapping_add(1 + round as u64),
+                ..tc.clone()
+            };
+            let v = &trained.vla;
+            let next = train_vla_from(
+                v.cfg.clone(),
+                v.tokenizer.clone(),
+                Some(&v.model),
+                &demos,
+                val.as_ref(),
+                &tc_r,
+                progress,
+            )
+            .map_err(|e| anyhow::anyhow!("fine-tuning the generalist (DAgger round {round}): {e}"))?;
+            let offset = curve.last().map_or(0, |p| p.step);
+            curve.extend(next.curve.iter().map(|p| LossPoint { step: p.step + offset, ..*p }));
+            samples_per_s.push(next.samples_per_s);
+            bar.println(format!(
+                "DAgger round {round}: the generalist completed {}/{} of its rollouts; {} labelled frames added ({} in all)",
+                stats.successes,
+                stats.episodes,
+                stats.frames,
+                demos.num_frames()
+            ));
+            rounds.push(stats);
+            trained = next;
+        }
     }
     trained.curve = curve;
     trained.samples_per_s = samples_per_s.iter().sum::<f64>() / samples_per_s.len() as f64;
