@@ -106,3 +106,40 @@ fn stabilize_cli_contract() {
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("eta.json"));
 }
+
+#[test]
+fn train_vla_dagger_rounds_add_labelled_rollouts_and_steps() {
+    let dir = tempfile::tempdir().unwrap();
+    let demos = dir.path().join("demos");
+    let out = routerlt()
+        .args(["demos", "--episodes", "2", "--max-steps", "20", "--image-size", "32", "--quiet", "--out"])
+        .arg(&demos)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let vla = dir.path().join("vla");
+    let train = |extra: &[&str]| {
+        routerlt()
+            .args(["train", "vla", "--profile", "tiny", "--steps", "3", "--data"])
+            .arg(&demos)
+            .arg("--out")
+            .arg(&vla)
+            .args(extra)
+            .output()
+            .unwrap()
+    };
+    let out = train(&["--dagger-rounds", "1"]);
+    assert_eq!(out.status.code(), Some(2), "DAgger without --task is a usage error");
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--task"));
+    let out =
+        train(&["--dagger-rounds", "2", "--dagger-episodes", "1", "--dagger-steps", "2", "--task", "pick-place"]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let report: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(vla.join("train_report.json")).unwrap()).unwrap();
+    assert_eq!(report["steps"], 3 + 2 * 2);
+    let rounds = report["dagger"]["rounds"].as_array().unwrap();
+    assert_eq!(rounds.len(), 2);
+    let added: u64 = rounds.iter().map(|r| r["frames"].as_u64().unwrap()).sum();
+    assert!(added > 0);
+    assert_eq!(report["frames"].as_u64().unwrap(), 40 + added, "2 demos × 20 frames plus the labelled rollouts");
+}
