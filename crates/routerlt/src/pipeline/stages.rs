@@ -66,12 +66,19 @@ impl StageRunner {
         config_hash(&(config, &self.lineage))
     }
 
-    /// Whether stage `name` completed with this configuration after the same upstream stages.
+    /// Whether stage `name` completed with this configuration after the same upstream stages (tests ask this;
+    /// [`Self::run`] checks the key it has already computed).
+    #[cfg(test)]
     pub fn is_complete<T: Serialize>(&self, name: &str, config: &T) -> anyhow::Result<bool> {
+        Ok(self.marker_matches(name, &self.stage_key(config)?))
+    }
+
+    /// Whether `RUN/<name>/.stage.json` records `key`.
+    fn marker_matches(&self, name: &str, key: &str) -> bool {
         let marker = self.run_dir.join(name).join(MARKER);
-        let Ok(text) = std::fs::read_to_string(&marker) else { return Ok(false) };
+        let Ok(text) = std::fs::read_to_string(&marker) else { return false };
         let v: serde_json::Value = serde_json::from_str(&text).unwrap_or_default();
-        Ok(v.get("stage_key").and_then(|h| h.as_str()) == Some(self.stage_key(config)?.as_str()))
+        v.get("stage_key").and_then(|h| h.as_str()) == Some(key)
     }
 
     /// Run stage `name` unless it already completed with `config`. `f` gets the stage folder (fresh when it runs).
@@ -84,7 +91,7 @@ impl StageRunner {
         let dir = self.run_dir.join(name);
         let start = Instant::now();
         let key = self.stage_key(config)?;
-        let ran = if self.is_complete(name, config)? {
+        let ran = if self.marker_matches(name, &key) {
             false
         } else {
             if dir.exists() {
