@@ -174,6 +174,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         run: Some(args.run.clone()),
         episodes: None,
         protocol: vec![],
+        only_seed: None,
     };
     let out = super::reproduce::reproduce(&r)?;
     super::reproduce::print_summary(&out.report, &["vla@10", "oracle-rlt", "routerlt"]);

@@ -8,7 +8,7 @@
 //! reads). Its late or failed calls are runtime faults, recorded in the trace.
 
 use crate::pipeline::components::{Protocol, build, held_out_episodes};
-use crate::pipeline::evaluate::{Components, evaluate};
+use crate::pipeline::evaluate::{Components, evaluate, evaluate_parallel};
 use crate::pipeline::method::Method;
 use crate::pipeline::report::{MethodReport, Report, method_report};
 use crate::usage_bail;
@@ -46,6 +46,9 @@ pub struct Args {
     /// Camera size of the embedded env.
     #[arg(long, default_value_t = 64)]
     pub image_size: u32,
+    /// Evaluation threads on the embedded env (0 = one per core). The results do not depend on it, bitwise.
+    #[arg(long, default_value_t = 0)]
+    pub workers: usize,
 }
 
 /// The command line of `routerlt eval`: the embedded-benchmark arguments plus the bridge's.
@@ -142,27 +145,37 @@ pub fn evaluate_method_on(args: &Args, remote: &RemoteArgs) -> anyhow::Result<Me
         Ok(m) => m,
         Err(e) => usage_bail!("--method: {e}"),
     };
-    let mut env: Box<dyn routerlt_core::Env> = match &remote.env {
-        Some(endpoint) => Box::new(super::demos::connect_remote_env(endpoint)?),
-        None => {
-            let cfg = routerlt_sim::SimConfig { image_size: args.image_size, ..Default::default() };
-            match routerlt_sim::make_env(&args.task, &cfg) {
-                Ok(e) => e,
-                Err(e) => usage_bail!("--task: {e}"),
-            }
-        }
+    let sim = routerlt_sim::SimConfig { image_size: args.image_size, ..Default::default() };
+    let make_embedded = || match routerlt_sim::make_env(&args.task, &sim) {
+        Ok(e) => Ok(e),
+        Err(e) => usage_bail!("--task: {e}"),
     };
-    let spec = env.spec().clone();
+    // A remote scene is one connection: it is evaluated on this thread, with the components built here.
+    let remote_env: Option<Box<dyn routerlt_core::Env>> = match &remote.env {
+        Some(endpoint) => Some(Box::new(super::demos::connect_remote_env(endpoint)?)),
+        None => None,
+    };
+    let spec = match &remote_env {
+        Some(e) => e.spec().clone(),
+        None => make_embedded()?.spec().clone(),
+    };
     // LIBERO-Object is the pick-place analogue: same protocol, same held-out item cycle.
     let task = if remote.env.is_some() { "pick-place" } else { args.task.as_str() };
     let report_task = if remote.env.is_some() { spec.name.as_str() } else { args.task.as_str() };
     let proto = Protocol::for_task(task, spec.control_hz);
-    let (mut comps, rt_cfg) = match &remote.generalist {
+    // A remote generalist is one connection too, so its components are built here.
+    let remote_comps = match &remote.generalist {
         Some(endpoint) => {
             let g = connect_generalist(endpoint, remote.generalist_deadline_ms, &spec)?;
-            remote_components(method, &spec, &proto, g)?
+            Some(remote_components(method, &spec, &proto, g)?)
         }
-        None => build(method, &args.run, task, &spec, &proto)?,
+        None => None,
+    };
+    let local = || build(method, &args.run, task, &spec, &proto);
+    // The runtime configuration; building it here also fails early, on this thread, when a stage is missing.
+    let rt_cfg = match &remote_comps {
+        Some((_, cfg)) => cfg.clone(),
+        None => local()?.1,
     };
     let mut episodes = held_out_episodes(task, args.episodes, args.episode_seed, args.protocol.as_deref());
     for (_, o) in &mut episodes {
@@ -181,7 +194,25 @@ pub fn evaluate_method_on(args: &Args, remote: &RemoteArgs) -> anyhow::Result<Me
             .progress_chars("=> "),
     );
     pb.set_prefix(format!("{method}{suffix}"));
-    let eval = evaluate(env.as_mut(), &mut comps, &rt_cfg, &episodes, Some(&mut trace), &pb)?;
+    let eval = match (remote_env, remote_comps) {
+        (None, None) => {
+            let make = || -> anyhow::Result<(Box<dyn routerlt_core::Env>, Components)> {
+                Ok((make_embedded()?, local()?.0))
+            };
+            evaluate_parallel(&make, &rt_cfg, &episodes, Some(&mut trace), &pb, args.workers)?
+        }
+        (env, comps) => {
+            let mut env = match env {
+                Some(e) => e,
+                None => make_embedded()?,
+            };
+            let mut comps = match comps {
+                Some((c, _)) => c,
+                None => local()?.0,
+            };
+            evaluate(env.as_mut(), &mut comps, &rt_cfg, &episodes, Some(&mut trace), &pb)?
+        }
+    };
     pb.finish();
     let name = format!("{method}{suffix}");
     Ok(method_report(report_task, &name, args.seed, &spec.critical_phases, &eval, proto.tolerance))
@@ -293,6 +324,7 @@ mod tests {
             protocol: None,
             entry_state: None,
             image_size: 16,
+            workers: 0,
         };
         let remote = RemoteArgs {
             env: Some(format!("libero:{}", env.addr())),

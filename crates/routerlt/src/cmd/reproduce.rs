@@ -162,6 +162,10 @@ pub struct Args {
     /// Cable-insertion protocols to evaluate (default both).
     #[arg(long)]
     pub protocol: Vec<String>,
+    /// Train and evaluate only this training seed (of 0 … seeds−1), so that seeds can run as separate processes
+    /// on separate cores; the report still aggregates every seed that has results.
+    #[arg(long)]
+    pub only_seed: Option<u64>,
 }
 
 /// What a reproduction produced.
@@ -202,6 +206,11 @@ pub fn reproduce(args: &Args) -> anyhow::Result<Outcome> {
     if !routerlt_sim::TASKS.contains(&args.task.as_str()) || args.task == "pendulum" {
         usage_bail!("--task {:?}: expected pick-place or cable-insertion", args.task);
     }
+    if let Some(s) = args.only_seed
+        && s >= args.seeds
+    {
+        usage_bail!("--only-seed {s}: must be below --seeds {}", args.seeds);
+    }
     let cable = args.task.starts_with("cable");
     let run = args.run.clone().unwrap_or_else(|| PathBuf::from(format!("runs/{}-{}", args.task, prof.name)));
     std::fs::create_dir_all(&run)?;
@@ -218,7 +227,7 @@ pub fn reproduce(args: &Args) -> anyhow::Result<Outcome> {
         args.protocol.iter().cloned().map(Some).collect()
     };
     let mut all_timings = Vec::new();
-    for seed in 0..args.seeds {
+    for seed in (0..args.seeds).filter(|s| args.only_seed.is_none_or(|o| o == *s)) {
         let sd = run.join(format!("seed{seed}"));
         let mut st = StageRunner::new(&sd)?;
         println!("== seed {seed}: {}", sd.display());
@@ -368,6 +377,7 @@ fn eval_args(
         protocol,
         entry_state,
         image_size,
+        workers: 0,
     }
 }
 

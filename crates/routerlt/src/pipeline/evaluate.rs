@@ -4,12 +4,13 @@
 use indicatif::ProgressBar;
 use routerlt_core::metrics::{self, RoutingSummary};
 use routerlt_core::{
-    ControllerId, Controllers, Env, EpisodeTrace, Generalist, PhaseSelector, ProvenanceReport, ResetOptions,
-    Runtime, RuntimeConfig, Specialist, StageFlags, TraceRecord, run_episode,
+    ControllerId, Controllers, Env, EnvSpec, EpisodeTrace, Generalist, PhaseSelector, ProvenanceReport,
+    ResetOptions, Runtime, RuntimeConfig, Specialist, StageFlags, TraceRecord, run_episode,
 };
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::io::Write;
+use std::sync::atomic::{AtomicUsize, Ordering};
 
 /// The controllers a method plugs into the runtime.
 pub struct Components {
@@ -54,62 +55,147 @@ pub struct MethodEval {
     pub provenance: ProvenanceReport,
 }
 
-/// Run the `(seed, reset options)` episodes through `comps` under `cfg`, in order. Traces go to `trace` as JSON lines (episode index = position).
+/// Builds one evaluation worker's own env and components (each worker thread calls it once).
+pub type WorkerFactory<'a> = dyn Fn() -> anyhow::Result<(Box<dyn Env>, Components)> + Sync + 'a;
+
+/// Episodes as evaluated: (index in the evaluation, record, trace).
+type Evaluated = Vec<(usize, EpisodeRecord, EpisodeTrace)>;
+
+/// Run the `(seed, reset options)` episodes through `comps` under `cfg`, in order, on this thread. Traces go to
+/// `trace` as JSON lines (episode index = position).
 pub fn evaluate(
     env: &mut dyn Env,
     comps: &mut Components,
     cfg: &RuntimeConfig,
     episodes: &[(u64, ResetOptions)],
-    mut trace: Option<&mut dyn Write>,
+    trace: Option<&mut dyn Write>,
     pb: &ProgressBar,
 ) -> anyhow::Result<MethodEval> {
+    let done = drain(env, comps, cfg, episodes, &AtomicUsize::new(0), pb)?;
+    finish(done, trace)
+}
+
+/// [`evaluate`] on `workers` threads (0 = one per available core), each with its own env and components from
+/// `make`.
+///
+/// The result does not depend on `workers`, bitwise: the runtime reseeds every controller from the episode seed,
+/// so an episode replays the same whichever worker runs it and whatever ran there before. Workers take the next
+/// episode from a shared counter, because successes end early and fixed shards would leave a core idle.
+pub fn evaluate_parallel(
+    make: &WorkerFactory<'_>,
+    cfg: &RuntimeConfig,
+    episodes: &[(u64, ResetOptions)],
+    trace: Option<&mut dyn Write>,
+    pb: &ProgressBar,
+    workers: usize,
+) -> anyhow::Result<MethodEval> {
+    let workers = match workers {
+        0 => std::thread::available_parallelism().map_or(1, |n| n.get()),
+        n => n,
+    }
+    .clamp(1, episodes.len().max(1));
+    let next = AtomicUsize::new(0);
+    let work = || -> anyhow::Result<Evaluated> {
+        let (mut env, mut comps) = make()?;
+        drain(env.as_mut(), &mut comps, cfg, episodes, &next, pb)
+    };
+    if workers == 1 {
+        return finish(work()?, trace);
+    }
+    let shards: Vec<anyhow::Result<Evaluated>> = std::thread::scope(|s| {
+        let handles: Vec<_> = (0..workers).map(|_| s.spawn(work)).collect();
+        handles
+            .into_iter()
+            .map(|h| h.join().unwrap_or_else(|_| Err(anyhow::anyhow!("an evaluation worker panicked"))))
+            .collect()
+    });
+    let mut done = Vec::with_capacity(episodes.len());
+    for shard in shards {
+        done.extend(shard?);
+    }
+    finish(done, trace)
+}
+
+/// Run episodes, taking the next index from `next`, until none is left.
+fn drain(
+    env: &mut dyn Env,
+    comps: &mut Components,
+    cfg: &RuntimeConfig,
+    episodes: &[(u64, ResetOptions)],
+    next: &AtomicUsize,
+    pb: &ProgressBar,
+) -> anyhow::Result<Evaluated> {
     let spec = env.spec().clone();
     let mut rt = Runtime::new(cfg.clone())?;
+    let mut done = Vec::new();
+    loop {
+        let i = next.fetch_add(1, Ordering::Relaxed);
+        let Some((seed, opts)) = episodes.get(i) else { return Ok(done) };
+        let (rec, ep_trace) = run_one(env, &spec, &mut rt, comps, i, *seed, opts)?;
+        done.push((i, rec, ep_trace));
+        pb.inc(1);
+    }
+}
+
+/// Put the episodes in evaluation order, write their traces and audit their provenance.
+fn finish(mut done: Evaluated, mut trace: Option<&mut dyn Write>) -> anyhow::Result<MethodEval> {
+    done.sort_by_key(|(i, ..)| *i);
     let mut out = MethodEval::default();
     let mut all = EpisodeTrace::default();
-    for (i, (seed, opts)) in episodes.iter().enumerate() {
-        let seed = *seed;
-        let mut specs: Vec<&mut dyn Specialist> = comps.specialists.iter_mut().map(|b| b.as_mut() as _).collect();
-        let mut ctl = Controllers {
-            generalist: comps.generalist.as_mut(),
-            specialists: &mut specs,
-            selector: comps.selector.as_mut(),
-        };
-        let mut rec = EpisodeRecord { seed, ..Default::default() };
-        let mut furthest: Option<u32> = None;
-        let mut ep_trace = EpisodeTrace::default();
-        let summary = run_episode(env, &mut rt, &mut ctl, seed, opts, &mut |ctx| {
-            let phase = ctx.info.privileged_phase;
-            rec.controllers.push(ctx.output.controller);
-            rec.labels.push(phase.map_or(ControllerId::GENERALIST, |p| spec.controller_of_phase(p)));
-            let name = phase.and_then(|p| spec.phase_names.get(p as usize).cloned());
-            rec.final_phase.clone_from(&name);
-            furthest = furthest.max(phase);
-            ep_trace.push(TraceRecord::new(
-                i as u64,
-                ctx.output,
-                ctx.posterior,
-                ctx.action,
-                ctx.step.reward,
-                ctx.step.terminated || ctx.step.truncated,
-                name,
-            ));
-            true
-        })?;
-        rec.furthest_phase = furthest.and_then(|p| spec.phase_names.get(p as usize).cloned());
-        rec.steps = summary.steps;
-        rec.stages = summary.stages;
-        rec.switches = summary.switches;
-        rec.fault_steps = summary.fault_steps;
+    for (_, rec, mut ep_trace) in done {
         if let Some(w) = trace.as_deref_mut() {
             ep_trace.write_jsonl(w)?;
         }
         all.records.append(&mut ep_trace.records);
         out.episodes.push(rec);
-        pb.inc(1);
     }
     out.provenance = all.verify_provenance();
     Ok(out)
+}
+
+/// One episode (index `i` of the evaluation) through `comps`.
+fn run_one(
+    env: &mut dyn Env,
+    spec: &EnvSpec,
+    rt: &mut Runtime,
+    comps: &mut Components,
+    i: usize,
+    seed: u64,
+    opts: &ResetOptions,
+) -> anyhow::Result<(EpisodeRecord, EpisodeTrace)> {
+    let mut specs: Vec<&mut dyn Specialist> = comps.specialists.iter_mut().map(|b| b.as_mut() as _).collect();
+    let mut ctl = Controllers {
+        generalist: comps.generalist.as_mut(),
+        specialists: &mut specs,
+        selector: comps.selector.as_mut(),
+    };
+    let mut rec = EpisodeRecord { seed, ..Default::default() };
+    let mut furthest: Option<u32> = None;
+    let mut ep_trace = EpisodeTrace::default();
+    let summary = run_episode(env, rt, &mut ctl, seed, opts, &mut |ctx| {
+        let phase = ctx.info.privileged_phase;
+        rec.controllers.push(ctx.output.controller);
+        rec.labels.push(phase.map_or(ControllerId::GENERALIST, |p| spec.controller_of_phase(p)));
+        let name = phase.and_then(|p| spec.phase_names.get(p as usize).cloned());
+        rec.final_phase.clone_from(&name);
+        furthest = furthest.max(phase);
+        ep_trace.push(TraceRecord::new(
+            i as u64,
+            ctx.output,
+            ctx.posterior,
+            ctx.action,
+            ctx.step.reward,
+            ctx.step.terminated || ctx.step.truncated,
+            name,
+        ));
+        true
+    })?;
+    rec.furthest_phase = furthest.and_then(|p| spec.phase_names.get(p as usize).cloned());
+    rec.steps = summary.steps;
+    rec.stages = summary.stages;
+    rec.switches = summary.switches;
+    rec.fault_steps = summary.fault_steps;
+    Ok((rec, ep_trace))
 }
 
 /// Routing statistics for one specialist: strict (k = 0) and near-boundary (k = tolerance).
@@ -199,4 +285,100 @@ fn phase_histogram(episodes: &[EpisodeRecord], f: fn(&EpisodeRecord) -> &Option<
         *h.entry(f(e).clone().unwrap_or_else(|| "none".into())).or_insert(0) += 1;
     }
     h
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+    use routerlt_core::{ActionChunk, ControllerError, Encoding, GeneralistSpec, Observation, PrefixTokens};
+    use routerlt_core::{PrivilegedSelector, ReferenceSpecialist, StabilizerParams};
+
+    /// A generalist that proposes seeded random chunks, reseeded per episode as the trait asks.
+    struct Jitter(ChaCha8Rng);
+
+    impl Generalist for Jitter {
+        fn spec(&self) -> GeneralistSpec {
+            GeneralistSpec { horizon: 10, action_dim: 7, latent_dim: 2 }
+        }
+        fn reset(&mut self, seed: u64) {
+            self.0 = ChaCha8Rng::seed_from_u64(seed);
+        }
+        fn encode(&mut self, _o: &Observation, out: &mut Encoding) -> Result<(), ControllerError> {
+            out.prefix = PrefixTokens { len: 1, dim: 2, data: vec![0.0; 2] };
+            out.z = vec![self.0.random_range(-1.0..1.0), 0.0];
+            Ok(())
+        }
+        fn propose(
+            &mut self,
+            _o: &Observation,
+            _e: &Encoding,
+            out: &mut ActionChunk,
+        ) -> Result<(), ControllerError> {
+            let data = (0..10 * 7).map(|_| self.0.random_range(-1.0..1.0)).collect();
+            *out = ActionChunk::new(7, data).expect("10 rows of 7");
+            Ok(())
+        }
+    }
+
+    fn sim() -> routerlt_sim::SimConfig {
+        routerlt_sim::SimConfig { image_size: 16, ..Default::default() }
+    }
+
+    fn make() -> anyhow::Result<(Box<dyn Env>, Components)> {
+        let env = routerlt_sim::make_env("pick-place", &sim())?;
+        let selector = Box::new(PrivilegedSelector::from_spec(env.spec()));
+        let comps = Components {
+            generalist: Box::new(Jitter(ChaCha8Rng::seed_from_u64(0))),
+            specialists: vec![Box::new(ReferenceSpecialist { chunk_len: 5 })],
+            selector,
+        };
+        Ok((env, comps))
+    }
+
+    fn runtime_config(spec: &routerlt_core::EnvSpec) -> RuntimeConfig {
+        RuntimeConfig {
+            delta_r: 1,
+            c_vla: 10,
+            c_spec: 5,
+            window: 2,
+            stride: 10,
+            latent_dim: 2,
+            eta: StabilizerParams { tau_enter: 0.5, tau_exit: 0.5, d_enter: 1, d_exit: 1, d_occ: 0 },
+            num_specialists: 1,
+            action_low: spec.action_low.clone(),
+            action_high: spec.action_high.clone(),
+            hold_action: None,
+        }
+    }
+
+    #[test]
+    fn parallel_evaluation_matches_serial_bitwise_in_episode_order() {
+        let cfg = runtime_config(make().unwrap().0.spec());
+        let episodes: Vec<(u64, ResetOptions)> = (0..5).map(|i| (77 + i, ResetOptions::default())).collect();
+        let pb = ProgressBar::hidden();
+        let mut serial_trace = Vec::new();
+        let (mut env, mut comps) = make().unwrap();
+        let serial = evaluate(env.as_mut(), &mut comps, &cfg, &episodes, Some(&mut serial_trace), &pb).unwrap();
+        for workers in [1, 3] {
+            let mut trace = Vec::new();
+            let par = evaluate_parallel(&make, &cfg, &episodes, Some(&mut trace), &pb, workers).unwrap();
+            assert_eq!(par.episodes, serial.episodes, "{workers} workers");
+            assert_eq!(trace, serial_trace, "{workers} workers: traces differ");
+            assert_eq!(par.provenance, serial.provenance);
+        }
+        let seeds: Vec<u64> = serial.episodes.iter().map(|e| e.seed).collect();
+        assert_eq!(seeds, vec![77, 78, 79, 80, 81]);
+        assert!(serial.episodes.iter().all(|e| e.steps > 0));
+    }
+
+    #[test]
+    fn a_worker_that_cannot_be_built_is_an_error_not_a_panic() {
+        let cfg = runtime_config(make().unwrap().0.spec());
+        let episodes = vec![(1, ResetOptions::default()); 3];
+        let fail = || -> anyhow::Result<(Box<dyn Env>, Components)> { anyhow::bail!("no generalist in RUN/vla") };
+        let e = evaluate_parallel(&fail, &cfg, &episodes, None, &ProgressBar::hidden(), 2).unwrap_err();
+        assert!(e.to_string().contains("RUN/vla"), "{e}");
+    }
 }
