@@ -35,6 +35,7 @@ struct Opts {
     noise: f32,
     train_steps: usize,
     batch: usize,
+    grad_shards: usize,
     head: ActionHead,
     profile: Profile,
     episodes: usize,
@@ -63,6 +64,7 @@ fn parse() -> Result<Opts, String> {
         noise: 0.1,
         train_steps: 3000,
         batch: 32,
+        grad_shards: 1,
         head: ActionHead::Regression,
         profile: Profile::Default,
         episodes: 60,
@@ -92,6 +94,7 @@ fn parse() -> Result<Opts, String> {
             "--noise" => o.noise = v.parse().map_err(|e| format!("--noise: {e}"))?,
             "--train-steps" => o.train_steps = num(&v)?,
             "--batch" => o.batch = num(&v)?,
+            "--grad-shards" => o.grad_shards = num(&v)?,
             "--episodes" => o.episodes = num(&v)?,
             "--seed" => o.seed = v.parse().map_err(|e| format!("--seed: {e}"))?,
             "--head" => {
@@ -396,7 +399,13 @@ fn main() {
                 let tok = Tokenizer::build(demos.tasks(), None);
                 let mut cfg = config_for(&demos, &tok, o.profile, o.head, 50);
                 (cfg.image_size, cfg.patch) = (s, p);
-                let tc = VlaTrainConfig { steps: o.train_steps, batch_size: o.batch, lr: o.lr, seed: o.seed };
+                let tc = VlaTrainConfig {
+                    steps: o.train_steps,
+                    batch_size: o.batch,
+                    lr: o.lr,
+                    seed: o.seed,
+                    grad_shards: o.grad_shards,
+                };
                 let t0 = Instant::now();
                 let every = (o.train_steps / 10).max(1);
                 let t = train_vla(cfg, tok, &demos, None, &tc, |s, l| {

@@ -524,6 +524,16 @@ pub struct VlaTrainConfig {
     pub lr: f64,
     /// Seed of parameters, batches and flow noise.
     pub seed: u64,
+    /// Gradient shards per step: the mini-batch is split into this many parts, each part's forward and backward
+    /// pass runs on its own thread, and the gradients are summed (weighted so the sum is the whole batch's
+    /// gradient). The trained weights depend on the shard count, not on how many cores run the shards; 1 is the
+    /// single pass.
+    #[serde(default = "one_shard")]
+    pub grad_shards: usize,
+}
+
+fn one_shard() -> usize {
+    1
 }
 
 /// One point of the loss curve.
@@ -587,6 +597,27 @@ fn batch_loss(
     rng: &mut ChaCha8Rng,
     device: &Device,
 ) -> Tensor<1> {
+    let denom = loss_denominator(&mask, cfg.action_dim);
+    batch_loss_over(model, cfg, input, actions, mask, rng, device, denom)
+}
+
+/// The normalizer of [`batch_loss`]: total horizon weight × d_a.
+fn loss_denominator(mask: &[f32], action_dim: usize) -> f32 {
+    (mask.iter().sum::<f32>() * action_dim as f32).max(1.0)
+}
+
+/// [`batch_loss`]'s masked squared error divided by `denom` (a gradient shard divides by the whole batch's).
+#[allow(clippy::too_many_arguments)]
+fn batch_loss_over(
+    model: &VlaModel,
+    cfg: &VlaConfig,
+    input: &PrefixInput,
+    actions: Vec<f32>,
+    mask: Vec<f32>,
+    rng: &mut ChaCha8Rng,
+    device: &Device,
+    denom: f32,
+) -> Tensor<1> {
     let (b, h, da) = (input.batch, cfg.horizon, cfg.action_dim);
     let (p, l, s) = input.tensors(cfg, device);
     let prefix = model.prefix(p, l, s);
@@ -615,7 +646,6 @@ fn batch_loss(
             (model.expert(prefix, x, time), Tensor::<3>::from_data(TensorData::new(u, [b, h, da]), device))
         }
     };
-    let denom = (mask.iter().sum::<f32>() * da as f32).max(1.0);
     ((pred - target).square() * mask_t).sum().div_scalar(denom)
 }
 
@@ -679,13 +709,17 @@ pub fn train_vla_from(
     for step in 0..tc.steps {
         let samples: Vec<(usize, usize)> =
             (0..tc.batch_size).map(|_| demos.locate(rng.random_range(0..total)).unwrap_or((0, 0))).collect();
-        let (input, actions, mask) = make_batch(&arch, &tokenizer, demos, &samples);
-        let loss = batch_loss(&model, &arch, &input, actions, mask, &mut rng, &device);
-        let lv: f32 = loss.clone().into_scalar::<f32>();
+        let (lv, grads) = if tc.grad_shards <= 1 {
+            let (input, actions, mask) = make_batch(&arch, &tokenizer, demos, &samples);
+            let loss = batch_loss(&model, &arch, &input, actions, mask, &mut rng, &device);
+            let lv: f32 = loss.clone().into_scalar::<f32>();
+            (lv, GradientsParams::from_grads(loss.backward(), &model))
+        } else {
+            sharded_gradients(&model, &arch, &tokenizer, demos, &samples, tc.grad_shards, &mut rng)?
+        };
         if !lv.is_finite() {
             return Err(format!("training diverged at step {step} (loss {lv})"));
         }
-        let grads = GradientsParams::from_grads(loss.backward(), &model);
         model = optim.step(lr_at(step, tc.steps, tc.lr), model, grads);
         acc.0 += f64::from(lv);
         acc.1 += 1;
@@ -702,6 +736,55 @@ pub fn train_vla_from(
     let secs = start.elapsed().as_secs_f64();
     let samples_per_s = (tc.steps * tc.batch_size) as f64 / secs.max(1e-9);
     Ok(TrainedVla { vla: Vla { cfg: arch, tokenizer, model: model.valid() }, curve, samples_per_s })
+}
+
+/// Loss and gradients of one mini-batch split into `shards` parts, one thread each.
+///
+/// Each thread differentiates its own copy of the parameters (`valid().train()`: the same parameter ids, fresh
+/// autodiff leaves), because graphs that share leaf nodes are merged into one mutex-guarded graph by burn's
+/// autodiff and would run one after the other. Every part divides by the whole batch's normalizer, so the summed
+/// gradient is the batch gradient up to float rounding.
+fn sharded_gradients(
+    model: &VlaModel,
+    cfg: &VlaConfig,
+    tok: &Tokenizer,
+    demos: &DemoSet,
+    samples: &[(usize, usize)],
+    shards: usize,
+    rng: &mut ChaCha8Rng,
+) -> Result<(f32, GradientsParams), String> {
+    let per = samples.len().div_ceil(shards.min(samples.len()).max(1));
+    let parts: Vec<_> = samples
+        .chunks(per)
+        .map(|part| (make_batch(cfg, tok, demos, part), ChaCha8Rng::seed_from_u64(rng.random())))
+        .collect();
+    let denom = loss_denominator(
+        &parts.iter().flat_map(|((_, _, m), _)| m.iter().copied()).collect::<Vec<_>>(),
+        cfg.action_dim,
+    );
+    let results: Vec<Result<(f32, GradientsParams), String>> = std::thread::scope(|s| {
+        let handles: Vec<_> = parts
+            .into_iter()
+            .map(|((input, actions, mask), mut part_rng)| {
+                let copy = model.valid().train();
+                s.spawn(move || {
+                    let device = Device::flex().autodiff();
+                    let loss = batch_loss_over(&copy, cfg, &input, actions, mask, &mut part_rng, &device, denom);
+                    let lv: f32 = loss.clone().into_scalar::<f32>();
+                    (lv, GradientsParams::from_grads(loss.backward(), &copy))
+                })
+            })
+            .collect();
+        handles.into_iter().map(|h| h.join().map_err(|_| "a gradient shard panicked".to_string())).collect()
+    });
+    let mut acc = burn::optim::GradientsAccumulator::<VlaModel>::new();
+    let mut total = 0.0f32;
+    for r in results {
+        let (lv, g) = r?;
+        total += lv;
+        acc.accumulate(model, g);
+    }
+    Ok((total, acc.grads()))
 }
 
 /// Mean loss over (up to 512 seeded) frames of `demos` (inference backend, flow noise seeded).
@@ -885,11 +968,61 @@ pub(crate) mod tests {
     }
 
     pub(crate) fn tiny_vla(head: ActionHead, steps: usize, seed: u64) -> (TrainedVla, DemoSet) {
+        tiny_vla_sharded(head, steps, seed, 1)
+    }
+
+    fn tiny_vla_sharded(head: ActionHead, steps: usize, seed: u64, grad_shards: usize) -> (TrainedVla, DemoSet) {
         let demos = synthetic_demos(8, 12, 16, seed);
         let tok = Tokenizer::build(demos.tasks(), None);
         let cfg = config_for(&demos, &tok, Profile::Tiny, head, 4);
-        let tc = VlaTrainConfig { steps, batch_size: 16, lr: 3e-3, seed };
+        let tc = VlaTrainConfig { steps, batch_size: 16, lr: 3e-3, seed, grad_shards };
         (train_vla(cfg, tok, &demos, None, &tc, |_, _| {}).unwrap(), demos)
+    }
+
+    fn weights(t: &TrainedVla) -> Vec<f32> {
+        let named = checkpoint::module_to_tensors(&t.vla.model);
+        let names: Vec<String> = named.names().map(str::to_string).collect();
+        names.iter().flat_map(|n| named.get(n).map(|t| t.data.clone()).unwrap_or_default()).collect()
+    }
+
+    #[test]
+    fn sharded_gradients_are_the_batch_gradient() {
+        let demos = synthetic_demos(8, 12, 16, 5);
+        let tok = Tokenizer::build(demos.tasks(), None);
+        let cfg = config_for(&demos, &tok, Profile::Tiny, ActionHead::Regression, 4);
+        let device = Device::flex().autodiff();
+        let model = VlaModel::new(&cfg, 5, &device);
+        // Ends of episodes included, so the shards' horizon masks differ.
+        let samples: Vec<(usize, usize)> = (0..7).map(|i| (i % 8, (5 * i) % 12)).collect();
+        let (input, actions, mask) = make_batch(&cfg, &tok, &demos, &samples);
+        let mut rng = ChaCha8Rng::seed_from_u64(0);
+        let loss = batch_loss(&model, &cfg, &input, actions, mask, &mut rng, &device);
+        let whole_loss = loss.clone().into_scalar::<f32>();
+        let whole = GradientsParams::from_grads(loss.backward(), &model);
+        let (shard_loss, sharded) = sharded_gradients(&model, &cfg, &tok, &demos, &samples, 3, &mut rng).unwrap();
+        assert!((whole_loss - shard_loss).abs() < 1e-5 * whole_loss.abs().max(1.0), "{whole_loss} vs {shard_loss}");
+        let params = [
+            (model.patch_embed.weight.id, "patch_embed.weight"),
+            (model.state_embed.weight.id, "state_embed.weight"),
+            (model.action_out.weight.id, "action_out.weight"),
+            (model.kp_in.weight.id, "kp_in.weight"),
+        ];
+        for (id, name) in params {
+            let g1: Vec<f32> = whole.get::<2>(id).unwrap().into_data().try_to_vec::<f32>().unwrap();
+            let g3: Vec<f32> = sharded.get::<2>(id).unwrap().into_data().try_to_vec::<f32>().unwrap();
+            let scale = g1.iter().map(|v| v.abs()).fold(0.0f32, f32::max).max(1e-6);
+            let diff = g1.iter().zip(&g3).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
+            assert!(diff < 1e-4 * scale, "{name}: gradients differ by {diff} (scale {scale})");
+        }
+    }
+
+    #[test]
+    fn sharded_training_learns_and_is_bitwise_deterministic() {
+        let (a, demos) = tiny_vla_sharded(ActionHead::Regression, 200, 2, 2);
+        let (b, _) = tiny_vla_sharded(ActionHead::Regression, 200, 2, 2);
+        assert_eq!(weights(&a), weights(&b));
+        let l = eval_loss(&a.vla.model, &a.vla.cfg, &a.vla.tokenizer, &demos, 0);
+        assert!(l < 0.8, "train-set loss {l} after 200 sharded steps");
     }
 
     #[test]

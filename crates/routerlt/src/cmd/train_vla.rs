@@ -64,6 +64,9 @@ pub struct Args {
     /// Peak learning rate.
     #[arg(long, default_value_t = 1e-3)]
     pub lr: f64,
+    /// Gradient shards per step, one thread each (the weights depend on this count, not on the cores).
+    #[arg(long, default_value_t = 1)]
+    pub grad_shards: usize,
     /// Seed.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -92,6 +95,9 @@ pub struct Args {
 
 /// Run the command.
 pub fn run(args: Args) -> anyhow::Result<()> {
+    if args.grad_shards == 0 || args.grad_shards > args.batch_size {
+        crate::usage_bail!("--grad-shards {}: must be in 1..=--batch-size ({})", args.grad_shards, args.batch_size);
+    }
     if args.batch_size == 0 || args.horizon == 0 || args.lr.partial_cmp(&0.0) != Some(std::cmp::Ordering::Greater) {
         crate::usage_bail!("--batch-size and --horizon must be ≥ 1 and --lr > 0");
     }
@@ -148,7 +154,13 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let val = (args.val_episodes > 0).then(|| demos.split_tail(args.val_episodes));
     let tokenizer = Tokenizer::build(demos.tasks(), None);
     let cfg = config_for(&demos, &tokenizer, profile, head, args.horizon);
-    let tc = VlaTrainConfig { steps, batch_size: args.batch_size, lr: args.lr, seed: args.seed };
+    let tc = VlaTrainConfig {
+        steps,
+        batch_size: args.batch_size,
+        lr: args.lr,
+        seed: args.seed,
+        grad_shards: args.grad_shards,
+    };
     let load_s = t0.elapsed().as_secs_f64();
     bar.set_message("training");
     bar.set_length(steps as u64);
