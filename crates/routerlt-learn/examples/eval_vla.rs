@@ -340,7 +340,13 @@ fn train_rl_token(o: &Opts, vla: &Vla) -> Result<(), String> {
     let train = prefix_cache(vla, &cfg, &demos, 8000);
     let val = prefix_cache(vla, &cfg, &val, 2000);
     let cache_s = t0.elapsed().as_secs_f64();
-    let tc = EncoderTrainConfig { steps: o.encoder_steps, batch_size: 64, lr: 1e-3, seed: o.seed };
+    let tc = EncoderTrainConfig {
+        steps: o.encoder_steps,
+        batch_size: 64,
+        lr: 1e-3,
+        seed: o.seed,
+        grad_shards: o.grad_shards,
+    };
     let t1 = Instant::now();
     let t = train_encoder(cfg, &train, Some(&val), &tc, |_, _| {})?;
     println!(

@@ -227,6 +227,13 @@ pub struct EncoderTrainConfig {
     pub lr: f64,
     /// Seed.
     pub seed: u64,
+    /// Gradient shards per step, one thread each ([`crate::shard`]; the weights depend on the count, not the cores).
+    #[serde(default = "one_shard")]
+    pub grad_shards: usize,
+}
+
+fn one_shard() -> usize {
+    1
 }
 
 /// Prefix tokens of every frame of a demo set, computed once with the frozen VLA: [N, L_in, d] row-major.
@@ -356,14 +363,27 @@ pub fn train_encoder(
             let i = rng.random_range(0..train.n);
             buf.extend_from_slice(&train.data[i * w..(i + 1) * w]);
         }
-        let x = Tensor::<3>::from_data(TensorData::new(buf, [tc.batch_size, l_in, cfg.d_prefix]), &device);
-        let r = ae.dec.forward(ae.enc.forward(x.clone()));
-        let loss = (r - x).square().mean();
-        let lv = loss.clone().into_scalar::<f32>();
+        let (lv, grads) = if tc.grad_shards <= 1 {
+            let x = Tensor::<3>::from_data(TensorData::new(buf, [tc.batch_size, l_in, cfg.d_prefix]), &device);
+            let r = ae.dec.forward(ae.enc.forward(x.clone()));
+            let loss = (r - x).square().mean();
+            let lv = loss.clone().into_scalar::<f32>();
+            (lv, GradientsParams::from_grads(loss.backward(), &ae))
+        } else {
+            // Each part's squared error over the whole batch's element count: the parts sum to the batch mean.
+            let whole = buf.len() as f32;
+            let rows: Vec<&[f32]> = buf.chunks(w).collect();
+            let parts: Vec<Vec<f32>> = crate::shard::split(&rows, tc.grad_shards).map(<[&[f32]]>::concat).collect();
+            crate::shard::sharded_backward(&ae, parts, |copy, part| {
+                let b = part.len() / w;
+                let x = Tensor::<3>::from_data(TensorData::new(part, [b, l_in, cfg.d_prefix]), &device);
+                let r = copy.dec.forward(copy.enc.forward(x.clone()));
+                (r - x).square().sum().div_scalar(whole)
+            })?
+        };
         if !lv.is_finite() {
             return Err(format!("encoder training diverged at step {step}"));
         }
-        let grads = GradientsParams::from_grads(loss.backward(), &ae);
         let p = step as f64 / tc.steps.max(1) as f64;
         let lr = tc.lr * (0.1 + 0.9 * 0.5 * (1.0 + (std::f64::consts::PI * p).cos()));
         ae = optim.step(lr, ae, grads);
@@ -432,6 +452,10 @@ mod tests {
     use crate::vla::ActionHead;
 
     fn setup(image_only: bool, steps: usize) -> (Vla, TrainedEncoder, PrefixCache) {
+        setup_sharded(image_only, steps, 1)
+    }
+
+    fn setup_sharded(image_only: bool, steps: usize, grad_shards: usize) -> (Vla, TrainedEncoder, PrefixCache) {
         let (t, demos) = crate::vla::tests::tiny_vla(ActionHead::Regression, 40, 11);
         let cfg = EncoderConfig {
             n_heads: 2,
@@ -441,9 +465,23 @@ mod tests {
             ..EncoderConfig::for_vla(&t.vla, image_only, 16)
         };
         let cache = prefix_cache(&t.vla, &cfg, &demos, 96);
-        let tc = EncoderTrainConfig { steps, batch_size: 32, lr: 3e-3, seed: 2 };
+        let tc = EncoderTrainConfig { steps, batch_size: 32, lr: 3e-3, seed: 2, grad_shards };
         let enc = train_encoder(cfg, &cache, None, &tc, |_, _| {}).unwrap();
         (t.vla, enc, cache)
+    }
+
+    #[test]
+    fn sharded_steps_see_the_whole_batch_and_replay_bitwise() {
+        // The first step's loss is the batch mean whatever the split: a part left out or normalized by its own
+        // size would change it.
+        let (_, one, _) = setup_sharded(false, 1, 1);
+        let (_, three, _) = setup_sharded(false, 1, 3);
+        let (a, b) = (one.curve[0].1, three.curve[0].1);
+        assert!((a - b).abs() < 1e-5 * a.abs().max(1.0), "first-step loss {a} unsharded vs {b} in 3 shards");
+        let (_, x, _) = setup_sharded(false, 50, 2);
+        let (_, y, _) = setup_sharded(false, 50, 2);
+        assert_eq!(x.recon_mse.to_bits(), y.recon_mse.to_bits());
+        assert!(x.curve.last().unwrap().1 < x.curve[0].1, "sharded training did not lower the loss: {:?}", x.curve);
     }
 
     #[test]

@@ -9,6 +9,7 @@ pub mod checkpoint;
 pub mod encoder;
 pub mod replay;
 pub mod router;
+pub mod shard;
 pub mod specialist;
 pub mod tokenizer;
 pub mod vla;

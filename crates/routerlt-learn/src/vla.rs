@@ -597,13 +597,13 @@ fn batch_loss(
     rng: &mut ChaCha8Rng,
     device: &Device,
 ) -> Tensor<1> {
-    let denom = loss_denominator(&mask, cfg.action_dim);
+    let denom = loss_denominator(mask.iter().sum(), cfg.action_dim);
     batch_loss_over(model, cfg, input, actions, mask, rng, device, denom)
 }
 
-/// The normalizer of [`batch_loss`]: total horizon weight × d_a.
-fn loss_denominator(mask: &[f32], action_dim: usize) -> f32 {
-    (mask.iter().sum::<f32>() * action_dim as f32).max(1.0)
+/// The normalizer of [`batch_loss`]: the batch's total horizon weight × d_a.
+fn loss_denominator(horizon_weight: f32, action_dim: usize) -> f32 {
+    (horizon_weight * action_dim as f32).max(1.0)
 }
 
 /// [`batch_loss`]'s masked squared error divided by `denom` (a gradient shard divides by the whole batch's).
@@ -738,12 +738,8 @@ pub fn train_vla_from(
     Ok(TrainedVla { vla: Vla { cfg: arch, tokenizer, model: model.valid() }, curve, samples_per_s })
 }
 
-/// Loss and gradients of one mini-batch split into `shards` parts, one thread each.
-///
-/// Each thread differentiates its own copy of the parameters (`valid().train()`: the same parameter ids, fresh
-/// autodiff leaves), because graphs that share leaf nodes are merged into one mutex-guarded graph by burn's
-/// autodiff and would run one after the other. Every part divides by the whole batch's normalizer, so the summed
-/// gradient is the batch gradient up to float rounding.
+/// Loss and gradients of one mini-batch split into `shards` parts, one thread each ([`crate::shard`]); every
+/// part divides by the whole batch's normalizer, so the summed gradient is the batch gradient up to rounding.
 fn sharded_gradients(
     model: &VlaModel,
     cfg: &VlaConfig,
@@ -753,38 +749,15 @@ fn sharded_gradients(
     shards: usize,
     rng: &mut ChaCha8Rng,
 ) -> Result<(f32, GradientsParams), String> {
-    let per = samples.len().div_ceil(shards.min(samples.len()).max(1));
-    let parts: Vec<_> = samples
-        .chunks(per)
+    let parts: Vec<_> = crate::shard::split(samples, shards)
         .map(|part| (make_batch(cfg, tok, demos, part), ChaCha8Rng::seed_from_u64(rng.random())))
         .collect();
-    let denom = loss_denominator(
-        &parts.iter().flat_map(|((_, _, m), _)| m.iter().copied()).collect::<Vec<_>>(),
-        cfg.action_dim,
-    );
-    let results: Vec<Result<(f32, GradientsParams), String>> = std::thread::scope(|s| {
-        let handles: Vec<_> = parts
-            .into_iter()
-            .map(|((input, actions, mask), mut part_rng)| {
-                let copy = model.valid().train();
-                s.spawn(move || {
-                    let device = Device::flex().autodiff();
-                    let loss = batch_loss_over(&copy, cfg, &input, actions, mask, &mut part_rng, &device, denom);
-                    let lv: f32 = loss.clone().into_scalar::<f32>();
-                    (lv, GradientsParams::from_grads(loss.backward(), &copy))
-                })
-            })
-            .collect();
-        handles.into_iter().map(|h| h.join().map_err(|_| "a gradient shard panicked".to_string())).collect()
-    });
-    let mut acc = burn::optim::GradientsAccumulator::<VlaModel>::new();
-    let mut total = 0.0f32;
-    for r in results {
-        let (lv, g) = r?;
-        total += lv;
-        acc.accumulate(model, g);
-    }
-    Ok((total, acc.grads()))
+    let weight: f32 = parts.iter().map(|((_, _, m), _)| m.iter().sum::<f32>()).sum();
+    let denom = loss_denominator(weight, cfg.action_dim);
+    let device = Device::flex().autodiff();
+    crate::shard::sharded_backward(model, parts, |copy, ((input, actions, mask), mut part_rng)| {
+        batch_loss_over(copy, cfg, &input, actions, mask, &mut part_rng, &device, denom)
+    })
 }
 
 /// Mean loss over (up to 512 seeded) frames of `demos` (inference backend, flow noise seeded).

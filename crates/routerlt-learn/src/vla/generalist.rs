@@ -187,7 +187,7 @@ mod tests {
             cfg,
             &cache,
             None,
-            &EncoderTrainConfig { steps: 2, batch_size: 4, lr: 1e-3, seed: 1 },
+            &EncoderTrainConfig { steps: 2, batch_size: 4, lr: 1e-3, seed: 1, grad_shards: 1 },
             |_, _| {},
         )
         .unwrap();

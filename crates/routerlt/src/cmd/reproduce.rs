@@ -38,8 +38,8 @@ pub struct Profile {
     pub vla_steps: Option<usize>,
     /// Generalist peak learning rate.
     pub vla_lr: f64,
-    /// Gradient shards per generalist step, one thread each (`train vla --grad-shards`).
-    pub vla_grad_shards: usize,
+    /// Gradient shards per step of the generalist and the encoder, one thread each (`--grad-shards`).
+    pub grad_shards: usize,
     /// DAgger rounds after behaviour cloning (pick-place; 0: plain BC).
     pub vla_dagger_rounds: usize,
     /// Expert-labelled generalist rollouts per DAgger round.
@@ -86,7 +86,7 @@ impl Profile {
             // ≈ 13 min on 2 cores, over the 8 min, until training gets faster.
             vla_steps: Some(6000),
             vla_lr: 2e-3,
-            vla_grad_shards: 1,
+            grad_shards: 1,
             vla_dagger_rounds: 0,
             vla_dagger_episodes: 100,
             vla_dagger_steps: 3000,
@@ -413,7 +413,7 @@ fn train_seed(
         steps: prof.vla_steps,
         batch_size: 32,
         lr: prof.vla_lr,
-        grad_shards: prof.vla_grad_shards,
+        grad_shards: prof.grad_shards,
         seed: stage_seed(seed, 2),
         val_episodes: 0,
         max_episodes: None,
@@ -442,6 +442,7 @@ fn train_seed(
             seed: stage_seed(seed, 3),
             max_frames: 8000,
             val_episodes: 1.min(prof.demo_episodes.saturating_sub(1)),
+            grad_shards: prof.grad_shards,
         };
         let key = format!("{a:?}");
         st.run(name, &(key, &dcfg), |_| train_encoder::run(a))?;

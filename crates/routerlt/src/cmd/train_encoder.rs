@@ -49,12 +49,18 @@ pub struct Args {
     /// Held-out episodes (the last ones) for the reconstruction metric.
     #[arg(long, default_value_t = 5)]
     pub val_episodes: usize,
+    /// Gradient shards per step, one thread each (the weights depend on this count, not on the cores).
+    #[arg(long, default_value_t = 1)]
+    pub grad_shards: usize,
 }
 
 /// Run the command.
 pub fn run(args: Args) -> anyhow::Result<()> {
     if args.d_z == 0 || args.steps == 0 || args.batch_size == 0 {
         crate::usage_bail!("--d-z, --steps and --batch-size must be ≥ 1");
+    }
+    if args.grad_shards == 0 || args.grad_shards > args.batch_size {
+        crate::usage_bail!("--grad-shards {}: must be in 1..=--batch-size ({})", args.grad_shards, args.batch_size);
     }
     let vla =
         Vla::load(&args.vla).with_context(|| format!("loading the generalist from {}", args.vla.display()))?;
@@ -82,7 +88,13 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     bar.set_message("prefix cache");
     let train_cache = prefix_cache(&vla, &cfg, &demos, args.max_frames);
     let val_cache = val.as_ref().map(|v| prefix_cache(&vla, &cfg, v, 2000));
-    let tc = EncoderTrainConfig { steps: args.steps, batch_size: args.batch_size, lr: args.lr, seed: args.seed };
+    let tc = EncoderTrainConfig {
+        steps: args.steps,
+        batch_size: args.batch_size,
+        lr: args.lr,
+        seed: args.seed,
+        grad_shards: args.grad_shards,
+    };
     bar.set_message("training");
     bar.set_length(args.steps as u64);
     bar.set_position(0);
