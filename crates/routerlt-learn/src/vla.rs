@@ -974,15 +974,31 @@ pub(crate) mod tests {
         let whole = GradientsParams::from_grads(loss.backward(), &model);
         let (shard_loss, sharded) = sharded_gradients(&model, &cfg, &tok, &demos, &samples, 3, &mut rng).unwrap();
         assert!((whole_loss - shard_loss).abs() < 1e-5 * whole_loss.abs().max(1.0), "{whole_loss} vs {shard_loss}");
+        assert_eq!(sharded.len(), whole.len(), "every parameter the single pass trains gets a sharded gradient");
+        assert_eq!(whole.len(), burn::module::list_param_ids(&model).len());
         let params = [
             (model.patch_embed.weight.id, "patch_embed.weight"),
             (model.state_embed.weight.id, "state_embed.weight"),
             (model.action_out.weight.id, "action_out.weight"),
             (model.kp_in.weight.id, "kp_in.weight"),
+            (model.action_query_emb.id, "action_query_emb"),
+            (model.img_pos_emb.id, "img_pos_emb"),
+            (model.lang_pos_emb.id, "lang_pos_emb"),
+            (model.kp_cam_emb.id, "kp_cam_emb"),
         ];
         for (id, name) in params {
-            let g1: Vec<f32> = whole.get::<2>(id).unwrap().into_data().try_to_vec::<f32>().unwrap();
-            let g3: Vec<f32> = sharded.get::<2>(id).unwrap().into_data().try_to_vec::<f32>().unwrap();
+            let g1: Vec<f32> = whole
+                .get::<2>(id)
+                .unwrap_or_else(|| panic!("{name}: no gradient from the single pass"))
+                .into_data()
+                .try_to_vec::<f32>()
+                .unwrap();
+            let g3: Vec<f32> = sharded
+                .get::<2>(id)
+                .unwrap_or_else(|| panic!("{name}: no gradient from the shards"))
+                .into_data()
+                .try_to_vec::<f32>()
+                .unwrap();
             let scale = g1.iter().map(|v| v.abs()).fold(0.0f32, f32::max).max(1e-6);
             let diff = g1.iter().zip(&g3).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
             assert!(diff < 1e-4 * scale, "{name}: gradients differ by {diff} (scale {scale})");

@@ -175,6 +175,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         episodes: None,
         protocol: vec![],
         only_seed: None,
+        grad_shards: None,
     };
     let out = super::reproduce::reproduce(&r)?;
     super::reproduce::print_summary(&out.report, &["vla@10", "oracle-rlt", "routerlt"]);

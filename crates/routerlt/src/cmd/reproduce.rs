@@ -169,6 +169,10 @@ pub struct Args {
     /// on separate cores; the report still aggregates every seed that has results.
     #[arg(long)]
     pub only_seed: Option<u64>,
+    /// Gradient shards per step of the generalist and the encoder, one thread each (overrides the profile).
+    /// Faster on several cores; the trained weights, and so the tables, depend on the count.
+    #[arg(long)]
+    pub grad_shards: Option<usize>,
 }
 
 /// What a reproduction produced.
@@ -205,6 +209,12 @@ pub fn reproduce(args: &Args) -> anyhow::Result<Outcome> {
     };
     if let Some(n) = args.episodes {
         prof.eval_episodes = n;
+    }
+    if let Some(g) = args.grad_shards {
+        if g == 0 || g > 32 {
+            usage_bail!("--grad-shards {g}: must be in 1..=32 (the generalist's batch size)");
+        }
+        prof.grad_shards = g;
     }
     if !routerlt_sim::TASKS.contains(&args.task.as_str()) || args.task == "pendulum" {
         usage_bail!("--task {:?}: expected pick-place or cable-insertion", args.task);
@@ -338,17 +348,15 @@ pub fn reproduce(args: &Args) -> anyhow::Result<Outcome> {
     }
     let _ = writeln!(
         md,
-        "\n## Stage timings\n\n| seed | stage | ran | wall (s) | peak RSS (MiB) |\n|---|---|---|---|---|"
+        "\n## Stage timings\n\nWall time and the process's peak RSS when each stage ran (a cached stage shows what \
+         its marker recorded).\n\n| seed | stage | this invocation | wall (s) | peak RSS (MiB) |\n|---|---|---|---|---|"
     );
     for (seed, t) in &all_timings {
-        let _ = writeln!(
-            md,
-            "| {seed} | {} | {} | {:.1} | {} |",
-            t.name,
-            t.ran,
-            t.seconds,
-            t.peak_rss_mib.map_or("–".into(), |m| format!("{m:.0}"))
-        );
+        let (wall, rss) = match t.of_run() {
+            Some((w, r)) => (format!("{w:.1}"), r.map_or("–".into(), |m| format!("{m:.0}"))),
+            None => ("–".into(), "–".into()),
+        };
+        let _ = writeln!(md, "| {seed} | {} | {} | {wall} | {rss} |", t.name, if t.ran { "ran" } else { "cached" });
     }
     let _ = writeln!(md, "\nTotal wall time of this invocation: {:.1} s.", started.elapsed().as_secs_f64());
     routerlt_data::atomic::write_atomic(

@@ -24,6 +24,16 @@ pub struct StageTiming {
     pub seconds: f64,
     /// Peak resident set of the process so far (MiB), from /proc/self/status `VmHWM`.
     pub peak_rss_mib: Option<f64>,
+    /// For a cached stage: the wall seconds and peak RSS its marker recorded when it ran (markers written before
+    /// stages recorded them have none).
+    pub when_run: Option<(f64, Option<f64>)>,
+}
+
+impl StageTiming {
+    /// Wall seconds and peak RSS of the stage's actual run: this invocation's, or the one its marker recorded.
+    pub fn of_run(&self) -> Option<(f64, Option<f64>)> {
+        if self.ran { Some((self.seconds, self.peak_rss_mib)) } else { self.when_run }
+    }
 }
 
 /// Runs stages into a run directory.
@@ -75,10 +85,13 @@ impl StageRunner {
 
     /// Whether `RUN/<name>/.stage.json` records `key`.
     fn marker_matches(&self, name: &str, key: &str) -> bool {
-        let marker = self.run_dir.join(name).join(MARKER);
-        let Ok(text) = std::fs::read_to_string(&marker) else { return false };
-        let v: serde_json::Value = serde_json::from_str(&text).unwrap_or_default();
-        v.get("stage_key").and_then(|h| h.as_str()) == Some(key)
+        self.marker(name).and_then(|v| v.get("stage_key").and_then(|h| h.as_str()).map(|k| k == key)) == Some(true)
+    }
+
+    /// `RUN/<name>/.stage.json`, parsed, if present and valid JSON.
+    fn marker(&self, name: &str) -> Option<serde_json::Value> {
+        let text = std::fs::read_to_string(self.run_dir.join(name).join(MARKER)).ok()?;
+        serde_json::from_str(&text).ok()
     }
 
     /// Run stage `name` unless it already completed with `config`. `f` gets the stage folder (fresh when it runs).
@@ -91,7 +104,11 @@ impl StageRunner {
         let dir = self.run_dir.join(name);
         let start = Instant::now();
         let key = self.stage_key(config)?;
+        let mut when_run = None;
         let ran = if self.marker_matches(name, &key) {
+            when_run = self.marker(name).and_then(|v| {
+                Some((v.get("wall_s")?.as_f64()?, v.get("peak_rss_mib").and_then(serde_json::Value::as_f64)))
+            });
             false
         } else {
             if dir.exists() {
@@ -105,6 +122,8 @@ impl StageRunner {
                 "upstream_key": self.lineage,
                 "config_hash": config_hash(config)?,
                 "config": config,
+                "wall_s": start.elapsed().as_secs_f64(),
+                "peak_rss_mib": peak_rss_mib(),
             });
             routerlt_data::atomic::write_atomic(
                 dir.join(MARKER),
@@ -119,6 +138,7 @@ impl StageRunner {
             ran,
             seconds: start.elapsed().as_secs_f64(),
             peak_rss_mib: peak_rss_mib(),
+            when_run,
         });
         Ok(ran)
     }
@@ -160,6 +180,14 @@ mod tests {
                 .unwrap()
         );
         assert_eq!(calls, 2);
+        // A cached stage reports the wall time its marker recorded when it ran.
+        let mut r = runner();
+        r.run("a", &2u32, |_| Ok(())).unwrap();
+        let t = &r.timings[0];
+        assert!(!t.ran);
+        let (secs, rss) = t.of_run().expect("the marker records the run's wall time");
+        assert!(secs >= 0.0 && secs < 60.0, "{secs}");
+        assert_eq!(rss.is_some(), cfg!(target_os = "linux"));
         // A stage that fails leaves no marker and is redone.
         let mut r = runner();
         assert!(r.run("b", &0u32, |_| anyhow::bail!("killed")).is_err());
