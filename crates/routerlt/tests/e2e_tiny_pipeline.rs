@@ -75,7 +75,40 @@ fn tiny_reproduction_report_is_consistent() {
         .unwrap();
     assert!(again.status.success());
     let md2 = std::fs::read_to_string(run.join("report.md")).unwrap();
-    assert!(!md2.contains("| true |"), "a cached re-run must not redo any stage:\n{md2}");
+    assert!(md.contains("| 0 | vla | ran |"), "the first run trains the generalist:\n{md}");
+    assert!(!md2.contains("| ran |"), "a cached re-run must not redo any stage:\n{md2}");
+    // …and still reports the wall time each stage took when it ran.
+    let row = md2.lines().find(|l| l.starts_with("| 0 | vla | cached |")).expect("the generalist's timing row");
+    assert!(!row.contains('–'), "a cached stage lost its recorded wall time: {row}");
+}
+
+#[test]
+fn only_seed_trains_and_reports_that_seed_alone() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    let tiny = |extra: &[&str]| {
+        routerlt()
+            .args(["reproduce", "--task", "pick-place", "--seeds", "2", "--profile", "tiny", "--run"])
+            .arg(&run)
+            .args(extra)
+            .output()
+            .unwrap()
+    };
+    let bad = tiny(&["--only-seed", "2"]);
+    assert_eq!(bad.status.code(), Some(2), "a bad --only-seed is a usage error");
+    assert!(
+        String::from_utf8_lossy(&bad.stderr).contains("--only-seed 2"),
+        "{}",
+        String::from_utf8_lossy(&bad.stderr)
+    );
+    let out = tiny(&["--only-seed", "1"]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(run.join("seed1").join("vla").exists() && !run.join("seed0").exists());
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run.join("report.json")).unwrap()).unwrap();
+    let methods = report["methods"].as_array().unwrap();
+    assert!(!methods.is_empty());
+    assert!(methods.iter().all(|m| m["seed"] == 1), "only seed 1 was run: {methods:?}");
 }
 
 #[test]
