@@ -186,7 +186,7 @@ mod tests {
         let t = &r.timings[0];
         assert!(!t.ran);
         let (secs, rss) = t.of_run().expect("the marker records the run's wall time");
-        assert!(secs >= 0.0 && secs < 60.0, "{secs}");
+        assert!((0.0..60.0).contains(&secs), "{secs}");
         assert_eq!(rss.is_some(), cfg!(target_os = "linux"));
         // A stage that fails leaves no marker and is redone.
         let mut r = runner();
