@@ -228,12 +228,8 @@ pub struct EncoderTrainConfig {
     /// Seed.
     pub seed: u64,
     /// Gradient shards per step, one thread each ([`crate::shard`]; the weights depend on the count, not the cores).
-    #[serde(default = "one_shard")]
+    #[serde(default = "crate::shard::single")]
     pub grad_shards: usize,
-}
-
-fn one_shard() -> usize {
-    1
 }
 
 /// Prefix tokens of every frame of a demo set, computed once with the frozen VLA: [N, L_in, d] row-major.

@@ -46,6 +46,12 @@ where
     Ok((total, acc.grads()))
 }
 
+/// One shard: the single pass (the serde default of the trainers' `grad_shards`, so configs written before the
+/// field existed still load).
+pub fn single() -> usize {
+    1
+}
+
 /// `items` cut into `shards` contiguous parts of nearly equal size (fewer when there are fewer items).
 pub fn split<T>(items: &[T], shards: usize) -> std::slice::Chunks<'_, T> {
     items.chunks(items.len().div_ceil(shards.clamp(1, items.len().max(1))).max(1))

@@ -528,12 +528,8 @@ pub struct VlaTrainConfig {
     /// pass runs on its own thread, and the gradients are summed (weighted so the sum is the whole batch's
     /// gradient). The trained weights depend on the shard count, not on how many cores run the shards; 1 is the
     /// single pass.
-    #[serde(default = "one_shard")]
+    #[serde(default = "crate::shard::single")]
     pub grad_shards: usize,
-}
-
-fn one_shard() -> usize {
-    1
 }
 
 /// One point of the loss curve.
