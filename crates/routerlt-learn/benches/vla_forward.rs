@@ -24,6 +24,7 @@ fn generalist(head: ActionHead) -> (EmbeddedGeneralist, Observation) {
         proprio_dim: 8,
         action_dim: 7,
         horizon: 50,
+        actions_per_query: 1,
         d_model,
         n_heads,
         d_ff,

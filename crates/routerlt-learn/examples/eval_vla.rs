@@ -49,6 +49,8 @@ struct Opts {
     lr: f64,
     dart: bool,
     priv_state: bool,
+    /// Actions per action-expert query.
+    apq: usize,
     /// (S, p) overriding the profile's.
     image: Option<(usize, usize)>,
     /// DAgger: rounds, episodes per round, fine-tuning steps per round.
@@ -78,6 +80,7 @@ fn parse() -> Result<Opts, String> {
         lr: 1e-3,
         dart: false,
         priv_state: false,
+        apq: 1,
         image: None,
         dagger: (0, 100, 3000),
     };
@@ -122,6 +125,7 @@ fn parse() -> Result<Opts, String> {
                 let (a, b) = v.split_once('/').ok_or("--image S/p")?;
                 o.image = Some((num(a)?, num(b)?));
             }
+            "--apq" => o.apq = num(&v)?,
             "--lr" => o.lr = v.parse().map_err(|e| format!("--lr: {e}"))?,
             "--encoder-steps" => o.encoder_steps = num(&v)?,
             "--image-only" => o.image_only = v == "true",
@@ -239,6 +243,8 @@ fn evaluate(o: &Opts, vla: &Vla, k: usize) -> Result<(), String> {
     let mut inserted = 0;
     let mut steps_total = 0u64;
     let mut fail_phase: BTreeMap<String, usize> = BTreeMap::new();
+    // (successes, picks, episodes) per instruction: which items the generalist fails on.
+    let mut per_task: BTreeMap<String, (usize, usize, usize)> = BTreeMap::new();
     // Closest horizontal TCP–target approach (cm) of each failed episode, from pick-place's `info.state`.
     let mut fail_closest: Vec<f64> = Vec::new();
     let mut prefix_us = 0f64;
@@ -252,6 +258,9 @@ fn evaluate(o: &Opts, vla: &Vla, k: usize) -> Result<(), String> {
         let mut furthest = info.privileged_phase;
         let mut queue: Vec<f32> = Vec::new();
         let mut qi = 0;
+        // Where the first close command found the TCP: offset in the item's frame (cm), yaw error mod π/2 (rad),
+        // height above the item's centre (cm).
+        let mut first_close: Option<[f64; 8]> = None;
         loop {
             if qi * da >= queue.len() {
                 let frames =
@@ -278,6 +287,27 @@ fn evaluate(o: &Opts, vla: &Vla, k: usize) -> Result<(), String> {
             }
             let a = queue[qi * da..(qi + 1) * da].to_vec();
             qi += 1;
+            if first_close.is_none()
+                && a.get(6).is_some_and(|&g| g > 0.0)
+                && let Some(x) = info.state.as_deref().filter(|x| x.len() >= 7)
+            {
+                let (dx, dy) = (x[4] - x[0], x[5] - x[1]);
+                let (c, s) = (x[3].cos(), x[3].sin());
+                let palm_yaw = f64::from(obs.proprio.get(5).copied().unwrap_or(0.0));
+                let q = std::f64::consts::FRAC_PI_2;
+                let dyaw = (palm_yaw - x[3]).rem_euclid(q);
+                let dyaw = if dyaw > q / 2.0 { dyaw - q } else { dyaw };
+                first_close = Some([
+                    100.0 * (c * dx + s * dy),
+                    100.0 * (-s * dx + c * dy),
+                    dyaw,
+                    100.0 * (x[6] - x[2]),
+                    100.0 * dx,
+                    100.0 * dy,
+                    100.0 * x[0],
+                    100.0 * x[1],
+                ]);
+            }
             let st = env.step(&a).map_err(|e| e.to_string())?;
             steps_total += 1;
             stages = stages.union(st.info.stages);
@@ -293,6 +323,20 @@ fn evaluate(o: &Opts, vla: &Vla, k: usize) -> Result<(), String> {
         }
         succ += usize::from(stages.success);
         picked += usize::from(stages.picked);
+        let row = per_task.entry(obs.instruction.clone()).or_default();
+        row.0 += usize::from(stages.success);
+        row.1 += usize::from(stages.picked);
+        row.2 += 1;
+        if o.debug && !stages.success {
+            let task = obs.instruction.split(" and ").next().unwrap_or("").to_string();
+            match first_close {
+                Some(f) => eprintln!(
+                    "fail ep {i} {task}: first close at offset ({:+.1}, {:+.1}) cm, yaw err {:+.2}, height {:+.1} cm, world offset ({:+.1}, {:+.1}) at item ({:+.1}, {:+.1}); picked {}",
+                    f[0], f[1], f[2], f[3], f[4], f[5], f[6], f[7], stages.picked
+                ),
+                None => eprintln!("fail ep {i} {task}: never closed"),
+            }
+        }
         fixture += usize::from(stages.at_fixture);
         inserted += usize::from(stages.inserted);
         if !stages.success {
@@ -313,6 +357,11 @@ fn evaluate(o: &Opts, vla: &Vla, k: usize) -> Result<(), String> {
             .collect();
         println!("failed episodes, closest horizontal TCP–target approach: {}", counts.join(", "));
     }
+    let rows: Vec<String> = per_task
+        .iter()
+        .map(|(task, (s, p, n))| format!("{}: {s}/{p}/{n}", task.split(" and ").next().unwrap_or(task)))
+        .collect();
+    println!("per task (success/picked/episodes): {}", rows.join("; "));
     let n = o.episodes.max(1) as f64;
     println!(
         "vla@{k} {}: success {succ}/{} ({:.1} %), pickup {picked} ({:.1} %), fixture {fixture} ({:.1} %), inserted {inserted} ({:.1} %), successes/1000 steps {:.2}, failure phases {:?}, {:.0} µs/proposal, {:.1} s",
@@ -405,6 +454,7 @@ fn main() {
                 let tok = Tokenizer::build(demos.tasks(), None);
                 let mut cfg = config_for(&demos, &tok, o.profile, o.head, 50);
                 (cfg.image_size, cfg.patch) = (s, p);
+                cfg.actions_per_query = o.apq;
                 let tc = VlaTrainConfig {
                     steps: o.train_steps,
                     batch_size: o.batch,

@@ -106,6 +106,10 @@ pub struct VlaConfig {
     pub action_dim: usize,
     /// H, the proposal horizon.
     pub horizon: usize,
+    /// Consecutive actions decoded from one action-expert token: the expert attends over H / this many queries,
+    /// each emitting that many actions (1 = SmolVLA's one query per action). Must divide H.
+    #[serde(default = "one_action_per_query")]
+    pub actions_per_query: usize,
     /// Token width d of the prefix and the expert.
     pub d_model: usize,
     /// Attention heads.
@@ -126,7 +130,16 @@ pub struct VlaConfig {
     pub normalization: Normalization,
 }
 
+fn one_action_per_query() -> usize {
+    1
+}
+
 impl VlaConfig {
+    /// Action-expert tokens, H / actions_per_query.
+    pub fn action_queries(&self) -> usize {
+        self.horizon / self.actions_per_query.max(1)
+    }
+
     /// Patches per camera, (S/p)².
     pub fn patches_per_camera(&self) -> usize {
         (self.image_size / self.patch).pow(2)
@@ -165,6 +178,13 @@ impl VlaConfig {
         pos(self.proprio_dim, "proprio_dim")?;
         pos(self.action_dim, "action_dim")?;
         pos(self.horizon, "horizon")?;
+        pos(self.actions_per_query, "actions_per_query")?;
+        if !self.horizon.is_multiple_of(self.actions_per_query) {
+            return Err(format!(
+                "`actions_per_query` {} does not divide `horizon` {}",
+                self.actions_per_query, self.horizon
+            ));
+        }
         pos(self.n_heads, "n_heads")?;
         pos(self.d_ff, "d_ff")?;
         pos(self.prefix_layers, "prefix_layers")?;
@@ -377,14 +397,14 @@ impl VlaModel {
                 .with_norm_first(true)
                 .init(device),
             prefix_norm: LayerNormConfig::new(d).init(device),
-            action_query_emb: z([cfg.horizon, d]),
-            action_in: LinearConfig::new(cfg.action_dim, d).init(device),
+            action_query_emb: z([cfg.action_queries(), d]),
+            action_in: LinearConfig::new(cfg.action_dim * cfg.actions_per_query, d).init(device),
             time_in: LinearConfig::new(d, d).init(device),
             expert_tf: TransformerDecoderConfig::new(d, cfg.d_ff, cfg.n_heads, cfg.expert_layers)
                 .with_dropout(0.0)
                 .with_norm_first(true)
                 .init(device),
-            action_out: LinearConfig::new(d, cfg.action_dim).init(device),
+            action_out: LinearConfig::new(d, cfg.action_dim * cfg.actions_per_query).init(device),
         };
         let mut m = seeded_init(m, seed);
         m.img_pos_emb = Param::from_tensor(Tensor::<2>::from_data(
@@ -445,12 +465,18 @@ impl VlaModel {
 
     /// The action expert: prefix tokens [B, L, d], x_τ [B, H, d_a] (zeros for regression), τ-features [B, d] →
     /// [B, H, d_a] (the normalized chunk for regression, the velocity u for flow matching).
+    ///
+    /// With several actions per query the chunk's row-major [H, d_a] layout is read as [H / A, A·d_a]: query j
+    /// owns actions jA … jA + A − 1, so the grouping is a reshape both ways.
     pub fn expert(&self, prefix: Tensor<3>, x: Tensor<3>, time: Tensor<2>) -> Tensor<3> {
+        let [b, h, da] = x.dims();
+        let nq = self.action_query_emb.dims()[0].max(1);
+        let x = x.reshape([b, nq, h * da / nq]);
         let q = self.action_query_emb.val().unsqueeze::<3>()
             + self.action_in.forward(x)
             + self.time_in.forward(time).unsqueeze_dim::<3>(1);
-        let h = self.expert_tf.forward(TransformerDecoderInput::new(q, prefix));
-        self.action_out.forward(h)
+        let h_out = self.expert_tf.forward(TransformerDecoderInput::new(q, prefix));
+        self.action_out.forward(h_out).reshape([b, h, da])
     }
 }
 
@@ -896,6 +922,7 @@ pub fn config_for(
         proprio_dim: demos.proprio_dim,
         action_dim: demos.action_dim,
         horizon,
+        actions_per_query: 1,
         d_model,
         n_heads,
         d_ff,
@@ -1093,5 +1120,74 @@ pub(crate) mod tests {
         let mut c = t.vla.cfg.clone();
         c.normalization.action_std[0] = 0.0;
         assert!(c.validate().unwrap_err().contains("std"));
+        let mut c = t.vla.cfg.clone();
+        c.actions_per_query = 3; // H = 4
+        assert!(c.validate().unwrap_err().contains("actions_per_query"));
+    }
+
+    #[test]
+    fn grouped_action_queries_decode_the_whole_chunk_in_order_and_learn() {
+        let demos = synthetic_demos(8, 12, 16, 4);
+        let tok = Tokenizer::build(demos.tasks(), None);
+        let mut cfg = config_for(&demos, &tok, Profile::Tiny, ActionHead::Regression, 4);
+        cfg.actions_per_query = 2;
+        let tc = VlaTrainConfig { steps: 400, batch_size: 16, lr: 3e-3, seed: 4, grad_shards: 1 };
+        let t = train_vla(cfg, tok, &demos, None, &tc, |_, _| {}).unwrap();
+        assert_eq!(t.vla.model.action_query_emb.dims(), [2, t.vla.cfg.d_model], "H / 2 expert tokens");
+        let l = eval_loss(&t.vla.model, &t.vla.cfg, &t.vla.tokenizer, &demos, 0);
+        assert!(l < 0.6, "train-set loss {l}");
+        let ep = &demos.episodes[0];
+        let f = &ep.frames[0];
+        let a = t.vla.decode(t.vla.prefix_tokens(&t.vla.prefix_input(&f.images, &ep.task, &f.state)), 0);
+        assert_eq!(a.len(), 4 * 2);
+        // Checkpoints carry the grouping: a round trip gives the same proposal.
+        let dir = tempfile::tempdir().unwrap();
+        t.vla.save(&dir.path().join("vla")).unwrap();
+        let back = Vla::load(&dir.path().join("vla")).unwrap();
+        assert_eq!(back.cfg.actions_per_query, 2);
+        let b = back.decode(back.prefix_tokens(&back.prefix_input(&f.images, &ep.task, &f.state)), 0);
+        assert_eq!(a, b);
+    }
+
+    #[test]
+    fn query_j_owns_actions_j_a_to_j_a_plus_a_minus_1() {
+        let demos = synthetic_demos(2, 4, 16, 4);
+        let tok = Tokenizer::build(demos.tasks(), None);
+        let mut cfg = config_for(&demos, &tok, Profile::Tiny, ActionHead::Regression, 6);
+        cfg.actions_per_query = 3;
+        let device = Device::flex();
+        let mut m = VlaModel::new(&cfg, 0, &device);
+        // A head that ignores its input and writes slot r·d_a + c of every query as the value r·d_a + c.
+        let (da, apq) = (cfg.action_dim, cfg.actions_per_query);
+        m.action_out.weight = Param::from_tensor(Tensor::<2>::zeros([cfg.d_model, da * apq], &device));
+        let pattern: Vec<f32> = (0..da * apq).map(|i| i as f32).collect();
+        m.action_out.bias =
+            Some(Param::from_tensor(Tensor::<1>::from_data(TensorData::new(pattern, [da * apq]), &device)));
+        let f = &demos.episodes[0].frames[0];
+        let mut pi = PrefixInput::default();
+        pi.push(&cfg, &f.images, &tok.encode(&demos.episodes[0].task), &f.state);
+        let (p, l, st) = pi.tensors(&cfg, &device);
+        let out = m.expert(
+            m.prefix(p, l, st),
+            Tensor::<3>::zeros([1, cfg.horizon, da], &device),
+            Tensor::<2>::zeros([1, cfg.d_model], &device),
+        );
+        assert_eq!(out.dims(), [1, 6, da]);
+        let v = out.into_data().try_to_vec::<f32>().unwrap();
+        for k in 0..cfg.horizon {
+            for c in 0..da {
+                assert_eq!(v[k * da + c], ((k % apq) * da + c) as f32, "chunk step {k}, dim {c}");
+            }
+        }
+    }
+
+    #[test]
+    fn configs_without_actions_per_query_load_as_one_query_per_action() {
+        let (t, _) = tiny_vla(ActionHead::Regression, 1, 3);
+        let mut v = serde_json::to_value(&t.vla.cfg).unwrap();
+        v.as_object_mut().unwrap().remove("actions_per_query");
+        let back: VlaConfig = serde_json::from_value(v).unwrap();
+        assert_eq!(back.actions_per_query, 1);
+        assert_eq!(back, t.vla.cfg);
     }
 }

@@ -246,7 +246,8 @@ impl PickPlace {
                 chosen.push(k);
             }
         }
-        let jitter = |rng: &mut ChaCha8Rng, r: f32| if random_layout { 0.0 } else { rng.random_range(-r..r) };
+        let jitter =
+            |rng: &mut ChaCha8Rng, r: f32| if random_layout || r <= 0.0 { 0.0 } else { rng.random_range(-r..r) };
         let mut w = World::new();
         w.fixed_box(Vector::new(0.0, 0.0, -0.02), Vector::new(0.45, 0.45, 0.02), 0.6, [0.62, 0.46, 0.3]);
         let basket = Vector::new(lay.random_range(-0.08..0.08) + jitter(&mut rng, INIT_JITTER_POS / 2.0), 0.2, 0.0);

@@ -175,4 +175,12 @@ fn train_vla_dagger_rounds_add_labelled_rollouts_and_steps() {
     let added: u64 = rounds.iter().map(|r| r["frames"].as_u64().unwrap()).sum();
     assert!(added > 0);
     assert_eq!(report["frames"].as_u64().unwrap(), 40 + added, "2 demos × 20 frames plus the labelled rollouts");
+
+    let out = train(&["--actions-per-query", "3"]);
+    assert_eq!(out.status.code(), Some(2), "3 does not divide H = 50: a usage error");
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--actions-per-query"));
+    let out = train(&["--actions-per-query", "5"]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let cfg: serde_json::Value = serde_json::from_slice(&std::fs::read(vla.join("config.json")).unwrap()).unwrap();
+    assert_eq!(cfg["config"]["actions_per_query"], 5, "the grouping is stored with the checkpoint");
 }

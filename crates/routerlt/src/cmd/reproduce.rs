@@ -38,6 +38,8 @@ pub struct Profile {
     pub vla_steps: Option<usize>,
     /// Generalist peak learning rate.
     pub vla_lr: f64,
+    /// Actions per action-expert query of the generalist (`train vla --actions-per-query`).
+    pub vla_actions_per_query: usize,
     /// Gradient shards per step of the generalist and the encoder, one thread each (`--grad-shards`).
     pub grad_shards: usize,
     /// DAgger rounds after behaviour cloning (pick-place; 0: plain BC).
@@ -86,6 +88,7 @@ impl Profile {
             // ≈ 13 min on 2 cores, over the 8 min, until training gets faster.
             vla_steps: Some(6000),
             vla_lr: 2e-3,
+            vla_actions_per_query: 1,
             grad_shards: 1,
             vla_dagger_rounds: 0,
             vla_dagger_episodes: 100,
@@ -418,6 +421,7 @@ fn train_seed(
         },
         head: train_vla::Head::Regression,
         horizon: 50,
+        actions_per_query: prof.vla_actions_per_query,
         steps: prof.vla_steps,
         batch_size: 32,
         lr: prof.vla_lr,

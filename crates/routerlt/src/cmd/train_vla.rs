@@ -55,6 +55,9 @@ pub struct Args {
     /// H, the proposal horizon.
     #[arg(long, default_value_t = 50)]
     pub horizon: usize,
+    /// Consecutive actions decoded from one action-expert token (must divide --horizon; 1 = one query per action).
+    #[arg(long, default_value_t = 1)]
+    pub actions_per_query: usize,
     /// Optimizer steps (default: 3000 for the default profile, 60 for tiny).
     #[arg(long)]
     pub steps: Option<usize>,
@@ -100,6 +103,13 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     }
     if args.batch_size == 0 || args.horizon == 0 || args.lr.partial_cmp(&0.0) != Some(std::cmp::Ordering::Greater) {
         crate::usage_bail!("--batch-size and --horizon must be ≥ 1 and --lr > 0");
+    }
+    if args.actions_per_query == 0 || !args.horizon.is_multiple_of(args.actions_per_query) {
+        crate::usage_bail!(
+            "--actions-per-query {}: must be ≥ 1 and divide --horizon {}",
+            args.actions_per_query,
+            args.horizon
+        );
     }
     let profile = match args.profile {
         ProfileArg::Tiny => Profile::Tiny,
@@ -153,7 +163,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     }
     let val = (args.val_episodes > 0).then(|| demos.split_tail(args.val_episodes));
     let tokenizer = Tokenizer::build(demos.tasks(), None);
-    let cfg = config_for(&demos, &tokenizer, profile, head, args.horizon);
+    let mut cfg = config_for(&demos, &tokenizer, profile, head, args.horizon);
+    cfg.actions_per_query = args.actions_per_query;
     let tc = VlaTrainConfig {
         steps,
         batch_size: args.batch_size,
