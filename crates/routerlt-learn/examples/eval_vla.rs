@@ -49,6 +49,8 @@ struct Opts {
     lr: f64,
     dart: bool,
     priv_state: bool,
+    /// Pick-place items the demonstrations and the evaluation cycle through (empty: the env's choice per seed).
+    tasks: Vec<String>,
     /// Actions per action-expert query.
     apq: usize,
     /// (S, p) overriding the profile's.
@@ -81,6 +83,7 @@ fn parse() -> Result<Opts, String> {
         dart: false,
         priv_state: false,
         apq: 1,
+        tasks: Vec::new(),
         image: None,
         dagger: (0, 100, 3000),
     };
@@ -126,6 +129,7 @@ fn parse() -> Result<Opts, String> {
                 o.image = Some((num(a)?, num(b)?));
             }
             "--apq" => o.apq = num(&v)?,
+            "--tasks" => o.tasks = v.split(',').map(|t| t.trim().to_string()).collect(),
             "--lr" => o.lr = v.parse().map_err(|e| format!("--lr: {e}"))?,
             "--encoder-steps" => o.encoder_steps = num(&v)?,
             "--image-only" => o.image_only = v == "true",
@@ -152,6 +156,14 @@ fn policy_state(o: &Opts, proprio: &[f32], info: &routerlt_core::StepInfo) -> Ve
     q
 }
 
+/// Reset options of the i-th demo or evaluation episode: the items of `--tasks` in turn.
+fn reset_options(o: &Opts, i: usize) -> ResetOptions {
+    ResetOptions {
+        task: (!o.tasks.is_empty()).then(|| o.tasks[i % o.tasks.len()].clone()),
+        ..ResetOptions::default()
+    }
+}
+
 fn collect(o: &Opts, image_size: usize) -> Result<DemoSet, String> {
     let cfg = SimConfig { expert_noise: o.noise, ..SimConfig::default() };
     let mut env = make_env(&o.task, &cfg).map_err(|e| e.to_string())?;
@@ -163,7 +175,7 @@ fn collect(o: &Opts, image_size: usize) -> Result<DemoSet, String> {
     let t0 = Instant::now();
     let mut seed = 0u64;
     while ok < o.demos && tried < o.demos * 3 {
-        let (mut obs, mut info) = env.reset(seed, &ResetOptions::default()).map_err(|e| e.to_string())?;
+        let (mut obs, mut info) = env.reset(seed, &reset_options(o, seed as usize)).map_err(|e| e.to_string())?;
         seed += 1;
         tried += 1;
         let mut frames = Vec::new();
@@ -252,7 +264,7 @@ fn evaluate(o: &Opts, vla: &Vla, k: usize) -> Result<(), String> {
     let t0 = Instant::now();
     for i in 0..o.episodes {
         let (mut obs, mut info) =
-            env.reset(o.eval_seed_base + i as u64, &ResetOptions::default()).map_err(|e| e.to_string())?;
+            env.reset(o.eval_seed_base + i as u64, &reset_options(o, i)).map_err(|e| e.to_string())?;
         let mut stages = info.stages;
         let mut closest = f64::INFINITY;
         let mut furthest = info.privileged_phase;

@@ -54,9 +54,10 @@ pub struct Args {
     /// Replace an existing output directory.
     #[arg(long)]
     pub force: bool,
-    /// Reset option `task` (pick-place: the target item, e.g. "tomato sauce"; default: the env's choice per seed).
-    #[arg(long)]
-    pub item: Option<String>,
+    /// Reset option `task`, the items taken in turn episode by episode (pick-place: target items, e.g.
+    /// `--item "tomato sauce,butter,chocolate pudding"`); default: the env's choice per seed.
+    #[arg(long, value_delimiter = ',')]
+    pub item: Vec<String>,
     /// Reset option `protocol` (cable-insertion: operator-aligned | autonomous).
     #[arg(long)]
     pub protocol: Option<String>,
@@ -190,7 +191,11 @@ pub fn collect_from(a: &Args, remote: &RemoteArgs) -> anyhow::Result<Collected> 
     let existing = if a.force { Existing::Replace } else { Existing::Fail };
     let mut writer = DatasetWriter::create(&a.out, config, existing)
         .with_context(|| format!("creating dataset {}", a.out.display()))?;
-    let opts = ResetOptions { task: a.item.clone(), protocol: a.protocol.clone(), ..Default::default() };
+    let opts_of = |e: u32| ResetOptions {
+        task: (!a.item.is_empty()).then(|| a.item[e as usize % a.item.len()].clone()),
+        protocol: a.protocol.clone(),
+        ..Default::default()
+    };
 
     let bar = if a.quiet { ProgressBar::hidden() } else { ProgressBar::new(a.episodes as u64) };
     bar.set_style(
@@ -205,7 +210,7 @@ pub fn collect_from(a: &Args, remote: &RemoteArgs) -> anyhow::Result<Collected> 
     for e in 0..a.episodes {
         let seed = seeds.next_u64();
         let (mut obs, mut info) =
-            source.env().reset(seed, &opts).with_context(|| format!("reset of episode {e} (seed {seed})"))?;
+            source.env().reset(seed, &opts_of(e)).with_context(|| format!("reset of episode {e} (seed {seed})"))?;
         let mut success = false;
         loop {
             let (mut label, mut action) =
@@ -274,7 +279,7 @@ mod tests {
             image_size: 16,
             successes_only: false,
             force: false,
-            item: None,
+            item: Vec::new(),
             protocol: None,
             quiet: true,
             dart: false,
@@ -309,6 +314,25 @@ mod tests {
         {
             assert_eq!(std::fs::read(a.join(f)).unwrap(), std::fs::read(b.join(f)).unwrap(), "{f}");
         }
+    }
+
+    #[test]
+    fn items_are_taken_in_turn_episode_by_episode() {
+        let d = tempfile::tempdir().unwrap();
+        let out = d.path().join("demos");
+        let mut a = args(out.clone(), 3);
+        a.item = vec!["butter".into(), "milk".into()];
+        collect(&a).unwrap();
+        let ds = LeRobotDataset::open(&out).unwrap();
+        let items: Vec<&str> = ds.episodes().iter().map(|e| e.tasks[0].as_str()).collect();
+        assert_eq!(
+            items,
+            [
+                "pick up the butter and place it in the basket",
+                "pick up the milk and place it in the basket",
+                "pick up the butter and place it in the basket"
+            ]
+        );
     }
 
     #[test]

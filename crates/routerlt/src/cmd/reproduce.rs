@@ -7,7 +7,7 @@
 //! by a hash of its configuration, so a re-run skips what is complete and a killed run resumes.
 
 use super::{collect, eval, train_encoder, train_router, train_specialist, train_vla};
-use crate::pipeline::components::Protocol;
+use crate::pipeline::components::{PICK_PLACE_EVAL_ITEMS, Protocol};
 use crate::pipeline::method::Method;
 use crate::pipeline::report::{self, Report};
 use crate::pipeline::stages::StageRunner;
@@ -29,6 +29,9 @@ pub struct Profile {
     pub demo_noise: f32,
     /// DART demonstrations (noisy execution, clean labels).
     pub dart: bool,
+    /// Pick-place demonstrations cycle through the evaluated items ([`PICK_PLACE_EVAL_ITEMS`]), as LIBERO trains
+    /// and tests a suite on the same tasks; `false`: the env's choice among all ten items per seed.
+    pub demo_eval_items: bool,
     /// σ on cable-insertion: the 1 mm port tolerates far less white action noise (σ 0.05 already fails every
     /// expert episode), so the demonstrations there are cleaner.
     pub cable_demo_noise: f32,
@@ -82,6 +85,7 @@ impl Profile {
             demo_episodes: 100,
             demo_noise: 0.15,
             dart: true,
+            demo_eval_items: false,
             cable_demo_noise: 0.01,
             vla_profile: "default".into(),
             // 6000 steps at lr 2e-3 doubled held-out success over 3000 at 1e-3 (VLA@5 22/60 vs 14/60); it takes
@@ -409,8 +413,11 @@ fn train_seed(
     let (with_image_only, with_full) = (prof.image_only && pick_place, prof.full_trajectory && pick_place);
     let demos = sd.join("demos");
     let noise = if args.task.starts_with("cable") { prof.cable_demo_noise } else { prof.demo_noise };
-    let dcfg = (&args.task, prof.demo_episodes, noise, prof.image_size, seed);
-    st.run("demos", &dcfg, |out| collect_demos(&args.task, prof, noise, stage_seed(seed, 1), out))?;
+    // The demonstrations' key is their whole command line (DART and the items included), and every later stage's
+    // key contains it.
+    let demo_args = demo_args(&args.task, prof, noise, stage_seed(seed, 1), &demos);
+    let dcfg = format!("{demo_args:?}");
+    st.run("demos", &dcfg, |_| collect_demos(&demo_args))?;
     let vla_args = train_vla::Args {
         data: demos.clone(),
         out: sd.join("vla"),
@@ -591,9 +598,9 @@ fn specialist_args(
     }
 }
 
-/// Scripted expert demonstrations into a LeRobotDataset v3.0 folder (stage 0).
-fn collect_demos(task: &str, prof: &Profile, noise: f32, seed: u64, out: &Path) -> anyhow::Result<()> {
-    let a = super::demos::Args {
+/// The `routerlt demos` arguments of stage 0 for a profile.
+fn demo_args(task: &str, prof: &Profile, noise: f32, seed: u64, out: &Path) -> super::demos::Args {
+    super::demos::Args {
         task: task.to_string(),
         episodes: prof.demo_episodes as u32,
         noise,
@@ -602,14 +609,22 @@ fn collect_demos(task: &str, prof: &Profile, noise: f32, seed: u64, out: &Path) 
         image_size: prof.image_size,
         successes_only: true,
         force: true,
-        item: None,
+        item: if task == "pick-place" && prof.demo_eval_items {
+            PICK_PLACE_EVAL_ITEMS.iter().map(|s| s.to_string()).collect()
+        } else {
+            Vec::new()
+        },
         protocol: None,
         quiet: false,
         dart: prof.dart,
-    };
-    let c = super::demos::collect(&a)?;
+    }
+}
+
+/// Scripted expert demonstrations into a LeRobotDataset v3.0 folder (stage 0).
+fn collect_demos(a: &super::demos::Args) -> anyhow::Result<()> {
+    let c = super::demos::collect(a)?;
     if c.successes == 0 {
-        anyhow::bail!("no successful demonstration among {} episodes (noise {noise})", c.run);
+        anyhow::bail!("no successful demonstration among {} episodes (noise {})", c.run, a.noise);
     }
     Ok(())
 }

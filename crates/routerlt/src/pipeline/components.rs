@@ -52,10 +52,13 @@ impl Protocol {
     }
 }
 
+/// The pick-place items the paper evaluates on (§V-A), in the order held-out episodes cycle through them.
+pub const PICK_PLACE_EVAL_ITEMS: [&str; 3] = ["tomato sauce", "butter", "chocolate pudding"];
+
 /// The held-out evaluation episodes of a task: fixed seeds, fixed order, the same for every method.
-/// Pick-place cycles the paper's three objects (tomato sauce, butter, chocolate pudding).
+/// Pick-place cycles the paper's three objects ([`PICK_PLACE_EVAL_ITEMS`]).
 pub fn held_out_episodes(task: &str, n: usize, base_seed: u64, protocol: Option<&str>) -> Vec<(u64, ResetOptions)> {
-    const OBJECTS: [&str; 3] = ["tomato sauce", "butter", "chocolate pudding"];
+    const OBJECTS: [&str; 3] = PICK_PLACE_EVAL_ITEMS;
     (0..n)
         .map(|i| {
             let mut o = ResetOptions::default();
