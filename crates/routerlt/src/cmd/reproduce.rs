@@ -82,18 +82,21 @@ impl Profile {
     pub fn named(name: &str) -> Option<Self> {
         let base = Profile {
             name: name.into(),
-            demo_episodes: 100,
+            // 300 demonstrations and 12000 steps: with 100 demonstrations 12000 steps gain nothing over 6000
+            // (VLA@5 16/60 vs 17/60), with 300 they reach VLA@5 28–29/60 (BENCHMARKS.md, sixth session).
+            demo_episodes: 300,
             demo_noise: 0.15,
             dart: true,
             demo_eval_items: false,
             cable_demo_noise: 0.01,
             vla_profile: "default".into(),
-            // 6000 steps at lr 2e-3 doubled held-out success over 3000 at 1e-3 (VLA@5 22/60 vs 14/60); it takes
-            // ≈ 13 min on 2 cores, over the 8 min, until training gets faster.
-            vla_steps: Some(6000),
+            // 384k samples: ≈ 15 min on 2 cores with 2 shards and 5 actions per query, over the 8 min —
+            // the premise needs the samples more than the budget allows (BENCHMARKS.md).
+            vla_steps: Some(12000),
             vla_lr: 2e-3,
-            vla_actions_per_query: 1,
-            grad_shards: 1,
+            // Quality-neutral (VLA@10/@5 21/28 vs 21/29 of 60) and 1.37× the samples/s of one query per action.
+            vla_actions_per_query: 5,
+            grad_shards: 2,
             vla_dagger_rounds: 0,
             vla_dagger_episodes: 100,
             vla_dagger_steps: 3000,
@@ -114,10 +117,13 @@ impl Profile {
             "default" => base,
             // ≤ 5 minutes on 2 cores after the build: the small generalist, short RL, one seed. With 300 encoder
             // steps it took 321 s on an idle machine (encoder 64 s); 150 steps buy back the overrun.
+            // The demo keeps the generalist it was measured with (one query per action, one shard).
             "demo" => Profile {
                 demo_episodes: 60,
                 vla_steps: Some(1000),
                 vla_lr: 1e-3,
+                vla_actions_per_query: 1,
+                grad_shards: 1,
                 encoder_steps: 150,
                 specialist_episodes: 20,
                 specialist_max_updates: 1_500,
@@ -133,6 +139,7 @@ impl Profile {
             },
             "tiny" => Profile {
                 demo_episodes: 4,
+                demo_eval_items: true,
                 specialist_offline_updates: 20,
                 specialist_hidden: 32,
                 specialist_batch: 32,
