@@ -90,8 +90,8 @@ impl Profile {
             demo_eval_items: false,
             cable_demo_noise: 0.01,
             vla_profile: "default".into(),
-            // 384k samples: ≈ 15 min on 2 cores with 2 shards and 5 actions per query, over the 8 min —
-            // the premise needs the samples more than the budget allows (BENCHMARKS.md).
+            // 384k samples: 14.2 min on 2 cores with 2 shards and 5 actions per query (450 samples/s), over the
+            // issue's 8 min — the premise needs the samples more than the budget allows (BENCHMARKS.md).
             vla_steps: Some(12000),
             vla_lr: 2e-3,
             // Quality-neutral (VLA@10/@5 21/28 vs 21/29 of 60) and 1.37× the samples/s of one query per action.

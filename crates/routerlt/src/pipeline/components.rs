@@ -58,12 +58,11 @@ pub const PICK_PLACE_EVAL_ITEMS: [&str; 3] = ["tomato sauce", "butter", "chocola
 /// The held-out evaluation episodes of a task: fixed seeds, fixed order, the same for every method.
 /// Pick-place cycles the paper's three objects ([`PICK_PLACE_EVAL_ITEMS`]).
 pub fn held_out_episodes(task: &str, n: usize, base_seed: u64, protocol: Option<&str>) -> Vec<(u64, ResetOptions)> {
-    const OBJECTS: [&str; 3] = PICK_PLACE_EVAL_ITEMS;
     (0..n)
         .map(|i| {
             let mut o = ResetOptions::default();
             if task == "pick-place" {
-                o.task = Some(OBJECTS[i % OBJECTS.len()].to_string());
+                o.task = Some(PICK_PLACE_EVAL_ITEMS[i % PICK_PLACE_EVAL_ITEMS.len()].to_string());
             }
             o.protocol = protocol.map(String::from);
             (base_seed + i as u64, o)
