@@ -1009,19 +1009,16 @@ pub(crate) mod tests {
             (model.lang_pos_emb.id, "lang_pos_emb"),
             (model.kp_cam_emb.id, "kp_cam_emb"),
         ];
+        let grad = |g: &GradientsParams, id, name: &str, from: &str| -> Vec<f32> {
+            g.get::<2>(id)
+                .unwrap_or_else(|| panic!("{name}: no gradient from {from}"))
+                .into_data()
+                .try_to_vec::<f32>()
+                .unwrap()
+        };
         for (id, name) in params {
-            let g1: Vec<f32> = whole
-                .get::<2>(id)
-                .unwrap_or_else(|| panic!("{name}: no gradient from the single pass"))
-                .into_data()
-                .try_to_vec::<f32>()
-                .unwrap();
-            let g3: Vec<f32> = sharded
-                .get::<2>(id)
-                .unwrap_or_else(|| panic!("{name}: no gradient from the shards"))
-                .into_data()
-                .try_to_vec::<f32>()
-                .unwrap();
+            let g1 = grad(&whole, id, name, "the single pass");
+            let g3 = grad(&sharded, id, name, "the shards");
             let scale = g1.iter().map(|v| v.abs()).fold(0.0f32, f32::max).max(1e-6);
             let diff = g1.iter().zip(&g3).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
             assert!(diff < 1e-4 * scale, "{name}: gradients differ by {diff} (scale {scale})");

@@ -80,12 +80,12 @@ impl StageRunner {
     /// [`Self::run`] checks the key it has already computed).
     #[cfg(test)]
     pub fn is_complete<T: Serialize>(&self, name: &str, config: &T) -> anyhow::Result<bool> {
-        Ok(self.marker_matches(name, &self.stage_key(config)?))
+        Ok(self.matching_marker(name, &self.stage_key(config)?).is_some())
     }
 
-    /// Whether `RUN/<name>/.stage.json` records `key`.
-    fn marker_matches(&self, name: &str, key: &str) -> bool {
-        self.marker(name).and_then(|v| v.get("stage_key").and_then(|h| h.as_str()).map(|k| k == key)) == Some(true)
+    /// `RUN/<name>/.stage.json`, if it records `key`.
+    fn matching_marker(&self, name: &str, key: &str) -> Option<serde_json::Value> {
+        self.marker(name).filter(|v| v.get("stage_key").and_then(|h| h.as_str()) == Some(key))
     }
 
     /// `RUN/<name>/.stage.json`, parsed, if present and valid JSON.
@@ -105,10 +105,11 @@ impl StageRunner {
         let start = Instant::now();
         let key = self.stage_key(config)?;
         let mut when_run = None;
-        let ran = if self.marker_matches(name, &key) {
-            when_run = self.marker(name).and_then(|v| {
-                Some((v.get("wall_s")?.as_f64()?, v.get("peak_rss_mib").and_then(serde_json::Value::as_f64)))
-            });
+        let ran = if let Some(v) = self.matching_marker(name, &key) {
+            when_run = v
+                .get("wall_s")
+                .and_then(serde_json::Value::as_f64)
+                .map(|s| (s, v.get("peak_rss_mib").and_then(serde_json::Value::as_f64)));
             false
         } else {
             if dir.exists() {
