@@ -176,6 +176,18 @@ pub struct ResetOptions {
     pub extra: BTreeMap<String, String>,
 }
 
+impl ResetOptions {
+    /// These options for episode `i` of a run that takes the task variants `tasks` in turn (empty: unchanged), so
+    /// that demonstrations, specialist practice and routing labels can cover the same items as the evaluation.
+    pub fn for_episode(&self, tasks: &[String], i: u64) -> Self {
+        let mut o = self.clone();
+        if !tasks.is_empty() {
+            o.task = Some(tasks[(i % tasks.len() as u64) as usize].clone());
+        }
+        o
+    }
+}
+
 /// An error raised by an env: always names what was wrong, never panics.
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub enum EnvError {
@@ -235,4 +247,21 @@ pub trait Env {
     fn reset(&mut self, seed: u64, options: &ResetOptions) -> Result<(Observation, StepInfo), EnvError>;
     /// Apply `action` (length d_a; out-of-range components are clamped, non-finite ones rejected).
     fn step(&mut self, action: &[f32]) -> Result<Step, EnvError>;
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn for_episode_takes_the_tasks_in_turn_and_keeps_the_rest() {
+        let base = ResetOptions { protocol: Some("autonomous".into()), ..Default::default() };
+        let tasks: Vec<String> = vec!["butter".into(), "milk".into(), "ketchup".into()];
+        let got: Vec<Option<String>> = (0..5).map(|i| base.for_episode(&tasks, i).task).collect();
+        let want = ["butter", "milk", "ketchup", "butter", "milk"].map(|t| Some(t.to_string()));
+        assert_eq!(got, want);
+        assert_eq!(base.for_episode(&tasks, 4).protocol.as_deref(), Some("autonomous"));
+        let fixed = ResetOptions { task: Some("milk".into()), ..Default::default() };
+        assert_eq!(fixed.for_episode(&[], 7), fixed, "no tasks: unchanged");
+    }
 }

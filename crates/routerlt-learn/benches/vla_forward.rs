@@ -9,8 +9,8 @@ use routerlt_core::{ActionChunk, Encoding, Generalist, Image, Observation};
 use routerlt_learn::encoder::{EncoderConfig, FrozenEncoder, RlTokenEncoder};
 use routerlt_learn::tokenizer::Tokenizer;
 use routerlt_learn::vla::{
-    ActionHead, EmbeddedGeneralist, Normalization, Profile, Vla, VlaConfig, VlaModel, profile_keypoints,
-    profile_sizes,
+    ActionHead, EmbeddedGeneralist, KEYPOINT_HIDDEN, Normalization, Profile, StemActivation, Vla, VlaConfig,
+    VlaModel, profile_keypoints, profile_sizes,
 };
 
 fn generalist(head: ActionHead) -> (EmbeddedGeneralist, Observation) {
@@ -21,6 +21,8 @@ fn generalist(head: ActionHead) -> (EmbeddedGeneralist, Observation) {
         image_size,
         patch,
         keypoints: profile_keypoints(Profile::Default),
+        keypoint_hidden: KEYPOINT_HIDDEN,
+        keypoint_activation: StemActivation::Relu,
         proprio_dim: 8,
         action_dim: 7,
         horizon: 50,

@@ -19,8 +19,8 @@ use routerlt_core::{ResetOptions, StageFlags};
 use routerlt_learn::encoder::{EncoderConfig, EncoderTrainConfig, FrozenEncoder, prefix_cache, train_encoder};
 use routerlt_learn::tokenizer::Tokenizer;
 use routerlt_learn::vla::{
-    ActionHead, DemoEpisode, DemoFrame, DemoSet, Profile, Vla, VlaTrainConfig, config_for, dagger_rollout,
-    frames_of, profile_sizes, train_vla, train_vla_from,
+    ActionHead, DemoEpisode, DemoFrame, DemoSet, Profile, StemActivation, Vla, VlaTrainConfig, config_for,
+    dagger_rollout, frames_of, profile_sizes, train_vla, train_vla_from,
 };
 use routerlt_sim::{SimConfig, make_env};
 use std::collections::BTreeMap;
@@ -55,6 +55,8 @@ struct Opts {
     apq: usize,
     /// (S, p) overriding the profile's.
     image: Option<(usize, usize)>,
+    /// Keypoint stem (hidden width, activation) overriding the default.
+    kp: Option<(usize, StemActivation)>,
     /// DAgger: rounds, episodes per round, fine-tuning steps per round.
     dagger: (usize, usize, usize),
 }
@@ -85,6 +87,7 @@ fn parse() -> Result<Opts, String> {
         apq: 1,
         tasks: Vec::new(),
         image: None,
+        kp: None,
         dagger: (0, 100, 3000),
     };
     let args: Vec<String> = std::env::args().skip(1).collect();
@@ -129,6 +132,15 @@ fn parse() -> Result<Opts, String> {
                 o.image = Some((num(a)?, num(b)?));
             }
             "--apq" => o.apq = num(&v)?,
+            "--kp" => {
+                let (h, a) = v.split_once('/').ok_or("--kp H/relu|gelu")?;
+                let act = match a {
+                    "relu" => StemActivation::Relu,
+                    "gelu" => StemActivation::Gelu,
+                    _ => return Err("--kp H/relu|gelu".into()),
+                };
+                o.kp = Some((num(h)?, act));
+            }
             "--tasks" => o.tasks = v.split(',').map(|t| t.trim().to_string()).collect(),
             "--lr" => o.lr = v.parse().map_err(|e| format!("--lr: {e}"))?,
             "--encoder-steps" => o.encoder_steps = num(&v)?,
@@ -467,6 +479,9 @@ fn main() {
                 let mut cfg = config_for(&demos, &tok, o.profile, o.head, 50);
                 (cfg.image_size, cfg.patch) = (s, p);
                 cfg.actions_per_query = o.apq;
+                if let Some((h, a)) = o.kp {
+                    (cfg.keypoint_hidden, cfg.keypoint_activation) = (h, a);
+                }
                 let tc = VlaTrainConfig {
                     steps: o.train_steps,
                     batch_size: o.batch,

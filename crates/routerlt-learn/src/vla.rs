@@ -74,6 +74,18 @@ pub enum ActionHead {
     },
 }
 
+/// Activation of a FiLM-modulated stem layer (the keypoint stem's is configurable).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum StemActivation {
+    /// GELU, as the rest of the model (checkpoints from before the field existed).
+    #[default]
+    Gelu,
+    /// ReLU, as the spatial-softmax layer of deep visuomotor policies: the stem runs on every pixel of every
+    /// camera, and GELU's erf there was the largest elementwise cost of a training step.
+    Relu,
+}
+
 /// State and action normalization statistics (fitted on the training demonstrations).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -100,6 +112,12 @@ pub struct VlaConfig {
     pub patch: usize,
     /// K: spatial-softmax keypoint tokens per camera.
     pub keypoints: usize,
+    /// Hidden width of the per-pixel keypoint stem.
+    #[serde(default = "legacy_keypoint_hidden")]
+    pub keypoint_hidden: usize,
+    /// Activation of the keypoint stem's hidden layer.
+    #[serde(default)]
+    pub keypoint_activation: StemActivation,
     /// Dimension of q_t.
     pub proprio_dim: usize,
     /// d_a.
@@ -132,6 +150,11 @@ pub struct VlaConfig {
 
 fn one_action_per_query() -> usize {
     1
+}
+
+/// The keypoint stem's width before it was configurable.
+fn legacy_keypoint_hidden() -> usize {
+    32
 }
 
 impl VlaConfig {
@@ -191,6 +214,7 @@ impl VlaConfig {
         pos(self.expert_layers, "expert_layers")?;
         pos(self.max_lang_tokens, "max_lang_tokens")?;
         pos(self.keypoints, "keypoints")?;
+        pos(self.keypoint_hidden, "keypoint_hidden")?;
         if self.cameras.is_empty() {
             return Err("`cameras` must name at least one camera".into());
         }
@@ -263,6 +287,9 @@ pub struct VlaModel {
     pub kp_film: Linear,
     /// Hidden → one spatial-softmax logit map per keypoint.
     pub kp_logits: Linear,
+    /// Activation of the keypoint stem (from the config; not a parameter).
+    #[module(skip)]
+    pub kp_activation: StemActivation,
     /// Expected (x, y) of a keypoint → d.
     pub kp_embed: Linear,
     /// Identity of each (camera, keypoint) token, [n_cam·K, d].
@@ -289,8 +316,9 @@ pub struct VlaModel {
     pub action_out: Linear,
 }
 
-/// Hidden width of the per-pixel keypoint stem.
-const KP_HIDDEN: usize = 32;
+/// Hidden width of the per-pixel keypoint stem of new models: 16 instead of the first 32 takes most of the
+/// stem's cost off a training step (BENCHMARKS.md, seventh session).
+pub const KEYPOINT_HIDDEN: usize = 16;
 
 /// Image-plane coordinates in [−1, 1] of every pixel in the patch order of [`PrefixInput::push`] (patch row, patch
 /// column, row inside, column inside), `[g²·p², 2]` as (x, y).
@@ -310,13 +338,17 @@ fn pixel_coords(g: usize, p: usize) -> Vec<f32> {
     out
 }
 
-/// GELU(h + γ ⊙ h + β) with (γ, β) the two halves of `film`'s last axis (FiLM around the identity, so an
+/// act(h + γ ⊙ h + β) with (γ, β) the two halves of `film`'s last axis (FiLM around the identity, so an
 /// untrained conditioner leaves the stem a plain MLP). `film` broadcasts over `h`'s middle axes.
-fn film_gelu<const D: usize>(h: Tensor<D>, film: Tensor<D>) -> Tensor<D> {
+fn film_act<const D: usize>(h: Tensor<D>, film: Tensor<D>, act: StemActivation) -> Tensor<D> {
     let mut halves = film.chunk(2, D - 1);
     let beta = halves.pop().unwrap_or_else(|| unreachable!("chunk(2) of an even width"));
     let gamma = halves.pop().unwrap_or_else(|| unreachable!("chunk(2) of an even width"));
-    burn::tensor::activation::gelu(h.clone() + h * gamma + beta)
+    let x = h.clone() + h * gamma + beta;
+    match act {
+        StemActivation::Gelu => burn::tensor::activation::gelu(x),
+        StemActivation::Relu => burn::tensor::activation::relu(x),
+    }
 }
 
 /// Sinusoidal features of the flow time τ ∈ [0, 1] (width `d`).
@@ -384,9 +416,10 @@ impl VlaModel {
             patch_film: LinearConfig::new(d, 2 * d).init(device),
             patch_out: LinearConfig::new(d, d).init(device),
             img_pos_emb: z([cfg.patch_tokens(), d]),
-            kp_in: LinearConfig::new(3, KP_HIDDEN).init(device),
-            kp_film: LinearConfig::new(d, 2 * KP_HIDDEN).init(device),
-            kp_logits: LinearConfig::new(KP_HIDDEN, cfg.keypoints).init(device),
+            kp_in: LinearConfig::new(3, cfg.keypoint_hidden).init(device),
+            kp_film: LinearConfig::new(d, 2 * cfg.keypoint_hidden).init(device),
+            kp_logits: LinearConfig::new(cfg.keypoint_hidden, cfg.keypoints).init(device),
+            kp_activation: cfg.keypoint_activation,
             kp_embed: LinearConfig::new(2, d).init(device),
             kp_cam_emb: z([cfg.cameras.len() * cfg.keypoints, d]),
             lang_embed: LinearConfig::new(cfg.vocab_size, d).with_bias(false).init(device),
@@ -425,7 +458,11 @@ impl VlaModel {
         let words = self.lang_embed.forward(lang);
         let lang_mean = words.clone().mean_dim(1); // [B, 1, d]
         let patches_kp = patches.clone();
-        let h = film_gelu(self.patch_embed.forward(patches), self.patch_film.forward(lang_mean.clone()));
+        let h = film_act(
+            self.patch_embed.forward(patches),
+            self.patch_film.forward(lang_mean.clone()),
+            StemActivation::Gelu,
+        );
         let img = self.patch_out.forward(h) + self.img_pos_emb.val().unsqueeze::<3>();
         let kp = self.keypoint_tokens(patches_kp, &lang_mean);
         let lang = words + self.lang_pos_emb.val().unsqueeze::<3>();
@@ -452,7 +489,8 @@ impl VlaModel {
         let npx = g * g * p * p;
         let device = patches.device();
         let pix = patches.reshape([b, n_cam, npx, 3]);
-        let h = film_gelu(self.kp_in.forward(pix), self.kp_film.forward(lang_mean.clone()).unsqueeze_dim::<4>(1));
+        let film = self.kp_film.forward(lang_mean.clone()).unsqueeze_dim::<4>(1);
+        let h = film_act(self.kp_in.forward(pix), film, self.kp_activation);
         let w = burn::tensor::activation::softmax(self.kp_logits.forward(h), 2); // [B, n_cam, npx, K]
         let coords = Tensor::<2>::from_data(TensorData::new(pixel_coords(g, p), [npx, 2]), &device);
         let cx = coords.clone().narrow(1, 0, 1).reshape([1, 1, npx, 1]);
@@ -919,6 +957,8 @@ pub fn config_for(
         image_size,
         patch,
         keypoints: profile_keypoints(profile),
+        keypoint_hidden: KEYPOINT_HIDDEN,
+        keypoint_activation: StemActivation::Relu,
         proprio_dim: demos.proprio_dim,
         action_dim: demos.action_dim,
         horizon,
@@ -1120,6 +1160,53 @@ pub(crate) mod tests {
         let mut c = t.vla.cfg.clone();
         c.actions_per_query = 3; // H = 4
         assert!(c.validate().unwrap_err().contains("actions_per_query"));
+        let mut c = t.vla.cfg.clone();
+        c.keypoint_hidden = 0;
+        assert!(c.validate().unwrap_err().contains("keypoint_hidden"));
+    }
+
+    #[test]
+    fn configs_without_the_keypoint_stem_fields_load_as_the_first_stem() {
+        let (t, _) = tiny_vla(ActionHead::Regression, 1, 3);
+        let mut v = serde_json::to_value(&t.vla.cfg).unwrap();
+        let o = v.as_object_mut().unwrap();
+        o.remove("keypoint_hidden");
+        o.remove("keypoint_activation");
+        let back: VlaConfig = serde_json::from_value(v).unwrap();
+        assert_eq!((back.keypoint_hidden, back.keypoint_activation), (32, StemActivation::Gelu));
+    }
+
+    #[test]
+    fn the_keypoint_activation_is_restored_from_the_config_and_used() {
+        let (t, demos) = tiny_vla(ActionHead::Regression, 20, 3);
+        assert_eq!(t.vla.cfg.keypoint_activation, StemActivation::Relu);
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("vla");
+        t.vla.save(&p).unwrap();
+        let mut back = Vla::load(&p).unwrap();
+        assert_eq!(back.model.kp_activation, StemActivation::Relu);
+        let f = &demos.episodes[0].frames[0];
+        let pi = t.vla.prefix_input(&f.images, &demos.episodes[0].task, &f.state);
+        let relu = back.prefix_tokens(&pi).into_data().try_to_vec::<f32>().unwrap();
+        assert_eq!(relu, t.vla.prefix_tokens(&pi).into_data().try_to_vec::<f32>().unwrap());
+        back.model.kp_activation = StemActivation::Gelu;
+        let gelu = back.prefix_tokens(&pi).into_data().try_to_vec::<f32>().unwrap();
+        assert_ne!(relu, gelu, "the activation must reach the keypoint stem");
+    }
+
+    #[test]
+    fn a_keypoint_width_that_disagrees_with_the_weights_names_the_stem_tensor() {
+        let (t, _) = tiny_vla(ActionHead::Regression, 1, 3);
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("vla");
+        t.vla.save(&p).unwrap();
+        let cfg_path = p.join("config.json");
+        let text = std::fs::read_to_string(&cfg_path).unwrap();
+        let edited = text.replace(&format!("\"keypoint_hidden\": {KEYPOINT_HIDDEN}"), "\"keypoint_hidden\": 7");
+        assert_ne!(edited, text);
+        std::fs::write(&cfg_path, edited).unwrap();
+        let err = Vla::load(&p).unwrap_err().to_string();
+        assert!(err.contains("model.safetensors") && err.contains("kp_"), "{err}");
     }
 
     #[test]

@@ -16,6 +16,8 @@ struct Line {
     x: f32,
     t: u64,
     jitter: f32,
+    /// The task option of every reset, in order.
+    resets: Vec<Option<String>>,
 }
 
 impl Line {
@@ -36,6 +38,7 @@ impl Line {
             x: 0.0,
             t: 0,
             jitter: 0.0,
+            resets: Vec::new(),
         }
     }
 
@@ -60,7 +63,8 @@ impl Env for Line {
         &self.spec
     }
 
-    fn reset(&mut self, seed: u64, _options: &ResetOptions) -> Result<(Observation, StepInfo), EnvError> {
+    fn reset(&mut self, seed: u64, options: &ResetOptions) -> Result<(Observation, StepInfo), EnvError> {
+        self.resets.push(options.task.clone());
         self.x = 0.0;
         self.t = 0;
         // Per-seed speed so episodes differ in length.
@@ -144,12 +148,31 @@ fn collect(episodes: usize) -> (routerlt_learn::router::RoutingMeta, Vec<routerl
     let mut g = Scripted { encodes: 0 };
     let mut careful = Careful;
     let mut specs: Vec<&mut dyn Specialist> = vec![&mut careful];
-    let opts = CollectOptions { episodes, val_fraction: 0.25, seed: 10, reset: ResetOptions::default() };
+    let opts = CollectOptions {
+        episodes,
+        val_fraction: 0.25,
+        seed: 10,
+        reset: ResetOptions::default(),
+        tasks: Vec::new(),
+    };
     let mut seen = Vec::new();
     let out =
         collect_routing(&mut env, &runtime(), &mut g, &mut specs, &opts, &mut |i, n, _| seen.push((i, n))).unwrap();
     assert_eq!(seen.len(), episodes);
     out
+}
+
+#[test]
+fn routing_episodes_take_the_task_variants_in_turn() {
+    let mut env = Line::new();
+    let mut g = Scripted { encodes: 0 };
+    let mut careful = Careful;
+    let mut specs: Vec<&mut dyn Specialist> = vec![&mut careful];
+    let tasks = vec!["butter".to_string(), "milk".to_string()];
+    let opts = CollectOptions { episodes: 3, val_fraction: 0.25, seed: 10, reset: ResetOptions::default(), tasks };
+    collect_routing(&mut env, &runtime(), &mut g, &mut specs, &opts, &mut |_, _, _| {}).unwrap();
+    let want: Vec<Option<String>> = ["butter", "milk", "butter"].iter().map(|t| Some(t.to_string())).collect();
+    assert_eq!(env.resets, want);
 }
 
 #[test]

@@ -142,6 +142,12 @@ struct Scene {
     items: Vec<(Item, RigidBodyHandle, ColliderHandle)>,
     basket: Vector,
     rest_z: f32,
+    /// The expert's grasp-yaw branch, fixed at reset: the target's nominal (unperturbed) yaw taken modulo its
+    /// symmetry period nearest the gripper's start yaw. The expert tracks the item's yaw nearest this branch, not
+    /// nearest the gripper's current yaw, so every demonstration of a task turns the same way. A nominal yaw near
+    /// half a period (chocolate pudding's is ≈ π/2) otherwise splits the demonstrations between two turns ≈ 2.8 rad
+    /// apart, and a regression policy averages them into a gripper square to neither (1–2 of 20 picked).
+    grasp_yaw: f32,
 }
 
 /// The pick-place env.
@@ -249,7 +255,10 @@ impl PickPlace {
         let jitter =
             |rng: &mut ChaCha8Rng, r: f32| if random_layout || r <= 0.0 { 0.0 } else { rng.random_range(-r..r) };
         let mut w = World::new();
-        w.fixed_box(Vector::new(0.0, 0.0, -0.02), Vector::new(0.45, 0.45, 0.02), 0.6, [0.62, 0.46, 0.3]);
+        // A light grey table: the first, brown one ([0.62, 0.46, 0.3]) had nearly the hue of chocolate pudding and
+        // tomato sauce, whose flat-shaded boxes lack the printed labels that make LIBERO's objects stand out; a
+        // generalist then placed the pudding 1–3 cm off (5 of 20 picked, against 15 of 20 on grey; BENCHMARKS.md).
+        w.fixed_box(Vector::new(0.0, 0.0, -0.02), Vector::new(0.45, 0.45, 0.02), 0.6, [0.74, 0.72, 0.68]);
         let basket = Vector::new(lay.random_range(-0.08..0.08) + jitter(&mut rng, INIT_JITTER_POS / 2.0), 0.2, 0.0);
         let wall_c = [0.55, 0.35, 0.65];
         w.fixed_box(
@@ -272,6 +281,7 @@ impl PickPlace {
         let spacing = if random_layout { 0.135 } else { 0.135 + 2.0 * INIT_JITTER_POS };
         let mut placed: Vec<Vector> = Vec::new();
         let mut items = Vec::new();
+        let mut nominal_yaw = Vec::new();
         for &k in &chosen {
             let item = ITEMS[k];
             let mut pos;
@@ -284,8 +294,9 @@ impl PickPlace {
                 }
             }
             placed.push(pos);
-            let yaw =
-                lay.random_range(-std::f32::consts::PI..std::f32::consts::PI) + jitter(&mut rng, INIT_JITTER_YAW);
+            let nominal = lay.random_range(-std::f32::consts::PI..std::f32::consts::PI);
+            nominal_yaw.push(nominal);
+            let yaw = nominal + jitter(&mut rng, INIT_JITTER_YAW);
             let pos = pos + Vector::new(jitter(&mut rng, INIT_JITTER_POS), jitter(&mut rng, INIT_JITTER_POS), 0.0);
             let body = RigidBodyBuilder::dynamic()
                 .pose(Pose::from_parts(
@@ -305,7 +316,12 @@ impl PickPlace {
         }
         let rest_z = w.pose(items[0].1).translation.z - items[0].0.half_height();
         self.instruction = format!("pick up the {} and place it in the basket", items[0].0.name);
-        self.scene = Some(Scene { world: w, gripper, items, basket, rest_z });
+        // The gripper starts at yaw 0.
+        let grasp_yaw = match items[0].0.yaw_period() {
+            0.0 => 0.0,
+            per => nearest_mod(nominal_yaw[0], 0.0, per),
+        };
+        self.scene = Some(Scene { world: w, gripper, items, basket, rest_z, grasp_yaw });
         self.mode = Mode::Approach;
         self.since_pinch = u32::MAX;
         self.t = 0;
@@ -398,7 +414,7 @@ impl PickPlace {
         let yaw_now = g.yaw(w);
         let yaw_t = match item.yaw_period() {
             0.0 => yaw_now,
-            per => nearest_mod(yaw_of(p.rotation), yaw_now, per),
+            per => nearest_mod(yaw_of(p.rotation), s.grasp_yaw, per),
         };
         let grasp = grasp_z(&item, s.rest_z);
         let top = s.rest_z + 2.0 * item.half_height();

@@ -183,4 +183,13 @@ fn train_vla_dagger_rounds_add_labelled_rollouts_and_steps() {
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let cfg: serde_json::Value = serde_json::from_slice(&std::fs::read(vla.join("config.json")).unwrap()).unwrap();
     assert_eq!(cfg["config"]["actions_per_query"], 5, "the grouping is stored with the checkpoint");
+
+    let out = train(&["--keypoint-hidden", "0"]);
+    assert_eq!(out.status.code(), Some(2), "an empty keypoint stem is a usage error");
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--keypoint-hidden"));
+    let out = train(&["--keypoint-hidden", "32", "--keypoint-activation", "gelu"]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let cfg: serde_json::Value = serde_json::from_slice(&std::fs::read(vla.join("config.json")).unwrap()).unwrap();
+    assert_eq!(cfg["config"]["keypoint_hidden"], 32, "the stem is stored with the checkpoint");
+    assert_eq!(cfg["config"]["keypoint_activation"], "gelu");
 }

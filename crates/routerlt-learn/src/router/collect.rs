@@ -28,6 +28,8 @@ pub struct CollectOptions {
     pub seed: u64,
     /// Reset options of every episode.
     pub reset: ResetOptions,
+    /// Task variants taken in turn, episode by episode (empty: `reset.task` throughout).
+    pub tasks: Vec<String>,
 }
 
 /// Which episodes are validation: the last ⌈N · fraction⌉ (at least 1, at most N − 1). Splitting by a contiguous
@@ -101,23 +103,30 @@ pub fn collect_routing_with(
         let mut ctl =
             Controllers { generalist: &mut *generalist, specialists: &mut *specialists, selector: &mut *selector };
         let mut bad: Option<String> = None;
-        let summary = run_episode(env, &mut rt, &mut ctl, opts.seed + i as u64, &opts.reset, &mut |ctx| {
-            let t = ctx.output.t;
-            let fresh = ctx.encoding.t == t && ctx.encoding.z.len() == d_z;
-            if ctx.output.decision && !fresh && bad.is_none() {
-                bad = Some(format!("episode {i} step {t}: the runtime made a decision without encoding o_t"));
-            }
-            let phase = ctx.info.privileged_phase;
-            rows.push(RoutingRow {
-                episode: i as u64,
-                t,
-                z: if fresh { ctx.encoding.z.clone() } else { Vec::new() },
-                label: phase.map(|p| spec.controller_of_phase(p).0).unwrap_or(0),
-                privileged_phase: phase,
-                split,
-            });
-            true
-        })
+        let summary = run_episode(
+            env,
+            &mut rt,
+            &mut ctl,
+            opts.seed + i as u64,
+            &opts.reset.for_episode(&opts.tasks, i as u64),
+            &mut |ctx| {
+                let t = ctx.output.t;
+                let fresh = ctx.encoding.t == t && ctx.encoding.z.len() == d_z;
+                if ctx.output.decision && !fresh && bad.is_none() {
+                    bad = Some(format!("episode {i} step {t}: the runtime made a decision without encoding o_t"));
+                }
+                let phase = ctx.info.privileged_phase;
+                rows.push(RoutingRow {
+                    episode: i as u64,
+                    t,
+                    z: if fresh { ctx.encoding.z.clone() } else { Vec::new() },
+                    label: phase.map(|p| spec.controller_of_phase(p).0).unwrap_or(0),
+                    privileged_phase: phase,
+                    split,
+                });
+                true
+            },
+        )
         .map_err(|e| RouterError(format!("routing episode {i} (seed {}): {e}", opts.seed + i as u64)))?;
         if let Some(b) = bad {
             return Err(RouterError(b));

@@ -37,9 +37,10 @@ pub struct RoutingArgs {
     /// Embedded env.
     #[arg(long, default_value = "pick-place")]
     pub env: String,
-    /// Task variant (e.g. the pick-place object); default: the env's own.
-    #[arg(long)]
-    pub task: Option<String>,
+    /// Task variants taken in turn, episode by episode (e.g. pick-place objects, `--task "tomato sauce,butter"`);
+    /// default: the env's own choice per seed.
+    #[arg(long, value_delimiter = ',')]
+    pub task: Vec<String>,
     /// Episode i is reset with seed SEED + i.
     #[arg(long, default_value_t = 1000)]
     pub seed: u64,
@@ -138,7 +139,8 @@ fn routing(args: RoutingArgs) -> anyhow::Result<()> {
         episodes: args.episodes,
         val_fraction: args.val_fraction,
         seed: args.seed,
-        reset: ResetOptions { task: args.task.clone(), ..Default::default() },
+        reset: ResetOptions::default(),
+        tasks: args.task.clone(),
     };
     let bar = ProgressBar::new(args.episodes as u64);
     bar.set_style(

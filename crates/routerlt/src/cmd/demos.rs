@@ -191,11 +191,8 @@ pub fn collect_from(a: &Args, remote: &RemoteArgs) -> anyhow::Result<Collected> 
     let existing = if a.force { Existing::Replace } else { Existing::Fail };
     let mut writer = DatasetWriter::create(&a.out, config, existing)
         .with_context(|| format!("creating dataset {}", a.out.display()))?;
-    let opts_of = |e: u32| ResetOptions {
-        task: (!a.item.is_empty()).then(|| a.item[e as usize % a.item.len()].clone()),
-        protocol: a.protocol.clone(),
-        ..Default::default()
-    };
+    let base = ResetOptions { protocol: a.protocol.clone(), ..Default::default() };
+    let opts_of = |e: u32| base.for_episode(&a.item, u64::from(e));
 
     let bar = if a.quiet { ProgressBar::hidden() } else { ProgressBar::new(a.episodes as u64) };
     bar.set_style(

@@ -29,9 +29,10 @@ pub struct Profile {
     pub demo_noise: f32,
     /// DART demonstrations (noisy execution, clean labels).
     pub dart: bool,
-    /// Pick-place demonstrations cycle through the evaluated items ([`PICK_PLACE_EVAL_ITEMS`]), as LIBERO trains
-    /// and tests a suite on the same tasks; `false`: the env's choice among all ten items per seed.
-    pub demo_eval_items: bool,
+    /// Pick-place demonstrations, specialist practice and routing labels cycle through the evaluated items
+    /// ([`PICK_PLACE_EVAL_ITEMS`]), as LIBERO trains and tests a suite on the same tasks; `false`: the env's
+    /// choice among all ten items per seed.
+    pub train_on_eval_items: bool,
     /// σ on cable-insertion: the 1 mm port tolerates far less white action noise (σ 0.05 already fails every
     /// expert episode), so the demonstrations there are cleaner.
     pub cable_demo_noise: f32,
@@ -43,6 +44,10 @@ pub struct Profile {
     pub vla_lr: f64,
     /// Actions per action-expert query of the generalist (`train vla --actions-per-query`).
     pub vla_actions_per_query: usize,
+    /// Hidden width of the generalist's keypoint stem (`train vla --keypoint-hidden`).
+    pub vla_keypoint_hidden: usize,
+    /// ReLU in the keypoint stem instead of GELU (`train vla --keypoint-activation`).
+    pub vla_keypoint_relu: bool,
     /// Gradient shards per step of the generalist and the encoder, one thread each (`--grad-shards`).
     pub grad_shards: usize,
     /// DAgger rounds after behaviour cloning (pick-place; 0: plain BC).
@@ -82,20 +87,23 @@ impl Profile {
     pub fn named(name: &str) -> Option<Self> {
         let base = Profile {
             name: name.into(),
-            // 300 demonstrations and 12000 steps: with 100 demonstrations 12000 steps gain nothing over 6000
-            // (VLA@5 16/60 vs 17/60), with 300 they reach VLA@5 28–29/60 (BENCHMARKS.md, sixth session).
+            // 300 demonstrations, 100 per evaluated item: with 100 demonstrations over all ten items 12000 steps
+            // gained nothing over 6000 (VLA@5 16/60 vs 17/60), with 300 over ten they reached 28–29/60, and with
+            // 300 over the three evaluated items 41/60 (BENCHMARKS.md, sixth and seventh sessions).
             demo_episodes: 300,
             demo_noise: 0.15,
             dart: true,
-            demo_eval_items: false,
+            train_on_eval_items: true,
             cable_demo_noise: 0.01,
             vla_profile: "default".into(),
-            // 384k samples: 14.2 min on 2 cores with 2 shards and 5 actions per query (450 samples/s), over the
-            // issue's 8 min — the premise needs the samples more than the budget allows (BENCHMARKS.md).
-            vla_steps: Some(12000),
+            // 288k samples, sized to the 8 minutes on 2 cores (2 shards, 5 actions per query, the ReLU-16
+            // keypoint stem); on the three evaluated items they reach VLA@10 44/60 and VLA@5 50/60 (BENCHMARKS.md).
+            vla_steps: Some(9000),
             vla_lr: 2e-3,
             // Quality-neutral (VLA@10/@5 21/28 vs 21/29 of 60) and 1.37× the samples/s of one query per action.
             vla_actions_per_query: 5,
+            vla_keypoint_hidden: routerlt_learn::vla::KEYPOINT_HIDDEN,
+            vla_keypoint_relu: true,
             grad_shards: 2,
             vla_dagger_rounds: 0,
             vla_dagger_episodes: 100,
@@ -117,12 +125,15 @@ impl Profile {
             "default" => base,
             // ≤ 5 minutes on 2 cores after the build: the small generalist, short RL, one seed. With 300 encoder
             // steps it took 321 s on an idle machine (encoder 64 s); 150 steps buy back the overrun.
-            // The demo keeps the generalist it was measured with (one query per action, one shard).
+            // The demo keeps the generalist it was measured with (one query per action, one shard, the first
+            // keypoint stem).
             "demo" => Profile {
                 demo_episodes: 60,
                 vla_steps: Some(1000),
                 vla_lr: 1e-3,
                 vla_actions_per_query: 1,
+                vla_keypoint_hidden: 32,
+                vla_keypoint_relu: false,
                 grad_shards: 1,
                 encoder_steps: 150,
                 specialist_episodes: 20,
@@ -139,7 +150,6 @@ impl Profile {
             },
             "tiny" => Profile {
                 demo_episodes: 4,
-                demo_eval_items: true,
                 specialist_offline_updates: 20,
                 specialist_hidden: 32,
                 specialist_batch: 32,
@@ -420,10 +430,10 @@ fn train_seed(
     let (with_image_only, with_full) = (prof.image_only && pick_place, prof.full_trajectory && pick_place);
     let demos = sd.join("demos");
     let noise = if args.task.starts_with("cable") { prof.cable_demo_noise } else { prof.demo_noise };
-    // The demonstrations' key is their whole command line (DART and the items included), and every later stage's
-    // key contains it.
+    // The demonstrations' key is their whole command line (DART and the items included) and the benchmark's
+    // revision, and every later stage's key contains it.
     let demo_args = demo_args(&args.task, prof, noise, stage_seed(seed, 1), &demos);
-    let dcfg = format!("{demo_args:?}");
+    let dcfg = format!("{demo_args:?} benchmark revision {}", routerlt_sim::BENCHMARK_REVISION);
     st.run("demos", &dcfg, |_| collect_demos(&demo_args))?;
     let vla_args = train_vla::Args {
         data: demos.clone(),
@@ -436,6 +446,12 @@ fn train_seed(
         head: train_vla::Head::Regression,
         horizon: 50,
         actions_per_query: prof.vla_actions_per_query,
+        keypoint_hidden: prof.vla_keypoint_hidden,
+        keypoint_activation: if prof.vla_keypoint_relu {
+            train_vla::KeypointActivationArg::Relu
+        } else {
+            train_vla::KeypointActivationArg::Gelu
+        },
         steps: prof.vla_steps,
         batch_size: 32,
         lr: prof.vla_lr,
@@ -514,7 +530,7 @@ fn train_seed(
             run: root.clone(),
             episodes: prof.routing_episodes,
             env: args.task.clone(),
-            task: None,
+            task: training_items(&args.task, prof),
             seed: stage_seed(seed, 10),
             val_fraction: 0.25,
             delta_r: proto.delta_r,
@@ -599,9 +615,19 @@ fn specialist_args(
         lambda_q_scale: 1.0,
         action_std: None,
         entry_state: None,
+        item: training_items(&args.task, prof),
         max_updates: prof.specialist_max_updates,
         resume: false,
         seed,
+    }
+}
+
+/// The items every training stage of `task` takes in turn (empty: the env's choice per seed).
+fn training_items(task: &str, prof: &Profile) -> Vec<String> {
+    if task == "pick-place" && prof.train_on_eval_items {
+        PICK_PLACE_EVAL_ITEMS.iter().map(|s| s.to_string()).collect()
+    } else {
+        Vec::new()
     }
 }
 
@@ -616,11 +642,7 @@ fn demo_args(task: &str, prof: &Profile, noise: f32, seed: u64, out: &Path) -> s
         image_size: prof.image_size,
         successes_only: true,
         force: true,
-        item: if task == "pick-place" && prof.demo_eval_items {
-            PICK_PLACE_EVAL_ITEMS.iter().map(|s| s.to_string()).collect()
-        } else {
-            Vec::new()
-        },
+        item: training_items(task, prof),
         protocol: None,
         quiet: false,
         dart: prof.dart,

@@ -96,6 +96,10 @@ pub struct Args {
     /// rarely reaches on its own (cable insertion: 7 % of full episodes get to the fixture).
     #[arg(long)]
     pub entry_state: Option<String>,
+    /// Task variants taken in turn, episode by episode (pick-place: target items, e.g. `--item "tomato
+    /// sauce,butter,chocolate pudding"`); default: the env's choice per seed.
+    #[arg(long, value_delimiter = ',')]
+    pub item: Vec<String>,
     /// Continue from the last checkpoint in RUN/specialist-<phase>.train/.
     #[arg(long)]
     pub resume: bool,
@@ -295,6 +299,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     };
     // Training episodes use seeds disjoint from evaluation's held-out seeds (those start at 1_000_000).
     let seed_of = |i: u32| args.seed.wrapping_mul(100_003).wrapping_add(u64::from(i));
+    let episode_task =
+        |i: u32| PhaseTask { reset: task.reset.for_episode(&args.item, u64::from(i)), ..task.clone() };
     // Warm-up does no updates, so it samples from nothing; its transitions are collected into `offline` after.
     let none = UpdatePlan { utd: 0, offline_fraction: args.offline_fraction, min_online: 1 };
     let no_offline = ReplayBuffer::new(cfg.state_dim(), cfg.chunk_len, cfg.action_dim, 1);
@@ -305,7 +311,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             &mut generalist,
             selector.as_mut(),
             &mut learner,
-            &task,
+            &episode_task(progress.warmup_done),
             Mode::Reference,
             args.anchor_stride,
             seed_of(progress.warmup_done),
@@ -356,7 +362,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             &mut generalist,
             selector.as_mut(),
             &mut learner,
-            &task,
+            &episode_task(args.warmup_episodes + progress.online_done),
             Mode::Explore,
             args.anchor_stride,
             seed_of(args.warmup_episodes + progress.online_done),

@@ -14,7 +14,8 @@ use anyhow::Context;
 use indicatif::{ProgressBar, ProgressStyle};
 use routerlt_learn::tokenizer::Tokenizer;
 use routerlt_learn::vla::{
-    ActionHead, DemoSet, LossPoint, Profile, VlaTrainConfig, config_for, profile_sizes, train_vla, train_vla_from,
+    ActionHead, DemoSet, LossPoint, Profile, StemActivation, VlaTrainConfig, config_for, profile_sizes, train_vla,
+    train_vla_from,
 };
 use std::path::PathBuf;
 use std::time::Instant;
@@ -26,6 +27,15 @@ pub enum Head {
     Regression,
     /// Flow matching, 10 Euler steps (SmolVLA).
     Flow,
+}
+
+/// Activation of the keypoint stem on the command line.
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+pub enum KeypointActivationArg {
+    /// GELU (the stem of generalists trained before the seventh session).
+    Gelu,
+    /// ReLU.
+    Relu,
 }
 
 /// Size preset on the command line.
@@ -58,6 +68,12 @@ pub struct Args {
     /// Consecutive actions decoded from one action-expert token (must divide --horizon; 1 = one query per action).
     #[arg(long, default_value_t = 1)]
     pub actions_per_query: usize,
+    /// Hidden width of the per-pixel keypoint stem (32: the stem before the seventh session).
+    #[arg(long, default_value_t = routerlt_learn::vla::KEYPOINT_HIDDEN)]
+    pub keypoint_hidden: usize,
+    /// Activation of the keypoint stem's hidden layer.
+    #[arg(long, value_enum, default_value_t = KeypointActivationArg::Relu)]
+    pub keypoint_activation: KeypointActivationArg,
     /// Optimizer steps (default: 3000 for the default profile, 60 for tiny).
     #[arg(long)]
     pub steps: Option<usize>,
@@ -103,6 +119,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     }
     if args.batch_size == 0 || args.horizon == 0 || args.lr.partial_cmp(&0.0) != Some(std::cmp::Ordering::Greater) {
         crate::usage_bail!("--batch-size and --horizon must be ≥ 1 and --lr > 0");
+    }
+    if args.keypoint_hidden == 0 {
+        crate::usage_bail!("--keypoint-hidden must be ≥ 1");
     }
     if args.actions_per_query == 0 || !args.horizon.is_multiple_of(args.actions_per_query) {
         crate::usage_bail!(
@@ -165,6 +184,11 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let tokenizer = Tokenizer::build(demos.tasks(), None);
     let mut cfg = config_for(&demos, &tokenizer, profile, head, args.horizon);
     cfg.actions_per_query = args.actions_per_query;
+    cfg.keypoint_hidden = args.keypoint_hidden;
+    cfg.keypoint_activation = match args.keypoint_activation {
+        KeypointActivationArg::Gelu => StemActivation::Gelu,
+        KeypointActivationArg::Relu => StemActivation::Relu,
+    };
     let tc = VlaTrainConfig {
         steps,
         batch_size: args.batch_size,
