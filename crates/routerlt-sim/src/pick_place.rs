@@ -257,7 +257,8 @@ impl PickPlace {
         let mut w = World::new();
         // A light grey table: the first, brown one ([0.62, 0.46, 0.3]) had nearly the hue of chocolate pudding and
         // tomato sauce, whose flat-shaded boxes lack the printed labels that make LIBERO's objects stand out; a
-        // generalist then placed the pudding 1–3 cm off (5 of 20 picked, against 15 of 20 on grey; BENCHMARKS.md).
+        // generalist then placed the pudding 1–3 cm off (5 of 20 picked, against 9 and 15 of 20 on grey at VLA@10
+        // and VLA@5; BENCHMARKS.md, seventh session).
         w.fixed_box(Vector::new(0.0, 0.0, -0.02), Vector::new(0.45, 0.45, 0.02), 0.6, [0.74, 0.72, 0.68]);
         let basket = Vector::new(lay.random_range(-0.08..0.08) + jitter(&mut rng, INIT_JITTER_POS / 2.0), 0.2, 0.0);
         let wall_c = [0.55, 0.35, 0.65];

@@ -199,10 +199,15 @@ impl DemoSet {
         let err = |e: routerlt_data::DataError| DemoError(e.to_string());
         let ds = routerlt_data::lerobot::LeRobotDataset::open(root).map_err(err)?;
         let mut set = DemoSet::new(ds.image_keys().to_vec(), image_size, ds.state_dim(), ds.action_dim());
-        let metas: Vec<u64> = ds.episodes().iter().map(|m| m.episode_index).collect();
-        let n = max_episodes.unwrap_or(metas.len()).min(metas.len());
-        for (k, &e) in metas.iter().take(n).enumerate() {
-            let ep = ds.read_episode(e).map_err(err)?;
+        // Each data file once: a recorder packs hundreds of episodes into one parquet file, and reading it again
+        // per episode made loading 300 demonstrations quadratic (26 s).
+        let mut episodes = ds.read_all().map_err(err)?;
+        let n = max_episodes.unwrap_or(episodes.len()).min(episodes.len());
+        episodes.truncate(n);
+        // PNG decoding dominates what is left; episodes are decoded in parallel and pushed in order.
+        let workers = std::thread::available_parallelism().map_or(1, |w| w.get()).clamp(1, 8);
+        let decode = |ep: &routerlt_data::lerobot::EpisodeFrames| -> Result<DemoEpisode, DemoError> {
+            let e = ep.episode_index;
             let task = ep
                 .task_index
                 .first()
@@ -212,7 +217,7 @@ impl DemoSet {
             let (sd, ad) = (ds.state_dim(), ds.action_dim());
             let mut frames = Vec::with_capacity(ep.len);
             for t in 0..ep.len {
-                let mut images = Vec::with_capacity(set.cameras.len());
+                let mut images = Vec::with_capacity(ds.image_shapes().len());
                 for (c, &(h, w)) in ds.image_shapes().iter().enumerate() {
                     let rgb = ep.decode_image(&ds, c, t).map_err(err)?;
                     images.push(resize_rgb(&rgb, w, h, image_size)?);
@@ -223,8 +228,28 @@ impl DemoSet {
                     action: ep.action[t * ad..(t + 1) * ad].to_vec(),
                 });
             }
-            set.push(DemoEpisode { task, frames }).map_err(|e| DemoError(format!("{}: {e}", root.display())))?;
-            progress(k + 1, n);
+            Ok(DemoEpisode { task, frames })
+        };
+        let mut done = 0;
+        for batch in episodes.chunks(workers * 4) {
+            let decoded: Vec<Result<DemoEpisode, DemoError>> = std::thread::scope(|sc| {
+                let handles: Vec<_> = (0..workers)
+                    .map(|w| {
+                        let decode = &decode;
+                        sc.spawn(move || batch.iter().skip(w).step_by(workers).map(decode).collect::<Vec<_>>())
+                    })
+                    .collect();
+                let mut per_worker: Vec<std::vec::IntoIter<Result<DemoEpisode, DemoError>>> = handles
+                    .into_iter()
+                    .map(|h| h.join().unwrap_or_else(|p| std::panic::resume_unwind(p)).into_iter())
+                    .collect();
+                (0..batch.len()).filter_map(|i| per_worker[i % workers].next()).collect()
+            });
+            for ep in decoded {
+                set.push(ep?).map_err(|e| DemoError(format!("{}: {e}", root.display())))?;
+                done += 1;
+                progress(done, n);
+            }
         }
         Ok(set)
     }
@@ -243,6 +268,97 @@ impl DemoSet {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Writes episodes of lengths `lens` (16×16 frames, two cameras, tasks in turn) into one data file and
+    /// returns, per episode, its task and its (frames, states, actions) as recorded.
+    #[allow(clippy::type_complexity)]
+    fn write_dataset(
+        root: &std::path::Path,
+        lens: &[usize],
+    ) -> Vec<(String, Vec<(Vec<Vec<u8>>, Vec<f32>, Vec<f32>)>)> {
+        use rand::{Rng, SeedableRng};
+        use routerlt_core::{ControllerId, Observation};
+        use routerlt_data::lerobot::{DatasetConfig, DatasetWriter, FrameRecord};
+        let cfg = DatasetConfig {
+            fps: 20,
+            robot_type: None,
+            state_dim: 3,
+            state_names: None,
+            action_dim: 2,
+            action_names: None,
+            cameras: vec![(16, 16), (16, 16)],
+            phase_names: vec!["approach".into(), "pickup".into()],
+            data_files_size_in_mb: 100.0,
+            chunks_size: 1000,
+        };
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        let mut w = DatasetWriter::create(root, cfg, routerlt_data::Existing::Fail).unwrap();
+        let tasks = ["pick up the butter", "pick up the milk", "pick up the ketchup"];
+        let mut out = Vec::new();
+        for (e, &len) in lens.iter().enumerate() {
+            let mut frames = Vec::new();
+            for t in 0..len {
+                let images: Vec<Image> = ["agentview", "wrist"]
+                    .iter()
+                    .map(|n| Image {
+                        name: (*n).into(),
+                        width: 16,
+                        height: 16,
+                        rgb: (0..16 * 16 * 3).map(|_| rng.random::<u8>()).collect(),
+                    })
+                    .collect();
+                let state: Vec<f32> = (0..3).map(|_| rng.random_range(-1.0..1.0)).collect();
+                let action = vec![rng.random_range(-1.0..1.0), t as f32];
+                let ob = Observation {
+                    t: t as u64,
+                    images: images.clone(),
+                    proprio: state.clone(),
+                    instruction: tasks[e % 3].into(),
+                };
+                w.add_frame(&FrameRecord {
+                    observation: &ob,
+                    action: &action,
+                    reward: 0.0,
+                    done: t + 1 == len,
+                    privileged_phase: Some(0),
+                    controller: ControllerId(0),
+                })
+                .unwrap();
+                frames.push((images.into_iter().map(|i| i.rgb).collect(), state, action));
+            }
+            w.end_episode(true).unwrap();
+            out.push((tasks[e % 3].to_string(), frames));
+        }
+        w.finish().unwrap();
+        out
+    }
+
+    #[test]
+    fn from_lerobot_keeps_every_episode_in_order_through_parallel_decoding() {
+        let d = tempfile::tempdir().unwrap();
+        let root = d.path().join("ds");
+        // More episodes than one decoding batch on any machine with ≤ 2 cores, lengths all different.
+        let lens: Vec<usize> = (0..11).map(|e| 2 + (e * 7) % 5 + e / 3).collect();
+        let written = write_dataset(&root, &lens);
+        let set = DemoSet::from_lerobot(&root, 8, None, |_, _| {}).unwrap();
+        assert_eq!(set.episodes.len(), lens.len());
+        for (e, (ep, (task, frames))) in set.episodes.iter().zip(&written).enumerate() {
+            assert_eq!(&ep.task, task, "episode {e}");
+            assert_eq!(ep.frames.len(), frames.len(), "episode {e}");
+            for (t, (f, (imgs, state, action))) in ep.frames.iter().zip(frames).enumerate() {
+                assert_eq!((&f.state, &f.action), (state, action), "episode {e} frame {t}");
+                for (c, img) in imgs.iter().enumerate() {
+                    assert_eq!(
+                        f.images[c],
+                        resize_rgb(img, 16, 16, 8).unwrap(),
+                        "episode {e} frame {t} camera {c}"
+                    );
+                }
+            }
+        }
+        let first = DemoSet::from_lerobot(&root, 8, Some(3), |_, _| {}).unwrap();
+        assert_eq!(first.episodes, set.episodes[..3].to_vec());
+    }
 
     #[test]
     fn resize_averages_boxes() {
