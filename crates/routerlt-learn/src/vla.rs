@@ -1135,16 +1135,23 @@ pub(crate) mod tests {
         assert!(a.iter().all(|v| v.is_finite()));
     }
 
-    #[test]
-    fn loading_with_mismatched_config_names_the_tensor() {
+    /// The error of loading a saved tiny generalist whose `config.json` had `from` replaced by `to`.
+    fn load_error_after_config_edit(from: &str, to: &str) -> String {
         let (t, _) = tiny_vla(ActionHead::Regression, 1, 3);
         let dir = tempfile::tempdir().unwrap();
         let p = dir.path().join("vla");
         t.vla.save(&p).unwrap();
         let cfg_path = p.join("config.json");
         let text = std::fs::read_to_string(&cfg_path).unwrap();
-        std::fs::write(&cfg_path, text.replace("\"horizon\": 4", "\"horizon\": 5")).unwrap();
-        let err = Vla::load(&p).unwrap_err().to_string();
+        let edited = text.replace(from, to);
+        assert_ne!(edited, text, "{from:?} is not in the saved config");
+        std::fs::write(&cfg_path, edited).unwrap();
+        Vla::load(&p).unwrap_err().to_string()
+    }
+
+    #[test]
+    fn loading_with_mismatched_config_names_the_tensor() {
+        let err = load_error_after_config_edit("\"horizon\": 4", "\"horizon\": 5");
         assert!(err.contains("model.safetensors") && err.contains("action_query_emb"), "{err}");
     }
 
@@ -1196,16 +1203,10 @@ pub(crate) mod tests {
 
     #[test]
     fn a_keypoint_width_that_disagrees_with_the_weights_names_the_stem_tensor() {
-        let (t, _) = tiny_vla(ActionHead::Regression, 1, 3);
-        let dir = tempfile::tempdir().unwrap();
-        let p = dir.path().join("vla");
-        t.vla.save(&p).unwrap();
-        let cfg_path = p.join("config.json");
-        let text = std::fs::read_to_string(&cfg_path).unwrap();
-        let edited = text.replace(&format!("\"keypoint_hidden\": {KEYPOINT_HIDDEN}"), "\"keypoint_hidden\": 7");
-        assert_ne!(edited, text);
-        std::fs::write(&cfg_path, edited).unwrap();
-        let err = Vla::load(&p).unwrap_err().to_string();
+        let err = load_error_after_config_edit(
+            &format!("\"keypoint_hidden\": {KEYPOINT_HIDDEN}"),
+            "\"keypoint_hidden\": 7",
+        );
         assert!(err.contains("model.safetensors") && err.contains("kp_"), "{err}");
     }
 
