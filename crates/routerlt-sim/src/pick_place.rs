@@ -355,7 +355,10 @@ impl PickPlace {
         let tcp = s.gripper.tcp(&s.world).translation;
         let over_basket =
             (p.x - s.basket.x).abs() < BASKET_INNER + 0.04 && (p.y - s.basket.y).abs() < BASKET_INNER + 0.04;
-        let phase = if success || (!held && inside) {
+        // Inside the basket is the place phase, held or not: a held item lowered into the basket is no longer
+        // "picked" (it is < PICK_LIFT above its rest height), and the pickup test below used to claim it, so
+        // privileged routing handed the place phase's last steps to the pickup specialist.
+        let phase = if success || inside {
             3
         } else if picked {
             if over_basket { 3 } else { 2 }
