@@ -282,7 +282,7 @@ impl PickPlace {
         let spacing = if random_layout { 0.135 } else { 0.135 + 2.0 * INIT_JITTER_POS };
         let mut placed: Vec<Vector> = Vec::new();
         let mut items = Vec::new();
-        let mut nominal_yaw = Vec::new();
+        let mut target_nominal_yaw = 0.0;
         for &k in &chosen {
             let item = ITEMS[k];
             let mut pos;
@@ -296,7 +296,9 @@ impl PickPlace {
             }
             placed.push(pos);
             let nominal = lay.random_range(-std::f32::consts::PI..std::f32::consts::PI);
-            nominal_yaw.push(nominal);
+            if k == target {
+                target_nominal_yaw = nominal;
+            }
             let yaw = nominal + jitter(&mut rng, INIT_JITTER_YAW);
             let pos = pos + Vector::new(jitter(&mut rng, INIT_JITTER_POS), jitter(&mut rng, INIT_JITTER_POS), 0.0);
             let body = RigidBodyBuilder::dynamic()
@@ -320,7 +322,7 @@ impl PickPlace {
         // The gripper starts at yaw 0.
         let grasp_yaw = match items[0].0.yaw_period() {
             0.0 => 0.0,
-            per => nearest_mod(nominal_yaw[0], 0.0, per),
+            per => nearest_mod(target_nominal_yaw, 0.0, per),
         };
         self.scene = Some(Scene { world: w, gripper, items, basket, rest_z, grasp_yaw });
         self.mode = Mode::Approach;

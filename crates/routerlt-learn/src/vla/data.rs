@@ -232,18 +232,20 @@ impl DemoSet {
         };
         let mut done = 0;
         for batch in episodes.chunks(workers * 4) {
+            // Each worker decodes a contiguous part; joining the parts in order keeps the episode order.
+            let part = batch.len().div_ceil(workers);
             let decoded: Vec<Result<DemoEpisode, DemoError>> = std::thread::scope(|sc| {
-                let handles: Vec<_> = (0..workers)
-                    .map(|w| {
+                let handles: Vec<_> = batch
+                    .chunks(part)
+                    .map(|eps| {
                         let decode = &decode;
-                        sc.spawn(move || batch.iter().skip(w).step_by(workers).map(decode).collect::<Vec<_>>())
+                        sc.spawn(move || eps.iter().map(decode).collect::<Vec<_>>())
                     })
                     .collect();
-                let mut per_worker: Vec<std::vec::IntoIter<Result<DemoEpisode, DemoError>>> = handles
+                handles
                     .into_iter()
-                    .map(|h| h.join().unwrap_or_else(|p| std::panic::resume_unwind(p)).into_iter())
-                    .collect();
-                (0..batch.len()).filter_map(|i| per_worker[i % workers].next()).collect()
+                    .flat_map(|h| h.join().unwrap_or_else(|p| std::panic::resume_unwind(p)))
+                    .collect()
             });
             for ep in decoded {
                 set.push(ep?).map_err(|e| DemoError(format!("{}: {e}", root.display())))?;
