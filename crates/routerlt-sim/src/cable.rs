@@ -46,6 +46,20 @@ pub const HANDOFF_SIGMA_YAW: f32 = 0.026;
 /// Plug-bottom height above the port top of the pre-insertion pose (m).
 pub const PRE_INSERT_CLEARANCE: f32 = 0.012;
 const HOLD_GAP: u32 = 3;
+/// Nominal connector position (plug bottom centre, m). As in pick-place, the scene is one nominal layout whose
+/// init states perturb it (`layout=random` restores the first, wide draw: anywhere in 13 × 15 cm, yaw ±0.6 rad,
+/// on which a behaviour-cloned generalist reached the fixture in 11.7 % of held-out episodes; BENCHMARKS.md, eighth session).
+pub const CONNECTOR_NOMINAL: [f32; 2] = [-0.085, -0.075];
+/// Nominal port centre (m).
+pub const PORT_NOMINAL: [f32; 2] = [0.10, 0.09];
+/// Init-state perturbation of the connector's position (m, uniform per axis), pick-place's
+/// [`crate::pick_place::INIT_JITTER_POS`].
+pub const INIT_JITTER_POS: f32 = 0.025;
+/// Init-state perturbation of the connector's yaw (rad, uniform).
+pub const INIT_JITTER_YAW: f32 = 0.3;
+/// Init-state perturbation of the port's position (m, uniform per axis): half the connector's, as pick-place
+/// perturbs its basket.
+pub const INIT_JITTER_PORT: f32 = 0.0125;
 
 /// The gripper of cable-insertion: 25 mm maximum opening.
 pub fn gripper_params() -> GripperParams {
@@ -157,11 +171,20 @@ impl CableInsertion {
         Ok(())
     }
 
-    fn build(&mut self, seed: u64) {
+    fn build(&mut self, seed: u64, random_layout: bool) {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let mut w = World::new();
         w.fixed_box(Vector::new(0.0, 0.0, -0.02), Vector::new(0.4, 0.4, 0.02), 0.6, [0.58, 0.58, 0.62]);
-        let port = Vector::new(rng.random_range(0.06..0.14), rng.random_range(0.05..0.13), PORT_TOP);
+        let port = if random_layout {
+            Vector::new(rng.random_range(0.06..0.14), rng.random_range(0.05..0.13), PORT_TOP)
+        } else {
+            let j = INIT_JITTER_PORT;
+            Vector::new(
+                PORT_NOMINAL[0] + rng.random_range(-j..j),
+                PORT_NOMINAL[1] + rng.random_range(-j..j),
+                PORT_TOP,
+            )
+        };
         let floor = PORT_TOP - PORT_DEPTH;
         let outer = 0.03;
         let fix_c = [0.25, 0.55, 0.45];
@@ -186,8 +209,19 @@ impl CableInsertion {
                 fix_c,
             );
         }
-        let pos = Vector::new(rng.random_range(-0.15..-0.02), rng.random_range(-0.15..0.0), 0.0);
-        let yaw = rng.random_range(-0.6..0.6);
+        let (pos, yaw) = if random_layout {
+            (
+                Vector::new(rng.random_range(-0.15..-0.02), rng.random_range(-0.15..0.0), 0.0),
+                rng.random_range(-0.6..0.6),
+            )
+        } else {
+            let (j, jy) = (INIT_JITTER_POS, INIT_JITTER_YAW);
+            let c = CONNECTOR_NOMINAL;
+            (
+                Vector::new(c[0] + rng.random_range(-j..j), c[1] + rng.random_range(-j..j), 0.0),
+                rng.random_range(-jy..jy),
+            )
+        };
         let body = RigidBodyBuilder::dynamic()
             .pose(Pose::from_parts(pos, Rotation::from_rotation_z(yaw)))
             .angular_damping(0.5)
@@ -463,8 +497,9 @@ impl Env for CableInsertion {
         if let Some(t) = &options.task {
             return Err(EnvError::BadOption(format!("task {t:?}: cable-insertion has no task variants")));
         }
+        let random_layout = manip::random_layout(options)?;
         self.protocol = protocol;
-        self.build(seed);
+        self.build(seed, random_layout);
         self.noise_rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5eed_0fe4_be47);
         self.handoff_rng = ChaCha8Rng::seed_from_u64(seed ^ 0x00a1_19ed);
         match options.entry_state.as_deref() {

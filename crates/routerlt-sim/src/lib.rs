@@ -40,8 +40,10 @@ use routerlt_core::{ControllerId, Env, Observation, StepInfo};
 /// Revision of the benchmark's scenes and scripted experts. Bump it whenever a change alters what an episode of a
 /// given seed shows or what the expert does in it: cached pipeline stages are keyed by it, so demonstrations
 /// recorded by an older expert are never reused. 2: pick-place's expert turns to a grasp-yaw branch fixed at reset,
-/// and its table is light grey. 3: a held item lowered into the basket is in the place phase, not pickup.
-pub const BENCHMARK_REVISION: u32 = 3;
+/// and its table is light grey. 3: a held item lowered into the basket is in the place phase, not pickup. 4:
+/// cable-insertion perturbs one nominal layout instead of drawing the connector and port anywhere (pick-place's
+/// episodes are unchanged).
+pub const BENCHMARK_REVISION: u32 = 4;
 
 /// The env names [`make_env`] accepts.
 pub const TASKS: &[&str] = &["pick-place", "cable-insertion", "pendulum"];

@@ -8,10 +8,20 @@ use crate::world::{SUBSTEPS, World, wrap_pi};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
 use rapier3d::prelude::*;
-use routerlt_core::{CameraSpec, EnvError, EnvSpec, Observation, check_action};
+use routerlt_core::{CameraSpec, EnvError, EnvSpec, Observation, ResetOptions, check_action};
 
 /// Camera names, in observation order.
 pub const CAMERAS: [&str; 2] = ["agentview", "wrist"];
+
+/// The `layout` reset option: `libero` (default), one nominal layout perturbed per episode as LIBERO's init
+/// states are; `random`, a new layout drawn every episode. Returns whether the layout is random.
+pub fn random_layout(options: &ResetOptions) -> Result<bool, EnvError> {
+    match options.extra.get("layout").map(String::as_str) {
+        None | Some("libero") => Ok(false),
+        Some("random") => Ok(true),
+        Some(other) => Err(EnvError::BadOption(format!("layout {other:?}: expected \"libero\" or \"random\""))),
+    }
+}
 
 /// The env spec of a 7-D manipulation task.
 pub fn manip_spec(name: &str, cfg: &SimConfig, phases: &[&str], critical: &[&str], max_steps: u32) -> EnvSpec {

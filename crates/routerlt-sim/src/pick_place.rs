@@ -215,13 +215,7 @@ impl PickPlace {
 
     fn build(&mut self, seed: u64, options: &ResetOptions) -> Result<(), EnvError> {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
-        let random_layout = match options.extra.get("layout").map(String::as_str) {
-            None | Some("libero") => false,
-            Some("random") => true,
-            Some(other) => {
-                return Err(EnvError::BadOption(format!("layout {other:?}: expected \"libero\" or \"random\"")));
-            }
-        };
+        let random_layout = manip::random_layout(options)?;
         let target = match &options.task {
             Some(name) => ITEMS.iter().position(|i| i.name == name).ok_or_else(|| {
                 let known: Vec<_> = ITEMS.iter().map(|i| i.name).collect();

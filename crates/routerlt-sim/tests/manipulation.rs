@@ -279,8 +279,6 @@ fn entry_states_start_in_their_phase() {
     assert!(done);
 }
 
-/// LIBERO-style init states: one nominal layout per task, perturbed by at most the jitter per episode; another
-/// task is another layout; `layout=random` is not tied to the task; unknown layouts are refused.
 #[test]
 fn pick_place_state_is_the_target_pose_then_the_tcp() {
     let mut e = PickPlace::new(&no_render());
@@ -300,6 +298,8 @@ fn pick_place_state_is_the_target_pose_then_the_tcp() {
     check(&s.info.state, &e, &s.observation.proprio[..3]);
 }
 
+/// LIBERO-style init states: one nominal layout per task, perturbed by at most the jitter per episode; another
+/// task is another layout; `layout=random` is not tied to the task; unknown layouts are refused.
 #[test]
 fn pick_place_layouts_are_per_task_and_init_states_only_perturb_them() {
     let mut e = PickPlace::new(&no_render());
@@ -324,6 +324,42 @@ fn pick_place_layouts_are_per_task_and_init_states_only_perturb_them() {
     let rand: Vec<_> = (0..8).map(|s| target_xy(&mut e, s, "ketchup", Some("random"))).collect();
     assert!(spread(&rand) > r, "random layouts must move the target beyond the jitter");
     assert!(a[0] != b);
+    let mut bad = ResetOptions::default();
+    bad.extra.insert("layout".into(), "lab".into());
+    assert!(matches!(e.reset(0, &bad), Err(EnvError::BadOption(m)) if m.contains("layout")));
+}
+
+/// Cable-insertion's init states perturb one nominal layout (connector and port within their jitter of the
+/// nominal poses); `layout=random` restores the wide draw; unknown layouts are refused.
+#[test]
+fn cable_init_states_only_perturb_the_nominal_layout() {
+    let mut e = CableInsertion::new(&no_render());
+    let draw = |e: &mut CableInsertion, seed: u64, layout: Option<&str>| {
+        let mut o = ResetOptions::default();
+        if let Some(l) = layout {
+            o.extra.insert("layout".into(), l.into());
+        }
+        e.reset(seed, &o).unwrap();
+        let c = e.connector_pose().unwrap();
+        let p = e.port().unwrap();
+        (c.translation.x, c.translation.y, routerlt_sim::world::yaw_of(c.rotation), p.x, p.y)
+    };
+    let settle = 2e-3;
+    let nominal: Vec<_> = (0..12).map(|s| draw(&mut e, s, None)).collect();
+    for d in &nominal {
+        assert!((d.0 - cable::CONNECTOR_NOMINAL[0]).abs() <= cable::INIT_JITTER_POS + settle, "{d:?}");
+        assert!((d.1 - cable::CONNECTOR_NOMINAL[1]).abs() <= cable::INIT_JITTER_POS + settle, "{d:?}");
+        assert!(d.2.abs() <= cable::INIT_JITTER_YAW + 0.01, "{d:?}");
+        assert!((d.3 - cable::PORT_NOMINAL[0]).abs() <= cable::INIT_JITTER_PORT, "{d:?}");
+        assert!((d.4 - cable::PORT_NOMINAL[1]).abs() <= cable::INIT_JITTER_PORT, "{d:?}");
+    }
+    assert!(nominal.windows(2).all(|w| w[0] != w[1]), "init states must differ");
+    let wide: Vec<_> = (0..12).map(|s| draw(&mut e, s, Some("random"))).collect();
+    let out_of_jitter = |d: &(f32, f32, f32, f32, f32)| {
+        (d.0 - cable::CONNECTOR_NOMINAL[0]).abs().max((d.1 - cable::CONNECTOR_NOMINAL[1]).abs())
+            > cable::INIT_JITTER_POS + settle
+    };
+    assert!(wide.iter().any(out_of_jitter), "layout=random must reach beyond the jitter");
     let mut bad = ResetOptions::default();
     bad.extra.insert("layout".into(), "lab".into());
     assert!(matches!(e.reset(0, &bad), Err(EnvError::BadOption(m)) if m.contains("layout")));

@@ -108,7 +108,10 @@ impl Profile {
             vla_dagger_rounds: 0,
             vla_dagger_episodes: 100,
             vla_dagger_steps: 3000,
-            encoder_steps: 2000,
+            // 1800, not 2000: the stage then fits the 4 minutes with margin (2000 took 210–232 s of training
+            // alone, 3 min 59.9 s in all), and held-out reconstruction goes from 17.5 % to 18.2 % of the mean-token
+            // predictor's MSE (BENCHMARKS.md, eighth session).
+            encoder_steps: 1800,
             specialist_episodes: 200,
             specialist_max_updates: 10_000,
             specialist_offline_updates: 2_000,
