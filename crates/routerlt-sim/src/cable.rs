@@ -5,7 +5,7 @@
 //! holds. No cable links: a chain of jointed capsules trailing from the housing added bodies and jitter without
 //! changing what the task tests (the seating), so it was left out. The port is a 13 × 13 mm square hole, 14 mm
 //! deep, no chamfer: 0.5 mm clearance per side, and the square plug must also be within ≈ 4° of the port's yaw.
-//! The gripper opens to 25 mm around the 22 mm housing (1.5 mm per side). A plug more than 0.5 mm off the port
+//! The gripper opens to 27.5 mm around the 22 mm housing (2.75 mm per side). A plug more than 0.5 mm off the port
 //! axis lands on the rim and stays there.
 
 use crate::gripper::{Gripper, GripperParams};
@@ -61,10 +61,13 @@ pub const INIT_JITTER_YAW: f32 = 0.3;
 /// perturbs its basket.
 pub const INIT_JITTER_PORT: f32 = 0.0125;
 
-/// The gripper of cable-insertion: 25 mm maximum opening.
+/// The gripper of cable-insertion: 27.5 mm maximum opening. The first gripper opened to 25 mm, 1.5 mm per side of
+/// the housing: a behaviour-cloned generalist executing 10-step chunks then picked the connector in 35–58 % of
+/// held-out episodes and reached the fixture in 32–57 % across two training draws; at 30 mm it reached the fixture
+/// in 83 % and pickup stopped being a bottleneck (BENCHMARKS.md, eighth session).
 pub fn gripper_params() -> GripperParams {
     GripperParams {
-        max_half_open: 0.0125,
+        max_half_open: 0.01375,
         finger_thickness: 0.006,
         finger_width: 0.012,
         finger_length: 0.04,

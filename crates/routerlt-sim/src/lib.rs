@@ -41,8 +41,8 @@ use routerlt_core::{ControllerId, Env, Observation, StepInfo};
 /// given seed shows or what the expert does in it: cached pipeline stages are keyed by it, so demonstrations
 /// recorded by an older expert are never reused. 2: pick-place's expert turns to a grasp-yaw branch fixed at reset,
 /// and its table is light grey. 3: a held item lowered into the basket is in the place phase, not pickup. 4:
-/// cable-insertion perturbs one nominal layout instead of drawing the connector and port anywhere (pick-place's
-/// episodes are unchanged).
+/// cable-insertion perturbs one nominal layout instead of drawing the connector and port anywhere, and its gripper
+/// opens to 27.5 mm instead of 25 (pick-place's episodes are unchanged).
 pub const BENCHMARK_REVISION: u32 = 4;
 
 /// The env names [`make_env`] accepts.
