@@ -47,8 +47,9 @@ pub const HANDOFF_SIGMA_YAW: f32 = 0.026;
 pub const PRE_INSERT_CLEARANCE: f32 = 0.012;
 const HOLD_GAP: u32 = 3;
 /// Nominal connector position (plug bottom centre, m). As in pick-place, the scene is one nominal layout whose
-/// init states perturb it (`layout=random` restores the first, wide draw: anywhere in 13 × 15 cm, yaw ±0.6 rad,
-/// on which a behaviour-cloned generalist reached the fixture in 11.7 % of held-out episodes; BENCHMARKS.md, eighth session).
+/// init states perturb it. `layout=random` restores the first, wide draw (anywhere in 13 × 15 cm, yaw ±0.6 rad),
+/// on which a behaviour-cloned generalist reached the fixture in 11.7 % of held-out episodes (BENCHMARKS.md,
+/// eighth session).
 pub const CONNECTOR_NOMINAL: [f32; 2] = [-0.085, -0.075];
 /// Nominal port centre (m).
 pub const PORT_NOMINAL: [f32; 2] = [0.10, 0.09];
@@ -62,9 +63,9 @@ pub const INIT_JITTER_YAW: f32 = 0.3;
 pub const INIT_JITTER_PORT: f32 = 0.0125;
 
 /// The gripper of cable-insertion: 27.5 mm maximum opening. The first gripper opened to 25 mm, 1.5 mm per side of
-/// the housing: a behaviour-cloned generalist executing 10-step chunks then picked the connector in 35–58 % of
-/// held-out episodes and reached the fixture in 32–57 % across two training draws; at 30 mm it reached the fixture
-/// in 83 % and pickup stopped being a bottleneck (BENCHMARKS.md, eighth session).
+/// the housing: a behaviour-cloned generalist executing 10-step chunks then picked the connector in 35 and 58 % of
+/// held-out episodes on two training draws, and reached the fixture in 33 and 57 %, straddling the premise's 40 %;
+/// at 30 mm it reached the fixture in 83 % and pickup stopped being a bottleneck (BENCHMARKS.md, eighth session).
 pub fn gripper_params() -> GripperParams {
     GripperParams {
         max_half_open: 0.01375,
