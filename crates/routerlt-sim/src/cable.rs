@@ -53,14 +53,14 @@ const HOLD_GAP: u32 = 3;
 pub const CONNECTOR_NOMINAL: [f32; 2] = [-0.085, -0.075];
 /// Nominal port centre (m).
 pub const PORT_NOMINAL: [f32; 2] = [0.10, 0.09];
-/// Init-state perturbation of the connector's position (m, uniform per axis), pick-place's
-/// [`crate::pick_place::INIT_JITTER_POS`].
-pub const INIT_JITTER_POS: f32 = 0.025;
-/// Init-state perturbation of the connector's yaw (rad, uniform).
-pub const INIT_JITTER_YAW: f32 = 0.3;
+/// Init-state perturbation of the connector's position (m, uniform per axis): pick-place's, so both tasks perturb
+/// their nominal layouts alike.
+pub const INIT_JITTER_POS: f32 = crate::pick_place::INIT_JITTER_POS;
+/// Init-state perturbation of the connector's yaw (rad, uniform): pick-place's.
+pub const INIT_JITTER_YAW: f32 = crate::pick_place::INIT_JITTER_YAW;
 /// Init-state perturbation of the port's position (m, uniform per axis): half the connector's, as pick-place
 /// perturbs its basket.
-pub const INIT_JITTER_PORT: f32 = 0.0125;
+pub const INIT_JITTER_PORT: f32 = INIT_JITTER_POS / 2.0;
 
 /// The gripper of cable-insertion: 27.5 mm maximum opening. The first gripper opened to 25 mm, 1.5 mm per side of
 /// the housing: a behaviour-cloned generalist executing 10-step chunks then picked the connector in 35 and 58 % of
