@@ -9,7 +9,8 @@ use routerlt_core::{
     StepInfo,
 };
 use routerlt_learn::replay::{ReplayBuffer, Source, Transition};
-use routerlt_learn::specialist::online::{Mode, PhaseTask, UpdatePlan, run_phase_episode};
+use routerlt_learn::specialist::online::{EpisodeParts, Mode, PhaseTask, Store, UpdatePlan, run_phase_episode};
+use routerlt_learn::specialist::training::{self, Budget, Scene, TrainDirs, TrainerConfig};
 use routerlt_learn::specialist::{Learner, SpecialistConfig};
 
 struct Line {
@@ -114,7 +115,7 @@ fn setup() -> (Line, Runtime, PrivilegedSelector, Learner, PhaseTask) {
     (env, rt, sel, learner, task)
 }
 
-const NO_UPDATES: UpdatePlan = UpdatePlan { utd: 0, offline_fraction: 0.5, min_online: 1 };
+const NO_UPDATES: UpdatePlan = UpdatePlan::NONE;
 
 #[test]
 fn warmup_episode_covers_exactly_the_phase_window_and_ends_at_phase_exit() {
@@ -123,21 +124,25 @@ fn warmup_episode_covers_exactly_the_phase_window_and_ends_at_phase_exit() {
     let offline = ReplayBuffer::new(3, 2, 1, 100);
     let mut online = ReplayBuffer::new(3, 2, 1, 100);
     let mut got: Vec<Transition> = Vec::new();
+    let mut credit = 0.0;
     let out = run_phase_episode(
-        &mut env,
-        &mut rt,
-        &mut Slow,
-        &mut sel,
-        &mut learner,
+        EpisodeParts {
+            env: &mut env,
+            rt: &mut rt,
+            generalist: &mut Slow,
+            selector: &mut sel,
+            learner: &mut learner,
+            rng: &mut rng,
+            offline: &offline,
+            online: &mut online,
+            credit: &mut credit,
+        },
         &task,
         Mode::Reference,
         2,
         0,
-        &mut rng,
-        &offline,
-        &mut online,
         NO_UPDATES,
-        true,
+        Store::Offline,
         &mut got,
     )
     .unwrap();
@@ -166,46 +171,53 @@ fn online_episodes_update_between_steps_and_are_deterministic() {
         let mut offline = ReplayBuffer::new(3, 2, 1, 100);
         let mut online = ReplayBuffer::new(3, 2, 1, 100);
         let mut sink = Vec::new();
+        let mut credit = 0.0;
         run_phase_episode(
-            &mut env,
-            &mut rt,
-            &mut Slow,
-            &mut sel,
-            &mut learner,
+            EpisodeParts {
+                env: &mut env,
+                rt: &mut rt,
+                generalist: &mut Slow,
+                selector: &mut sel,
+                learner: &mut learner,
+                rng: &mut rng,
+                offline: &offline.clone(),
+                online: &mut online,
+                credit: &mut credit,
+            },
             &task,
             Mode::Reference,
             1,
             1,
-            &mut rng,
-            &offline.clone(),
-            &mut online,
             NO_UPDATES,
-            true,
+            Store::Offline,
             &mut sink,
         )
         .unwrap();
         for t in sink.drain(..) {
             offline.push(t).unwrap();
         }
-        let plan = UpdatePlan { utd: 2, offline_fraction: 0.5, min_online: 1 };
+        let plan = UpdatePlan { utd: 2.0, offline_fraction: 0.5, min_buffer: 1 };
         let mut outs = Vec::new();
         for ep in 0..3 {
             outs.push(
                 run_phase_episode(
-                    &mut env,
-                    &mut rt,
-                    &mut Slow,
-                    &mut sel,
-                    &mut learner,
+                    EpisodeParts {
+                        env: &mut env,
+                        rt: &mut rt,
+                        generalist: &mut Slow,
+                        selector: &mut sel,
+                        learner: &mut learner,
+                        rng: &mut rng,
+                        offline: &offline,
+                        online: &mut online,
+                        credit: &mut credit,
+                    },
                     &task,
                     Mode::Explore,
                     1,
                     10 + ep,
-                    &mut rng,
-                    &offline,
-                    &mut online,
                     plan,
-                    false,
+                    Store::Online,
                     &mut sink,
                 )
                 .unwrap(),
@@ -215,9 +227,9 @@ fn online_episodes_update_between_steps_and_are_deterministic() {
         (outs, online.items().to_vec(), mean)
     };
     let (a, buf_a, mean_a) = run();
-    // UTD 2 on every owned step once the online buffer holds a transition (from the first window on).
-    assert!(a.iter().all(|o| o.owned_steps > 0 && o.updates > 0 && o.updates <= 2 * o.owned_steps));
-    assert!(a[1..].iter().all(|o| o.updates == 2 * o.owned_steps), "{a:?}");
+    // UTD 2 per stored transition, exactly (the offline buffer already holds data, so updates start at once).
+    assert!(a.iter().all(|o| o.owned_steps > 0 && o.transitions > 0));
+    assert!(a.iter().all(|o| o.updates == 2 * o.transitions as u64), "{a:?}");
     assert!(
         buf_a.iter().all(|t| t.source == Source::Online && t.controllers.iter().all(|c| *c == ControllerId(1)))
     );
@@ -225,4 +237,174 @@ fn online_episodes_update_between_steps_and_are_deterministic() {
     assert_eq!(a, b);
     assert_eq!(buf_a, buf_b);
     assert_eq!(mean_a, mean_b);
+}
+
+fn trainer(episodes: u32, eval_episodes: u32) -> TrainerConfig {
+    TrainerConfig {
+        episodes,
+        warmup_episodes: 1,
+        offline_updates: 4,
+        budget: Budget::Utd { ratio: 1.5 },
+        offline_fraction: 0.5,
+        min_buffer: 1,
+        anchor_stride: 1,
+        checkpoint_every: 5,
+        eval_every: 10,
+        eval_episodes,
+        buffer_capacity: 1000,
+        items: vec![],
+        seed: 3,
+    }
+}
+
+fn train_tiny(
+    cfg: &TrainerConfig,
+    dir: &std::path::Path,
+    resume: bool,
+    force: bool,
+) -> Result<training::TrainSummary, training::TrainError> {
+    let (mut env, mut rt, mut sel, learner, task) = setup();
+    let dirs = TrainDirs { out: dir.join("specialist-pickup"), train: dir.join("specialist-pickup.train") };
+    training::train(
+        cfg,
+        learner.config().clone(),
+        &task,
+        Scene { env: &mut env, rt: &mut rt, generalist: &mut Slow, selector: &mut sel },
+        vec![],
+        &dirs,
+        resume,
+        force,
+        &mut training::Quiet,
+    )
+}
+
+#[test]
+fn realized_utd_equals_the_configured_ratio_and_the_curve_records_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = trainer(4, 0);
+    let s = train_tiny(&cfg, dir.path(), false, false).unwrap();
+    // 1.5 updates per stored transition, carried as credit across transitions and episodes: exact up to the
+    // fraction still owed at the end.
+    let transitions = (s.online_updates as f64 / s.realized_utd).round();
+    assert!(s.online_updates > 0);
+    assert!((s.online_updates as f64 - 1.5 * transitions).abs() < 1.0, "{s:?}");
+    assert_eq!(s.updates, s.online_updates + 4);
+    let utd = training::read_curve_column(&dir.path().join("specialist-pickup.train"), "realized_utd").unwrap();
+    assert_eq!(utd.len(), 4);
+    assert!(utd.iter().all(|u| u.is_some_and(|u| (u - 1.5).abs() <= 0.5)), "{utd:?}");
+    // The deviation and critic diagnostics are recorded.
+    let dev = training::read_curve_column(&dir.path().join("specialist-pickup.train"), "actor_deviation").unwrap();
+    assert!(dev.iter().all(|d| d.is_some_and(f64::is_finite)), "{dev:?}");
+    // No validation: the final actor is deployed and selection.json says none was chosen.
+    let sel: training::Selection = serde_json::from_slice(
+        &std::fs::read(dir.path().join("specialist-pickup").join("selection.json")).unwrap(),
+    )
+    .unwrap();
+    assert!(sel.chosen.is_none() && sel.points.is_empty());
+}
+
+#[test]
+fn an_update_total_is_spread_over_the_episodes_and_reached() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut cfg = trainer(5, 0);
+    cfg.budget = Budget::Updates { total: 40 };
+    let s = train_tiny(&cfg, dir.path(), false, false).unwrap();
+    // Every episode of this task stores the same number of transitions, so the plan lands on the total.
+    assert!((38..=40).contains(&s.online_updates), "{s:?}");
+}
+
+#[test]
+fn validation_points_choose_the_best_actor_ties_to_the_later_and_a_fresh_run_refuses_old_state() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = trainer(6, 2);
+    let s = train_tiny(&cfg, dir.path(), false, false).unwrap();
+    let sel: training::Selection = serde_json::from_slice(
+        &std::fs::read(dir.path().join("specialist-pickup").join("selection.json")).unwrap(),
+    )
+    .unwrap();
+    // After the offline fit, every 10 online updates, and at the end.
+    assert!(sel.points.len() >= 3, "{sel:?}");
+    assert_eq!(sel.points[0].online_episodes, 0);
+    assert_eq!(sel.points.last().unwrap().online_episodes, 6);
+    let best = sel.points.iter().map(|p| p.successes).max().unwrap();
+    let chosen = sel.chosen.clone().unwrap();
+    assert_eq!(chosen.successes, best);
+    assert_eq!(&chosen, sel.points.iter().rev().find(|p| p.successes == best).unwrap(), "ties go to the later");
+    assert_eq!(s.chosen, Some(chosen));
+    // A fresh run over the state refuses without force, and a resume with other arguments names the field.
+    let e = train_tiny(&cfg, dir.path(), false, false).unwrap_err();
+    assert!(matches!(e, training::TrainError::Exists(_)), "{e}");
+    let mut other = cfg.clone();
+    other.offline_fraction = 0.25;
+    let e = train_tiny(&other, dir.path(), true, false).unwrap_err().to_string();
+    assert!(e.contains("offline_fraction"), "{e}");
+    train_tiny(&cfg, dir.path(), false, true).unwrap();
+}
+
+/// Copies the run's folders when online episode `at` ends: what a `kill -9` at that moment leaves on disk.
+struct Snapshot {
+    at: u64,
+    from: std::path::PathBuf,
+    to: std::path::PathBuf,
+}
+
+fn copy_dir(from: &std::path::Path, to: &std::path::Path) {
+    std::fs::create_dir_all(to).unwrap();
+    for e in std::fs::read_dir(from).unwrap() {
+        let e = e.unwrap();
+        let dst = to.join(e.file_name());
+        if e.file_type().unwrap().is_dir() {
+            copy_dir(&e.path(), &dst);
+        } else {
+            std::fs::copy(e.path(), dst).unwrap();
+        }
+    }
+}
+
+impl training::Observer for Snapshot {
+    fn episode(&mut self, phase: &str, done: u64, _: u64, _: &str) {
+        if phase == "online" && done == self.at {
+            copy_dir(&self.from, &self.to);
+        }
+    }
+}
+
+#[test]
+fn a_run_killed_mid_way_resumes_to_the_same_actor_bit_for_bit() {
+    let full = tempfile::tempdir().unwrap();
+    let cfg = trainer(8, 1);
+    let a = train_tiny(&cfg, full.path(), false, false).unwrap();
+
+    let live = tempfile::tempdir().unwrap();
+    let killed = tempfile::tempdir().unwrap();
+    {
+        let (mut env, mut rt, mut sel, learner, task) = setup();
+        let dirs = TrainDirs {
+            out: live.path().join("specialist-pickup"),
+            train: live.path().join("specialist-pickup.train"),
+        };
+        // Warm-up is 1 episode, so done = 6 is online episode 5 of 8: the last checkpoint is mid-run.
+        let mut snap = Snapshot { at: 6, from: live.path().to_path_buf(), to: killed.path().to_path_buf() };
+        training::train(
+            &cfg,
+            learner.config().clone(),
+            &task,
+            Scene { env: &mut env, rt: &mut rt, generalist: &mut Slow, selector: &mut sel },
+            vec![],
+            &dirs,
+            false,
+            false,
+            &mut snap,
+        )
+        .unwrap();
+    }
+    let state = killed.path().join("specialist-pickup.train").join("state");
+    let progress: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(state.join("progress.json")).unwrap()).unwrap();
+    let done = progress["online_done"].as_u64().unwrap();
+    assert!((1..8).contains(&done), "the snapshot holds a mid-run checkpoint, not {done}");
+    let b = train_tiny(&cfg, killed.path(), true, false).unwrap();
+    assert_eq!((a.updates, a.successes, &a.chosen), (b.updates, b.successes, &b.chosen));
+    let read = |d: &std::path::Path| std::fs::read(d.join("specialist-pickup").join("model.safetensors")).unwrap();
+    assert_eq!(read(full.path()), read(killed.path()), "the deployed actor must be the same bytes");
 }

@@ -3,11 +3,14 @@
 use serde::{Deserialize, Serialize};
 use std::fmt;
 
-/// A coefficient scheduled over the actor update step n.
+/// A coefficient scheduled over training: over the actor update step n ([`Schedule::Linear`]) or over the
+/// fraction of the online budget spent ([`Schedule::Progress`]).
 ///
 /// RLinf's RLT recipe holds the coefficient for a while and then ramps it linearly
 /// (`bc 7.0 / q 0.05` for 20k updates, then a linear ramp to `bc 2.5 / q 0.45` over 50k), which is
-/// [`Schedule::Linear`] with `start = 20_000`, `end = 70_000`.
+/// [`Schedule::Linear`] with `start = 20_000`, `end = 70_000`. A step-count schedule only means something when the
+/// run is known to reach its end; the default is therefore [`Schedule::Progress`], whose ramp is placed on the
+/// fraction of the online episodes done, so it reaches its end value in every run whatever the budget.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(tag = "kind", rename_all = "snake_case")]
 pub enum Schedule {
@@ -27,13 +30,39 @@ pub enum Schedule {
         /// Last step of the ramp.
         end: u64,
     },
+    /// `from` until the fraction `start` of the online budget, linear to `to` at the fraction `end`, `to`
+    /// afterwards (fractions in [0, 1]; the offline fit is at 0).
+    Progress {
+        /// Value before `start`.
+        from: f32,
+        /// Value from `end` on.
+        to: f32,
+        /// Budget fraction where the ramp starts.
+        start: f32,
+        /// Budget fraction where the ramp ends.
+        end: f32,
+    },
 }
 
 impl Schedule {
-    /// The coefficient at actor update step `n`.
+    /// The coefficient at actor update step `n` (a [`Schedule::Progress`] is read at its start value).
     pub fn at(&self, n: u64) -> f32 {
+        self.at_point(n, 0.0)
+    }
+
+    /// The coefficient at actor update step `n` when the fraction `progress` of the online budget is spent.
+    pub fn at_point(&self, n: u64, progress: f32) -> f32 {
         match *self {
             Self::Constant { value } => value,
+            Self::Progress { from, to, start, end } => {
+                if progress <= start {
+                    from
+                } else if progress >= end {
+                    to
+                } else {
+                    from + (to - from) * (progress - start) / (end - start)
+                }
+            }
             Self::Linear { from, to, start, end } => {
                 if n <= start {
                     from
@@ -52,6 +81,7 @@ impl Schedule {
         match self {
             Self::Constant { value } => Self::Constant { value: value * k },
             Self::Linear { from, to, start, end } => Self::Linear { from: from * k, to: to * k, start, end },
+            Self::Progress { from, to, start, end } => Self::Progress { from: from * k, to: to * k, start, end },
         }
     }
 
@@ -65,6 +95,12 @@ impl Schedule {
             }
             Self::Linear { start, end, .. } if end < start => {
                 Err(ConfigError(format!("{name}: end {end} is before start {start}")))
+            }
+            Self::Progress { from, to, .. } if !from.is_finite() || !to.is_finite() => {
+                Err(ConfigError(format!("{name}: from/to must be finite")))
+            }
+            Self::Progress { start, end, .. } if !(0.0..=1.0).contains(&start) || !(start..=1.0).contains(&end) => {
+                Err(ConfigError(format!("{name}: need 0 ≤ start {start} ≤ end {end} ≤ 1")))
             }
             _ => Ok(()),
         }
@@ -132,6 +168,18 @@ pub struct SpecialistConfig {
     pub critic_updates_per_actor: u32,
     /// Seed of the weight initialisation.
     pub seed: u64,
+    /// Residual actor: â = clamp(ã + b·tanh(f(s, m ⊙ ã))) with |δ| ≤ b (normalized units); `None`: the direct
+    /// actor â = tanh(f(s, m ⊙ ã)) of RLT, which must learn the identity to the reference on its own.
+    #[serde(default)]
+    pub residual_bound: Option<f32>,
+    /// The action components L_Δ penalizes (`None`: all d_a). A binary gripper channel toggles once per grasp by
+    /// design, so penalizing it competes with tracking the reference at the one step that matters.
+    #[serde(default)]
+    pub lambda_delta_dims: Option<Vec<usize>>,
+    /// TD3+BC-style Q-scale normalization: the actor's Q term is divided by the batch's mean |Q_1(s, â)|
+    /// (no gradient through the scale), so λ_Q trades against λ_ref at the same scale whatever the return scale.
+    #[serde(default)]
+    pub q_normalize: bool,
 }
 
 impl SpecialistConfig {
@@ -161,11 +209,16 @@ impl SpecialistConfig {
             batch_size: 256,
             ref_dropout: 0.5,
             // RLinf-style: anchored to the reference early, return-seeking later.
-            lambda_q: Schedule::Linear { from: 0.05, to: 0.45, start: 2_000, end: 10_000 },
-            lambda_ref: Schedule::Linear { from: 7.0, to: 2.5, start: 2_000, end: 10_000 },
+            // RLinf-style: anchored to the reference early, return-seeking later. RLinf holds for 20k of its
+            // 70k updates and ramps over the rest; here the ramp is placed on the online budget itself.
+            lambda_q: Schedule::Progress { from: 0.05, to: 0.45, start: 0.1, end: 0.8 },
+            lambda_ref: Schedule::Progress { from: 7.0, to: 2.5, start: 0.1, end: 0.8 },
             lambda_delta: 0.0,
             critic_updates_per_actor: 2,
             seed: 0,
+            residual_bound: None,
+            lambda_delta_dims: None,
+            q_normalize: false,
         }
     }
 
@@ -241,6 +294,19 @@ impl SpecialistConfig {
         if self.critic_updates_per_actor == 0 {
             return bad("critic_updates_per_actor", "must be ≥ 1".into());
         }
+        if let Some(b) = self.residual_bound
+            && !(b.is_finite() && b > 0.0 && b <= 2.0)
+        {
+            return bad("residual_bound", format!("{b} is not in (0, 2]"));
+        }
+        if let Some(dims) = &self.lambda_delta_dims {
+            if dims.is_empty() {
+                return bad("lambda_delta_dims", "empty (use null for all components)".into());
+            }
+            if let Some(d) = dims.iter().find(|&&d| d >= self.action_dim) {
+                return bad("lambda_delta_dims", format!("component {d} ≥ action_dim {}", self.action_dim));
+            }
+        }
         self.lambda_q.validate("lambda_q")?;
         self.lambda_ref.validate("lambda_ref")
     }
@@ -268,6 +334,32 @@ mod tests {
         let s = Schedule::Linear { from: 1.0, to: 0.0, start: 5, end: 5 };
         assert_eq!(s.at(5), 1.0);
         assert_eq!(s.at(6), 0.0);
+    }
+
+    #[test]
+    fn progress_schedule_reaches_its_end_value_at_the_end_of_the_budget() {
+        let s = Schedule::Progress { from: 7.0, to: 2.5, start: 0.1, end: 0.8 };
+        assert_eq!(s.at_point(1_000_000, 0.0), 7.0);
+        assert_eq!(s.at_point(0, 0.1), 7.0);
+        assert!((s.at_point(0, 0.45) - 4.75).abs() < 1e-5);
+        assert_eq!(s.at_point(0, 0.8), 2.5);
+        assert_eq!(s.at_point(0, 1.0), 2.5);
+        let bad = Schedule::Progress { from: 1.0, to: 0.0, start: 0.5, end: 0.2 };
+        assert!(bad.validate("lambda_q").is_err());
+    }
+
+    #[test]
+    fn configs_written_before_the_learner_options_still_load() {
+        let c = SpecialistConfig::new(4, 3, 5, vec![-1.0; 2], vec![1.0; 2]);
+        let mut v = serde_json::to_value(&c).unwrap();
+        for k in ["residual_bound", "lambda_delta_dims", "q_normalize"] {
+            v.as_object_mut().unwrap().remove(k);
+        }
+        let back: SpecialistConfig = serde_json::from_value(v).unwrap();
+        assert_eq!(back, c);
+        let mut bad = c;
+        bad.lambda_delta_dims = Some(vec![2]);
+        assert!(bad.validate().unwrap_err().0.starts_with("lambda_delta_dims"));
     }
 
     #[test]

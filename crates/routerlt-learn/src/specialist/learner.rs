@@ -33,6 +33,12 @@ pub struct UpdateStats {
     pub lambda_q: f32,
     /// λ_ref(n) used by that actor step.
     pub lambda_ref: f32,
+    /// Mean Q_1(s, â) of the actor's chunk, when the actor stepped (the return term before λ_Q).
+    pub actor_q: Option<f32>,
+    /// ‖â − ã‖² / (C·d_a) against the true reference, when the actor stepped (the deviation before λ_ref).
+    pub actor_deviation: Option<f32>,
+    /// L_Δ(â) over the configured components, when the actor stepped (before λ_Δ).
+    pub actor_smoothness: Option<f32>,
 }
 
 /// Counters that make a resumed run continue exactly.
@@ -70,6 +76,8 @@ pub struct Learner {
     rng: ChaCha8Rng,
     /// Cached inference copy of the actor (no autodiff), refreshed after each actor step.
     actor_eval: Option<Actor>,
+    /// Fraction of the online budget spent, set by the trainer; [`super::Schedule::Progress`] reads it.
+    progress: f32,
 }
 
 /// The CPU devices the learner runs on (flex, with and without autodiff).
@@ -107,8 +115,21 @@ impl Learner {
             counters: LearnerCounters::default(),
             rng,
             actor_eval: None,
+            progress: 0.0,
             cfg,
         })
+    }
+
+    /// Set the fraction of the online budget spent (in [0, 1]) that progress schedules read. The trainer sets it
+    /// before every episode from its own counters, so a resumed run sets the same values.
+    pub fn set_progress(&mut self, fraction: f32) {
+        self.progress = fraction.clamp(0.0, 1.0);
+    }
+
+    /// λ_Q and λ_ref at the current actor step and budget fraction.
+    pub fn lambdas(&self) -> (f32, f32) {
+        let n = self.counters.actor_updates;
+        (self.cfg.lambda_q.at_point(n, self.progress), self.cfg.lambda_ref.at_point(n, self.progress))
     }
 
     /// The configuration.
@@ -144,7 +165,8 @@ impl Learner {
         let plain = self.plain.clone();
         let s_next = tensor2(&batch.next_state, b, ds, &plain);
         let ref_next = tensor2(&batch.next_reference, b, dc, &plain);
-        let a_next = self.eval_actor().mean(s_next.clone(), ref_next);
+        let residual = self.cfg.residual_bound.map(|rb| (rb, ref_next.clone()));
+        let a_next = self.eval_actor().mean(s_next.clone(), ref_next, residual);
         let a_next = a_next.add(tensor2(&noise, b, dc, &plain)).clamp(-1.0, 1.0);
         let (tq1, tq2) = self.target.forward(s_next, a_next);
         let q_next = to_vec(tq1.min_pair(tq2));
@@ -176,8 +198,7 @@ impl Learner {
     fn actor_step(&mut self, batch: &Batch, s: &Tensor<2>, stats: &mut UpdateStats) -> f32 {
         let (b, c, da) = (batch.size, self.cfg.chunk_len, self.cfg.action_dim);
         let dc = c * da;
-        let n = self.counters.actor_updates;
-        let (lq, lr) = (self.cfg.lambda_q.at(n), self.cfg.lambda_ref.at(n));
+        let (lq, lr) = self.lambdas();
         stats.lambda_q = lq;
         stats.lambda_ref = lr;
         let p_drop = self.cfg.ref_dropout;
@@ -190,19 +211,10 @@ impl Learner {
         }
         let dev = self.device.clone();
         let ref_true = tensor2(&batch.reference, b, dc, &dev);
-        let a_hat = self.actor.mean(s.clone(), tensor2(&ref_in, b, dc, &dev));
-        let q1 = self.critic.q1(s.clone(), a_hat.clone());
-        let mut loss = q1.mean().mul_scalar(-lq);
-        if lr != 0.0 {
-            // ‖â − ã‖² / (C·d_a), averaged over the batch = the element mean.
-            loss = loss.add(a_hat.clone().sub(ref_true).square().mean().mul_scalar(lr));
-        }
-        if self.cfg.lambda_delta != 0.0 && c > 1 {
-            let rows = a_hat.reshape([b, c, da]);
-            let diff = rows.clone().narrow(1, 1, c - 1).sub(rows.narrow(1, 0, c - 1));
-            loss = loss.add(diff.square().mean().mul_scalar(self.cfg.lambda_delta));
-        }
-        let value = loss.clone().into_data().try_to_vec::<f32>().unwrap_or_default()[0];
+        let residual = self.cfg.residual_bound.map(|rb| (rb, ref_true.clone()));
+        let a_hat = self.actor.mean(s.clone(), tensor2(&ref_in, b, dc, &dev), residual);
+        let loss = actor_loss(&self.cfg, &self.critic, s.clone(), a_hat, ref_true, lq, lr, stats);
+        let value = scalar(loss.clone());
         let grads = GradientsParams::from_grads(loss.backward(), &self.actor);
         self.actor = self.actor_opt.step(self.cfg.actor_lr, self.actor.clone(), grads);
         self.actor_eval = None;
@@ -214,11 +226,7 @@ impl Learner {
     pub fn act_mean(&mut self, state: &[f32], reference: &[f32]) -> Vec<f32> {
         let cfg = self.cfg.clone();
         let plain = self.plain.clone();
-        let r = normalise_chunk(reference, &cfg);
-        let mu = to_vec(
-            self.eval_actor()
-                .mean(tensor2(state, 1, cfg.state_dim(), &plain), tensor2(&r, 1, cfg.chunk_dim(), &plain)),
-        );
+        let mu = self.mean_normalised(state, reference, &cfg, &plain);
         denormalise_chunk(&mu, &cfg)
     }
 
@@ -226,15 +234,24 @@ impl Learner {
     pub fn act_sample(&mut self, state: &[f32], reference: &[f32], rng: &mut ChaCha8Rng) -> Vec<f32> {
         let cfg = self.cfg.clone();
         let plain = self.plain.clone();
-        let r = normalise_chunk(reference, &cfg);
-        let mut mu = to_vec(
-            self.eval_actor()
-                .mean(tensor2(state, 1, cfg.state_dim(), &plain), tensor2(&r, 1, cfg.chunk_dim(), &plain)),
-        );
+        let mut mu = self.mean_normalised(state, reference, &cfg, &plain);
         for m in &mut mu {
             *m = (*m + rng.sample::<f32, _>(StandardNormal) * cfg.action_std).clamp(-1.0, 1.0);
         }
         denormalise_chunk(&mu, &cfg)
+    }
+
+    /// μ(s, ã) in normalized units for one state; `reference` in env units.
+    fn mean_normalised(
+        &mut self,
+        state: &[f32],
+        reference: &[f32],
+        cfg: &SpecialistConfig,
+        plain: &Device,
+    ) -> Vec<f32> {
+        let r = tensor2(&normalise_chunk(reference, cfg), 1, cfg.chunk_dim(), plain);
+        let residual = cfg.residual_bound.map(|b| (b, r.clone()));
+        to_vec(self.eval_actor().mean(tensor2(state, 1, cfg.state_dim(), plain), r, residual))
     }
 
     /// The inference copy of the actor (for deployment as a [`super::RlSpecialist`]).
@@ -318,6 +335,60 @@ impl Learner {
         me.actor_eval = None;
         Ok(me)
     }
+}
+
+fn scalar(t: Tensor<1>) -> f32 {
+    t.into_data().try_to_vec::<f32>().unwrap_or_default().first().copied().unwrap_or(f32::NAN)
+}
+
+/// The actor loss of paper eq. 2 on a batch, with the unweighted terms recorded in `stats`:
+/// `−λ_Q·Q_1(s, â)/q_scale + λ_ref/(C·d_a)·‖â − ã‖² + λ_Δ·L_Δ(â)`, where ã is the *true* reference (whatever the
+/// actor's input saw), L_Δ runs over `cfg.lambda_delta_dims` (all components when unset), and `q_scale` is the
+/// batch's mean |Q_1| without gradient under `cfg.q_normalize` (TD3+BC), else 1.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn actor_loss(
+    cfg: &SpecialistConfig,
+    critic: &TwinCritic,
+    s: Tensor<2>,
+    a_hat: Tensor<2>,
+    ref_true: Tensor<2>,
+    lambda_q: f32,
+    lambda_ref: f32,
+    stats: &mut UpdateStats,
+) -> Tensor<1> {
+    let (c, da) = (cfg.chunk_len, cfg.action_dim);
+    let b = a_hat.dims()[0];
+    let q_all = critic.q1(s, a_hat.clone());
+    let q1 = q_all.clone().mean();
+    stats.actor_q = Some(scalar(q1.clone().detach()));
+    let q_scale = if cfg.q_normalize { scalar(q_all.detach().abs().mean()).max(1e-6) } else { 1.0 };
+    let mut loss = q1.mul_scalar(-lambda_q / q_scale);
+    // ‖â − ã‖² / (C·d_a), averaged over the batch = the element mean.
+    let deviation = a_hat.clone().sub(ref_true).square().mean();
+    stats.actor_deviation = Some(scalar(deviation.clone().detach()));
+    if lambda_ref != 0.0 {
+        loss = loss.add(deviation.mul_scalar(lambda_ref));
+    }
+    if c > 1 {
+        let rows = a_hat.reshape([b, c, da]);
+        let diff = rows.clone().narrow(1, 1, c - 1).sub(rows.narrow(1, 0, c - 1));
+        let diff = match &cfg.lambda_delta_dims {
+            None => diff,
+            Some(dims) => {
+                let idx: Vec<i64> = dims.iter().map(|&d| d as i64).collect();
+                let n = idx.len();
+                let idx = Tensor::<1, burn::tensor::Int>::from_data(TensorData::new(idx, [n]), &diff.device());
+                diff.select(2, idx)
+            }
+        };
+        // [(C−1)·|dims|]⁻¹ Σ_j ‖â_{j+1} − â_j‖², averaged over the batch = the element mean.
+        let smooth = diff.square().mean();
+        stats.actor_smoothness = Some(scalar(smooth.clone().detach()));
+        if cfg.lambda_delta != 0.0 {
+            loss = loss.add(smooth.mul_scalar(cfg.lambda_delta));
+        }
+    }
+    loss
 }
 
 /// A ChaCha8 stream position, so a resumed run draws the same numbers it would have drawn.
@@ -455,5 +526,71 @@ mod tests {
         other.gamma = 0.5;
         let e = Learner::load_state(other, dir.path()).err().unwrap().to_string();
         assert!(e.contains("learner.json"), "{e}");
+    }
+
+    fn t2(v: &[f32], cols: usize) -> Tensor<2> {
+        tensor2(v, v.len() / cols, cols, &Device::flex())
+    }
+
+    #[test]
+    fn actor_loss_composes_its_terms_as_hand_computed() {
+        // C = 2, d_a = 2: â rows (0.5, 0.1), (0.3, 0.4); ã rows (0, 0), (0.1, 0.4).
+        let mut cfg = SpecialistConfig::new(2, 1, 2, vec![-1.0; 2], vec![1.0; 2]);
+        cfg.actor_hidden = vec![8];
+        cfg.critic_hidden = vec![8];
+        cfg.lambda_delta = 2.0;
+        let critic = TwinCritic::new(&cfg, &mut ChaCha8Rng::seed_from_u64(1), &Device::flex());
+        let (s, a_hat, a_ref) =
+            (t2(&[0.3, -0.2, 0.7], 3), t2(&[0.5, 0.1, 0.3, 0.4], 4), t2(&[0.0, 0.0, 0.1, 0.4], 4));
+        let run = |cfg: &SpecialistConfig, lq: f32, lr: f32| {
+            let mut st = UpdateStats::default();
+            let l = scalar(actor_loss(cfg, &critic, s.clone(), a_hat.clone(), a_ref.clone(), lq, lr, &mut st));
+            (l, st)
+        };
+        // deviation = (0.25 + 0.01 + 0.04 + 0) / 4 = 0.075; L_Δ over both components = (0.04 + 0.09) / 2.
+        let (l, st) = run(&cfg, 0.0, 4.0);
+        assert!((st.actor_deviation.unwrap() - 0.075).abs() < 1e-6);
+        assert!((st.actor_smoothness.unwrap() - 0.065).abs() < 1e-6);
+        assert!((l - (4.0 * 0.075 + 2.0 * 0.065)).abs() < 1e-6, "{l}");
+        // L_Δ over component 0 only (the arm, not the gripper): 0.2² = 0.04.
+        let mut arm = cfg.clone();
+        arm.lambda_delta_dims = Some(vec![0]);
+        let (l, st) = run(&arm, 0.0, 4.0);
+        assert!((st.actor_smoothness.unwrap() - 0.04).abs() < 1e-6);
+        assert!((l - (0.3 + 0.08)).abs() < 1e-6, "{l}");
+        // The Q term: −λ_Q·Q_1(s, â), and with Q-scale normalization −λ_Q·Q_1/|Q_1| (batch of one: −λ_Q·sign).
+        let (l, st) = run(&arm, 0.5, 4.0);
+        let q = st.actor_q.unwrap();
+        assert!((l - (0.38 - 0.5 * q)).abs() < 1e-5, "{l} vs q {q}");
+        arm.q_normalize = true;
+        let (l, _) = run(&arm, 0.5, 4.0);
+        assert!((l - (0.38 - 0.5 * q.signum())).abs() < 1e-5, "{l}");
+    }
+
+    #[test]
+    fn the_deviation_is_measured_against_the_true_reference_when_the_input_is_dropped() {
+        let mut cfg = tiny();
+        cfg.ref_dropout = 1.0;
+        cfg.critic_updates_per_actor = 1;
+        let buf = buffer(&cfg, 0.0, false);
+        let tr = &buf.items()[3];
+        let batch = buf.batch_of(&[tr], cfg.gamma, &cfg.action_low, &cfg.action_high);
+        let mut l = Learner::new(cfg.clone()).unwrap();
+        // The actor's input is always zeroed: â = μ(s, 0); the penalty compares it with ã = (0.2, −0.2).
+        let mu = l.act_mean(&tr.state, &[0.0, 0.0]);
+        let want = ((mu[0] - 0.2).powi(2) + (mu[1] + 0.2).powi(2)) / 2.0;
+        let st = l.update(&batch);
+        assert!((st.actor_deviation.unwrap() - want).abs() < 1e-6, "{st:?} vs {want}");
+        let zero_ref = (mu[0].powi(2) + mu[1].powi(2)) / 2.0;
+        assert!((want - zero_ref).abs() > 1e-3, "the test must tell the two references apart");
+    }
+
+    #[test]
+    fn a_residual_actor_starts_within_its_bound_of_the_reference() {
+        let mut cfg = tiny();
+        cfg.residual_bound = Some(0.05);
+        let mut l = Learner::new(cfg).unwrap();
+        let a = l.act_mean(&[0.1, 0.2, 0.3], &[0.4, -0.6]);
+        assert!((a[0] - 0.4).abs() <= 0.05 + 1e-6 && (a[1] + 0.6).abs() <= 0.05 + 1e-6, "{a:?}");
     }
 }

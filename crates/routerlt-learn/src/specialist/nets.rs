@@ -81,9 +81,15 @@ impl Actor {
         Self { mlp: Mlp::new(input, &cfg.actor_hidden, cfg.chunk_dim(), false, rng, device) }
     }
 
-    /// μ for states `[B, d_s]` and (possibly zeroed) references `[B, C·d_a]`, normalised units.
-    pub fn mean(&self, state: Tensor<2>, reference: Tensor<2>) -> Tensor<2> {
-        tanh(self.mlp.forward(Tensor::cat(vec![state, reference], 1)))
+    /// μ for states `[B, d_s]` and (possibly zeroed) references `[B, C·d_a]`, normalised units: the direct actor
+    /// `tanh(f(s, m ⊙ ã))`, or with `residual = Some(b)` the residual actor `clamp(ã + b·tanh(f(s, m ⊙ ã)))`,
+    /// whose base is the true reference `base` (the dropout only hides it from the network's input).
+    pub fn mean(&self, state: Tensor<2>, reference: Tensor<2>, residual: Option<(f32, Tensor<2>)>) -> Tensor<2> {
+        let h = tanh(self.mlp.forward(Tensor::cat(vec![state, reference], 1)));
+        match residual {
+            None => h,
+            Some((b, base)) => base.add(h.mul_scalar(b)).clamp(-1.0, 1.0),
+        }
     }
 }
 

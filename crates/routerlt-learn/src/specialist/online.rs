@@ -1,4 +1,5 @@
-//! Phase-local offline → online training of one specialist through core's [`Runtime`].
+//! One episode of phase-local training (or validation) of a specialist through core's [`Runtime`]; the
+//! offline → online loop around it is [`super::training`].
 //!
 //! Every episode runs the runtime with the privileged selector, so π_k owns exactly its privileged phase
 //! window (the VLA drives before it). The trainer steps the runtime itself rather than calling
@@ -11,7 +12,7 @@
 //! reference ã_t = ã^VLA_{t,1:C} from a prefix pass of the frozen generalist on o_t (computed by the trainer for
 //! every owned step, so windows anchored between replans see their own z_t and ã_t).
 
-use super::learner::Learner;
+use super::learner::{Learner, UpdateStats};
 use crate::replay::{ChunkWindower, ReplayBuffer, Source, StepRecord, Transition, WindowConfig, sample_mixed};
 use rand_chacha::ChaCha8Rng;
 use routerlt_core::{
@@ -58,6 +59,61 @@ pub struct EpisodeOutcome {
     pub transitions: usize,
     /// Critic updates done during the episode.
     pub updates: u64,
+    /// Sums of the updates' diagnostics.
+    pub stats: StatsSum,
+}
+
+/// Sums of [`UpdateStats`] over a window of updates (the learning curve reports their means).
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct StatsSum {
+    /// Critic updates summed.
+    pub updates: u64,
+    /// Σ critic loss.
+    pub critic_loss: f64,
+    /// Σ mean Q_1(s, a) of the batch.
+    pub q_mean: f64,
+    /// Actor updates summed.
+    pub actor_updates: u64,
+    /// Σ actor loss.
+    pub actor_loss: f64,
+    /// Σ mean Q_1(s, â).
+    pub actor_q: f64,
+    /// Σ ‖â − ã‖² / (C·d_a).
+    pub actor_deviation: f64,
+    /// Σ L_Δ(â).
+    pub actor_smoothness: f64,
+    /// λ_Q of the last actor update.
+    pub lambda_q: f32,
+    /// λ_ref of the last actor update.
+    pub lambda_ref: f32,
+}
+
+impl StatsSum {
+    /// Add one update's statistics.
+    pub fn add(&mut self, s: &UpdateStats) {
+        self.updates += 1;
+        self.critic_loss += f64::from(s.critic_loss);
+        self.q_mean += f64::from(s.q_mean);
+        if let Some(l) = s.actor_loss {
+            self.actor_updates += 1;
+            self.actor_loss += f64::from(l);
+            self.actor_q += f64::from(s.actor_q.unwrap_or(0.0));
+            self.actor_deviation += f64::from(s.actor_deviation.unwrap_or(0.0));
+            self.actor_smoothness += f64::from(s.actor_smoothness.unwrap_or(0.0));
+            self.lambda_q = s.lambda_q;
+            self.lambda_ref = s.lambda_ref;
+        }
+    }
+
+    /// Mean of a critic-side sum (NaN without updates).
+    pub fn per_update(&self, sum: f64) -> f64 {
+        if self.updates == 0 { f64::NAN } else { sum / self.updates as f64 }
+    }
+
+    /// Mean of an actor-side sum (NaN without actor updates).
+    pub fn per_actor_update(&self, sum: f64) -> f64 {
+        if self.actor_updates == 0 { f64::NAN } else { sum / self.actor_updates as f64 }
+    }
 }
 
 /// An error of the online loop (env, runtime or generalist), as text naming the part that failed.
@@ -150,34 +206,69 @@ fn features(
 /// The update schedule while an episode runs.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct UpdatePlan {
-    /// Critic updates per owned env step (0: no learning, e.g. warm-up or evaluation).
-    pub utd: u32,
+    /// UTD: critic updates per stored owned transition (0: no learning, e.g. warm-up or evaluation). Fractional
+    /// ratios accumulate as credit across transitions and episodes.
+    pub utd: f64,
     /// Fraction of each batch drawn from the offline buffer.
     pub offline_fraction: f32,
-    /// Do not update before the online buffer holds this many transitions.
-    pub min_online: usize,
+    /// Updates begin once the offline and online buffers together hold this many transitions; credit earned
+    /// before that is dropped, so the realized UTD of the first episodes shows the wait.
+    pub min_buffer: usize,
 }
 
-/// Run one episode of π_k's task through the runtime. Transitions go to `sink` (and, with `plan.utd > 0`,
-/// the learner is updated from `offline` + `online` between steps).
+impl UpdatePlan {
+    /// No learning.
+    pub const NONE: Self = Self { utd: 0.0, offline_fraction: 0.0, min_buffer: 1 };
+}
+
+/// Where an episode's transitions go.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Store {
+    /// Into the online buffer (and `sink`), tagged online: online fine-tuning.
+    Online,
+    /// Only into `sink`, tagged offline: warm-up data for the offline buffer.
+    Offline,
+    /// Nowhere, and no features are computed: validation episodes.
+    Discard,
+}
+
+/// Everything one episode borrows.
+pub struct EpisodeParts<'a> {
+    /// The scene.
+    pub env: &'a mut dyn Env,
+    /// The runtime (Algorithm 1).
+    pub rt: &'a mut Runtime,
+    /// The frozen generalist.
+    pub generalist: &'a mut dyn Generalist,
+    /// Privileged (phase specialist) or constant (full trajectory) selector.
+    pub selector: &'a mut dyn PhaseSelector,
+    /// The learner whose actor fills π_k's slot.
+    pub learner: &'a mut Learner,
+    /// The trainer's RNG (exploration noise, batch sampling).
+    pub rng: &'a mut ChaCha8Rng,
+    /// The offline buffer batches draw from.
+    pub offline: &'a ReplayBuffer,
+    /// The online buffer.
+    pub online: &'a mut ReplayBuffer,
+    /// Update credit carried between episodes (fractional UTD).
+    pub credit: &'a mut f64,
+}
+
+/// Run one episode of π_k's task through the runtime. Transitions go to `sink` (and, under [`Store::Online`],
+/// the online buffer); with `plan.utd > 0` the learner is updated from `offline` + `online` as transitions
+/// are stored.
 #[allow(clippy::too_many_arguments)]
 pub fn run_phase_episode(
-    env: &mut dyn Env,
-    rt: &mut Runtime,
-    generalist: &mut dyn Generalist,
-    selector: &mut dyn PhaseSelector,
-    learner: &mut Learner,
+    parts: EpisodeParts<'_>,
     task: &PhaseTask,
     mode: Mode,
     anchor_stride: usize,
     seed: u64,
-    rng: &mut ChaCha8Rng,
-    offline: &ReplayBuffer,
-    online: &mut ReplayBuffer,
     plan: UpdatePlan,
-    sink_offline: bool,
+    store: Store,
     sink: &mut Vec<Transition>,
 ) -> Result<EpisodeOutcome, OnlineError> {
+    let EpisodeParts { env, rt, generalist, selector, learner, rng, offline, online, credit } = parts;
     let cfg = learner.config().clone();
     let c = cfg.chunk_len;
     let k = task
@@ -188,7 +279,7 @@ pub fn run_phase_episode(
     if k >= m {
         return Err(OnlineError(format!("specialist π{} is outside a bank of {m}", k + 1)));
     }
-    let source = if sink_offline { Source::Offline } else { Source::Online };
+    let source = if store == Store::Offline { Source::Offline } else { Source::Online };
     let mut windower =
         ChunkWindower::new(WindowConfig { chunk_len: c, anchor_stride }, source).map_err(OnlineError)?;
     let (mut obs, mut info): (Observation, StepInfo) =
@@ -234,8 +325,8 @@ pub fn run_phase_episode(
             out.success = true;
         }
         let terminated = step.terminated || phase_done;
-        if owned || feats.is_some() {
-            out.owned_steps += u64::from(owned);
+        out.owned_steps += u64::from(owned);
+        if store != Store::Discard && (owned || feats.is_some()) {
             let here = match feats.take() {
                 Some(f) => f,
                 None => features(generalist, &obs, c)?,
@@ -262,26 +353,34 @@ pub fn run_phase_episode(
                 feats = Some(next);
             }
             out.transitions += produced.len();
+            let stored = produced.len();
             for tr in produced.drain(..) {
-                if !sink_offline {
+                if store == Store::Online {
                     online.push(tr.clone()).map_err(|e| OnlineError(e.to_string()))?;
                 }
                 sink.push(tr);
             }
-            if owned && plan.utd > 0 && online.len() >= plan.min_online.max(1) {
-                for _ in 0..plan.utd {
-                    let batch = sample_mixed(
-                        offline,
-                        online,
-                        plan.offline_fraction,
-                        cfg.batch_size,
-                        rng,
-                        cfg.gamma,
-                        &cfg.action_low,
-                        &cfg.action_high,
-                    );
-                    learner.update(&batch);
-                    out.updates += 1;
+            if store == Store::Online && plan.utd > 0.0 && stored > 0 {
+                if offline.len() + online.len() < plan.min_buffer.max(1) {
+                    *credit = 0.0;
+                } else {
+                    *credit += plan.utd * stored as f64;
+                    while *credit >= 1.0 {
+                        let batch = sample_mixed(
+                            offline,
+                            online,
+                            plan.offline_fraction,
+                            cfg.batch_size,
+                            rng,
+                            cfg.gamma,
+                            &cfg.action_low,
+                            &cfg.action_high,
+                        );
+                        let st = learner.update(&batch);
+                        out.stats.add(&st);
+                        out.updates += 1;
+                        *credit -= 1.0;
+                    }
                 }
             }
         }

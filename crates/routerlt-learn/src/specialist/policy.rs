@@ -93,8 +93,13 @@ impl Specialist for RlSpecialist {
         let s = Tensor::<2>::from_data(TensorData::new(self.input.clone(), [1, cfg.state_dim()]), &self.device);
         let r = normalise_chunk(&reference.as_slice()[..cfg.chunk_dim()], cfg);
         let r = Tensor::<2>::from_data(TensorData::new(r, [1, cfg.chunk_dim()]), &self.device);
-        let mu =
-            self.actor.mean(s, r).into_data().try_to_vec::<f32>().map_err(|e| ControllerError(format!("{e:?}")))?;
+        let residual = cfg.residual_bound.map(|b| (b, r.clone()));
+        let mu = self
+            .actor
+            .mean(s, r, residual)
+            .into_data()
+            .try_to_vec::<f32>()
+            .map_err(|e| ControllerError(format!("{e:?}")))?;
         let chunk = denormalise_chunk(&mu, cfg);
         if chunk.iter().any(|v| !v.is_finite()) {
             return Err(ControllerError("specialist produced a non-finite action".into()));

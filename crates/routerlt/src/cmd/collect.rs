@@ -16,6 +16,7 @@ use routerlt_core::{
 use routerlt_learn::router::{CollectOptions, collect_routing_with, write_routing_dataset};
 use routerlt_learn::vla::EmbeddedGeneralist;
 use routerlt_sim::{SimConfig, make_env};
+use serde::Serialize;
 use std::path::PathBuf;
 
 /// Collection commands.
@@ -26,10 +27,11 @@ pub enum Cmd {
 }
 
 /// Arguments of `collect routing`.
-#[derive(clap::Args, Debug)]
+#[derive(clap::Args, Debug, Serialize)]
 pub struct RoutingArgs {
     /// Run directory (reads RUN/vla, RUN/encoder, RUN/specialist-*; writes RUN/routing).
     #[arg(long)]
+    #[serde(skip)]
     pub run: PathBuf,
     /// Episodes to collect (train + validation).
     #[arg(long)]

@@ -22,13 +22,14 @@ use routerlt_core::{ControllerId, Env, EnvError, ResetOptions};
 use routerlt_data::Existing;
 use routerlt_data::lerobot::{DatasetConfig, DatasetSummary, DatasetWriter, FrameRecord};
 use routerlt_sim::{SimConfig, SimEnv, make_env};
+use serde::Serialize;
 use std::path::PathBuf;
 
 /// Tasks with a scripted expert worth demonstrating.
 const DEMO_TASKS: &[&str] = &["pick-place", "cable-insertion"];
 
 /// Arguments of this command.
-#[derive(clap::Args, Debug)]
+#[derive(clap::Args, Debug, Serialize)]
 pub struct Args {
     /// Env: pick-place or cable-insertion.
     #[arg(long, default_value = "pick-place")]
@@ -44,6 +45,7 @@ pub struct Args {
     pub seed: u64,
     /// Output dataset directory (must not exist unless --force).
     #[arg(long)]
+    #[serde(skip)]
     pub out: PathBuf,
     /// Camera width and height in pixels.
     #[arg(long, default_value_t = 64)]
@@ -53,6 +55,7 @@ pub struct Args {
     pub successes_only: bool,
     /// Replace an existing output directory.
     #[arg(long)]
+    #[serde(skip)]
     pub force: bool,
     /// Reset option `task`, the items taken in turn episode by episode (pick-place: target items, e.g.
     /// `--item "tomato sauce,butter,chocolate pudding"`); default: the env's choice per seed.
@@ -63,6 +66,7 @@ pub struct Args {
     pub protocol: Option<String>,
     /// Hide the progress bar.
     #[arg(long)]
+    #[serde(skip)]
     pub quiet: bool,
     /// DART demonstrations: execute the noisy expert action but record the expert's noise-free action as
     /// `action`, so the dataset shows corrections from perturbed states rather than the noise itself.

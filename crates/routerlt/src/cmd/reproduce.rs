@@ -60,8 +60,12 @@ pub struct Profile {
     pub encoder_steps: usize,
     /// Online episodes per specialist.
     pub specialist_episodes: usize,
-    /// Online critic-update budget per specialist (the phase specialists and the full-trajectory ablation alike).
-    pub specialist_max_updates: u64,
+    /// Validate each specialist every N online updates (0: after the offline fit and at the end only).
+    pub specialist_eval_every: u64,
+    /// Validation episodes per point (training-validation seeds); the deployed actor is the best point.
+    pub specialist_eval_episodes: u32,
+    /// Demonstrations whose phase windows join each specialist's offline buffer (0: warm-up rollouts only).
+    pub specialist_demo_episodes: usize,
     /// Offline critic updates per specialist before online fine-tuning.
     pub specialist_offline_updates: u32,
     /// Hidden width of the specialists' actor and critics.
@@ -113,7 +117,9 @@ impl Profile {
             // predictor's MSE (BENCHMARKS.md, eighth session).
             encoder_steps: 1800,
             specialist_episodes: 200,
-            specialist_max_updates: 10_000,
+            specialist_eval_every: 4_000,
+            specialist_eval_episodes: 20,
+            specialist_demo_episodes: 300,
             specialist_offline_updates: 2_000,
             specialist_hidden: 256,
             specialist_batch: 256,
@@ -140,7 +146,8 @@ impl Profile {
                 grad_shards: 1,
                 encoder_steps: 150,
                 specialist_episodes: 20,
-                specialist_max_updates: 1_500,
+                specialist_eval_every: 0,
+                specialist_eval_episodes: 6,
                 specialist_offline_updates: 300,
                 specialist_hidden: 128,
                 specialist_batch: 128,
@@ -154,6 +161,8 @@ impl Profile {
             "tiny" => Profile {
                 demo_episodes: 4,
                 specialist_offline_updates: 20,
+                specialist_eval_every: 0,
+                specialist_eval_episodes: 1,
                 specialist_hidden: 32,
                 specialist_batch: 32,
                 vla_profile: "tiny".into(),
@@ -436,8 +445,9 @@ fn train_seed(
     // The demonstrations' key is their whole command line (DART and the items included) and the benchmark's
     // revision, and every later stage's key contains it.
     let demo_args = demo_args(&args.task, prof, noise, stage_seed(seed, 1), &demos);
-    let dcfg = format!("{demo_args:?} benchmark revision {}", routerlt_sim::BENCHMARK_REVISION);
-    st.run("demos", &dcfg, |_| collect_demos(&demo_args))?;
+    // The demonstrations' key is their typed configuration (DART and the items included) and the benchmark's
+    // revision; every later stage's key chains it.
+    st.run("demos", &(&demo_args, routerlt_sim::BENCHMARK_REVISION), |_| collect_demos(&demo_args))?;
     let vla_args = train_vla::Args {
         data: demos.clone(),
         out: sd.join("vla"),
@@ -468,8 +478,8 @@ fn train_seed(
         task: Some(args.task.clone()),
         c_vla: 10,
     };
-    let key = format!("{vla_args:?}");
-    st.run("vla", &(key, &dcfg), |_| train_vla::run(vla_args))?;
+    let key = stage_config(&vla_args)?;
+    st.run("vla", &key, |_| train_vla::run(vla_args))?;
     for image_only in [false, true] {
         if image_only && !with_image_only {
             continue;
@@ -489,8 +499,8 @@ fn train_seed(
             val_episodes: 1.min(prof.demo_episodes.saturating_sub(1)),
             grad_shards: prof.grad_shards,
         };
-        let key = format!("{a:?}");
-        st.run(name, &(key, &dcfg), |_| train_encoder::run(a))?;
+        let key = stage_config(&a)?;
+        st.run(name, &key, |_| train_encoder::run(a))?;
     }
     // The image-only ablation is a sibling run: the same generalist, the image-only encoder, and its own
     // specialist, routing labels and router, so every downstream consumer of z_t sees the same representation.
@@ -521,13 +531,23 @@ fn train_seed(
             if args.task.starts_with("cable") && phase == "insertion" {
                 a.entry_state = Some(phase.clone());
             }
-            let key = format!("{a:?}");
-            st.run(&format!("{tag}specialist-{phase}"), &key, |_| train_specialist::run(a))?;
+            a.offline_demos = (prof.specialist_demo_episodes > 0).then(|| demos.clone());
+            st.run(&format!("{tag}specialist-{phase}"), &a, |_| train_specialist::run(a.clone()))?;
         }
         if tag.is_empty() && with_full {
-            let a = specialist_args(args, prof, proto, root, &critical[0], true, 0.0, stage_seed(seed, 9));
-            let key = format!("{a:?}");
-            st.run("specialist-full-trajectory", &key, |_| train_specialist::run(a))?;
+            // The paper's "same interaction and update budgets": the same online episodes, and the online update
+            // total the first phase specialist made (at UTD 5 per owned transition the ablation, owning every
+            // step, would make ~15× more).
+            let phase_train = root.join(format!("specialist-{}.train", critical[0]));
+            let total = routerlt_learn::specialist::training::read_summary(&phase_train)
+                .with_context(|| {
+                    format!("the update budget of the full-trajectory ablation ({})", phase_train.display())
+                })?
+                .online_updates;
+            let mut a = specialist_args(args, prof, proto, root, &critical[0], true, 0.0, stage_seed(seed, 9));
+            a.update_budget = Some(total);
+            a.offline_demos = (prof.specialist_demo_episodes > 0).then(|| demos.clone());
+            st.run("specialist-full-trajectory", &a, |_| train_specialist::run(a.clone()))?;
         }
         let c = collect::RoutingArgs {
             run: root.clone(),
@@ -542,7 +562,7 @@ fn train_seed(
             self_route: false,
             image_size: prof.image_size,
         };
-        let key = format!("{c:?}");
+        let key = stage_config(&c)?;
         st.run(&format!("{tag}routing"), &key, |_| collect::run(collect::Cmd::Routing(c)))?;
         let r = train_router::Args {
             run: root.clone(),
@@ -560,7 +580,7 @@ fn train_seed(
             false_entry_ceiling: 0.1,
             tolerance: proto.tolerance,
         };
-        let key = format!("{r:?}");
+        let key = stage_config(&r)?;
         st.run(&format!("{tag}router"), &key, |dir| match train_router::run(r) {
             // No critical-phase decision in the routing labels (the generalist never reached the phase under
             // privileged routing): there is nothing to fit. Record it; the learned-router rows are then reported
@@ -575,6 +595,12 @@ fn train_seed(
         })?;
     }
     Ok(())
+}
+
+/// A stage's typed, path-free configuration as JSON (its key; `#[serde(skip)]` keeps paths and switches that do
+/// not change the artifact out, so a moved run directory or a relative path is still cached).
+fn stage_config<T: Serialize>(args: &T) -> anyhow::Result<serde_json::Value> {
+    Ok(serde_json::to_value(args)?)
 }
 
 /// A relative symlink `at → target`, created once.
@@ -604,7 +630,11 @@ fn specialist_args(
         episodes: prof.specialist_episodes as u32,
         warmup_episodes: (prof.specialist_episodes as u32 / 10).max(1),
         offline_updates: prof.specialist_offline_updates,
-        utd: 5,
+        utd: 5.0,
+        update_budget: None,
+        min_buffer: 256,
+        eval_every: prof.specialist_eval_every,
+        eval_episodes: prof.specialist_eval_episodes,
         offline_fraction: 0.5,
         chunk: proto.c_spec,
         anchor_stride: 2,
@@ -619,8 +649,14 @@ fn specialist_args(
         action_std: None,
         entry_state: None,
         item: training_items(&args.task, prof),
-        max_updates: prof.specialist_max_updates,
+        // The caller points this at the seed's demonstrations (the image-only sibling run has none of its own).
+        offline_demos: None,
+        offline_demo_episodes: prof.specialist_demo_episodes,
+        residual_bound: None,
+        lambda_delta_dims: Vec::new(),
+        q_normalize: false,
         resume: false,
+        force: true,
         seed,
     }
 }
@@ -786,4 +822,86 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     print_summary(&out.report, &[]);
     println!("report: {}", out.run.join("report.md").display());
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::pipeline::stages::StageRunner;
+
+    /// Every stage's key from its typed configuration, with `root` as the run directory.
+    fn keys(root: &Path) -> Vec<String> {
+        let prof = Profile::named("tiny").unwrap();
+        let args = Args {
+            task: "pick-place".into(),
+            seeds: 1,
+            profile: "tiny".into(),
+            run: Some(root.to_path_buf()),
+            episodes: None,
+            protocol: vec![],
+            only_seed: None,
+            grad_shards: None,
+        };
+        let proto = Protocol::for_task("pick-place", 20.0);
+        let demos = demo_args("pick-place", &prof, 0.1, 3, &root.join("demos"));
+        let spec = specialist_args(&args, &prof, &proto, root, "pickup", false, 0.0, 4);
+        let router = train_router::Args {
+            run: root.to_path_buf(),
+            dataset: Some(root.join("routing")),
+            window: 2,
+            stride_seconds: 0.5,
+            delta_r: Some(1),
+            epochs: 3,
+            batch_size: 256,
+            lr: 1e-3,
+            patience: 15,
+            seed: 1,
+            grid: None,
+            recall_floor: 1.0,
+            false_entry_ceiling: 0.1,
+            tolerance: 2,
+        };
+        vec![
+            crate::pipeline::stages::config_hash(&stage_config(&demos).unwrap()).unwrap(),
+            crate::pipeline::stages::config_hash(&stage_config(&spec).unwrap()).unwrap(),
+            crate::pipeline::stages::config_hash(&stage_config(&router).unwrap()).unwrap(),
+        ]
+    }
+
+    #[test]
+    fn stage_keys_hold_no_paths_so_a_moved_or_relative_run_directory_stays_cached() {
+        let abs = keys(Path::new("/tmp/somewhere/run"));
+        assert_eq!(abs, keys(Path::new("runs/elsewhere")), "relative vs absolute");
+        assert_eq!(abs, keys(Path::new("/other/place")), "moved");
+        // And the runner itself: a stage completed in one folder is cached after the folder moves.
+        let tmp = tempfile::tempdir().unwrap();
+        let (a, b) = (tmp.path().join("a"), tmp.path().join("b"));
+        let cfg = stage_config(&demo_args("pick-place", &Profile::named("tiny").unwrap(), 0.1, 3, &a)).unwrap();
+        let mut st = StageRunner::new(&a).unwrap();
+        assert!(st.run("demos", &cfg, |_| Ok(())).unwrap());
+        std::fs::rename(&a, &b).unwrap();
+        let moved = stage_config(&demo_args("pick-place", &Profile::named("tiny").unwrap(), 0.1, 3, &b)).unwrap();
+        let mut st = StageRunner::new(&b).unwrap();
+        assert!(!st.run("demos", &moved, |_| panic!("a moved, completed stage must not run again")).unwrap());
+    }
+
+    #[test]
+    fn a_training_argument_changes_the_specialist_key() {
+        let prof = Profile::named("tiny").unwrap();
+        let proto = Protocol::for_task("pick-place", 20.0);
+        let args = Args {
+            task: "pick-place".into(),
+            seeds: 1,
+            profile: "tiny".into(),
+            run: None,
+            episodes: None,
+            protocol: vec![],
+            only_seed: None,
+            grad_shards: None,
+        };
+        let a = specialist_args(&args, &prof, &proto, Path::new("r"), "pickup", false, 0.0, 4);
+        let mut b = a.clone();
+        b.utd = 2.0;
+        assert_ne!(stage_config(&a).unwrap(), stage_config(&b).unwrap());
+    }
 }

@@ -10,20 +10,24 @@ use anyhow::Context;
 use indicatif::{ProgressBar, ProgressStyle};
 use routerlt_learn::encoder::{EncoderConfig, EncoderTrainConfig, FrozenEncoder, prefix_cache, train_encoder};
 use routerlt_learn::vla::{DemoSet, Vla};
+use serde::Serialize;
 use std::path::PathBuf;
 use std::time::Instant;
 
 /// Arguments of this command.
-#[derive(clap::Args, Debug)]
+#[derive(clap::Args, Debug, Serialize)]
 pub struct Args {
     /// The trained generalist (RUN/vla).
     #[arg(long)]
+    #[serde(skip)]
     pub vla: PathBuf,
     /// Demonstration dataset (LeRobotDataset v3.0 directory).
     #[arg(long)]
+    #[serde(skip)]
     pub data: PathBuf,
     /// Output checkpoint folder (e.g. RUN/encoder).
     #[arg(long)]
+    #[serde(skip)]
     pub out: PathBuf,
     /// The image-only ablation: the encoder does not see the language tokens.
     #[arg(long)]

@@ -9,17 +9,20 @@ use indicatif::{ProgressBar, ProgressStyle};
 use routerlt_learn::router::{
     FitConfig, GridConstraints, RouterTrainOptions, StabilizerGrid, WindowSpec, read_routing_dataset, train_router,
 };
+use serde::Serialize;
 use std::path::PathBuf;
 use std::time::Instant;
 
 /// Arguments of this command.
-#[derive(clap::Args, Debug)]
+#[derive(clap::Args, Debug, Serialize)]
 pub struct Args {
     /// Run directory (reads RUN/routing, writes RUN/router).
     #[arg(long)]
+    #[serde(skip)]
     pub run: PathBuf,
     /// Routing dataset directory (default RUN/routing).
     #[arg(long)]
+    #[serde(skip)]
     pub dataset: Option<PathBuf>,
     /// W: latents per window.
     #[arg(long, default_value_t = 2)]
@@ -48,6 +51,7 @@ pub struct Args {
     /// Stabilizer grid as JSON (`{"tau_enter": [...], "tau_exit": [...], "d_enter": [...], "d_exit": [...],
     /// "d_occ": [...]}`); default: the built-in grid.
     #[arg(long)]
+    #[serde(skip)]
     pub grid: Option<PathBuf>,
     /// Floor on validation entry recall.
     #[arg(long, default_value_t = 1.0)]

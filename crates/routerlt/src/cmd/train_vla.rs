@@ -17,11 +17,12 @@ use routerlt_learn::vla::{
     ActionHead, DemoSet, LossPoint, Profile, StemActivation, VlaTrainConfig, config_for, profile_sizes, train_vla,
     train_vla_from,
 };
+use serde::Serialize;
 use std::path::PathBuf;
 use std::time::Instant;
 
 /// Action head choice on the command line.
-#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq, Serialize)]
 pub enum Head {
     /// Direct regression of the chunk.
     Regression,
@@ -30,7 +31,7 @@ pub enum Head {
 }
 
 /// Activation of the keypoint stem on the command line.
-#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq, Serialize)]
 pub enum KeypointActivationArg {
     /// GELU (the stem of generalists trained before the seventh session).
     Gelu,
@@ -39,7 +40,7 @@ pub enum KeypointActivationArg {
 }
 
 /// Size preset on the command line.
-#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq, Serialize)]
 pub enum ProfileArg {
     /// Seconds; for tests.
     Tiny,
@@ -48,13 +49,15 @@ pub enum ProfileArg {
 }
 
 /// Arguments of this command.
-#[derive(clap::Args, Debug)]
+#[derive(clap::Args, Debug, Serialize)]
 pub struct Args {
     /// Demonstration dataset (LeRobotDataset v3.0 directory).
     #[arg(long)]
+    #[serde(skip)]
     pub data: PathBuf,
     /// Output checkpoint folder (e.g. RUN/vla).
     #[arg(long)]
+    #[serde(skip)]
     pub out: PathBuf,
     /// Model size preset.
     #[arg(long, value_enum, default_value_t = ProfileArg::Default)]

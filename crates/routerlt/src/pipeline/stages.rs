@@ -1,6 +1,8 @@
 //! Cached, resumable stages. Each stage writes into `RUN/<name>/` and, when it completes, a marker
-//! `RUN/<name>/.stage.json` holding its key: the SHA-256 of its configuration *and of the keys of every stage the
-//! runner went through before it*. A re-run skips a stage whose marker matches; a killed or reconfigured stage is
+//! `RUN/<name>/.stage.json` holding its key: the SHA-256 of its typed, path-free configuration (serde JSON, keys
+//! sorted), of [`PIPELINE_REVISION`], *and of the keys of every stage the runner went through before it*. Paths
+//! are not part of any key, so a moved run directory, or one named by a relative instead of an absolute path, is
+//! still cached. A re-run skips a stage whose marker matches; a killed or reconfigured stage is
 //! redone from scratch (its folder is cleared first), and so is everything after it — a retrained generalist
 //! invalidates the encoder, specialists, routing data and evaluations built on it. (Keying a stage by its own
 //! configuration alone once let a re-run report evaluations of specialists it had just replaced.)
@@ -12,6 +14,10 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 const MARKER: &str = ".stage.json";
+
+/// Revision of the pipeline's stage semantics, part of every stage key: raise it when a stage's code changes
+/// what it produces for the same configuration (the benchmark's own revision is part of the demonstrations' key).
+pub const PIPELINE_REVISION: u32 = 1;
 
 /// Wall time and memory of one stage.
 #[derive(Clone, Debug, Serialize)]
@@ -73,7 +79,7 @@ impl StageRunner {
 
     /// The key a stage with `config` gets at this point of the run: its configuration after everything upstream.
     fn stage_key<T: Serialize>(&self, config: &T) -> anyhow::Result<String> {
-        config_hash(&(config, &self.lineage))
+        config_hash(&(config, &self.lineage, PIPELINE_REVISION))
     }
 
     /// Whether stage `name` completed with this configuration after the same upstream stages (tests ask this;

@@ -1,0 +1,145 @@
+//! Offline transitions from recorded demonstrations (paper §III-B: "an actor–critic pair is first fit on
+//! previously collected trajectories").
+//!
+//! A LeRobot dataset written by `routerlt demos` has the privileged phase of every frame. For π_k the phase
+//! windows (frames whose phase is k) become chunk transitions exactly as online ones are built: the frozen
+//! generalist is run on each recorded frame to recompute s_t = (z_t, q_t) and the reference ã_t = ã^VLA_{t,1:C}
+//! for that anchor, windows are anchored every Δ_b owned frames, and the reward is 1 on the frame whose next
+//! frame is past phase k (phase exit, terminal). For the full-trajectory ablation every frame is owned and the
+//! reward is the episode's success on its last frame. The recorded action is the controller's: the transitions
+//! are owned by π_VLA, like the warm-up's.
+//!
+//! The recorded `action` of a DART dataset is the expert's noise-free label, not the noisy action that produced
+//! the next frame; the TD target then credits the label with the executed transition. The offline fit only needs
+//! the critic's ranking of nearby actions from it, and online data dominates the batches later (see the trainer's
+//! `offline_fraction`).
+
+use super::online::OnlineError;
+use crate::replay::{ChunkWindower, Source, StepRecord, Transition, WindowConfig};
+use routerlt_core::{ActionChunk, ControllerId, Encoding, Generalist, Image, Observation};
+use routerlt_data::lerobot::LeRobotDataset;
+
+/// Which frames a demonstration contributes.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Window {
+    /// π_k's phase window: frames whose privileged phase is this index.
+    Phase(u32),
+    /// Every frame, with the episode's success as the terminal reward.
+    FullTrajectory,
+}
+
+/// Chunk transitions of the demonstrations' windows (at most `max_episodes` episodes, in order).
+pub fn demo_transitions(
+    ds: &LeRobotDataset,
+    generalist: &mut dyn Generalist,
+    window: Window,
+    chunk_len: usize,
+    anchor_stride: usize,
+    max_episodes: usize,
+) -> Result<Vec<Transition>, OnlineError> {
+    let err = |e: &dyn std::fmt::Display| OnlineError(format!("{}: {e}", ds.root().display()));
+    let mut windower =
+        ChunkWindower::new(WindowConfig { chunk_len, anchor_stride }, Source::Offline).map_err(|e| err(&e))?;
+    let names: Vec<String> = ds
+        .image_keys()
+        .iter()
+        .map(|k| k.strip_prefix(routerlt_data::lerobot::columns::IMAGE_PREFIX).unwrap_or(k).to_string())
+        .collect();
+    let (d_s, d_a) = (ds.state_dim(), ds.action_dim());
+    let mut out = Vec::new();
+    let mut produced = Vec::new();
+    for meta in ds.episodes().iter().take(max_episodes) {
+        let ep = ds.read_episode(meta.episode_index).map_err(|e| err(&e))?;
+        let phases = match (&ep.privileged_phase, window) {
+            (Some(p), _) => p.clone(),
+            (None, Window::FullTrajectory) => vec![-1; ep.len],
+            (None, Window::Phase(_)) => {
+                return Err(err(&format!(
+                    "episode {} has no privileged_phase column, so its phase windows are unknown",
+                    meta.episode_index
+                )));
+            }
+        };
+        let owned = |t: usize| match window {
+            Window::Phase(k) => phases[t] == i64::from(k),
+            Window::FullTrajectory => true,
+        };
+        if !(0..ep.len).any(owned) {
+            continue;
+        }
+        windower.reset();
+        generalist.reset(meta.episode_index);
+        let obs_at = |t: usize| -> Result<Observation, OnlineError> {
+            let images = (0..names.len())
+                .map(|c| {
+                    let rgb = ep.decode_image(ds, c, t).map_err(|e| err(&e))?;
+                    let (h, w) = ds.image_shapes()[c];
+                    Ok(Image { name: names[c].clone(), width: w as u32, height: h as u32, rgb })
+                })
+                .collect::<Result<Vec<_>, OnlineError>>()?;
+            let task = ep.task_index[t];
+            let instruction = ds.tasks().get(task as usize).cloned().unwrap_or_default();
+            Ok(Observation { t: t as u64, images, proprio: ep.state[t * d_s..(t + 1) * d_s].to_vec(), instruction })
+        };
+        let mut feats = |obs: &Observation| -> Result<(Vec<f32>, Vec<f32>), OnlineError> {
+            let mut enc = Encoding::default();
+            generalist.encode(obs, &mut enc).map_err(|e| err(&format!("generalist encode at t={}: {e}", obs.t)))?;
+            let mut prop = ActionChunk::empty(d_a);
+            generalist
+                .propose(obs, &enc, &mut prop)
+                .map_err(|e| err(&format!("generalist propose at t={}: {e}", obs.t)))?;
+            if prop.len() < chunk_len {
+                return Err(err(&format!("the generalist's proposal has {} rows, C = {chunk_len}", prop.len())));
+            }
+            let mut s = enc.z;
+            s.extend_from_slice(&obs.proprio);
+            Ok((s, prop.prefix(chunk_len).into_vec()))
+        };
+        let success = meta.success.unwrap_or(true);
+        let mut cached: Option<(usize, (Vec<f32>, Vec<f32>))> = None;
+        // Frame t's transition needs frame t+1, so the last frame only ends windows (truncation).
+        for t in 0..ep.len.saturating_sub(1) {
+            let here_owned = owned(t);
+            if !here_owned && windower.open_windows() == 0 {
+                continue;
+            }
+            let here = match cached.take() {
+                Some((ct, f)) if ct == t => f,
+                _ => feats(&obs_at(t)?)?,
+            };
+            let next = feats(&obs_at(t + 1)?)?;
+            let (reward, terminated) = match window {
+                Window::Phase(k) => {
+                    let exit = here_owned && phases[t + 1] > i64::from(k);
+                    (f32::from(u8::from(exit)), exit)
+                }
+                Window::FullTrajectory => {
+                    let last = t + 2 == ep.len;
+                    (f32::from(u8::from(last && success)), last && success)
+                }
+            };
+            windower.push(
+                &StepRecord {
+                    t: t as u64,
+                    state: &here.0,
+                    reference: &here.1,
+                    owned: here_owned,
+                    action: &ep.action[t * d_a..(t + 1) * d_a],
+                    controller: ControllerId::GENERALIST,
+                    reward,
+                    terminated,
+                    truncated: t + 2 == ep.len && !terminated,
+                    next_state: &next.0,
+                    next_reference: &next.1,
+                },
+                &mut produced,
+            );
+            out.append(&mut produced);
+            if terminated {
+                break;
+            }
+            cached = Some((t + 1, next));
+        }
+    }
+    Ok(out)
+}

@@ -1,0 +1,818 @@
+//! Stage 3's offline → online loop for one specialist π_k (paper §III-B, §III-F).
+//!
+//! 1. **Warm-up**: episodes that execute the VLA reference inside π_k's phase window; their chunk transitions
+//!    (owned by π_VLA) join the offline buffer, beside any offline transitions the caller supplies (the
+//!    demonstrations' phase windows).
+//! 2. **Offline fit**: `offline_updates` updates on the offline buffer alone.
+//! 3. **Online fine-tuning**: `episodes` episodes in which π_k samples its chunks; every stored owned transition
+//!    earns `UTD` critic updates from batches mixing offline and online data, all through the run (a
+//!    [`Budget::Updates`] total is spread over the episodes instead). The λ schedules read the fraction of the
+//!    online episodes done, so they reach their end values at the end of every run.
+//! 4. **Validation and checkpoint choice**: after the offline fit and every `eval_every` online updates, the
+//!    actor's deterministic mean runs `eval_episodes` episodes from fixed training-validation reset seeds
+//!    ([`VALIDATION_SEED_BASE`] + j, disjoint from the online seeds and from evaluation's held-out seeds from
+//!    10¹²). The deployed actor is the best of those points (ties: the later one); `selection.json` says which.
+//!
+//! Episodes run through core's [`Runtime`] with the caller's selector (privileged for a phase specialist,
+//! constant for the full-trajectory ablation), so training and evaluation share Algorithm 1. Everything is
+//! resumable: the full state (networks, optimisers, buffers, RNG, counters, curve, validation points) is
+//! swapped in as one folder every `checkpoint_every` updates, and a resumed run continues bit for bit.
+
+use super::config::{ConfigError, SpecialistConfig};
+use super::learner::{Learner, RngState, StateError};
+use super::online::{EpisodeParts, Mode, OnlineError, PhaseTask, StatsSum, Store, UpdatePlan, run_phase_episode};
+use super::policy::RlSpecialist;
+use crate::checkpoint::CheckpointError;
+use crate::replay::{ReplayBuffer, ReplayError, Transition, sample_mixed};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use routerlt_core::{Env, Generalist, PhaseSelector, Runtime};
+use serde::{Deserialize, Serialize};
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+
+/// First reset seed of the training-validation episodes (episode j uses `VALIDATION_SEED_BASE + j`). Online
+/// episodes use `seed · 100003 + i` (below 10¹¹ for every seed a profile uses), held-out evaluation 10¹² on.
+pub const VALIDATION_SEED_BASE: u64 = 500_000_000_000;
+
+/// How many online critic updates the run makes.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
+pub enum Budget {
+    /// UTD: critic updates per stored owned transition, for every online episode.
+    Utd {
+        /// The ratio (RLT: 5).
+        ratio: f64,
+    },
+    /// A total of online critic updates, spread over the online episodes: before each episode the ratio is set
+    /// to the updates left over the transitions the remaining episodes are expected to store (the mean per
+    /// episode so far). The full-trajectory ablation owns every step, so it gets the phase specialist's total
+    /// rather than its ratio (the paper's "same interaction and update budgets").
+    Updates {
+        /// Online critic updates in all.
+        total: u64,
+    },
+}
+
+/// The trainer's configuration: what [`train`] does, path-free (a stage key hashes it).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrainerConfig {
+    /// Online episodes.
+    pub episodes: u32,
+    /// Warm-up episodes executing the VLA reference (offline data).
+    pub warmup_episodes: u32,
+    /// Critic updates on the offline buffer alone before online fine-tuning.
+    pub offline_updates: u32,
+    /// Online update budget.
+    pub budget: Budget,
+    /// Fraction of each online batch drawn from the offline buffer.
+    pub offline_fraction: f32,
+    /// Online updates begin once the offline and online buffers together hold this many transitions.
+    pub min_buffer: usize,
+    /// Δ_b, the transition anchor stride.
+    pub anchor_stride: usize,
+    /// Save the resumable state every N critic updates (checked at episode ends).
+    pub checkpoint_every: u64,
+    /// Validate every N online critic updates (checked at episode ends; 0: only after the offline fit and at
+    /// the end).
+    pub eval_every: u64,
+    /// Validation episodes per point (0: no validation, the final actor is deployed).
+    pub eval_episodes: u32,
+    /// Capacity of each replay buffer.
+    pub buffer_capacity: usize,
+    /// Task variants taken in turn, episode by episode (empty: the env's choice per seed).
+    pub items: Vec<String>,
+    /// Seed of the online episodes and the trainer's RNG.
+    pub seed: u64,
+}
+
+impl TrainerConfig {
+    /// Check every field; the error names the first bad one.
+    pub fn validate(&self) -> Result<(), TrainError> {
+        let bad = |f: &str, why: String| Err(TrainError::Config(format!("{f}: {why}")));
+        match self.budget {
+            Budget::Utd { ratio } if !(ratio.is_finite() && (0.0..=1000.0).contains(&ratio)) => {
+                return bad("budget.ratio", format!("{ratio} is not in [0, 1000]"));
+            }
+            _ => {}
+        }
+        if !(0.0..=1.0).contains(&self.offline_fraction) {
+            return bad("offline_fraction", format!("{} is not in [0, 1]", self.offline_fraction));
+        }
+        if self.anchor_stride == 0 {
+            return bad("anchor_stride", "Δ_b must be ≥ 1".into());
+        }
+        if self.buffer_capacity == 0 || self.buffer_capacity > 10_000_000 {
+            return bad("buffer_capacity", format!("{} is not in 1..=10000000", self.buffer_capacity));
+        }
+        if self.checkpoint_every == 0 {
+            return bad("checkpoint_every", "must be ≥ 1".into());
+        }
+        Ok(())
+    }
+
+    /// Reset seed of online (or warm-up) episode `i`.
+    pub fn episode_seed(&self, i: u32) -> u64 {
+        self.seed.wrapping_mul(100_003).wrapping_add(u64::from(i))
+    }
+}
+
+/// A failure of the trainer; every variant names what failed.
+#[derive(Debug, thiserror::Error)]
+pub enum TrainError {
+    /// A bad trainer configuration (the field is named).
+    #[error("invalid trainer config: {0}")]
+    Config(String),
+    /// A bad specialist configuration.
+    #[error(transparent)]
+    Specialist(#[from] ConfigError),
+    /// The env, the runtime or the generalist failed during an episode.
+    #[error(transparent)]
+    Online(#[from] OnlineError),
+    /// The learner's state could not be saved or restored.
+    #[error(transparent)]
+    State(#[from] StateError),
+    /// A replay buffer could not be saved, restored or filled.
+    #[error(transparent)]
+    Replay(#[from] ReplayError),
+    /// The deployable actor could not be written.
+    #[error(transparent)]
+    Checkpoint(#[from] CheckpointError),
+    /// `--resume` cannot continue this run (the reason is given).
+    #[error("cannot resume: {0}")]
+    Resume(String),
+    /// A fresh run would replace an existing training state.
+    #[error("{0} holds the state of an earlier run: resume it, or start over explicitly (force)")]
+    Exists(PathBuf),
+    /// A file operation failed.
+    #[error("{path}: {source}")]
+    Io {
+        /// The file or folder.
+        path: PathBuf,
+        /// The error.
+        source: std::io::Error,
+    },
+    /// A JSON file could not be read or written.
+    #[error("{path}: {message}")]
+    Json {
+        /// The file.
+        path: PathBuf,
+        /// What was wrong.
+        message: String,
+    },
+}
+
+fn io(path: &Path) -> impl FnOnce(std::io::Error) -> TrainError + '_ {
+    move |source| TrainError::Io { path: path.to_path_buf(), source }
+}
+
+/// One online episode of the learning curve, with the diagnostics of the updates made during it.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct CurveRow {
+    /// Online episode index (0-based).
+    pub episode: u32,
+    /// Phase (or task) success of that episode.
+    pub success: bool,
+    /// Env steps of the episode.
+    pub steps: u64,
+    /// Steps the specialist owned.
+    pub owned_steps: u64,
+    /// Transitions stored during the episode.
+    pub transitions: u64,
+    /// Critic updates done so far (offline fit included).
+    pub updates: u64,
+    /// Critic updates during this episode per transition it stored (NaN without transitions).
+    pub realized_utd: f64,
+    /// Mean critic loss of this episode's updates.
+    pub critic_loss: f64,
+    /// Mean Q_1(s, a) on this episode's batches.
+    pub q_mean: f64,
+    /// Mean Q_1(s, â) of the actor's chunks.
+    pub actor_q: f64,
+    /// Mean ‖μ − ã‖² / (C·d_a) of the actor's chunks against the true reference.
+    pub actor_deviation: f64,
+    /// Mean L_Δ(â).
+    pub actor_smoothness: f64,
+    /// Mean actor loss.
+    pub actor_loss: f64,
+    /// λ_Q of the episode's last actor update.
+    pub lambda_q: f32,
+    /// λ_ref of the episode's last actor update.
+    pub lambda_ref: f32,
+    /// Validation success rate measured after this episode, if a validation point fell here.
+    pub val_success: Option<f64>,
+}
+
+/// The header of `curve.csv`.
+pub const CURVE_HEADER: &str = "episode,success,steps,owned_steps,transitions,updates,realized_utd,critic_loss,\
+q_mean,actor_q,actor_deviation,actor_smoothness,actor_loss,lambda_q,lambda_ref,val_success,success_rate_20";
+
+/// `curve.csv`: one line per online episode (NaN and missing values as empty cells).
+pub fn curve_csv(rows: &[CurveRow]) -> String {
+    let mut csv = String::from(CURVE_HEADER);
+    csv.push('\n');
+    let f = |v: f64| if v.is_finite() { format!("{v:.6}") } else { String::new() };
+    for (i, r) in rows.iter().enumerate() {
+        let w = &rows[i.saturating_sub(19)..=i];
+        let rate = w.iter().filter(|r| r.success).count() as f64 / w.len() as f64;
+        let _ = writeln!(
+            csv,
+            "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{:.4}",
+            r.episode,
+            u8::from(r.success),
+            r.steps,
+            r.owned_steps,
+            r.transitions,
+            r.updates,
+            f(r.realized_utd),
+            f(r.critic_loss),
+            f(r.q_mean),
+            f(r.actor_q),
+            f(r.actor_deviation),
+            f(r.actor_smoothness),
+            f(r.actor_loss),
+            r.lambda_q,
+            r.lambda_ref,
+            r.val_success.map_or(String::new(), f),
+            rate
+        );
+    }
+    csv
+}
+
+/// One validation point.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ValidationPoint {
+    /// Online episodes done when it was measured (0: after the offline fit).
+    pub online_episodes: u32,
+    /// Critic updates done (offline fit included).
+    pub updates: u64,
+    /// Successful validation episodes.
+    pub successes: u32,
+    /// Validation episodes.
+    pub episodes: u32,
+}
+
+impl ValidationPoint {
+    /// The success rate.
+    pub fn rate(&self) -> f64 {
+        if self.episodes == 0 { 0.0 } else { f64::from(self.successes) / f64::from(self.episodes) }
+    }
+}
+
+/// Which actor was deployed and why: `selection.json` in the deployable folder.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Selection {
+    /// The validation reset seeds (`first`, count).
+    pub validation_seeds: (u64, u32),
+    /// Every point measured, in order.
+    pub points: Vec<ValidationPoint>,
+    /// The deployed point (the best validation success; ties: the later); `None` without validation, when the
+    /// final actor is deployed.
+    pub chosen: Option<ValidationPoint>,
+}
+
+/// Counters, curve and validation state persisted with every checkpoint.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct Progress {
+    /// The configuration the run was started with (a resume must match it).
+    trainer: TrainerConfig,
+    warmup_done: u32,
+    offline_done: bool,
+    online_done: u32,
+    /// Critic updates in all (offline fit included).
+    updates: u64,
+    /// Online critic updates.
+    online_updates: u64,
+    /// Transitions stored online.
+    online_transitions: u64,
+    /// Transitions stored per episode in warm-up (the first estimate for a [`Budget::Updates`] plan).
+    warmup_transitions: u64,
+    /// Fractional update credit carried between episodes.
+    credit: f64,
+    /// Online updates at which the next validation point falls.
+    next_eval: u64,
+    rng: RngState,
+    curve: Vec<CurveRow>,
+    points: Vec<ValidationPoint>,
+    chosen: Option<ValidationPoint>,
+    wall_s: f64,
+}
+
+/// What a training run produced.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct TrainSummary {
+    /// Online episodes and their successes.
+    pub episodes: u32,
+    /// Successful online episodes.
+    pub successes: u32,
+    /// Critic updates in all, and online.
+    pub updates: u64,
+    /// Online critic updates.
+    pub online_updates: u64,
+    /// Online updates per stored online transition over the whole run.
+    pub realized_utd: f64,
+    /// The deployed validation point.
+    pub chosen: Option<ValidationPoint>,
+    /// Wall seconds of training (all invocations).
+    pub wall_s: f64,
+}
+
+/// Where a run writes.
+#[derive(Clone, Debug)]
+pub struct TrainDirs {
+    /// The deployable actor (`model.safetensors`, `config.json`, `selection.json`).
+    pub out: PathBuf,
+    /// The resumable state and the curve (`state/`, `curve.csv`).
+    pub train: PathBuf,
+}
+
+/// What happens around the loop: progress display and figures belong to the caller.
+pub trait Observer {
+    /// An episode ended (`phase` is "warm-up", "online" or "validation"); `done`/`total` count warm-up and
+    /// online episodes.
+    fn episode(&mut self, phase: &str, done: u64, total: u64, message: &str);
+    /// The curve was written (`curve.csv` in `dirs.train`); draw it if you like.
+    fn curve(&mut self, _dirs: &TrainDirs, _rows: &[CurveRow]) {}
+}
+
+/// An [`Observer`] that shows nothing.
+pub struct Quiet;
+
+impl Observer for Quiet {
+    fn episode(&mut self, _: &str, _: u64, _: u64, _: &str) {}
+}
+
+/// What [`train`] runs episodes with.
+pub struct Scene<'a> {
+    /// The env.
+    pub env: &'a mut dyn Env,
+    /// The runtime, configured with the protocol (C_VLA, C, Δ_r) the specialist will be deployed under.
+    pub rt: &'a mut Runtime,
+    /// The frozen generalist.
+    pub generalist: &'a mut dyn Generalist,
+    /// Privileged selector (phase specialist) or a constant one (full trajectory).
+    pub selector: &'a mut dyn PhaseSelector,
+}
+
+const STATE: &str = "state";
+
+/// Train π_k. `offline_extra` are offline transitions beyond the warm-up's (e.g. demonstrations' phase windows).
+/// With `resume`, continue the run in `dirs.train/state` (its trainer and specialist configs must equal these);
+/// without it, an existing state is an error unless `force`, which starts over.
+#[allow(clippy::too_many_arguments)]
+pub fn train(
+    cfg: &TrainerConfig,
+    spec: SpecialistConfig,
+    task: &PhaseTask,
+    scene: Scene<'_>,
+    offline_extra: Vec<Transition>,
+    dirs: &TrainDirs,
+    resume: bool,
+    force: bool,
+    observer: &mut dyn Observer,
+) -> Result<TrainSummary, TrainError> {
+    cfg.validate()?;
+    spec.validate()?;
+    let Scene { env, rt, generalist, selector } = scene;
+    if rt.config().c_spec != spec.chunk_len {
+        return Err(TrainError::Config(format!(
+            "the runtime's C = {} differs from the specialist's chunk_len {}",
+            rt.config().c_spec,
+            spec.chunk_len
+        )));
+    }
+    std::fs::create_dir_all(&dirs.train).map_err(io(&dirs.train))?;
+    remove_stale_temps(&dirs.train)?;
+    let (mut learner, mut offline, mut online, mut progress) = if resume {
+        load_checkpoint(&dirs.train, cfg, &spec)?
+    } else {
+        for name in [STATE.to_string(), format!("{STATE}.old")] {
+            let p = dirs.train.join(&name);
+            if p.exists() {
+                if !force {
+                    return Err(TrainError::Exists(p));
+                }
+                std::fs::remove_dir_all(&p).map_err(io(&p))?;
+            }
+        }
+        let rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ 0x0123_4567_89ab_cdef);
+        let mk = || ReplayBuffer::new(spec.state_dim(), spec.chunk_len, spec.action_dim, cfg.buffer_capacity);
+        let mut offline = mk();
+        for t in offline_extra {
+            offline.push(t)?;
+        }
+        (
+            Learner::new(spec.clone())?,
+            offline,
+            mk(),
+            Progress {
+                trainer: cfg.clone(),
+                warmup_done: 0,
+                offline_done: false,
+                online_done: 0,
+                updates: 0,
+                online_updates: 0,
+                online_transitions: 0,
+                warmup_transitions: 0,
+                credit: 0.0,
+                next_eval: cfg.eval_every,
+                rng: RngState::of(&rng),
+                curve: vec![],
+                points: vec![],
+                chosen: None,
+                wall_s: 0.0,
+            },
+        )
+    };
+    let mut rng = progress.rng.restore();
+    let started = std::time::Instant::now();
+    let wall0 = progress.wall_s;
+    let total = u64::from(cfg.warmup_episodes + cfg.episodes);
+    let mut sink: Vec<Transition> = Vec::new();
+    let episode_task =
+        |i: u32| PhaseTask { reset: task.reset.for_episode(&cfg.items, u64::from(i)), ..task.clone() };
+    let save = |learner: &Learner, off: &ReplayBuffer, on: &ReplayBuffer, p: &mut Progress, rng: &ChaCha8Rng| {
+        p.rng = RngState::of(rng);
+        p.wall_s = wall0 + started.elapsed().as_secs_f64();
+        save_checkpoint(&dirs.train, learner, off, on, p)
+    };
+    let mut no_credit = 0.0;
+
+    // ---- 1. Warm-up: the VLA reference inside π_k's window; transitions join the offline buffer.
+    while progress.warmup_done < cfg.warmup_episodes {
+        let scratch = ReplayBuffer::new(spec.state_dim(), spec.chunk_len, spec.action_dim, 1);
+        let mut scratch_on = scratch.clone();
+        let out = run_phase_episode(
+            EpisodeParts {
+                env: &mut *env,
+                rt: &mut *rt,
+                generalist: &mut *generalist,
+                selector: &mut *selector,
+                learner: &mut learner,
+                rng: &mut rng,
+                offline: &scratch,
+                online: &mut scratch_on,
+                credit: &mut no_credit,
+            },
+            &episode_task(progress.warmup_done),
+            Mode::Reference,
+            cfg.anchor_stride,
+            cfg.episode_seed(progress.warmup_done),
+            UpdatePlan::NONE,
+            Store::Offline,
+            &mut sink,
+        )?;
+        progress.warmup_transitions += sink.len() as u64;
+        for t in sink.drain(..) {
+            offline.push(t)?;
+        }
+        progress.warmup_done += 1;
+        observer.episode(
+            "warm-up",
+            u64::from(progress.warmup_done),
+            total,
+            &format!("VLA reference phase success {}", u8::from(out.success)),
+        );
+    }
+
+    // ---- 2. Offline fit, then the first validation point (the offline actor).
+    if !progress.offline_done {
+        if !offline.is_empty() {
+            let empty = ReplayBuffer::new(spec.state_dim(), spec.chunk_len, spec.action_dim, 1);
+            learner.set_progress(0.0);
+            for _ in 0..cfg.offline_updates {
+                let b = sample_mixed(
+                    &offline,
+                    &empty,
+                    1.0,
+                    spec.batch_size,
+                    &mut rng,
+                    spec.gamma,
+                    &spec.action_low,
+                    &spec.action_high,
+                );
+                learner.update(&b);
+                progress.updates += 1;
+            }
+        }
+        progress.offline_done = true;
+        validate(cfg, &spec, task, env, rt, generalist, selector, &mut learner, &mut progress, dirs, observer)?;
+        save(&learner, &offline, &online, &mut progress, &rng)?;
+    }
+
+    // ---- 3. Online fine-tuning.
+    let mut last_ckpt = progress.updates;
+    while progress.online_done < cfg.episodes {
+        let utd = match cfg.budget {
+            Budget::Utd { ratio } => ratio,
+            Budget::Updates { total } => {
+                let left_updates = total.saturating_sub(progress.online_updates) as f64;
+                let left_eps = f64::from(cfg.episodes - progress.online_done);
+                let per_episode = if progress.online_done > 0 {
+                    progress.online_transitions as f64 / f64::from(progress.online_done)
+                } else {
+                    progress.warmup_transitions as f64 / f64::from(cfg.warmup_episodes.max(1))
+                };
+                if per_episode > 0.0 { left_updates / (left_eps * per_episode) } else { 0.0 }
+            }
+        };
+        learner.set_progress(progress.online_done as f32 / cfg.episodes.max(1) as f32);
+        let i = cfg.warmup_episodes + progress.online_done;
+        let out = run_phase_episode(
+            EpisodeParts {
+                env: &mut *env,
+                rt: &mut *rt,
+                generalist: &mut *generalist,
+                selector: &mut *selector,
+                learner: &mut learner,
+                rng: &mut rng,
+                offline: &offline,
+                online: &mut online,
+                credit: &mut progress.credit,
+            },
+            &episode_task(i),
+            Mode::Explore,
+            cfg.anchor_stride,
+            cfg.episode_seed(i),
+            UpdatePlan { utd, offline_fraction: cfg.offline_fraction, min_buffer: cfg.min_buffer },
+            Store::Online,
+            &mut sink,
+        )?;
+        sink.clear();
+        progress.updates += out.updates;
+        progress.online_updates += out.updates;
+        progress.online_transitions += out.transitions as u64;
+        progress.curve.push(curve_row(progress.online_done, &out, progress.updates));
+        progress.online_done += 1;
+        let recent = progress.curve.iter().rev().take(20).filter(|r| r.success).count();
+        observer.episode(
+            "online",
+            u64::from(cfg.warmup_episodes + progress.online_done),
+            total,
+            &format!(
+                "success {recent}/{} (last 20), {} updates, UTD {:.2}, Q {:.3}, dev {:.4}",
+                progress.curve.len().min(20),
+                progress.updates,
+                progress.online_updates as f64 / progress.online_transitions.max(1) as f64,
+                out.stats.per_update(out.stats.q_mean),
+                out.stats.per_actor_update(out.stats.actor_deviation),
+            ),
+        );
+        let last = progress.online_done == cfg.episodes;
+        if last || (cfg.eval_every > 0 && progress.online_updates >= progress.next_eval) {
+            while cfg.eval_every > 0 && progress.next_eval <= progress.online_updates {
+                progress.next_eval += cfg.eval_every;
+            }
+            validate(cfg, &spec, task, env, rt, generalist, selector, &mut learner, &mut progress, dirs, observer)?;
+        }
+        if last || progress.updates - last_ckpt >= cfg.checkpoint_every {
+            save(&learner, &offline, &online, &mut progress, &rng)?;
+            write_curve(dirs, &progress.curve, observer)?;
+            last_ckpt = progress.updates;
+        }
+    }
+    if cfg.episodes == 0 {
+        write_curve(dirs, &progress.curve, observer)?;
+    }
+    // Without validation the final actor is the deployed one.
+    if cfg.eval_episodes == 0 {
+        RlSpecialist::new(spec.clone(), learner.actor_snapshot()).save(&dirs.out)?;
+        write_selection(cfg, dirs, &progress)?;
+    }
+    let successes = progress.curve.iter().filter(|r| r.success).count() as u32;
+    let summary = TrainSummary {
+        episodes: progress.online_done,
+        successes,
+        updates: progress.updates,
+        online_updates: progress.online_updates,
+        realized_utd: progress.online_updates as f64 / progress.online_transitions.max(1) as f64,
+        chosen: progress.chosen.clone(),
+        wall_s: progress.wall_s,
+    };
+    let path = dirs.train.join(SUMMARY);
+    let text = serde_json::to_string_pretty(&summary)
+        .map_err(|e| TrainError::Json { path: path.clone(), message: e.to_string() })?;
+    super::atomic_write(&path, text.as_bytes()).map_err(io(&path))?;
+    Ok(summary)
+}
+
+/// `summary.json` in the training folder: the [`TrainSummary`] of the finished run.
+pub const SUMMARY: &str = "summary.json";
+
+/// The summary a finished run wrote into `train_dir`.
+pub fn read_summary(train_dir: &Path) -> Result<TrainSummary, TrainError> {
+    let path = train_dir.join(SUMMARY);
+    let bytes = std::fs::read(&path).map_err(io(&path))?;
+    serde_json::from_slice(&bytes).map_err(|e| TrainError::Json { path, message: e.to_string() })
+}
+
+fn curve_row(episode: u32, out: &super::online::EpisodeOutcome, updates: u64) -> CurveRow {
+    let s: &StatsSum = &out.stats;
+    CurveRow {
+        episode,
+        success: out.success,
+        steps: out.steps,
+        owned_steps: out.owned_steps,
+        transitions: out.transitions as u64,
+        updates,
+        realized_utd: if out.transitions == 0 { f64::NAN } else { out.updates as f64 / out.transitions as f64 },
+        critic_loss: s.per_update(s.critic_loss),
+        q_mean: s.per_update(s.q_mean),
+        actor_q: s.per_actor_update(s.actor_q),
+        actor_deviation: s.per_actor_update(s.actor_deviation),
+        actor_smoothness: s.per_actor_update(s.actor_smoothness),
+        actor_loss: s.per_actor_update(s.actor_loss),
+        lambda_q: s.lambda_q,
+        lambda_ref: s.lambda_ref,
+        val_success: None,
+    }
+}
+
+/// Run the validation episodes with the actor's mean; record the point, and deploy the actor when it is the best
+/// so far (ties: the later).
+#[allow(clippy::too_many_arguments)]
+fn validate(
+    cfg: &TrainerConfig,
+    spec: &SpecialistConfig,
+    task: &PhaseTask,
+    env: &mut dyn Env,
+    rt: &mut Runtime,
+    generalist: &mut dyn Generalist,
+    selector: &mut dyn PhaseSelector,
+    learner: &mut Learner,
+    progress: &mut Progress,
+    dirs: &TrainDirs,
+    observer: &mut dyn Observer,
+) -> Result<(), TrainError> {
+    if cfg.eval_episodes == 0 {
+        return Ok(());
+    }
+    // Validation draws nothing from the trainer's RNG (the mean acts; nothing is sampled), so training is the
+    // same with or without it.
+    let mut scratch_rng = ChaCha8Rng::seed_from_u64(0);
+    let scratch = ReplayBuffer::new(spec.state_dim(), spec.chunk_len, spec.action_dim, 1);
+    let mut scratch_on = scratch.clone();
+    let mut sink = Vec::new();
+    let mut no_credit = 0.0;
+    let mut successes = 0;
+    for j in 0..cfg.eval_episodes {
+        let t = PhaseTask { reset: task.reset.for_episode(&cfg.items, u64::from(j)), ..task.clone() };
+        let out = run_phase_episode(
+            EpisodeParts {
+                env: &mut *env,
+                rt: &mut *rt,
+                generalist: &mut *generalist,
+                selector: &mut *selector,
+                learner: &mut *learner,
+                rng: &mut scratch_rng,
+                offline: &scratch,
+                online: &mut scratch_on,
+                credit: &mut no_credit,
+            },
+            &t,
+            Mode::Eval,
+            cfg.anchor_stride,
+            VALIDATION_SEED_BASE + u64::from(j),
+            UpdatePlan::NONE,
+            Store::Discard,
+            &mut sink,
+        )?;
+        successes += u32::from(out.success);
+    }
+    let point = ValidationPoint {
+        online_episodes: progress.online_done,
+        updates: progress.updates,
+        successes,
+        episodes: cfg.eval_episodes,
+    };
+    if let Some(row) = progress.curve.last_mut()
+        && progress.online_done > 0
+    {
+        row.val_success = Some(point.rate());
+    }
+    observer.episode(
+        "validation",
+        u64::from(cfg.warmup_episodes + progress.online_done),
+        u64::from(cfg.warmup_episodes + cfg.episodes),
+        &format!("validation {successes}/{} after {} updates", cfg.eval_episodes, progress.updates),
+    );
+    progress.points.push(point.clone());
+    if progress.chosen.as_ref().is_none_or(|c| point.successes >= c.successes) {
+        RlSpecialist::new(spec.clone(), learner.actor_snapshot()).save(&dirs.out)?;
+        progress.chosen = Some(point);
+    }
+    write_selection(cfg, dirs, progress)
+}
+
+fn write_selection(cfg: &TrainerConfig, dirs: &TrainDirs, progress: &Progress) -> Result<(), TrainError> {
+    let sel = Selection {
+        validation_seeds: (VALIDATION_SEED_BASE, cfg.eval_episodes),
+        points: progress.points.clone(),
+        chosen: progress.chosen.clone(),
+    };
+    let path = dirs.out.join("selection.json");
+    let text = serde_json::to_string_pretty(&sel)
+        .map_err(|e| TrainError::Json { path: path.clone(), message: e.to_string() })?;
+    if dirs.out.exists() {
+        super::atomic_write(&path, text.as_bytes()).map_err(io(&path))?;
+    }
+    Ok(())
+}
+
+fn write_curve(dirs: &TrainDirs, rows: &[CurveRow], observer: &mut dyn Observer) -> Result<(), TrainError> {
+    let path = dirs.train.join("curve.csv");
+    super::atomic_write(&path, curve_csv(rows).as_bytes()).map_err(io(&path))?;
+    observer.curve(dirs, rows);
+    Ok(())
+}
+
+/// Remove `.state.tmp-<pid>` folders a killed run left behind (they are never read).
+fn remove_stale_temps(train_dir: &Path) -> Result<(), TrainError> {
+    let prefix = format!(".{STATE}.tmp-");
+    for e in std::fs::read_dir(train_dir).map_err(io(train_dir))? {
+        let e = e.map_err(io(train_dir))?;
+        if e.file_name().to_string_lossy().starts_with(&prefix) {
+            let p = e.path();
+            std::fs::remove_dir_all(&p).map_err(io(&p))?;
+        }
+    }
+    Ok(())
+}
+
+fn save_checkpoint(
+    train_dir: &Path,
+    learner: &Learner,
+    offline: &ReplayBuffer,
+    online: &ReplayBuffer,
+    progress: &Progress,
+) -> Result<(), TrainError> {
+    let tmp = train_dir.join(format!(".{STATE}.tmp-{}", std::process::id()));
+    if tmp.exists() {
+        std::fs::remove_dir_all(&tmp).map_err(io(&tmp))?;
+    }
+    learner.save_state(&tmp)?;
+    offline.save(&tmp.join("offline.bin"))?;
+    online.save(&tmp.join("online.bin"))?;
+    let pj = tmp.join("progress.json");
+    let text = serde_json::to_string_pretty(progress)
+        .map_err(|e| TrainError::Json { path: pj.clone(), message: e.to_string() })?;
+    super::atomic_write(&pj, text.as_bytes()).map_err(io(&pj))?;
+    // Swap the folder in: a kill -9 leaves `state` or `state.old` complete, never a mix.
+    let cur = train_dir.join(STATE);
+    let old = train_dir.join(format!("{STATE}.old"));
+    if cur.exists() {
+        if old.exists() {
+            std::fs::remove_dir_all(&old).map_err(io(&old))?;
+        }
+        std::fs::rename(&cur, &old).map_err(io(&cur))?;
+    }
+    std::fs::rename(&tmp, &cur).map_err(io(&cur))?;
+    if old.exists() {
+        std::fs::remove_dir_all(&old).map_err(io(&old))?;
+    }
+    Ok(())
+}
+
+fn load_checkpoint(
+    train_dir: &Path,
+    cfg: &TrainerConfig,
+    spec: &SpecialistConfig,
+) -> Result<(Learner, ReplayBuffer, ReplayBuffer, Progress), TrainError> {
+    let mut dir = train_dir.join(STATE);
+    if !dir.join("progress.json").exists() {
+        dir = train_dir.join(format!("{STATE}.old"));
+    }
+    let pj = dir.join("progress.json");
+    let bytes =
+        std::fs::read(&pj).map_err(|e| TrainError::Resume(format!("no checkpoint at {}: {e}", pj.display())))?;
+    let progress: Progress = serde_json::from_slice(&bytes)
+        .map_err(|e| TrainError::Json { path: pj.clone(), message: e.to_string() })?;
+    if progress.trainer != *cfg {
+        let a = serde_json::to_value(&progress.trainer).unwrap_or_default();
+        let b = serde_json::to_value(cfg).unwrap_or_default();
+        let field = a
+            .as_object()
+            .and_then(|a| a.iter().find(|(k, v)| b.get(k.as_str()) != Some(v)).map(|(k, _)| k.clone()))
+            .unwrap_or_else(|| "?".into());
+        return Err(TrainError::Resume(format!(
+            "{} was started with a different trainer config (field `{field}` differs)",
+            pj.display()
+        )));
+    }
+    let learner = Learner::load_state(spec.clone(), &dir)?;
+    let (ds, c, da) = (spec.state_dim(), spec.chunk_len, spec.action_dim);
+    let offline = ReplayBuffer::load(&dir.join("offline.bin"), ds, c, da)?;
+    let online = ReplayBuffer::load(&dir.join("online.bin"), ds, c, da)?;
+    Ok((learner, offline, online, progress))
+}
+
+/// The curve of a training folder, for figures and reports: `curve.csv` parsed by column name.
+pub fn read_curve_column(train_dir: &Path, column: &str) -> Option<Vec<Option<f64>>> {
+    let text = std::fs::read_to_string(train_dir.join("curve.csv")).ok()?;
+    let mut lines = text.lines();
+    let idx = lines.next()?.split(',').position(|h| h == column)?;
+    Some(lines.map(|l| l.split(',').nth(idx).and_then(|v| v.parse::<f64>().ok())).collect())
+}
