@@ -499,6 +499,22 @@ impl PickPlace {
     }
 }
 
+/// Reset option (`ResetOptions::extra`) of the `pickup` entry state: `"dx,dy,dz"`, the TCP's offset from the
+/// target item's position in metres (what `info.state` reports at a rollout's phase entry: TCP − item). Each
+/// component must be finite and within 10 cm.
+pub const ENTRY_OFFSET: &str = "entry_offset";
+
+fn parse_entry_offset(text: &str) -> Result<Vector, EnvError> {
+    let bad =
+        || EnvError::BadOption(format!("{ENTRY_OFFSET} {text:?}: expected \"dx,dy,dz\" in metres, each |·| ≤ 0.1"));
+    let v: Vec<f32> =
+        text.split(',').map(|p| p.trim().parse::<f32>()).collect::<Result<_, _>>().map_err(|_| bad())?;
+    if v.len() != 3 || v.iter().any(|x| !x.is_finite() || x.abs() > 0.1) {
+        return Err(bad());
+    }
+    Ok(Vector::new(v[0], v[1], v[2]))
+}
+
 /// TCP height for a grasp of `item` resting at `rest_z`: low on the item, keeping the tips off the table and the
 /// palm (40 mm above the TCP) clear of a tall item's top.
 fn grasp_z(item: &Item, rest_z: f32) -> f32 {
@@ -523,14 +539,28 @@ impl Env for PickPlace {
         match options.entry_state.as_deref() {
             None => {}
             Some("pickup") => {
+                let offset = match options.extra.get(ENTRY_OFFSET) {
+                    None => None,
+                    Some(text) => Some(parse_entry_offset(text)?),
+                };
                 self.run_expert_until_phase(1)?;
-                // Standardized pickup entry: the expert's pre-grasp pose, perturbed so the specialist must align.
-                let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x00e4_7e55);
+                let target = self.target_pose().expect("built").translation;
                 let s = self.scene.as_mut().expect("built");
                 let tcp = s.gripper.tcp(&s.world);
-                let d = Vector::new(rng.random_range(-0.004..0.004), rng.random_range(-0.004..0.004), 0.0);
-                let r = Rotation::from_rotation_z(rng.random_range(-0.05..0.05)) * tcp.rotation;
-                s.gripper.teleport(&mut s.world, Pose::from_parts(tcp.translation + d, r), &[]);
+                let pose = match offset {
+                    // An entry a generalist's rollout produced: the TCP where that rollout entered the phase,
+                    // relative to its target item, with the expert's grasp orientation.
+                    Some(d) => Pose::from_parts(target + d, tcp.rotation),
+                    // Standardized pickup entry: the expert's pre-grasp pose, perturbed so the specialist must
+                    // align.
+                    None => {
+                        let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x00e4_7e55);
+                        let d = Vector::new(rng.random_range(-0.004..0.004), rng.random_range(-0.004..0.004), 0.0);
+                        let r = Rotation::from_rotation_z(rng.random_range(-0.05..0.05)) * tcp.rotation;
+                        Pose::from_parts(tcp.translation + d, r)
+                    }
+                };
+                s.gripper.teleport(&mut s.world, pose, &[]);
                 self.t = 0;
             }
             Some(e) => {

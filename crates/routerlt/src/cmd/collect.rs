@@ -24,6 +24,31 @@ use std::path::PathBuf;
 pub enum Cmd {
     /// Rollouts under privileged routing with frozen specialists: z_t, controller labels, privileged phases.
     Routing(RoutingArgs),
+    /// Where the run's generalist (VLA@10) enters a phase on training seeds: the entry states of isolated
+    /// evaluations (`RUN/entries-<phase>.json`).
+    Entries(EntriesArgs),
+}
+
+/// Arguments of `collect entries`.
+#[derive(clap::Args, Debug, Serialize)]
+pub struct EntriesArgs {
+    /// Run directory (reads RUN/vla, RUN/encoder; writes RUN/entries-<phase>.json).
+    #[arg(long)]
+    #[serde(skip)]
+    pub run: PathBuf,
+    /// Embedded task (pick-place).
+    #[arg(long, default_value = "pick-place")]
+    pub task: String,
+    /// The phase whose entries are recorded.
+    #[arg(long, default_value = "pickup")]
+    pub phase: String,
+    /// Episodes run (those that never enter the phase add no entry).
+    #[arg(long, default_value_t = 60)]
+    pub episodes: u32,
+    /// Output file (default RUN/entries-<phase>.json).
+    #[arg(long)]
+    #[serde(skip)]
+    pub out: Option<PathBuf>,
 }
 
 /// Arguments of `collect routing`.
@@ -71,7 +96,28 @@ pub struct RoutingArgs {
 pub fn run(cmd: Cmd) -> anyhow::Result<()> {
     match cmd {
         Cmd::Routing(a) => routing(a),
+        Cmd::Entries(a) => entries(&a),
     }
+}
+
+/// `collect entries`: record and write `RUN/entries-<phase>.json`.
+pub fn entries(a: &EntriesArgs) -> anyhow::Result<()> {
+    if a.episodes == 0 || a.episodes > 100_000 {
+        crate::usage_bail!("--episodes {}: must be in 1..=100000", a.episodes);
+    }
+    let e = crate::pipeline::entries::collect(&a.run, &a.task, &a.phase, a.episodes)?;
+    let path = a.out.clone().unwrap_or_else(|| a.run.join(format!("entries-{}.json", a.phase)));
+    routerlt_data::atomic::write_atomic(&path, serde_json::to_string_pretty(&e)?.as_bytes())?;
+    println!(
+        "{}: {} of {} {} rollouts entered {} (first seed {})",
+        path.display(),
+        e.offsets.len(),
+        e.episodes,
+        e.source,
+        e.phase,
+        e.first_seed
+    );
+    Ok(())
 }
 
 fn load_specialists(args: &RoutingArgs, critical: &[String]) -> anyhow::Result<Vec<Box<dyn Specialist>>> {

@@ -43,6 +43,10 @@ pub struct Args {
     /// Start every episode from a standardized phase-entry state (isolated evaluation; router bypassed).
     #[arg(long)]
     pub entry_state: Option<String>,
+    /// With `--entry-state pickup` on pick-place: the recorded entries (`RUN/entries-pickup.json`, written by
+    /// `routerlt collect entries`) that isolated episode j starts from (offset j mod n from its item).
+    #[arg(long)]
+    pub entry_offsets: Option<PathBuf>,
     /// Camera size of the embedded env.
     #[arg(long, default_value_t = 64)]
     pub image_size: u32,
@@ -178,8 +182,21 @@ pub fn evaluate_method_on(args: &Args, remote: &RemoteArgs) -> anyhow::Result<Me
         None => local()?.1,
     };
     let mut episodes = held_out_episodes(task, args.episodes, args.episode_seed, args.protocol.as_deref());
-    for (_, o) in &mut episodes {
+    let entries = match &args.entry_offsets {
+        Some(p) if args.entry_state.is_none() => usage_bail!("--entry-offsets {} needs --entry-state", p.display()),
+        Some(p) => Some(crate::pipeline::entries::EntryStates::read(p)?),
+        None => None,
+    };
+    if let (Some(e), Some(s)) = (&entries, &args.entry_state)
+        && (e.phase != *s || e.task != task)
+    {
+        usage_bail!("--entry-offsets were recorded for {} / {}, not {task} / {s}", e.task, e.phase);
+    }
+    for (j, (_, o)) in episodes.iter_mut().enumerate() {
         o.entry_state.clone_from(&args.entry_state);
+        if let Some(e) = &entries {
+            e.apply(j, o);
+        }
     }
     let traces = args.run.join("traces");
     std::fs::create_dir_all(&traces)?;
@@ -323,6 +340,7 @@ mod tests {
             seed: 0,
             protocol: None,
             entry_state: None,
+            entry_offsets: None,
             image_size: 16,
             workers: 0,
         };

@@ -318,6 +318,57 @@ pub fn reproduce(args: &Args) -> anyhow::Result<Outcome> {
                     eval::merge_entry(&report_path, &args.task, eval::evaluate_method(&a)?, false)
                 })?;
             }
+            if !cable {
+                // Isolated pickup: π₁ vs VLA@10 from the entries the generalist's own rollouts produce (recorded
+                // on entry seeds), router bypassed, the same entry list for both.
+                let entries = sd.join("entries-pickup").join("entries.json");
+                let ecfg = collect::EntriesArgs {
+                    run: sd.clone(),
+                    task: args.task.clone(),
+                    phase: "pickup".into(),
+                    episodes: prof.eval_episodes as u32,
+                    out: Some(entries.clone()),
+                };
+                let key = stage_config(&ecfg)?;
+                st.run("entries-pickup", &key, |_| collect::entries(&ecfg))?;
+                let recorded: crate::pipeline::entries::EntryStates = serde_json::from_str(
+                    &std::fs::read_to_string(&entries).with_context(|| format!("reading {}", entries.display()))?,
+                )
+                .with_context(|| format!("parsing {}", entries.display()))?;
+                for method in [Method::Vla(10), Method::OracleRlt] {
+                    if recorded.offsets.is_empty() {
+                        // A generalist that never enters the phase hands over no state to start from.
+                        let skip = report::Skipped {
+                            method: format!("{method}-entry-pickup"),
+                            seed,
+                            reason: format!(
+                                "isolated pickup: VLA@10 entered pickup in none of {} entry episodes",
+                                recorded.episodes
+                            ),
+                        };
+                        eval::update_report(&report_path, &args.task, |r| {
+                            r.skipped.retain(|x| !(x.method == skip.method && x.seed == seed));
+                            r.skipped.push(skip);
+                        })?;
+                        continue;
+                    }
+                    let cfg = ("pickup", method.to_string(), &prof.eval_episodes, "recorded-entries");
+                    st.run(&format!("isolated-pickup-{method}"), &cfg, |_| {
+                        let mut a = eval_args(
+                            &sd,
+                            method,
+                            &args.task,
+                            prof.eval_episodes,
+                            seed,
+                            None,
+                            Some("pickup".into()),
+                            prof.image_size,
+                        );
+                        a.entry_offsets = Some(entries.clone());
+                        eval::merge_entry(&report_path, &args.task, eval::evaluate_method(&a)?, true)
+                    })?;
+                }
+            }
             if cable {
                 // Isolated evaluations from standardized phase-entry states, router bypassed.
                 for (entry_state, method) in [
@@ -423,6 +474,7 @@ fn eval_args(
         seed,
         protocol,
         entry_state,
+        entry_offsets: None,
         image_size,
         workers: 0,
     }
@@ -758,6 +810,13 @@ fn write_markdown_section(md: &mut String, per: &Report, protocol: Option<&str>,
         }
     } else {
         md.push_str(&report::table2_markdown(&per.methods));
+        if !per.isolated.is_empty() {
+            let _ = writeln!(
+                md,
+                "\n### Isolated pickup (entries recorded from VLA@10's own rollouts on entry seeds, router bypassed)\n"
+            );
+            md.push_str(&report::isolated_pick_place_markdown(&per.isolated));
+        }
     }
     let _ = writeln!(md, "\n### The paper's claims on this run\n");
     md.push_str(&report::claims_markdown(&per.methods, cable));

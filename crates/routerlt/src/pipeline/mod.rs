@@ -2,6 +2,7 @@
 //! and the cached, resumable stage runner behind `reproduce` and `demo`.
 
 pub mod components;
+pub mod entries;
 pub mod evaluate;
 pub mod figures;
 pub mod method;

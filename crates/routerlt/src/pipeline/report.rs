@@ -295,6 +295,21 @@ pub fn cable_markdown(reports: &[MethodReport]) -> String {
     s
 }
 
+/// Pick-place isolated evaluations (from recorded phase entries of the generalist, router bypassed): pickup
+/// success with its Wilson interval per method and seed.
+pub fn isolated_pick_place_markdown(reports: &[MethodReport]) -> String {
+    let mut s = String::from("| Method | seed | trials | Pickup (%) [Wilson 95 %] |\n|---|---|---|---|\n");
+    for r in reports {
+        let rate = r.rates.get("pickup").copied().unwrap_or(0.0) * 100.0;
+        let w = match r.wilson95.get("pickup") {
+            Some([lo, hi]) => format!("{rate:.1} [{:.1}, {:.1}]", lo * 100.0, hi * 100.0),
+            None => format!("{rate:.1}"),
+        };
+        let _ = writeln!(s, "| {} | {} | {} | {w} |", r.method, r.seed, r.episodes);
+    }
+    s
+}
+
 /// The paper's headline claims, checked on this run's numbers (means over seeds): issue 8 asks the report to say
 /// where ours differ. Pick-place: RouteRLT ≥ oracle-routed RLT − 1 pp, ≥ VLA@10 + 5 pp, and the most successes per
 /// 1,000 steps. Cable-insertion: RouteRLT's final insertion ≥ 3× VLA@10's (a 0 % vs 0 % tie does not count).
