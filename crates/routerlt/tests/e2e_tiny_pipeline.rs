@@ -33,7 +33,12 @@ fn tiny_reproduction_report_is_consistent() {
         .map(|v| v.iter().map(|s| s["method"].as_str().unwrap()).collect())
         .unwrap_or_default();
     for s in report["skipped"].as_array().into_iter().flatten() {
-        assert!(s["method"].as_str().unwrap().starts_with("routerlt"), "only learned routers may be skipped: {s}");
+        // …and an isolated pickup row when the tiny generalist enters pickup in none of the entry episodes.
+        let m = s["method"].as_str().unwrap();
+        assert!(
+            m.starts_with("routerlt") || m.ends_with("-entry-pickup"),
+            "only learned routers and isolated rows may be skipped: {s}"
+        );
         assert!(!s["reason"].as_str().unwrap().is_empty());
     }
     for want in [
@@ -80,6 +85,36 @@ fn tiny_reproduction_report_is_consistent() {
     // …and still reports the wall time each stage took when it ran.
     let row = md2.lines().find(|l| l.starts_with("| 0 | vla | cached |")).expect("the generalist's timing row");
     assert!(!row.contains('–'), "a cached stage lost its recorded wall time: {row}");
+
+    // The demo's path: pack this seed's stack with its manifest, deploy it elsewhere, retrain routing, evaluate.
+    let stack = dir.path().join("stack");
+    let packed =
+        routerlt().args(["demo", "--pack"]).arg(run.join("seed0")).arg("--stack").arg(&stack).output().unwrap();
+    assert!(packed.status.success(), "{}", String::from_utf8_lossy(&packed.stderr));
+    let demo = dir.path().join("demo");
+    let deploy = || {
+        routerlt()
+            .args(["demo", "--episodes", "2", "--routing-episodes", "4", "--stack"])
+            .arg(&stack)
+            .arg("--run")
+            .arg(&demo)
+            .output()
+            .unwrap()
+    };
+    let out = deploy();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "demo failed:\n{stdout}\n{}", String::from_utf8_lossy(&out.stderr));
+    assert!(stdout.contains("vla@10") && stdout.contains("oracle-rlt") && stdout.contains("95 % CI"), "{stdout}");
+    let r: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(demo.join("report.json")).unwrap()).unwrap();
+    let n = r["methods"].as_array().unwrap().len() + r["skipped"].as_array().map_or(0, Vec::len);
+    assert!(n >= 3, "VLA@10, oracle-RLT and RouteRLT are evaluated or skipped with a reason: {r}");
+    // A shipped file that no longer matches its manifest is refused, naming it.
+    std::fs::write(stack.join("encoder").join("model.safetensors"), b"corrupt").unwrap();
+    std::fs::remove_dir_all(&demo).unwrap();
+    let out = deploy();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("SHA-256"), "{}", String::from_utf8_lossy(&out.stderr));
 }
 
 #[test]

@@ -1,6 +1,21 @@
-//! `routerlt demo`: the README's main command — a quick profile of the pick-place reproduction (one seed, small
-//! budgets) that prints VLA@10 vs oracle-routed RLT vs RouteRLT with the routing analysis and the report's path.
-//! `--toy` instead runs Algorithm 1 with scripted controllers on a toy reach and prints the ownership timeline.
+//! `routerlt demo`: the README's main command. It deploys the pick-place stack the repository ships — the
+//! generalist, the RL-token encoder and the pickup specialist that `routerlt reproduce --task pick-place --profile
+//! default --only-seed 0` trained (`assets/demo-stack/`, 1.6 MB, with their stage configurations and SHA-256s in
+//! `MANIFEST.json`) — retrains what fits in a few minutes (routing labels under privileged routing, the phase
+//! selector f_φ and the stabilizer's η), and evaluates VLA@10, oracle-routed RLT and RouteRLT on the 60 held-out
+//! episodes plus the isolated pickup, printing each rate with its Wilson 95 % interval. Training the stack itself
+//! takes ≈ 45 min on 2 cores, so the demo evaluates it rather than retraining it; `--quick-train` instead runs
+//! the small `demo` profile end to end (its specialists are too short-trained to help), and `--toy` runs
+//! Algorithm 1 with scripted controllers on a toy reach and prints the ownership timeline.
+
+use crate::pipeline::components::Protocol;
+use crate::pipeline::method::Method;
+use crate::pipeline::stages::StageRunner;
+use anyhow::Context;
+use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
 
 use routerlt_core::{
     ActionChunk, ControllerError, ControllerId, Controllers, Encoding, Env, EnvError, EnvSpec, EpisodeTrace,
@@ -19,7 +34,198 @@ pub struct Args {
     pub toy: bool,
     /// Run directory.
     #[arg(long, default_value = "runs/demo")]
-    pub run: std::path::PathBuf,
+    pub run: PathBuf,
+    /// The stack to deploy (default: the one the repository ships, `crates/routerlt/assets/demo-stack`).
+    #[arg(long)]
+    pub stack: Option<PathBuf>,
+    /// Held-out episodes per method.
+    #[arg(long, default_value_t = 60)]
+    pub episodes: usize,
+    /// Routing-label episodes for the retrained phase selector (the default profile's 60).
+    #[arg(long, default_value_t = 60)]
+    pub routing_episodes: usize,
+    /// Train the small `demo` profile end to end instead of deploying the shipped stack.
+    #[arg(long)]
+    pub quick_train: bool,
+    /// Write a stack from a reproduction's seed folder (e.g. `runs/pick-place-default/seed0`) into `--stack` (or the
+    /// shipped location) with its manifest, then exit.
+    #[arg(long)]
+    pub pack: Option<PathBuf>,
+}
+
+/// The parts of a stack, each a model folder of a run directory.
+const PARTS: [&str; 3] = ["vla", "encoder", "specialist-pickup"];
+/// The files of a part that deployment reads (or that say how it was chosen).
+const FILES: [&str; 5] = ["config.json", "model.safetensors", "tokenizer.json", "selection.json", "metrics.json"];
+
+/// `MANIFEST.json` of a shipped stack.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct Manifest {
+    /// How the stack was trained.
+    command: String,
+    /// Training seed (the seed folder's).
+    seed: u64,
+    /// Per part: its stage key and configuration (from the stage marker) and the SHA-256 of every file.
+    parts: BTreeMap<String, Part>,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct Part {
+    stage_key: String,
+    config: serde_json::Value,
+    sha256: BTreeMap<String, String>,
+}
+
+fn sha256_hex(bytes: &[u8]) -> String {
+    Sha256::digest(bytes).iter().map(|b| format!("{b:02x}")).collect()
+}
+
+fn shipped_stack() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("assets").join("demo-stack")
+}
+
+/// `--pack`: copy the parts of a seed folder and write the manifest.
+fn pack(from: &Path, to: &Path, seed: u64) -> anyhow::Result<()> {
+    let mut parts = BTreeMap::new();
+    for part in PARTS {
+        let src = from.join(part);
+        let marker: serde_json::Value = serde_json::from_str(
+            &std::fs::read_to_string(src.join(".stage.json"))
+                .with_context(|| format!("{}: not a completed stage of a reproduction", src.display()))?,
+        )?;
+        let dst = to.join(part);
+        std::fs::create_dir_all(&dst)?;
+        let mut sha256 = BTreeMap::new();
+        for f in FILES {
+            let Ok(bytes) = std::fs::read(src.join(f)) else { continue };
+            sha256.insert(f.to_string(), sha256_hex(&bytes));
+            routerlt_data::atomic::write_atomic(dst.join(f), &bytes)?;
+        }
+        let stage_key = marker["stage_key"].as_str().unwrap_or_default().to_string();
+        parts.insert(part.to_string(), Part { stage_key, config: marker["config"].clone(), sha256 });
+    }
+    let m = Manifest {
+        command: "routerlt reproduce --task pick-place --profile default --seeds 1 --only-seed 0".into(),
+        seed,
+        parts,
+    };
+    routerlt_data::atomic::write_atomic(to.join("MANIFEST.json"), serde_json::to_string_pretty(&m)?.as_bytes())?;
+    println!("packed {} into {}", from.display(), to.display());
+    Ok(())
+}
+
+/// Deploy the stack in `args.run`, retrain routing, evaluate, print.
+fn deploy(args: &Args) -> anyhow::Result<()> {
+    let stack = args.stack.clone().unwrap_or_else(shipped_stack);
+    let mpath = stack.join("MANIFEST.json");
+    let manifest: Manifest = serde_json::from_str(
+        &std::fs::read_to_string(&mpath)
+            .with_context(|| format!("reading the stack's manifest {}", mpath.display()))?,
+    )
+    .with_context(|| format!("parsing {}", mpath.display()))?;
+    if args.episodes == 0 || args.episodes > 10_000 {
+        crate::usage_bail!("--episodes {}: must be in 1..=10000", args.episodes);
+    }
+    if args.routing_episodes < 2 || args.routing_episodes > 10_000 {
+        crate::usage_bail!("--routing-episodes {}: must be in 2..=10000", args.routing_episodes);
+    }
+    println!(
+        "routerlt demo — deploying the shipped pick-place stack ({}, training seed {}) into {}",
+        manifest.command,
+        manifest.seed,
+        args.run.display()
+    );
+    let mut st = StageRunner::new(&args.run)?;
+    for (name, part) in &manifest.parts {
+        // Each part is a stage keyed by its files' hashes: a changed stack redeploys, an unchanged one is cached.
+        st.run(name, &part.sha256, |dir| {
+            for (f, want) in &part.sha256 {
+                let src = stack.join(name).join(f);
+                let bytes = std::fs::read(&src).with_context(|| format!("reading {}", src.display()))?;
+                if sha256_hex(&bytes) != *want {
+                    anyhow::bail!("{}: SHA-256 differs from {}", src.display(), mpath.display());
+                }
+                routerlt_data::atomic::write_atomic(dir.join(f), &bytes)?;
+            }
+            Ok(())
+        })?;
+    }
+    let task = "pick-place";
+    let mut prof = super::reproduce::Profile::named("default").expect("the default profile exists");
+    prof.eval_episodes = args.episodes;
+    prof.routing_episodes = args.routing_episodes;
+    let env = routerlt_sim::make_env(task, &routerlt_sim::SimConfig::default())?;
+    let proto = Protocol::for_task(task, env.spec().control_hz);
+    drop(env);
+    let seed = manifest.seed;
+    println!("== routing labels under privileged routing, f_φ and η (stage 4) ...");
+    super::reproduce::routing_and_router(&mut st, &args.run, "", task, &prof, &proto, seed)?;
+    println!("== evaluation on {} held-out episodes ...", args.episodes);
+    let report_path = args.run.join("report.json");
+    let methods = [Method::Vla(10), Method::OracleRlt, Method::RouterLt];
+    super::reproduce::evaluate_methods(
+        &mut st,
+        &args.run,
+        task,
+        &methods,
+        &prof,
+        seed,
+        None,
+        &proto,
+        &report_path,
+    )?;
+    super::reproduce::isolated_pickup(&mut st, &args.run, task, &prof, seed, &report_path)?;
+    let report = super::eval::read_report(&report_path)?.context("the evaluation wrote no report")?;
+    print_table(&report);
+    println!("report: {} (traces in {})", report_path.display(), args.run.join("traces").display());
+    Ok(())
+}
+
+/// A rate with its Wilson 95 % interval, in percent.
+fn with_ci(r: &crate::pipeline::report::MethodReport, key: &str) -> String {
+    let rate = 100.0 * r.rates.get(key).copied().unwrap_or(0.0);
+    match r.wilson95.get(key) {
+        Some([lo, hi]) => format!("{rate:5.1} [{:4.1}, {:5.1}]", 100.0 * lo, 100.0 * hi),
+        None => format!("{rate:5.1}"),
+    }
+}
+
+fn print_table(report: &crate::pipeline::report::Report) {
+    println!(
+        "\n{:<26} {:>9} {:>22} {:>22} {:>8} {:>12}",
+        "method", "episodes", "full task % [95 % CI]", "pickup % [95 % CI]", "recall", "false entr."
+    );
+    for r in report.methods.iter().chain(&report.isolated) {
+        let routing = r.routing.first();
+        let recall = routing
+            .and_then(|x| x.near_boundary.entry_recall)
+            .filter(|_| r.method == "routerlt")
+            .map_or("–".into(), |v| format!("{v:.3}"));
+        let fe = routing.filter(|_| r.method == "routerlt").map_or("–".into(), |x| {
+            format!("{} in {} ep.", x.strict.false_entries, x.strict.episodes_with_false_entry)
+        });
+        let full = if r.method.contains("-entry-") { "(isolated)".to_string() } else { with_ci(r, "success") };
+        println!(
+            "{:<26} {:>9} {:>22} {:>22} {:>8} {:>12}",
+            r.method,
+            r.episodes,
+            full,
+            with_ci(r, "pickup"),
+            recall,
+            fe
+        );
+    }
+    for sk in &report.skipped {
+        println!("{:<26} not evaluated: {}", sk.method, sk.reason);
+    }
+    let checked: u64 = report.methods.iter().chain(&report.isolated).map(|m| m.provenance.episodes_checked).sum();
+    let bad: u64 = report.methods.iter().chain(&report.isolated).map(|m| m.provenance.violations).sum();
+    println!(
+        "provenance audit: {checked} episodes checked, {bad} violations. Intervals are Wilson 95 %: with 60 episodes \
+         a difference under ≈ 15 pp is within the noise of one seed."
+    );
 }
 
 /// A 1-D reach: bring x to rest within 5 mm of the goal; the last 5 cm are the precision-critical phase.
@@ -165,6 +371,19 @@ impl Specialist for FineSpecialist {
 pub fn run(args: Args) -> anyhow::Result<()> {
     if args.toy {
         return toy(args);
+    }
+    if let Some(from) = &args.pack {
+        let to = args.stack.clone().unwrap_or_else(shipped_stack);
+        let seed = from
+            .file_name()
+            .and_then(|n| n.to_str())
+            .and_then(|n| n.strip_prefix("seed"))
+            .and_then(|n| n.parse().ok())
+            .unwrap_or(0);
+        return pack(from, &to, seed);
+    }
+    if !args.quick_train {
+        return deploy(&args);
     }
     println!("routerlt demo — quick pick-place reproduction (1 seed, demo budgets) into {}", args.run.display());
     let r = super::reproduce::Args {

@@ -294,80 +294,19 @@ pub fn reproduce(args: &Args) -> anyhow::Result<Outcome> {
                     _ => true,
                 })
                 .collect();
-            for m in methods {
-                if let Some(reason) = unavailable(&sd, m) {
-                    let skip = report::Skipped { method: m.to_string(), seed, reason };
-                    eval::update_report(&report_path, &args.task, |r| {
-                        r.skipped.retain(|x| !(x.method == skip.method && x.seed == seed));
-                        r.skipped.push(skip);
-                    })?;
-                    continue;
-                }
-                let cfg = (m.to_string(), &prof.eval_episodes, protocol, &proto);
-                st.run(&format!("eval{tag}-{m}"), &cfg, |_| {
-                    let a = eval_args(
-                        &sd,
-                        m,
-                        &args.task,
-                        prof.eval_episodes,
-                        seed,
-                        protocol.clone(),
-                        None,
-                        prof.image_size,
-                    );
-                    eval::merge_entry(&report_path, &args.task, eval::evaluate_method(&a)?, false)
-                })?;
-            }
+            evaluate_methods(
+                &mut st,
+                &sd,
+                &args.task,
+                &methods,
+                &prof,
+                seed,
+                protocol.as_ref(),
+                &proto,
+                &report_path,
+            )?;
             if !cable {
-                // Isolated pickup: π₁ vs VLA@10 from the entries the generalist's own rollouts produce (recorded
-                // on entry seeds), router bypassed, the same entry list for both.
-                let entries = sd.join("entries-pickup").join("entries.json");
-                let ecfg = collect::EntriesArgs {
-                    run: sd.clone(),
-                    task: args.task.clone(),
-                    phase: "pickup".into(),
-                    episodes: prof.eval_episodes as u32,
-                    out: Some(entries.clone()),
-                };
-                let key = stage_config(&ecfg)?;
-                st.run("entries-pickup", &key, |_| collect::entries(&ecfg))?;
-                let recorded: crate::pipeline::entries::EntryStates = serde_json::from_str(
-                    &std::fs::read_to_string(&entries).with_context(|| format!("reading {}", entries.display()))?,
-                )
-                .with_context(|| format!("parsing {}", entries.display()))?;
-                for method in [Method::Vla(10), Method::OracleRlt] {
-                    if recorded.offsets.is_empty() {
-                        // A generalist that never enters the phase hands over no state to start from.
-                        let skip = report::Skipped {
-                            method: format!("{method}-entry-pickup"),
-                            seed,
-                            reason: format!(
-                                "isolated pickup: VLA@10 entered pickup in none of {} entry episodes",
-                                recorded.episodes
-                            ),
-                        };
-                        eval::update_report(&report_path, &args.task, |r| {
-                            r.skipped.retain(|x| !(x.method == skip.method && x.seed == seed));
-                            r.skipped.push(skip);
-                        })?;
-                        continue;
-                    }
-                    let cfg = ("pickup", method.to_string(), &prof.eval_episodes, "recorded-entries");
-                    st.run(&format!("isolated-pickup-{method}"), &cfg, |_| {
-                        let mut a = eval_args(
-                            &sd,
-                            method,
-                            &args.task,
-                            prof.eval_episodes,
-                            seed,
-                            None,
-                            Some("pickup".into()),
-                            prof.image_size,
-                        );
-                        a.entry_offsets = Some(entries.clone());
-                        eval::merge_entry(&report_path, &args.task, eval::evaluate_method(&a)?, true)
-                    })?;
-                }
+                isolated_pickup(&mut st, &sd, &args.task, &prof, seed, &report_path)?;
             }
             if cable {
                 // Isolated evaluations from standardized phase-entry states, router bypassed.
@@ -452,6 +391,91 @@ pub fn reproduce(args: &Args) -> anyhow::Result<Outcome> {
     )?;
     routerlt_data::atomic::write_atomic(run.join("report.md"), md.as_bytes())?;
     Ok(Outcome { run, report: combined })
+}
+
+/// Evaluate `methods` on the held-out episodes of `task` (each a cached stage), merging their entries into
+/// `report_path`; a method whose stage was unavailable (no router) is recorded as skipped with the reason.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn evaluate_methods(
+    st: &mut StageRunner,
+    sd: &Path,
+    task: &str,
+    methods: &[Method],
+    prof: &Profile,
+    seed: u64,
+    protocol: Option<&String>,
+    proto: &Protocol,
+    report_path: &Path,
+) -> anyhow::Result<()> {
+    let tag = protocol.map(|p| format!("-{p}")).unwrap_or_default();
+    for &m in methods {
+        if let Some(reason) = unavailable(sd, m) {
+            let skip = report::Skipped { method: m.to_string(), seed, reason };
+            eval::update_report(report_path, task, |r| {
+                r.skipped.retain(|x| !(x.method == skip.method && x.seed == seed));
+                r.skipped.push(skip);
+            })?;
+            continue;
+        }
+        let cfg = (m.to_string(), &prof.eval_episodes, protocol, proto);
+        st.run(&format!("eval{tag}-{m}"), &cfg, |_| {
+            let a = eval_args(sd, m, task, prof.eval_episodes, seed, protocol.cloned(), None, prof.image_size);
+            eval::merge_entry(report_path, task, eval::evaluate_method(&a)?, false)
+        })?;
+    }
+    Ok(())
+}
+
+/// Isolated pickup on pick-place: π₁ vs VLA@10 from the entries the generalist's own rollouts produce (recorded
+/// on entry seeds), router bypassed, the same entry list for both.
+pub(crate) fn isolated_pickup(
+    st: &mut StageRunner,
+    sd: &Path,
+    task: &str,
+    prof: &Profile,
+    seed: u64,
+    report_path: &Path,
+) -> anyhow::Result<()> {
+    let entries = sd.join("entries-pickup").join("entries.json");
+    let ecfg = collect::EntriesArgs {
+        run: sd.to_path_buf(),
+        task: task.into(),
+        phase: "pickup".into(),
+        episodes: prof.eval_episodes as u32,
+        out: Some(entries.clone()),
+    };
+    let key = stage_config(&ecfg)?;
+    st.run("entries-pickup", &key, |_| collect::entries(&ecfg))?;
+    let recorded: crate::pipeline::entries::EntryStates = serde_json::from_str(
+        &std::fs::read_to_string(&entries).with_context(|| format!("reading {}", entries.display()))?,
+    )
+    .with_context(|| format!("parsing {}", entries.display()))?;
+    for method in [Method::Vla(10), Method::OracleRlt] {
+        if recorded.offsets.is_empty() {
+            // A generalist that never enters the phase hands over no state to start from.
+            let skip = report::Skipped {
+                method: format!("{method}-entry-pickup"),
+                seed,
+                reason: format!(
+                    "isolated pickup: VLA@10 entered pickup in none of {} entry episodes",
+                    recorded.episodes
+                ),
+            };
+            eval::update_report(report_path, task, |r| {
+                r.skipped.retain(|x| !(x.method == skip.method && x.seed == seed));
+                r.skipped.push(skip);
+            })?;
+            continue;
+        }
+        let cfg = ("pickup", method.to_string(), &prof.eval_episodes, "recorded-entries");
+        st.run(&format!("isolated-pickup-{method}"), &cfg, |_| {
+            let mut a =
+                eval_args(sd, method, task, prof.eval_episodes, seed, None, Some("pickup".into()), prof.image_size);
+            a.entry_offsets = Some(entries.clone());
+            eval::merge_entry(report_path, task, eval::evaluate_method(&a)?, true)
+        })?;
+    }
+    Ok(())
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -601,51 +625,66 @@ fn train_seed(
             a.offline_demos = (prof.specialist_demo_episodes > 0).then(|| demos.clone());
             st.run("specialist-full-trajectory", &a, |_| train_specialist::run(a.clone()))?;
         }
-        let c = collect::RoutingArgs {
-            run: root.clone(),
-            episodes: prof.routing_episodes,
-            env: args.task.clone(),
-            task: training_items(&args.task, prof),
-            seed: stage_seed(seed, 10),
-            val_fraction: 0.25,
-            delta_r: proto.delta_r,
-            c_vla: proto.c_vla,
-            c_spec: proto.c_spec,
-            self_route: false,
-            image_size: prof.image_size,
-        };
-        let key = stage_config(&c)?;
-        st.run(&format!("{tag}routing"), &key, |_| collect::run(collect::Cmd::Routing(c)))?;
-        let r = train_router::Args {
-            run: root.clone(),
-            dataset: None,
-            window: proto.window,
-            stride_seconds: 0.5,
-            delta_r: Some(proto.delta_r),
-            epochs: prof.router_epochs,
-            batch_size: 256,
-            lr: 1e-3,
-            patience: 15,
-            seed: stage_seed(seed, 11),
-            grid: None,
-            recall_floor: 1.0,
-            false_entry_ceiling: 0.1,
-            tolerance: proto.tolerance,
-        };
-        let key = stage_config(&r)?;
-        st.run(&format!("{tag}router"), &key, |dir| match train_router::run(r) {
-            // No critical-phase decision in the routing labels (the generalist never reached the phase under
-            // privileged routing): there is nothing to fit. Record it; the learned-router rows are then reported
-            // as not evaluated instead of aborting the whole reproduction.
-            Err(e) if format!("{e:#}").contains("split has no decision labelled") => {
-                let why = serde_json::json!({ "reason": format!("{e:#}") });
-                println!("router not trained: {e:#}");
-                routerlt_data::atomic::write_atomic(dir.join(UNAVAILABLE), why.to_string().as_bytes())?;
-                Ok(())
-            }
-            other => other,
-        })?;
+        routing_and_router(st, root, tag, &args.task, prof, proto, seed)?;
     }
+    Ok(())
+}
+
+/// Stage 4 under `root` (stage names prefixed by `tag`): routing labels under privileged routing with the frozen
+/// specialists, then f_φ and the η grid search. When the labels hold no decision of the critical phase, the router
+/// folder records why (`unavailable.json`) and the learned-router rows are reported as not evaluated.
+pub(crate) fn routing_and_router(
+    st: &mut StageRunner,
+    root: &Path,
+    tag: &str,
+    task: &str,
+    prof: &Profile,
+    proto: &Protocol,
+    seed: u64,
+) -> anyhow::Result<()> {
+    let c = collect::RoutingArgs {
+        run: root.to_path_buf(),
+        episodes: prof.routing_episodes,
+        env: task.to_string(),
+        task: training_items(task, prof),
+        seed: stage_seed(seed, 10),
+        val_fraction: 0.25,
+        delta_r: proto.delta_r,
+        c_vla: proto.c_vla,
+        c_spec: proto.c_spec,
+        self_route: false,
+        image_size: prof.image_size,
+    };
+    let key = stage_config(&c)?;
+    st.run(&format!("{tag}routing"), &key, |_| collect::run(collect::Cmd::Routing(c)))?;
+    let r = train_router::Args {
+        run: root.to_path_buf(),
+        dataset: None,
+        window: proto.window,
+        stride_seconds: 0.5,
+        delta_r: Some(proto.delta_r),
+        epochs: prof.router_epochs,
+        batch_size: 256,
+        lr: 1e-3,
+        patience: 15,
+        seed: stage_seed(seed, 11),
+        grid: None,
+        recall_floor: 1.0,
+        false_entry_ceiling: 0.1,
+        tolerance: proto.tolerance,
+    };
+    let key = stage_config(&r)?;
+    st.run(&format!("{tag}router"), &key, |dir| match train_router::run(r) {
+        // No critical-phase decision in the routing labels (the generalist never reached the phase under
+        // privileged routing): there is nothing to fit.
+        Err(e) if format!("{e:#}").contains("split has no decision labelled") => {
+            let why = serde_json::json!({ "reason": format!("{e:#}") });
+            println!("router not trained: {e:#}");
+            routerlt_data::atomic::write_atomic(dir.join(UNAVAILABLE), why.to_string().as_bytes())?;
+            Ok(())
+        }
+        other => other,
+    })?;
     Ok(())
 }
 
