@@ -19,6 +19,9 @@ use crate::replay::{ChunkWindower, Source, StepRecord, Transition, WindowConfig}
 use routerlt_core::{ActionChunk, ControllerId, Encoding, Generalist, Image, Observation};
 use routerlt_data::lerobot::LeRobotDataset;
 
+/// s_t = (z_t, q_t) and ã_t of one frame.
+type Features = (Vec<f32>, Vec<f32>);
+
 /// Which frames a demonstration contributes.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Window {
@@ -81,7 +84,7 @@ pub fn demo_transitions(
             let instruction = ds.tasks().get(task as usize).cloned().unwrap_or_default();
             Ok(Observation { t: t as u64, images, proprio: ep.state[t * d_s..(t + 1) * d_s].to_vec(), instruction })
         };
-        let mut feats = |obs: &Observation| -> Result<(Vec<f32>, Vec<f32>), OnlineError> {
+        let mut feats = |obs: &Observation| -> Result<Features, OnlineError> {
             let mut enc = Encoding::default();
             generalist.encode(obs, &mut enc).map_err(|e| err(&format!("generalist encode at t={}: {e}", obs.t)))?;
             let mut prop = ActionChunk::empty(d_a);
@@ -96,7 +99,7 @@ pub fn demo_transitions(
             Ok((s, prop.prefix(chunk_len).into_vec()))
         };
         let success = meta.success.unwrap_or(true);
-        let mut cached: Option<(usize, (Vec<f32>, Vec<f32>))> = None;
+        let mut cached: Option<(usize, Features)> = None;
         // Frame t's transition needs frame t+1, so the last frame only ends windows (truncation).
         for t in 0..ep.len.saturating_sub(1) {
             let here_owned = owned(t);
