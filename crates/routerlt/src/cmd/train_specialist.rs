@@ -72,18 +72,18 @@ pub struct Args {
     /// Fraction of each batch drawn from the offline buffer.
     #[arg(long, default_value_t = 0.5)]
     pub offline_fraction: f32,
-    /// C, the specialist chunk length.
-    #[arg(long, default_value_t = 10)]
-    pub chunk: usize,
+    /// C, the specialist chunk length (default: the task protocol's, as evaluation deploys it).
+    #[arg(long)]
+    pub chunk: Option<usize>,
     /// Δ_b, the transition anchor stride.
     #[arg(long, default_value_t = 2)]
     pub anchor_stride: usize,
-    /// C_VLA, actions queued per generalist proposal.
-    #[arg(long, default_value_t = 10)]
-    pub c_vla: usize,
-    /// Δ_r, the router query interval.
-    #[arg(long, default_value_t = 1)]
-    pub delta_r: usize,
+    /// C_VLA, actions queued per generalist proposal (default: the task protocol's).
+    #[arg(long)]
+    pub c_vla: Option<usize>,
+    /// Δ_r, the router query interval (default: the task protocol's).
+    #[arg(long)]
+    pub delta_r: Option<usize>,
     /// Hidden width of the 2-layer actor and critics.
     #[arg(long, default_value_t = 256)]
     pub hidden: usize,
@@ -143,15 +143,22 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     if !["pick-place", "cable-insertion"].contains(&args.task.as_str()) {
         crate::usage_bail!("--task must be pick-place or cable-insertion, got {:?}", args.task);
     }
-    if args.chunk == 0 || args.anchor_stride == 0 || args.c_vla == 0 || args.delta_r == 0 || args.hidden == 0 {
-        crate::usage_bail!("--chunk, --anchor-stride, --c-vla, --delta-r and --hidden must be ≥ 1");
-    }
     if !(0.0..=1.0).contains(&args.offline_fraction) {
         crate::usage_bail!("--offline-fraction must be in [0, 1]");
     }
     let mut env = routerlt_sim::make_env(&args.task, &routerlt_sim::SimConfig::default())
         .with_context(|| format!("building env {}", args.task))?;
     let spec = env.spec().clone();
+    // One protocol per task is the source of C, C_VLA and Δ_r; a flag overrides it explicitly.
+    let proto = crate::pipeline::components::Protocol::for_task(&args.task, spec.control_hz);
+    let (c, c_vla, delta_r) = (
+        args.chunk.unwrap_or(proto.c_spec),
+        args.c_vla.unwrap_or(proto.c_vla),
+        args.delta_r.unwrap_or(proto.delta_r),
+    );
+    if c == 0 || args.anchor_stride == 0 || c_vla == 0 || delta_r == 0 || args.hidden == 0 {
+        crate::usage_bail!("--chunk, --anchor-stride, --c-vla, --delta-r and --hidden must be ≥ 1");
+    }
     let Some(phase) = spec.phase_index(&args.phase) else {
         crate::usage_bail!("{} has no phase {:?}; phases: {}", args.task, args.phase, spec.phase_names.join(", "));
     };
@@ -169,16 +176,16 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         routerlt_learn::vla::EmbeddedGeneralist::load(&args.run.join("vla"), &args.run.join("encoder"))
             .with_context(|| format!("loading the generalist from {}/vla + encoder", args.run.display()))?;
     let gspec = routerlt_core::Generalist::spec(&generalist);
-    if gspec.horizon < args.chunk.max(args.c_vla) {
+    if gspec.horizon < c.max(c_vla) {
         bail!("the generalist's horizon H = {} is shorter than C / C_VLA", gspec.horizon);
     }
     let m = spec.critical_phases.len().max(1);
     let rt_cfg = RuntimeConfig {
-        delta_r: args.delta_r,
-        c_vla: args.c_vla,
-        c_spec: args.chunk,
+        delta_r,
+        c_vla,
+        c_spec: c,
         window: 1,
-        stride: args.delta_r,
+        stride: delta_r,
         latent_dim: gspec.latent_dim,
         eta: StabilizerParams { tau_enter: 0.5, tau_exit: 0.5, d_enter: 1, d_exit: 1, d_occ: 0 },
         num_specialists: m,
@@ -192,7 +199,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     } else {
         Box::new(PrivilegedSelector::from_spec(&spec))
     };
-    let cfg = specialist_config(&args, gspec.latent_dim, &spec)?;
+    let cfg = specialist_config(&args, c, gspec.latent_dim, &spec)?;
     let trainer = trainer_config(&args);
     trainer.validate()?;
     let name = if args.full_trajectory { "full-trajectory".to_string() } else { args.phase.clone() };
@@ -207,14 +214,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 .with_context(|| format!("opening the offline demonstrations {}", dir.display()))?;
             let window = if args.full_trajectory { Window::FullTrajectory } else { Window::Phase(phase) };
             let t0 = std::time::Instant::now();
-            let tr = demo_transitions(
-                &ds,
-                &mut generalist,
-                window,
-                args.chunk,
-                args.anchor_stride,
-                args.offline_demo_episodes,
-            )?;
+            let tr =
+                demo_transitions(&ds, &mut generalist, window, c, args.anchor_stride, args.offline_demo_episodes)?;
             println!(
                 "offline: {} transitions from the {} window of {} demonstrations ({:.1} s)",
                 tr.len(),
@@ -300,13 +301,14 @@ impl Observer for Shown {
 /// The learner's configuration from the command line.
 fn specialist_config(
     args: &Args,
+    chunk: usize,
     latent_dim: usize,
     spec: &routerlt_core::EnvSpec,
 ) -> anyhow::Result<SpecialistConfig> {
     let mut cfg = SpecialistConfig::new(
         latent_dim,
         spec.proprio_dim,
-        args.chunk,
+        chunk,
         spec.action_low.clone(),
         spec.action_high.clone(),
     );

@@ -70,6 +70,19 @@ pub fn held_out_episodes(task: &str, n: usize, base_seed: u64, protocol: Option<
         .collect()
 }
 
+/// A specialist must emit the protocol's C actions per chunk: one trained with another C would otherwise be
+/// replaced by the reference at every step (the runtime's fallback for a bad chunk), silently.
+pub fn check_chunk(s: Box<dyn Specialist>, dir: &Path, c: usize) -> anyhow::Result<Box<dyn Specialist>> {
+    if s.chunk_len() != c {
+        anyhow::bail!(
+            "{}: the specialist emits chunks of C = {}, the protocol deploys C = {c}; retrain it with --chunk {c}",
+            dir.display(),
+            s.chunk_len()
+        );
+    }
+    Ok(s)
+}
+
 /// Folder of a trained specialist.
 pub fn specialist_dir(run: &Path, phase: &str) -> PathBuf {
     run.join(format!("specialist-{phase}"))
@@ -133,7 +146,13 @@ pub fn build(
         (0..m).map(|_| Box::new(ReferenceSpecialist { chunk_len: proto.c_spec }) as Box<dyn Specialist>).collect()
     };
     let trained_bank = || -> anyhow::Result<Vec<Box<dyn Specialist>>> {
-        phases.iter().map(|p| load_specialist(&specialist_dir(run, p))).collect()
+        phases
+            .iter()
+            .map(|p| {
+                let dir = specialist_dir(run, p);
+                load_specialist(&dir).and_then(|s| check_chunk(s, &dir, proto.c_spec))
+            })
+            .collect()
     };
     let (specialists, selector): (Vec<Box<dyn Specialist>>, Box<dyn PhaseSelector>) = match method {
         Method::Vla(k) => {
@@ -158,9 +177,26 @@ pub fn build(
         }
         Method::FullTrajectoryRl => {
             cfg.num_specialists = 1;
-            let spec = load_specialist(&run.join("specialist-full-trajectory"))?;
+            let dir = run.join("specialist-full-trajectory");
+            let spec = check_chunk(load_specialist(&dir)?, &dir, proto.c_spec)?;
             (vec![spec], Box::new(ConstantSelector { num_controllers: 2, controller: ControllerId::specialist(0) }))
         }
     };
     Ok((Components { generalist: Box::new(generalist), specialists, selector }, cfg))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_specialist_of_another_chunk_length_is_refused_naming_its_folder() {
+        let ok = check_chunk(Box::new(ReferenceSpecialist { chunk_len: 5 }), Path::new("RUN/specialist-pickup"), 5);
+        assert!(ok.is_ok());
+        let e = check_chunk(Box::new(ReferenceSpecialist { chunk_len: 10 }), Path::new("RUN/specialist-pickup"), 5)
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(e.contains("RUN/specialist-pickup") && e.contains("C = 10") && e.contains("C = 5"), "{e}");
+    }
 }
