@@ -545,7 +545,7 @@ pub fn train(
         progress.updates += out.updates;
         progress.online_updates += out.updates;
         progress.online_transitions += out.transitions as u64;
-        progress.curve.push(curve_row(progress.online_done, &out, progress.updates));
+        progress.curve.push(curve_row(progress.online_done, &out, progress.updates, learner.lambdas()));
         progress.online_done += 1;
         let recent = progress.curve.iter().rev().take(20).filter(|r| r.success).count();
         observer.episode(
@@ -609,8 +609,10 @@ pub fn read_summary(train_dir: &Path) -> Result<TrainSummary, TrainError> {
     serde_json::from_slice(&bytes).map_err(|e| TrainError::Json { path, message: e.to_string() })
 }
 
-fn curve_row(episode: u32, out: &super::online::EpisodeOutcome, updates: u64) -> CurveRow {
+fn curve_row(episode: u32, out: &super::online::EpisodeOutcome, updates: u64, lambdas: (f32, f32)) -> CurveRow {
     let s: &StatsSum = &out.stats;
+    // An episode without an actor update (no stored transition) shows the schedule's current values.
+    let (lambda_q, lambda_ref) = if s.actor_updates > 0 { (s.lambda_q, s.lambda_ref) } else { lambdas };
     CurveRow {
         episode,
         success: out.success,
@@ -625,8 +627,8 @@ fn curve_row(episode: u32, out: &super::online::EpisodeOutcome, updates: u64) ->
         actor_deviation: s.per_actor_update(s.actor_deviation),
         actor_smoothness: s.per_actor_update(s.actor_smoothness),
         actor_loss: s.per_actor_update(s.actor_loss),
-        lambda_q: s.lambda_q,
-        lambda_ref: s.lambda_ref,
+        lambda_q,
+        lambda_ref,
         val_success: None,
     }
 }

@@ -372,6 +372,7 @@ pub fn reproduce(args: &Args) -> anyhow::Result<Outcome> {
             s
         }));
     }
+    md.push_str(&specialists_markdown(&run, args.seeds));
     let _ = writeln!(
         md,
         "\n## Stage timings\n\nWall time and the process's peak RSS when each stage ran (a cached stage shows what \
@@ -869,6 +870,54 @@ fn write_markdown_section(md: &mut String, per: &Report, protocol: Option<&str>,
     let checked: u64 = per.methods.iter().chain(&per.isolated).map(|m| m.provenance.episodes_checked).sum();
     let violations: u64 = per.methods.iter().chain(&per.isolated).map(|m| m.provenance.violations).sum();
     let _ = writeln!(md, "\nProvenance audit: {checked} episodes checked, {violations} violations.\n");
+}
+
+/// Which actor each seed's specialists deployed (`selection.json`: the best validation point) and their realized
+/// budgets (`summary.json`).
+fn specialists_markdown(run: &Path, seeds: u64) -> String {
+    use routerlt_learn::specialist::training::{Selection, read_summary};
+    let mut md = String::from(
+        "\n## Specialists\n\nDeployed actor = the best of the validation points (deterministic mean, training-validation \
+         seeds; ties go to the later).\n\n| seed | specialist | online episodes | online updates (realized UTD) | \
+         validation points (successes/episodes @ online episode) | deployed |\n|---|---|---|---|---|---|\n",
+    );
+    let roots = (0..seeds).flat_map(|seed| {
+        let sd = run.join(format!("seed{seed}"));
+        [(seed, sd.clone(), ""), (seed, sd.join("image-only"), "image-only/")]
+    });
+    for (seed, sd, tag) in roots {
+        let Ok(entries) = std::fs::read_dir(&sd) else { continue };
+        let mut names: Vec<String> = entries
+            .filter_map(|e| e.ok()?.file_name().into_string().ok())
+            .filter(|n| n.starts_with("specialist-") && !n.ends_with(".train"))
+            .collect();
+        names.sort();
+        for name in names {
+            let sel: Option<Selection> = std::fs::read_to_string(sd.join(&name).join("selection.json"))
+                .ok()
+                .and_then(|t| serde_json::from_str(&t).ok());
+            let Ok(sum) = read_summary(&sd.join(format!("{name}.train"))) else { continue };
+            let points = sel.as_ref().map_or("–".into(), |s| {
+                s.points
+                    .iter()
+                    .map(|p| format!("{}/{} @{}", p.successes, p.episodes, p.online_episodes))
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            });
+            let chosen = sel
+                .and_then(|s| s.chosen)
+                .map_or("final actor".into(), |c| format!("@{} ({} updates)", c.online_episodes, c.updates));
+            let _ = writeln!(
+                md,
+                "| {seed} | {tag}{} | {} | {} ({:.2}) | {points} | {chosen} |",
+                name.trim_start_matches("specialist-"),
+                sum.episodes,
+                sum.online_updates,
+                sum.realized_utd
+            );
+        }
+    }
+    md
 }
 
 /// A table cell: `–` where the value is undefined (e.g. entry recall without any target interval).
