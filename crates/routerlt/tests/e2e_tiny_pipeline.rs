@@ -86,6 +86,17 @@ fn tiny_reproduction_report_is_consistent() {
     let row = md2.lines().find(|l| l.starts_with("| 0 | vla | cached |")).expect("the generalist's timing row");
     assert!(!row.contains('–'), "a cached stage lost its recorded wall time: {row}");
 
+    // vla@K with K beyond the generalist's horizon is refused, and the report keeps its entries.
+    let before = std::fs::read_to_string(run.join("seed0").join("report.json")).unwrap();
+    let k = routerlt()
+        .args(["eval", "--method", "vla@1000", "--episodes", "1", "--run"])
+        .arg(run.join("seed0"))
+        .output()
+        .unwrap();
+    assert!(!k.status.success());
+    assert!(String::from_utf8_lossy(&k.stderr).contains("exceeds the generalist's horizon"));
+    assert_eq!(before, std::fs::read_to_string(run.join("seed0").join("report.json")).unwrap());
+
     // The demo's path: pack this seed's stack with its manifest, deploy it elsewhere, retrain routing, evaluate.
     let stack = dir.path().join("stack");
     let packed =

@@ -149,6 +149,24 @@ pub fn evaluate_method_on(args: &Args, remote: &RemoteArgs) -> anyhow::Result<Me
         Ok(m) => m,
         Err(e) => usage_bail!("--method: {e}"),
     };
+    // Refuse nonsense before touching any file: a 0/0 entry or a wrapped seed would replace a good result.
+    if args.episodes == 0 || args.episodes > 100_000 {
+        usage_bail!("--episodes {}: must be in 1..=100000", args.episodes);
+    }
+    if args.episode_seed.checked_add(args.episodes as u64).is_none() {
+        usage_bail!("--episode-seed {}: the last episode's seed would overflow u64", args.episode_seed);
+    }
+    if remote.env.is_none()
+        && let Some(r) = read_report(&args.run.join("report.json")).ok().flatten()
+        && r.task != args.task
+    {
+        usage_bail!(
+            "--task {}: {} holds results of {}; evaluate that task, or use another run directory",
+            args.task,
+            args.run.join("report.json").display(),
+            r.task
+        );
+    }
     let sim = routerlt_sim::SimConfig { image_size: args.image_size, ..Default::default() };
     let make_embedded = || match routerlt_sim::make_env(&args.task, &sim) {
         Ok(e) => Ok(e),
@@ -312,6 +330,36 @@ mod tests {
             *out = ActionChunk::repeat(&[0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0], 10);
             Ok(())
         }
+    }
+
+    #[test]
+    fn nonsense_evaluations_are_refused_before_any_file_is_touched() {
+        let run = tempfile::tempdir().unwrap();
+        let base = Args {
+            run: run.path().to_path_buf(),
+            method: "vla@10".into(),
+            task: "pick-place".into(),
+            episodes: 0,
+            episode_seed: 1_000_000_000_000,
+            seed: 0,
+            protocol: None,
+            entry_state: None,
+            entry_offsets: None,
+            image_size: 16,
+            workers: 1,
+        };
+        let usage = |a: &Args| {
+            let e = evaluate_method(a).unwrap_err();
+            assert!(e.downcast_ref::<crate::cmd::UsageError>().is_some(), "{e}");
+            e.to_string()
+        };
+        assert!(usage(&base).contains("--episodes 0"));
+        assert!(usage(&Args { episodes: 2, episode_seed: u64::MAX, ..base.clone() }).contains("overflow"));
+        // A pick-place run's report refuses a cable evaluation instead of mixing the two.
+        update_report(&run.path().join("report.json"), "pick-place", |_| {}).unwrap();
+        let e = usage(&Args { episodes: 2, task: "cable-insertion".into(), ..base.clone() });
+        assert!(e.contains("holds results of pick-place"), "{e}");
+        assert!(std::fs::read_dir(run.path()).unwrap().count() == 1, "nothing but the report we wrote");
     }
 
     #[test]

@@ -244,6 +244,9 @@ pub fn reproduce(args: &Args) -> anyhow::Result<Outcome> {
         usage_bail!("--profile {:?}: expected tiny, demo or default", args.profile)
     };
     if let Some(n) = args.episodes {
+        if n == 0 || n > 100_000 {
+            usage_bail!("--episodes {n}: must be in 1..=100000");
+        }
         prof.eval_episodes = n;
     }
     if let Some(g) = args.grad_shards {

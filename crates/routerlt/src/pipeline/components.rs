@@ -125,7 +125,13 @@ pub fn build(
         routerlt_learn::vla::EmbeddedGeneralist::load(&run.join("vla"), &encoder).with_context(|| {
             format!("loading the generalist from {} and {}", run.join("vla").display(), encoder.display())
         })?;
-    let d_z = routerlt_core::Generalist::spec(&generalist).latent_dim;
+    let gspec = routerlt_core::Generalist::spec(&generalist);
+    let d_z = gspec.latent_dim;
+    if let Method::Vla(k) = method
+        && k > gspec.horizon
+    {
+        anyhow::bail!("{method}: K = {k} exceeds the generalist's horizon H = {} (C_VLA ≤ H)", gspec.horizon);
+    }
     let phases = &spec.critical_phases;
     let m = phases.len().max(1);
     let oracle_eta = StabilizerParams { tau_enter: 0.5, tau_exit: 0.5, d_enter: 1, d_exit: 1, d_occ: 0 };
