@@ -381,14 +381,15 @@ impl PickPlace {
         }
     }
 
-    /// `info.state`: the target item's position (m) and yaw (rad), then the TCP position — what an analysis of
+    /// `info.state`: the target item's position (m) and yaw (rad), then the TCP position and yaw — what an analysis of
     /// *where* a policy missed needs (closest approach, lateral grasp error), never an input of a policy.
     fn target_state(&self) -> Vec<f64> {
         let s = self.scene.as_ref().expect("scene built by reset");
         let p = self.target_pose().expect("scene built by reset");
         let tcp = s.gripper.tcp(&s.world).translation;
         let t = p.translation;
-        [t.x, t.y, t.z, yaw_of(p.rotation), tcp.x, tcp.y, tcp.z].iter().map(|&v| f64::from(v)).collect()
+        let tcp_yaw = s.gripper.yaw(&s.world);
+        [t.x, t.y, t.z, yaw_of(p.rotation), tcp.x, tcp.y, tcp.z, tcp_yaw].iter().map(|&v| f64::from(v)).collect()
     }
 
     fn observation(&mut self) -> Observation {
@@ -499,20 +500,27 @@ impl PickPlace {
     }
 }
 
-/// Reset option (`ResetOptions::extra`) of the `pickup` entry state: `"dx,dy,dz"`, the TCP's offset from the
-/// target item's position in metres (what `info.state` reports at a rollout's phase entry: TCP − item). Each
-/// component must be finite and within 10 cm.
+/// Reset option (`ResetOptions::extra`) of the `pickup` entry state: `"dx,dy,dz[,dyaw]"`, the TCP's offset from
+/// the target item's position in metres and, optionally, its yaw relative to the item's in radians (what
+/// `info.state` reports at a rollout's phase entry: TCP − item). Offsets must be finite and within 10 cm, dyaw
+/// within π.
 pub const ENTRY_OFFSET: &str = "entry_offset";
 
-fn parse_entry_offset(text: &str) -> Result<Vector, EnvError> {
-    let bad =
-        || EnvError::BadOption(format!("{ENTRY_OFFSET} {text:?}: expected \"dx,dy,dz\" in metres, each |·| ≤ 0.1"));
+fn parse_entry_offset(text: &str) -> Result<(Vector, Option<f32>), EnvError> {
+    let bad = || {
+        EnvError::BadOption(format!(
+            "{ENTRY_OFFSET} {text:?}: expected \"dx,dy,dz[,dyaw]\" (metres, each |·| ≤ 0.1; radians, |dyaw| ≤ π)"
+        ))
+    };
     let v: Vec<f32> =
         text.split(',').map(|p| p.trim().parse::<f32>()).collect::<Result<_, _>>().map_err(|_| bad())?;
-    if v.len() != 3 || v.iter().any(|x| !x.is_finite() || x.abs() > 0.1) {
+    if !(3..=4).contains(&v.len())
+        || v[..3].iter().any(|x| !x.is_finite() || x.abs() > 0.1)
+        || v.get(3).is_some_and(|y| !y.is_finite() || y.abs() > std::f32::consts::PI)
+    {
         return Err(bad());
     }
-    Ok(Vector::new(v[0], v[1], v[2]))
+    Ok((Vector::new(v[0], v[1], v[2]), v.get(3).copied()))
 }
 
 /// TCP height for a grasp of `item` resting at `rest_z`: low on the item, keeping the tips off the table and the
@@ -545,12 +553,20 @@ impl Env for PickPlace {
                 };
                 self.run_expert_until_phase(1)?;
                 let target = self.target_pose().expect("built").translation;
+                let tcp = {
+                    let s = self.scene.as_ref().expect("built");
+                    s.gripper.tcp(&s.world)
+                };
+                let item_yaw = yaw_of(self.target_pose().expect("built").rotation);
                 let s = self.scene.as_mut().expect("built");
-                let tcp = s.gripper.tcp(&s.world);
                 let pose = match offset {
                     // An entry a generalist's rollout produced: the TCP where that rollout entered the phase,
-                    // relative to its target item, with the expert's grasp orientation.
-                    Some(d) => Pose::from_parts(target + d, tcp.rotation),
+                    // relative to its target item, turned to that rollout's yaw relative to the item (the expert's
+                    // top-down tilt is kept).
+                    Some((d, dyaw)) => {
+                        let turn = dyaw.map_or(0.0, |dy| item_yaw + dy - s.gripper.yaw(&s.world));
+                        Pose::from_parts(target + d, Rotation::from_rotation_z(turn) * tcp.rotation)
+                    }
                     // Standardized pickup entry: the expert's pre-grasp pose, perturbed so the specialist must
                     // align.
                     None => {

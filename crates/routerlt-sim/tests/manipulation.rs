@@ -364,3 +364,28 @@ fn cable_init_states_only_perturb_the_nominal_layout() {
     bad.extra.insert("layout".into(), "lab".into());
     assert!(matches!(e.reset(0, &bad), Err(EnvError::BadOption(m)) if m.contains("layout")));
 }
+
+#[test]
+fn a_recorded_pickup_entry_puts_the_tcp_at_its_offset_and_yaw_from_the_item() {
+    use routerlt_sim::pick_place::ENTRY_OFFSET;
+    let mut pp = make_env("pick-place", &no_render()).unwrap();
+    let mut opts =
+        ResetOptions { task: Some("butter".into()), entry_state: Some("pickup".into()), ..Default::default() };
+    opts.extra.insert(ENTRY_OFFSET.into(), "0.012,-0.008,0.03,0.2".into());
+    let (_, info) = pp.reset(3, &opts).unwrap();
+    let s = info.state.expect("pick-place reports the target and TCP poses");
+    assert_eq!(s.len(), 8);
+    assert!((s[4] - s[0] - 0.012).abs() < 1e-4 && (s[5] - s[1] + 0.008).abs() < 1e-4, "{s:?}");
+    assert!((s[6] - s[2] - 0.03).abs() < 1e-4, "{s:?}");
+    let dyaw =
+        (s[7] - s[3] + std::f64::consts::FRAC_PI_2).rem_euclid(std::f64::consts::PI) - std::f64::consts::FRAC_PI_2;
+    assert!((dyaw - 0.2).abs() < 1e-3, "yaw offset {dyaw}");
+    // Out-of-range or malformed offsets are a bad option naming the key.
+    for bad in ["0.5,0,0", "0,0", "a,b,c", "0,0,0,9"] {
+        opts.extra.insert(ENTRY_OFFSET.into(), bad.into());
+        match pp.reset(3, &opts) {
+            Err(EnvError::BadOption(m)) => assert!(m.contains(ENTRY_OFFSET), "{m}"),
+            other => panic!("{bad}: {other:?}"),
+        }
+    }
+}

@@ -448,7 +448,8 @@ pub(crate) fn isolated_pickup(
         episodes: prof.eval_episodes as u32,
         out: Some(entries.clone()),
     };
-    let key = stage_config(&ecfg)?;
+    // Version 2 records the yaw offset too (x, y, z, yaw).
+    let key = (stage_config(&ecfg)?, "offsets: x, y, z, yaw");
     st.run("entries-pickup", &key, |_| collect::entries(&ecfg))?;
     let recorded: crate::pipeline::entries::EntryStates = serde_json::from_str(
         &std::fs::read_to_string(&entries).with_context(|| format!("reading {}", entries.display()))?,

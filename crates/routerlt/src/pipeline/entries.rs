@@ -5,7 +5,7 @@
 //! generalist nearly always solves, so it measures nothing; the failures come from the states the generalist
 //! itself hands over. So the entries are measured: VLA@10 runs on training-entry reset seeds
 //! ([`ENTRY_SEED_BASE`] + i, disjoint from online, validation and held-out seeds), and at the first step of the
-//! phase the TCP's offset from its target item is recorded (`info.state`: item xyz, yaw, TCP xyz). Held-out
+//! phase the TCP's offset from its target item is recorded (`info.state`: item xyz, yaw, TCP xyz, yaw). Held-out
 //! isolated episode j then starts at offset j (mod the count) from its own item, the same list for every
 //! controller (`routerlt eval --entry-state pickup --entry-offsets FILE`).
 
@@ -33,8 +33,10 @@ pub struct EntryStates {
     pub first_seed: u64,
     /// Episodes run.
     pub episodes: u32,
-    /// TCP − target item at the first step of the phase, metres, one per episode that entered it.
-    pub offsets: Vec<[f32; 3]>,
+    /// TCP − target item at the first step of the phase: x, y, z in metres and the yaw difference in radians
+    /// (wrapped to (−π/2, π/2]: a parallel gripper grasps the same at yaw and yaw + π), one per episode that
+    /// entered it.
+    pub offsets: Vec<[f32; 4]>,
 }
 
 impl EntryStates {
@@ -45,8 +47,10 @@ impl EntryStates {
         if e.offsets.is_empty() {
             anyhow::bail!("{}: no entry offsets (the source never entered {})", path.display(), e.phase);
         }
-        if let Some(o) = e.offsets.iter().find(|o| o.iter().any(|v| !v.is_finite() || v.abs() > 0.1)) {
-            anyhow::bail!("{}: offset {o:?} is not finite or exceeds 10 cm", path.display());
+        if let Some(o) = e.offsets.iter().find(|o| {
+            o[..3].iter().any(|v| !v.is_finite() || v.abs() > 0.1) || !o[3].is_finite() || o[3].abs() > 1.6
+        }) {
+            anyhow::bail!("{}: offset {o:?} is not finite, exceeds 10 cm or π/2", path.display());
         }
         Ok(e)
     }
@@ -55,7 +59,8 @@ impl EntryStates {
     pub fn apply(&self, j: usize, base: &mut ResetOptions) {
         let o = self.offsets[j % self.offsets.len()];
         base.entry_state = Some(self.phase.clone());
-        base.extra.insert(routerlt_sim::pick_place::ENTRY_OFFSET.into(), format!("{},{},{}", o[0], o[1], o[2]));
+        base.extra
+            .insert(routerlt_sim::pick_place::ENTRY_OFFSET.into(), format!("{},{},{},{}", o[0], o[1], o[2], o[3]));
     }
 }
 
@@ -87,9 +92,11 @@ pub fn collect(run: &Path, task: &str, phase: &str, episodes: u32) -> anyhow::Re
         run_episode(env.as_mut(), &mut rt, &mut ctl, ENTRY_SEED_BASE + u64::from(i), &opts, &mut |ctx| {
             if ctx.info.privileged_phase == Some(k)
                 && let Some(s) = &ctx.info.state
-                && s.len() >= 7
+                && s.len() >= 8
             {
-                entry = Some([(s[4] - s[0]) as f32, (s[5] - s[1]) as f32, (s[6] - s[2]) as f32]);
+                let half = std::f64::consts::FRAC_PI_2;
+                let dyaw = (s[7] - s[3] + half).rem_euclid(std::f64::consts::PI) - half;
+                entry = Some([(s[4] - s[0]) as f32, (s[5] - s[1]) as f32, (s[6] - s[2]) as f32, dyaw as f32]);
                 return false;
             }
             true
@@ -118,12 +125,12 @@ mod tests {
             phase: "pickup".into(),
             first_seed: ENTRY_SEED_BASE,
             episodes: 3,
-            offsets: vec![[0.01, 0.0, 0.02], [-0.02, 0.005, 0.03]],
+            offsets: vec![[0.01, 0.0, 0.02, 0.1], [-0.02, 0.005, 0.03, -0.2]],
         };
         let mut o = ResetOptions::default();
         e.apply(3, &mut o);
         assert_eq!(o.entry_state.as_deref(), Some("pickup"));
-        assert_eq!(o.extra[routerlt_sim::pick_place::ENTRY_OFFSET], "-0.02,0.005,0.03");
+        assert_eq!(o.extra[routerlt_sim::pick_place::ENTRY_OFFSET], "-0.02,0.005,0.03,-0.2");
         let dir = tempfile::tempdir().unwrap();
         let p = dir.path().join("entries-pickup.json");
         std::fs::write(&p, serde_json::to_string(&e).unwrap()).unwrap();
