@@ -107,7 +107,7 @@ fn pack(from: &Path, to: &Path, seed: u64) -> anyhow::Result<()> {
         parts.insert(part.to_string(), Part { stage_key, config: marker["config"].clone(), sha256 });
     }
     let m = Manifest {
-        command: "routerlt reproduce --task pick-place --profile default --seeds 1 --only-seed 0".into(),
+        command: format!("routerlt reproduce --task pick-place --profile default --only-seed {seed}"),
         seed,
         parts,
     };
