@@ -280,17 +280,18 @@ fn entry_states_start_in_their_phase() {
 }
 
 #[test]
-fn pick_place_state_is_the_target_pose_then_the_tcp() {
+fn pick_place_state_is_the_target_pose_then_the_tcp_pose() {
     let mut e = PickPlace::new(&no_render());
     let (obs, info) = e.reset(3, &ResetOptions::default()).unwrap();
     let check = |state: &Option<Vec<f64>>, e: &PickPlace, tcp: &[f32]| {
         let x = state.as_ref().expect("pick-place exposes its state");
         let p = e.target_pose().unwrap().translation;
-        assert_eq!(x.len(), 7);
+        assert_eq!(x.len(), 8, "item xyz, item yaw, TCP xyz, TCP yaw");
         assert_eq!(&x[..3], &[f64::from(p.x), f64::from(p.y), f64::from(p.z)]);
-        for (a, b) in x[4..].iter().zip(tcp) {
+        for (a, b) in x[4..7].iter().zip(tcp) {
             assert!((a - f64::from(*b)).abs() < 1e-6, "TCP {a} vs proprio {b}");
         }
+        assert!(x[7].is_finite() && x[7].abs() <= std::f64::consts::PI + 1e-6, "TCP yaw {}", x[7]);
     };
     check(&info.state, &e, &obs.proprio[..3]);
     let a = e.expert_action();
