@@ -12,6 +12,8 @@
 //!    actor's deterministic mean runs `eval_episodes` episodes from fixed training-validation reset seeds
 //!    ([`VALIDATION_SEED_BASE`] + j, disjoint from the online seeds and from evaluation's held-out seeds from
 //!    10¹²). The deployed actor is the best of those points (ties: the later one); `selection.json` says which.
+//!    The λ schedules read `online episodes done / episodes` before each episode, so the last episode runs at
+//!    (E − 1)/E (the default ramps end at 0.8).
 //!
 //! Episodes run through core's [`Runtime`] with the caller's selector (privileged for a phase specialist,
 //! constant for the full-trajectory ablation), so training and evaluation share Algorithm 1. Everything is
@@ -167,6 +169,20 @@ fn io(path: &Path) -> impl FnOnce(std::io::Error) -> TrainError + '_ {
     move |source| TrainError::Io { path: path.to_path_buf(), source }
 }
 
+/// f64 fields that are NaN when undefined (no update, no transition): JSON has no NaN, so they are written as
+/// `null` and read back as NaN — a resumed run must read the curve its checkpoint wrote.
+mod nan_as_null {
+    use serde::{Deserialize, Deserializer, Serializer};
+
+    pub fn serialize<S: Serializer>(v: &f64, s: S) -> Result<S::Ok, S::Error> {
+        if v.is_finite() { s.serialize_some(v) } else { s.serialize_none() }
+    }
+
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
+        Ok(Option::<f64>::deserialize(d)?.unwrap_or(f64::NAN))
+    }
+}
+
 /// One online episode of the learning curve, with the diagnostics of the updates made during it.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct CurveRow {
@@ -183,18 +199,25 @@ pub struct CurveRow {
     /// Critic updates done so far (offline fit included).
     pub updates: u64,
     /// Critic updates during this episode per transition it stored (NaN without transitions).
+    #[serde(with = "nan_as_null")]
     pub realized_utd: f64,
     /// Mean critic loss of this episode's updates.
+    #[serde(with = "nan_as_null")]
     pub critic_loss: f64,
     /// Mean Q_1(s, a) on this episode's batches.
+    #[serde(with = "nan_as_null")]
     pub q_mean: f64,
     /// Mean Q_1(s, â) of the actor's chunks.
+    #[serde(with = "nan_as_null")]
     pub actor_q: f64,
     /// Mean ‖μ − ã‖² / (C·d_a) of the actor's chunks against the true reference.
+    #[serde(with = "nan_as_null")]
     pub actor_deviation: f64,
     /// Mean L_Δ(â).
+    #[serde(with = "nan_as_null")]
     pub actor_smoothness: f64,
     /// Mean actor loss.
+    #[serde(with = "nan_as_null")]
     pub actor_loss: f64,
     /// λ_Q of the episode's last actor update.
     pub lambda_q: f32,
@@ -429,6 +452,11 @@ pub fn train(
     };
     let mut rng = progress.rng.restore();
     let started = std::time::Instant::now();
+    if !resume {
+        // The first checkpoint: a kill before the first warm-up episode ends can be resumed too.
+        progress.rng = RngState::of(&rng);
+        save_checkpoint(&dirs.train, &learner, &offline, &online, &progress)?;
+    }
     let wall0 = progress.wall_s;
     let total = u64::from(cfg.warmup_episodes + cfg.episodes);
     let mut sink: Vec<Transition> = Vec::new();
@@ -470,6 +498,8 @@ pub fn train(
             offline.push(t)?;
         }
         progress.warmup_done += 1;
+        // A kill during warm-up resumes at the next warm-up episode (the buffers are small then).
+        save(&learner, &offline, &online, &mut progress, &rng)?;
         observer.episode(
             "warm-up",
             u64::from(progress.warmup_done),
@@ -817,4 +847,37 @@ pub fn read_curve_column(train_dir: &Path, column: &str) -> Option<Vec<Option<f6
     let mut lines = text.lines();
     let idx = lines.next()?.split(',').position(|h| h == column)?;
     Some(lines.map(|l| l.split(',').nth(idx).and_then(|v| v.parse::<f64>().ok())).collect())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn undefined_curve_values_survive_a_checkpoint_round_trip() {
+        let row = CurveRow {
+            episode: 3,
+            success: false,
+            steps: 300,
+            owned_steps: 0,
+            transitions: 0,
+            updates: 10,
+            realized_utd: f64::NAN,
+            critic_loss: f64::NAN,
+            q_mean: 0.5,
+            actor_q: f64::NAN,
+            actor_deviation: f64::NAN,
+            actor_smoothness: f64::NAN,
+            actor_loss: f64::NAN,
+            lambda_q: 0.05,
+            lambda_ref: 7.0,
+            val_success: None,
+        };
+        let text = serde_json::to_string(&row).unwrap();
+        assert!(text.contains("\"realized_utd\":null"), "{text}");
+        let back: CurveRow = serde_json::from_str(&text).unwrap();
+        assert!(back.realized_utd.is_nan() && back.actor_loss.is_nan());
+        assert_eq!(back.q_mean, 0.5);
+        assert_eq!(curve_csv(&[back]).lines().nth(1).unwrap().split(',').nth(6), Some(""));
+    }
 }

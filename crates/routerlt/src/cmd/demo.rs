@@ -58,6 +58,9 @@ const PARTS: [&str; 3] = ["vla", "encoder", "specialist-pickup"];
 /// The files of a part that deployment reads (or that say how it was chosen).
 const FILES: [&str; 5] = ["config.json", "model.safetensors", "tokenizer.json", "selection.json", "metrics.json"];
 
+/// The files every part must have.
+const REQUIRED: [&str; 2] = ["config.json", "model.safetensors"];
+
 /// `MANIFEST.json` of a shipped stack.
 #[derive(Clone, Debug, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -99,7 +102,13 @@ fn pack(from: &Path, to: &Path, seed: u64) -> anyhow::Result<()> {
         std::fs::create_dir_all(&dst)?;
         let mut sha256 = BTreeMap::new();
         for f in FILES {
-            let Ok(bytes) = std::fs::read(src.join(f)) else { continue };
+            let path = src.join(f);
+            let bytes = match std::fs::read(&path) {
+                Ok(b) => b,
+                // Only the optional files may be absent; anything else (a read error) is an error.
+                Err(e) if e.kind() == std::io::ErrorKind::NotFound && !REQUIRED.contains(&f) => continue,
+                Err(e) => return Err(e).with_context(|| format!("reading {}", path.display())),
+            };
             sha256.insert(f.to_string(), sha256_hex(&bytes));
             routerlt_data::atomic::write_atomic(dst.join(f), &bytes)?;
         }
@@ -374,12 +383,14 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     }
     if let Some(from) = &args.pack {
         let to = args.stack.clone().unwrap_or_else(shipped_stack);
-        let seed = from
+        let Some(seed) = from
             .file_name()
             .and_then(|n| n.to_str())
             .and_then(|n| n.strip_prefix("seed"))
             .and_then(|n| n.parse().ok())
-            .unwrap_or(0);
+        else {
+            crate::usage_bail!("--pack {}: expected a reproduction's seed folder (…/seed<S>)", from.display());
+        };
         return pack(from, &to, seed);
     }
     if !args.quick_train {
