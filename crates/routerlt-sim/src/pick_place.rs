@@ -501,8 +501,9 @@ impl PickPlace {
 }
 
 /// Reset option (`ResetOptions::extra`) of the `pickup` entry state: `"dx,dy,dz[,dyaw]"`, the TCP's offset from
-/// the target item's position in metres and, optionally, its yaw relative to the item's in radians (what
-/// `info.state` reports at a rollout's phase entry: TCP − item). Offsets must be finite and within 10 cm, dyaw
+/// the target item's position in the item's frame (x, y along its axes, z up) in metres and, optionally, its yaw
+/// relative to the item's in radians (what `info.state` gives at a rollout's phase entry: TCP − item, rotated by
+/// −item yaw). Offsets must be finite and within 10 cm, dyaw
 /// within π.
 pub const ENTRY_OFFSET: &str = "entry_offset";
 
@@ -565,6 +566,8 @@ impl Env for PickPlace {
                     // top-down tilt is kept).
                     Some((d, dyaw)) => {
                         let turn = dyaw.map_or(0.0, |dy| item_yaw + dy - s.gripper.yaw(&s.world));
+                        // The offset is in the item's frame: rotate it by the item's yaw.
+                        let d = Rotation::from_rotation_z(item_yaw) * d;
                         Pose::from_parts(target + d, Rotation::from_rotation_z(turn) * tcp.rotation)
                     }
                     // Standardized pickup entry: the expert's pre-grasp pose, perturbed so the specialist must

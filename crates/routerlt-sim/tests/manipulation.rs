@@ -376,7 +376,11 @@ fn a_recorded_pickup_entry_puts_the_tcp_at_its_offset_and_yaw_from_the_item() {
     let (_, info) = pp.reset(3, &opts).unwrap();
     let s = info.state.expect("pick-place reports the target and TCP poses");
     assert_eq!(s.len(), 8);
-    assert!((s[4] - s[0] - 0.012).abs() < 1e-4 && (s[5] - s[1] + 0.008).abs() < 1e-4, "{s:?}");
+    // The offset is in the item's frame: rotate the world offset back by the item's yaw.
+    let (sin, cos) = s[3].sin_cos();
+    let (dx, dy) = (s[4] - s[0], s[5] - s[1]);
+    let (x, y) = (cos * dx + sin * dy, -sin * dx + cos * dy);
+    assert!((x - 0.012).abs() < 1e-4 && (y + 0.008).abs() < 1e-4, "{s:?}");
     assert!((s[6] - s[2] - 0.03).abs() < 1e-4, "{s:?}");
     let dyaw =
         (s[7] - s[3] + std::f64::consts::FRAC_PI_2).rem_euclid(std::f64::consts::PI) - std::f64::consts::FRAC_PI_2;

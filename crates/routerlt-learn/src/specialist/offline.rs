@@ -98,27 +98,35 @@ pub fn demo_transitions(
             s.extend_from_slice(&obs.proprio);
             Ok((s, prop.prefix(chunk_len).into_vec()))
         };
-        let success = meta.success.unwrap_or(true);
+        // A demonstration without a recorded outcome is not assumed to have succeeded.
+        let success = meta.success.unwrap_or(false);
+        let last = ep.len.saturating_sub(1);
+        let ended = ep.done.as_ref().and_then(|d| d.last().copied()).unwrap_or(false);
         let mut cached: Option<(usize, Features)> = None;
-        // Frame t's transition needs frame t+1, so the last frame only ends windows (truncation).
-        for t in 0..ep.len.saturating_sub(1) {
+        let mut prev_owned = false;
+        for t in 0..ep.len {
             let here_owned = owned(t);
-            if !here_owned && windower.open_windows() == 0 {
+            // The first frame after an owned one always reaches the windower, which closes its windows there
+            // (as online, where the step after ownership ends is pushed), whatever is still open.
+            if !here_owned && !prev_owned && windower.open_windows() == 0 {
                 continue;
             }
+            prev_owned = here_owned;
             let here = match cached.take() {
                 Some((ct, f)) if ct == t => f,
                 _ => feats(&obs_at(t)?)?,
             };
-            let next = feats(&obs_at(t + 1)?)?;
+            // The last frame's action ends the episode: its next state is never bootstrapped from when terminal,
+            // and a truncated window bootstraps from the last observation itself.
+            let next = if t < last { feats(&obs_at(t + 1)?)? } else { here.clone() };
             let (reward, terminated) = match window {
                 Window::Phase(k) => {
-                    let exit = here_owned && phases[t + 1] > i64::from(k);
+                    let exit = here_owned && t < last && phases[t + 1] > i64::from(k);
                     (f32::from(u8::from(exit)), exit)
                 }
                 Window::FullTrajectory => {
-                    let last = t + 2 == ep.len;
-                    (f32::from(u8::from(last && success)), last && success)
+                    let end = t == last;
+                    (f32::from(u8::from(end && success)), end && (success || ended))
                 }
             };
             windower.push(
@@ -131,7 +139,7 @@ pub fn demo_transitions(
                     controller: ControllerId::GENERALIST,
                     reward,
                     terminated,
-                    truncated: t + 2 == ep.len && !terminated,
+                    truncated: t == last && !terminated,
                     next_state: &next.0,
                     next_reference: &next.1,
                 },

@@ -45,6 +45,9 @@ pub struct EntriesArgs {
     /// Episodes run (those that never enter the phase add no entry).
     #[arg(long, default_value_t = 60)]
     pub episodes: u32,
+    /// Camera size of the embedded env (the evaluation's).
+    #[arg(long, default_value_t = 64)]
+    pub image_size: u32,
     /// Output file (default RUN/entries-<phase>.json).
     #[arg(long)]
     #[serde(skip)]
@@ -105,7 +108,7 @@ pub fn entries(a: &EntriesArgs) -> anyhow::Result<()> {
     if a.episodes == 0 || a.episodes > 100_000 {
         crate::usage_bail!("--episodes {}: must be in 1..=100000", a.episodes);
     }
-    let e = crate::pipeline::entries::collect(&a.run, &a.task, &a.phase, a.episodes)?;
+    let e = crate::pipeline::entries::collect(&a.run, &a.task, &a.phase, a.episodes, a.image_size)?;
     let path = a.out.clone().unwrap_or_else(|| a.run.join(format!("entries-{}.json", a.phase)));
     routerlt_data::atomic::write_atomic(&path, serde_json::to_string_pretty(&e)?.as_bytes())?;
     println!(

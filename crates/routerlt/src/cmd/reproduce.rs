@@ -446,10 +446,11 @@ pub(crate) fn isolated_pickup(
         task: task.into(),
         phase: "pickup".into(),
         episodes: prof.eval_episodes as u32,
+        image_size: prof.image_size,
         out: Some(entries.clone()),
     };
-    // Version 2 records the yaw offset too (x, y, z, yaw).
-    let key = (stage_config(&ecfg)?, "offsets: x, y, z, yaw");
+    // The entries' format: item-frame x, y, z and yaw, with the item of each.
+    let key = (stage_config(&ecfg)?, "offsets: item-frame x, y, z, yaw; items");
     st.run("entries-pickup", &key, |_| collect::entries(&ecfg))?;
     let recorded: crate::pipeline::entries::EntryStates = serde_json::from_str(
         &std::fs::read_to_string(&entries).with_context(|| format!("reading {}", entries.display()))?,

@@ -33,10 +33,12 @@ pub struct EntryStates {
     pub first_seed: u64,
     /// Episodes run.
     pub episodes: u32,
-    /// TCP − target item at the first step of the phase: x, y, z in metres and the yaw difference in radians
-    /// (wrapped to (−π/2, π/2]: a parallel gripper grasps the same at yaw and yaw + π), one per episode that
-    /// entered it.
+    /// TCP − target item at the first step of the phase, in the item's frame (x, y along the item's axes, z up,
+    /// metres) and the yaw difference in radians (wrapped to (−π/2, π/2]: a parallel gripper grasps the same at
+    /// yaw and yaw + π), one per episode that entered it.
     pub offsets: Vec<[f32; 4]>,
+    /// The target item of each offset (an offset measured on a tall item would put the TCP into a short one).
+    pub items: Vec<String>,
 }
 
 impl EntryStates {
@@ -44,6 +46,9 @@ impl EntryStates {
     pub fn read(path: &Path) -> anyhow::Result<Self> {
         let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
         let e: Self = serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
+        if e.items.len() != e.offsets.len() {
+            anyhow::bail!("{}: {} items for {} offsets", path.display(), e.items.len(), e.offsets.len());
+        }
         if e.offsets.is_empty() {
             anyhow::bail!("{}: no entry offsets (the source never entered {})", path.display(), e.phase);
         }
@@ -55,9 +60,17 @@ impl EntryStates {
         Ok(e)
     }
 
-    /// Reset options of isolated episode `j`: `base` with the entry state and offset `j mod n`.
+    /// Reset options of isolated episode `j`: `base` with the entry state and an offset recorded on `base`'s item
+    /// (the (j / 3)-th of them, cyclically, as held-out episodes cycle the three items; any item's when none was
+    /// recorded on it).
     pub fn apply(&self, j: usize, base: &mut ResetOptions) {
-        let o = self.offsets[j % self.offsets.len()];
+        let same: Vec<usize> =
+            (0..self.offsets.len()).filter(|&i| base.task.as_ref() == Some(&self.items[i])).collect();
+        let o = if same.is_empty() {
+            self.offsets[j % self.offsets.len()]
+        } else {
+            self.offsets[same[(j / PICK_PLACE_EVAL_ITEMS.len()) % same.len()]]
+        };
         base.entry_state = Some(self.phase.clone());
         base.extra
             .insert(routerlt_sim::pick_place::ENTRY_OFFSET.into(), format!("{},{},{},{}", o[0], o[1], o[2], o[3]));
@@ -65,11 +78,11 @@ impl EntryStates {
 }
 
 /// Run VLA@10 of `run` on `episodes` entry seeds of `task` and record where it enters `phase`.
-pub fn collect(run: &Path, task: &str, phase: &str, episodes: u32) -> anyhow::Result<EntryStates> {
+pub fn collect(run: &Path, task: &str, phase: &str, episodes: u32, image_size: u32) -> anyhow::Result<EntryStates> {
     if task != "pick-place" {
         anyhow::bail!("recorded entry offsets are implemented for pick-place, not {task}");
     }
-    let mut env = routerlt_sim::make_env(task, &routerlt_sim::SimConfig::default())?;
+    let mut env = routerlt_sim::make_env(task, &routerlt_sim::SimConfig { image_size, ..Default::default() })?;
     let spec = env.spec().clone();
     let k = spec.phase_index(phase).with_context(|| format!("{task} has no phase {phase:?}"))?;
     let proto = Protocol::for_task(task, spec.control_hz);
@@ -77,6 +90,7 @@ pub fn collect(run: &Path, task: &str, phase: &str, episodes: u32) -> anyhow::Re
     let (mut comps, cfg) = build(method, run, task, &spec, &proto)?;
     let mut rt = Runtime::new(cfg)?;
     let mut offsets = Vec::new();
+    let mut items = Vec::new();
     for i in 0..episodes {
         let opts = ResetOptions {
             task: Some(PICK_PLACE_EVAL_ITEMS[i as usize % PICK_PLACE_EVAL_ITEMS.len()].to_string()),
@@ -96,12 +110,19 @@ pub fn collect(run: &Path, task: &str, phase: &str, episodes: u32) -> anyhow::Re
             {
                 let half = std::f64::consts::FRAC_PI_2;
                 let dyaw = (s[7] - s[3] + half).rem_euclid(std::f64::consts::PI) - half;
-                entry = Some([(s[4] - s[0]) as f32, (s[5] - s[1]) as f32, (s[6] - s[2]) as f32, dyaw as f32]);
+                // Into the item's frame: rotate the world offset by −item yaw.
+                let (dx, dy) = (s[4] - s[0], s[5] - s[1]);
+                let (sin, cos) = s[3].sin_cos();
+                let (x, y) = (cos * dx + sin * dy, -sin * dx + cos * dy);
+                entry = Some([x as f32, y as f32, (s[6] - s[2]) as f32, dyaw as f32]);
                 return false;
             }
             true
         })?;
-        offsets.extend(entry);
+        if let Some(e) = entry {
+            offsets.push(e);
+            items.push(opts.task.clone().unwrap_or_default());
+        }
     }
     Ok(EntryStates {
         source: method.to_string(),
@@ -110,6 +131,7 @@ pub fn collect(run: &Path, task: &str, phase: &str, episodes: u32) -> anyhow::Re
         first_seed: ENTRY_SEED_BASE,
         episodes,
         offsets,
+        items,
     })
 }
 
@@ -125,12 +147,22 @@ mod tests {
             phase: "pickup".into(),
             first_seed: ENTRY_SEED_BASE,
             episodes: 3,
-            offsets: vec![[0.01, 0.0, 0.02, 0.1], [-0.02, 0.005, 0.03, -0.2]],
+            offsets: vec![[0.01, 0.0, 0.02, 0.1], [-0.02, 0.005, 0.03, -0.2], [0.0, 0.01, 0.04, 0.0]],
+            items: vec!["butter".into(), "tomato sauce".into(), "butter".into()],
         };
-        let mut o = ResetOptions::default();
-        e.apply(3, &mut o);
-        assert_eq!(o.entry_state.as_deref(), Some("pickup"));
-        assert_eq!(o.extra[routerlt_sim::pick_place::ENTRY_OFFSET], "-0.02,0.005,0.03,-0.2");
+        let key = routerlt_sim::pick_place::ENTRY_OFFSET;
+        // Episodes take offsets recorded on their own item: butter's are 0 and 2.
+        let butter = |j| {
+            let mut o = ResetOptions { task: Some("butter".into()), ..ResetOptions::default() };
+            e.apply(j, &mut o);
+            assert_eq!(o.entry_state.as_deref(), Some("pickup"));
+            o.extra[key].clone()
+        };
+        assert_eq!(butter(1), "0.01,0,0.02,0.1");
+        assert_eq!(butter(4), "0,0.01,0.04,0");
+        let mut o = ResetOptions { task: Some("tomato sauce".into()), ..ResetOptions::default() };
+        e.apply(0, &mut o);
+        assert_eq!(o.extra[key], "-0.02,0.005,0.03,-0.2");
         let dir = tempfile::tempdir().unwrap();
         let p = dir.path().join("entries-pickup.json");
         std::fs::write(&p, serde_json::to_string(&e).unwrap()).unwrap();
