@@ -14,9 +14,9 @@
 //! the critic's ranking of nearby actions from it, and online data dominates the batches later (see the trainer's
 //! `offline_fraction`).
 
-use super::online::OnlineError;
+use super::online::{OnlineError, features};
 use crate::replay::{ChunkWindower, Source, StepRecord, Transition, WindowConfig};
-use routerlt_core::{ActionChunk, ControllerId, Encoding, Generalist, Image, Observation};
+use routerlt_core::{ControllerId, Generalist, Image, Observation};
 use routerlt_data::lerobot::LeRobotDataset;
 
 /// s_t = (z_t, q_t) and ã_t of one frame.
@@ -84,20 +84,8 @@ pub fn demo_transitions(
             let instruction = ds.tasks().get(task as usize).cloned().unwrap_or_default();
             Ok(Observation { t: t as u64, images, proprio: ep.state[t * d_s..(t + 1) * d_s].to_vec(), instruction })
         };
-        let mut feats = |obs: &Observation| -> Result<Features, OnlineError> {
-            let mut enc = Encoding::default();
-            generalist.encode(obs, &mut enc).map_err(|e| err(&format!("generalist encode at t={}: {e}", obs.t)))?;
-            let mut prop = ActionChunk::empty(d_a);
-            generalist
-                .propose(obs, &enc, &mut prop)
-                .map_err(|e| err(&format!("generalist propose at t={}: {e}", obs.t)))?;
-            if prop.len() < chunk_len {
-                return Err(err(&format!("the generalist's proposal has {} rows, C = {chunk_len}", prop.len())));
-            }
-            let mut s = enc.z;
-            s.extend_from_slice(&obs.proprio);
-            Ok((s, prop.prefix(chunk_len).into_vec()))
-        };
+        // The same features as online: one prefix pass of the frozen generalist per frame.
+        let mut feats = |obs: &Observation| features(generalist, obs, chunk_len);
         // A demonstration without a recorded outcome is not assumed to have succeeded.
         let success = meta.success.unwrap_or(false);
         let last = ep.len.saturating_sub(1);

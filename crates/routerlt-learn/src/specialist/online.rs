@@ -181,7 +181,7 @@ impl Specialist for Acting<'_> {
 }
 
 /// s = (z, q) and ã = ã^VLA_{1:C} of `obs` from one prefix pass of the generalist.
-fn features(
+pub(super) fn features(
     generalist: &mut dyn Generalist,
     obs: &Observation,
     c: usize,
@@ -224,7 +224,7 @@ impl UpdatePlan {
 /// Where an episode's transitions go.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Store {
-    /// Into the online buffer (and `sink`), tagged online: online fine-tuning.
+    /// Into the online buffer, tagged online: online fine-tuning.
     Online,
     /// Only into `sink`, tagged offline: warm-up data for the offline buffer.
     Offline,
@@ -254,8 +254,8 @@ pub struct EpisodeParts<'a> {
     pub credit: &'a mut f64,
 }
 
-/// Run one episode of π_k's task through the runtime. Transitions go to `sink` (and, under [`Store::Online`],
-/// the online buffer); with `plan.utd > 0` the learner is updated from `offline` + `online` as transitions
+/// Run one episode of π_k's task through the runtime. Transitions go to `sink` (under [`Store::Online`], to the
+/// online buffer instead); with `plan.utd > 0` the learner is updated from `offline` + `online` as transitions
 /// are stored.
 #[allow(clippy::too_many_arguments)]
 pub fn run_phase_episode(
@@ -355,10 +355,12 @@ pub fn run_phase_episode(
             out.transitions += produced.len();
             let stored = produced.len();
             for tr in produced.drain(..) {
+                // Online transitions go to the buffer only (no copy into `sink`, which nobody reads then).
                 if store == Store::Online {
-                    online.push(tr.clone()).map_err(|e| OnlineError(e.to_string()))?;
+                    online.push(tr).map_err(|e| OnlineError(e.to_string()))?;
+                } else {
+                    sink.push(tr);
                 }
-                sink.push(tr);
             }
             if store == Store::Online && plan.utd > 0.0 && stored > 0 {
                 if offline.len() + online.len() < plan.min_buffer.max(1) {

@@ -571,7 +571,6 @@ pub fn train(
             Store::Online,
             &mut sink,
         )?;
-        sink.clear();
         progress.updates += out.updates;
         progress.online_updates += out.updates;
         progress.online_transitions += out.transitions as u64;
