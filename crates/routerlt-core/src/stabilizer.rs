@@ -9,8 +9,10 @@ use crate::ControllerId;
 use serde::{Deserialize, Serialize};
 use std::fmt;
 
-/// η = (τ_enter, τ_exit, d_enter, d_exit, d_occ).
+/// η = (τ_enter, τ_exit, d_enter, d_exit, d_occ). Reading η refuses unknown fields (an extra `"d_occupancy": 3`
+/// next to the five would otherwise be ignored silently); every writer serializes exactly these five.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct StabilizerParams {
     /// τ_enter: a decision confirms entry when p_k ≥ τ_enter.
     pub tau_enter: f32,

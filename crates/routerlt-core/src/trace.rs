@@ -153,24 +153,41 @@ impl EpisodeTrace {
 
     /// Verify from the trace alone that no executed action came from a superseded plan or an inactive
     /// controller: within an episode plan ids only grow, a plan's actions execute consecutively from index 0
-    /// starting at its creation step, and the plan's controller is the step's owner (unless a flagged fallback).
+    /// starting at its creation step, every executed plan was issued at or after the step its controller last took
+    /// ownership, and the plan's controller is the step's owner (unless a flagged fallback).
+    ///
+    /// This reads nothing but the records, so it is independent of the runtime's own assertion (which aborts an
+    /// episode before a trace could show the violation): a trace edited, replayed or produced by another runtime
+    /// (the bridge's) is checked by the same rules.
     pub fn verify_provenance(&self) -> ProvenanceReport {
         let mut rep = ProvenanceReport::default();
         let mut prev: Option<&TraceRecord> = None;
+        // The step at which the current owner took control (the episode's first step for its first owner).
+        let mut owner_since = 0u64;
         for r in &self.records {
             let new_episode = prev.is_none_or(|p| p.episode != r.episode);
             if new_episode {
                 rep.episodes_checked += 1;
+                owner_since = r.t;
+            } else if prev.is_some_and(|p| p.controller != r.controller) {
+                owner_since = r.t;
             }
             rep.steps_checked += 1;
             let mut bad = |msg: String| rep.violations.push(format!("episode {} t {}: {msg}", r.episode, r.t));
             if r.plan_controller != r.controller && !r.fallback {
                 bad(format!("action of {} executed while {} owns control", r.plan_controller, r.controller));
             }
+            if r.plan_created_at < owner_since {
+                bad(format!(
+                    "stale action: plan {} was issued at t {} before {} took control at t {owner_since}",
+                    r.plan_id, r.plan_created_at, r.controller
+                ));
+            }
             let continues = !new_episode && prev.is_some_and(|p| p.plan_id == r.plan_id);
             if continues {
                 let p = prev.expect("checked");
-                if r.action_index != p.action_index + 1 || r.t != p.t + 1 {
+                // Checked: a damaged trace may hold u32::MAX / u64::MAX here.
+                if p.action_index.checked_add(1) != Some(r.action_index) || p.t.checked_add(1) != Some(r.t) {
                     bad(format!("plan {} resumed out of order", r.plan_id));
                 }
             } else {
@@ -187,5 +204,94 @@ impl EpisodeTrace {
             prev = Some(r);
         }
         rep
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// One executed step of `plan` (issued at `created` by `plan_ctrl`) while `owner` owns control.
+    fn step(t: u64, owner: u8, plan: u64, plan_ctrl: u8, created: u64) -> TraceRecord {
+        TraceRecord {
+            episode: 0,
+            t,
+            controller: ControllerId(owner),
+            phase: if owner == 0 { "PRE".into() } else { "ACTIVE".into() },
+            p: PosteriorRecord::Binary(0.0),
+            decision: true,
+            plan_id: plan,
+            plan_controller: ControllerId(plan_ctrl),
+            plan_created_at: created,
+            action_index: (t - created) as u32,
+            fallback: false,
+            action: vec![0.0; 2],
+            reward: 0.0,
+            done: false,
+            privileged_phase: None,
+            faults: Vec::new(),
+        }
+    }
+
+    /// VLA plan 0 at t 0..3, π_1 takes over at t 3 with plan 1, the VLA takes back at t 5 with plan 2.
+    fn clean() -> EpisodeTrace {
+        EpisodeTrace {
+            records: vec![
+                step(0, 0, 0, 0, 0),
+                step(1, 0, 0, 0, 0),
+                step(2, 0, 0, 0, 0),
+                step(3, 1, 1, 1, 3),
+                step(4, 1, 1, 1, 3),
+                step(5, 0, 2, 0, 5),
+                step(6, 0, 2, 0, 5),
+            ],
+        }
+    }
+
+    #[test]
+    fn a_clean_trace_has_no_violation_and_round_trips_through_json_lines() {
+        let tr = clean();
+        let rep = tr.verify_provenance();
+        assert_eq!((rep.episodes_checked, rep.steps_checked), (1, 7));
+        assert!(rep.violations.is_empty(), "{:?}", rep.violations);
+        let mut buf = Vec::new();
+        tr.write_jsonl(&mut buf).unwrap();
+        assert_eq!(EpisodeTrace::read_jsonl(&mut buf.as_slice()).unwrap(), tr);
+    }
+
+    #[test]
+    fn a_stale_action_and_an_inactive_controllers_action_are_both_reported() {
+        let mut tr = clean();
+        // t 3: π_1 owns control but the VLA's plan 0 goes on (its suffix was not dropped at the switch).
+        tr.records[3] = step(3, 1, 0, 0, 0);
+        // t 6: the VLA owns again and executes an action of a plan it issued before π_1 took control.
+        let mut stale = step(6, 0, 2, 0, 2);
+        stale.action_index = 1;
+        tr.records[6] = stale;
+        let v = tr.verify_provenance().violations;
+        assert!(v.iter().any(|m| m.starts_with("episode 0 t 3: action of") && m.contains("owns control")), "{v:?}");
+        assert!(v.iter().any(|m| m.starts_with("episode 0 t 6: stale action: plan 2")), "{v:?}");
+        // A flagged fallback of the owner is the runtime's documented exception, not a violation.
+        let mut fb = clean();
+        fb.records[4].plan_controller = ControllerId(0);
+        fb.records[4].fallback = true;
+        fb.records[4].plan_id = 2;
+        fb.records[4].plan_created_at = 4;
+        fb.records[4].action_index = 0;
+        fb.records[5].plan_id = 3;
+        fb.records[6].plan_id = 3;
+        assert!(fb.verify_provenance().violations.is_empty(), "{:?}", fb.verify_provenance().violations);
+    }
+
+    #[test]
+    fn out_of_order_and_reissued_plans_are_reported_and_bad_lines_are_named() {
+        let mut tr = clean();
+        tr.records[4].action_index = 3;
+        tr.records[5].plan_id = 0;
+        let v = tr.verify_provenance().violations;
+        assert!(v.iter().any(|m| m.contains("t 4: plan 1 resumed out of order")), "{v:?}");
+        assert!(v.iter().any(|m| m.contains("t 5: plan 0 executed after a newer plan")), "{v:?}");
+        let err = EpisodeTrace::read_jsonl(&mut "\n{\"episode\": 0}\n".as_bytes()).unwrap_err();
+        assert!(err.starts_with("line 2:"), "{err}");
     }
 }

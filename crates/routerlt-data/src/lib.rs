@@ -4,6 +4,7 @@
 //!   writes checkpoints, datasets or reports).
 //! * [`lerobot`]: a writer and reader for the LeRobotDataset v3.0 layout (parquet, PNG images).
 //! * [`loader`]: seeded, shuffled behaviour-cloning mini-batches with action chunks, decoded once.
+//! * [`out_dir`]: whether a command may write its output folder (never replacing what it did not create).
 //!
 //! Routing datasets live with the router (`routerlt-learn::router::dataset`) and replay-buffer snapshots with
 //! the specialist trainer; both use [`atomic`] for their files.
@@ -13,6 +14,8 @@ pub mod atomic;
 mod error;
 pub mod lerobot;
 pub mod loader;
+pub mod out_dir;
 
 pub use atomic::{AtomicDir, Existing, write_atomic, write_atomic_with, write_dir_atomic};
 pub use error::{DataError, Result};
+pub use out_dir::{Expected, OutDir, OutDirError, Shape, check_out_dir};

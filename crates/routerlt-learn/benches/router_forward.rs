@@ -1,4 +1,4 @@
-//! Batch-1 forward of the deploy-time phase selector f_φ (issue 7: ≤ 1 µs median at d_z = 64, W = 2).
+//! Batch-1 forward of the deploy-time phase selector f_φ (budget: ≤ 1 µs median at d_z = 64, W = 2).
 //!
 //! `cargo bench -p routerlt-learn --bench router_forward`
 

@@ -1,4 +1,4 @@
-//! Gradient updates per second of the specialist learner (issue 6): batch 256, 2×256 MLPs, twin LayerNorm
+//! Gradient updates per second of the specialist learner: batch 256, 2×256 MLPs, twin LayerNorm
 //! critics; one sample = one critic update (+ the actor update every 2nd call, as in training).
 //!
 //! `cargo bench -p routerlt-learn --bench specialist_update` (divan reports time per update; updates/s = 1/time).

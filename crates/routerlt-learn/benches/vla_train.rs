@@ -49,13 +49,13 @@ fn main() {
     divan::main();
 }
 
-/// The first keypoint stem: 32 hidden units, GELU (the demo profile's generalist).
+/// The 32-unit GELU keypoint stem: the demo profile's generalist, and any config without the stem fields.
 #[divan::bench(sample_count = 5)]
 fn bc_steps_stem_gelu32(bencher: divan::Bencher) {
     steps(bencher, 32, StemActivation::Gelu);
 }
 
-/// The default profile's stem since the seventh session: 16 hidden units, ReLU.
+/// The default profile's stem: 16 hidden units, ReLU.
 #[divan::bench(sample_count = 5)]
 fn bc_steps_stem_relu16(bencher: divan::Bencher) {
     steps(bencher, 16, StemActivation::Relu);

@@ -43,29 +43,35 @@ pub use standardize::Standardization;
 pub use train::{RouterTrainOptions, TrainedRouter, ValPrediction, train_router};
 pub use window::WindowSpec;
 
-use std::fmt;
-
 /// Everything that can go wrong while fitting, selecting, saving or loading a router. Messages name the file,
 /// field or episode that was wrong.
-#[derive(Debug)]
-pub struct RouterError(pub String);
-
-impl fmt::Display for RouterError {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str(&self.0)
-    }
+#[derive(Debug, thiserror::Error)]
+pub enum RouterError {
+    /// A split holds no decision of a class the selector must learn — e.g. the generalist never reached the
+    /// critical phase under privileged routing. The pipeline reports the learned-router rows as not evaluated
+    /// on this variant (matched by type, not by message).
+    #[error("{split} split has no decision labelled {label}: {consequence}")]
+    NoDecisionLabelled {
+        /// "training" or "validation".
+        split: &'static str,
+        /// The missing class ("π_1", "VLA", "with a specialist").
+        label: &'static str,
+        /// Why that stops the fit.
+        consequence: &'static str,
+    },
+    /// Any other bad input or failure, with the file/field it concerns in the message.
+    #[error("{0}")]
+    Invalid(String),
 }
-
-impl std::error::Error for RouterError {}
 
 impl From<std::io::Error> for RouterError {
     fn from(e: std::io::Error) -> Self {
-        Self(e.to_string())
+        Self::Invalid(e.to_string())
     }
 }
 
-/// `Err(RouterError(format!(…)))`.
+/// `Err(RouterError::Invalid(format!(…)))`.
 macro_rules! router_bail {
-    ($($arg:tt)*) => { return Err($crate::router::RouterError(format!($($arg)*))) };
+    ($($arg:tt)*) => { return Err($crate::router::RouterError::Invalid(format!($($arg)*))) };
 }
 pub(crate) use router_bail;

@@ -46,8 +46,8 @@ where
     Ok((total, acc.grads()))
 }
 
-/// One shard: the single pass (the serde default of the trainers' `grad_shards`, so configs written before the
-/// field existed still load).
+/// One shard: the single pass (the serde default of the trainers' `grad_shards`, so a config without the field
+/// loads as the single-pass training it describes).
 pub fn single() -> usize {
     1
 }

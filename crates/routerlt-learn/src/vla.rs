@@ -78,11 +78,11 @@ pub enum ActionHead {
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum StemActivation {
-    /// GELU, as the rest of the model (checkpoints from before the field existed).
+    /// GELU, as the rest of the model. The serde default: a config without the field describes a GELU stem.
     #[default]
     Gelu,
     /// ReLU, as the spatial-softmax layer of deep visuomotor policies: the stem runs on every pixel of every
-    /// camera, and GELU's erf there was the largest elementwise cost of a training step.
+    /// camera, and GELU's erf there is the largest elementwise cost of a training step.
     Relu,
 }
 
@@ -152,7 +152,7 @@ fn one_action_per_query() -> usize {
     1
 }
 
-/// The keypoint stem's width before it was configurable.
+/// Keypoint stem width of a config without `keypoint_hidden`: 32, the width such a config's weights have.
 fn legacy_keypoint_hidden() -> usize {
     32
 }
@@ -316,8 +316,9 @@ pub struct VlaModel {
     pub action_out: Linear,
 }
 
-/// Hidden width of the per-pixel keypoint stem of new models: 16 instead of the first 32 takes most of the
-/// stem's cost off a training step (BENCHMARKS.md, seventh session).
+/// Hidden width of the per-pixel keypoint stem of new models. With ReLU, 16 units train 1.41× the samples/s of
+/// the 32-unit GELU stem (`cargo bench -p routerlt-learn --bench vla_train`, BENCHMARKS.md "Generalist
+/// training"); 8 would be faster still, but the generalist's measured task success is for 16.
 pub const KEYPOINT_HIDDEN: usize = 16;
 
 /// Image-plane coordinates in [−1, 1] of every pixel in the patch order of [`PrefixInput::push`] (patch row, patch
@@ -452,8 +453,8 @@ impl VlaModel {
     ///
     /// The patch stem is a two-layer MLP whose hidden layer is FiLM-modulated by the instruction (RT-1's
     /// language-conditioned image tokenizer): "is this patch the named item" becomes a per-patch feature, so the
-    /// prefix transformer only has to find and read out *where* it is. Measured (BENCHMARKS.md, issue-5 table) it
-    /// is neutral on its own: first-action RMSE on x/y stayed ≈ 0.2 with and without it at 100 demonstrations.
+    /// prefix transformer only has to find and read out *where* it is. On its own it is neutral: first-action
+    /// RMSE on x/y is ≈ 0.2 with and without it at 100 demonstrations.
     pub fn prefix(&self, patches: Tensor<3>, lang: Tensor<3>, state: Tensor<2>) -> Tensor<3> {
         let words = self.lang_embed.forward(lang);
         let lang_mean = words.clone().mean_dim(1); // [B, 1, d]
@@ -476,8 +477,9 @@ impl VlaModel {
     /// MLP scores every pixel, a softmax over each camera's pixels turns each score map into an expected (x, y),
     /// and each point becomes one token. Patch tokens place an item to within a patch (a quarter of the view at
     /// S = 32); the expectation is sub-pixel, which is what reaching a 3 cm pre-grasp window from the agent view
-    /// needs. Alone it did not move held-out success on random layouts (1/60 either way, BENCHMARKS.md); it is kept
-    /// as the localization path the later task and data changes were measured with.
+    /// needs. Alone it does not move held-out success on random layouts (1/60 with and without it);
+    /// it stays because the generalist's measured success with per-task layouts and DART demonstrations includes
+    /// it, and removing it would need those numbers measured again.
     fn keypoint_tokens(&self, patches: Tensor<3>, lang_mean: &Tensor<3>) -> Tensor<3> {
         let [b, n_patch, pd] = patches.dims();
         let n_tok = self.kp_cam_emb.dims()[0];

@@ -1,4 +1,4 @@
-//! Stage-4 acceptance tests (issue 7 item 7): the phase selector learns a label that depends on two window
+//! Stage-4 acceptance tests: the phase selector learns a label that depends on two window
 //! positions, the stabilizer grid search respects its constraints, and multi-controller routing picks each
 //! specialist in its phase.
 

@@ -154,6 +154,7 @@ fn collect(episodes: usize) -> (routerlt_learn::router::RoutingMeta, Vec<routerl
         seed: 10,
         reset: ResetOptions::default(),
         tasks: Vec::new(),
+        entry: None,
     };
     let mut seen = Vec::new();
     let out =
@@ -169,7 +170,14 @@ fn routing_episodes_take_the_task_variants_in_turn() {
     let mut careful = Careful;
     let mut specs: Vec<&mut dyn Specialist> = vec![&mut careful];
     let tasks = vec!["butter".to_string(), "milk".to_string()];
-    let opts = CollectOptions { episodes: 3, val_fraction: 0.25, seed: 10, reset: ResetOptions::default(), tasks };
+    let opts = CollectOptions {
+        episodes: 3,
+        val_fraction: 0.25,
+        seed: 10,
+        reset: ResetOptions::default(),
+        tasks,
+        entry: None,
+    };
     collect_routing(&mut env, &runtime(), &mut g, &mut specs, &opts, &mut |_, _, _| {}).unwrap();
     let want: Vec<Option<String>> = ["butter", "milk", "butter"].iter().map(|t| Some(t.to_string())).collect();
     assert_eq!(env.resets, want);

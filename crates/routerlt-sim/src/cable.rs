@@ -2,8 +2,8 @@
 //! clearance, retract.
 //!
 //! Connector model: one rigid body — a 12 × 12 × 16 mm square plug under a 22 × 30 × 20 mm housing the gripper
-//! holds. No cable links: a chain of jointed capsules trailing from the housing added bodies and jitter without
-//! changing what the task tests (the seating), so it was left out. The port is a 13 × 13 mm square hole, 14 mm
+//! holds. No cable links: a chain of jointed capsules trailing from the housing would add bodies and jitter
+//! without changing what the task tests (the seating). The port is a 13 × 13 mm square hole, 14 mm
 //! deep, no chamfer: 0.5 mm clearance per side, and the square plug must also be within ≈ 4° of the port's yaw.
 //! The gripper opens to 27.5 mm around the 22 mm housing (2.75 mm per side). A plug more than 0.5 mm off the port
 //! axis lands on the rim and stays there.
@@ -47,9 +47,8 @@ pub const HANDOFF_SIGMA_YAW: f32 = 0.026;
 pub const PRE_INSERT_CLEARANCE: f32 = 0.012;
 const HOLD_GAP: u32 = 3;
 /// Nominal connector position (plug bottom centre, m). As in pick-place, the scene is one nominal layout whose
-/// init states perturb it. `layout=random` restores the first, wide draw (anywhere in 13 × 15 cm, yaw ±0.6 rad),
-/// on which a behaviour-cloned generalist reached the fixture in 11.7 % of held-out episodes (BENCHMARKS.md,
-/// eighth session).
+/// init states perturb it. `layout=random` gives the wide draw instead (anywhere in 13 × 15 cm, yaw ±0.6 rad),
+/// on which a behaviour-cloned generalist reaches the fixture in only 11.7 % of held-out episodes.
 pub const CONNECTOR_NOMINAL: [f32; 2] = [-0.085, -0.075];
 /// Nominal port centre (m).
 pub const PORT_NOMINAL: [f32; 2] = [0.10, 0.09];
@@ -62,10 +61,10 @@ pub const INIT_JITTER_YAW: f32 = crate::pick_place::INIT_JITTER_YAW;
 /// perturbs its basket.
 pub const INIT_JITTER_PORT: f32 = INIT_JITTER_POS / 2.0;
 
-/// The gripper of cable-insertion: 27.5 mm maximum opening. The first gripper opened to 25 mm, 1.5 mm per side of
-/// the housing: a behaviour-cloned generalist executing 10-step chunks then picked the connector in 35 and 58 % of
-/// held-out episodes on two training draws, and reached the fixture in 33 and 57 %, straddling the premise's 40 %;
-/// at 30 mm it reached the fixture in 83 % and pickup stopped being a bottleneck (BENCHMARKS.md, eighth session).
+/// The gripper of cable-insertion: 27.5 mm maximum opening. At 25 mm (1.5 mm per side of the housing) a
+/// behaviour-cloned generalist executing 10-step chunks picks the connector in 35 and 58 % of held-out episodes on
+/// two training draws and reaches the fixture in 33 and 57 %, straddling the premise's 40 %; at 30 mm it reaches
+/// the fixture in 83 % and pickup is no bottleneck.
 pub fn gripper_params() -> GripperParams {
     GripperParams {
         max_half_open: 0.01375,

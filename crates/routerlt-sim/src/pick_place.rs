@@ -249,10 +249,10 @@ impl PickPlace {
         let jitter =
             |rng: &mut ChaCha8Rng, r: f32| if random_layout || r <= 0.0 { 0.0 } else { rng.random_range(-r..r) };
         let mut w = World::new();
-        // A light grey table: the first, brown one ([0.62, 0.46, 0.3]) had nearly the hue of chocolate pudding and
-        // tomato sauce, whose flat-shaded boxes lack the printed labels that make LIBERO's objects stand out; a
-        // generalist then placed the pudding 1–3 cm off (5 of 20 picked, against 9 and 15 of 20 on grey at VLA@10
-        // and VLA@5; BENCHMARKS.md, seventh session).
+        // A light grey table: a brown one ([0.62, 0.46, 0.3]) is nearly the hue of chocolate pudding and tomato
+        // sauce, whose flat-shaded boxes lack the printed labels that make LIBERO's objects stand out, and a
+        // generalist trained on it places the pudding 1–3 cm off (5 of 20 picked, against 9 and 15 of 20 on grey at
+        // VLA@10 and VLA@5).
         w.fixed_box(Vector::new(0.0, 0.0, -0.02), Vector::new(0.45, 0.45, 0.02), 0.6, [0.74, 0.72, 0.68]);
         let basket = Vector::new(lay.random_range(-0.08..0.08) + jitter(&mut rng, INIT_JITTER_POS / 2.0), 0.2, 0.0);
         let wall_c = [0.55, 0.35, 0.65];
@@ -351,9 +351,9 @@ impl PickPlace {
         let tcp = s.gripper.tcp(&s.world).translation;
         let over_basket =
             (p.x - s.basket.x).abs() < BASKET_INNER + 0.04 && (p.y - s.basket.y).abs() < BASKET_INNER + 0.04;
-        // Inside the basket is the place phase, held or not: a held item lowered into the basket is no longer
-        // "picked" (it is < PICK_LIFT above its rest height), and the pickup test below used to claim it, so
-        // privileged routing handed the place phase's last steps to the pickup specialist.
+        // Inside the basket is the place phase, held or not: a held item lowered into the basket is not "picked"
+        // (it is < PICK_LIFT above its rest height), and the pickup test below would claim it, handing the place
+        // phase's last steps to the pickup specialist under privileged routing.
         let phase = if success || inside {
             3
         } else if picked {

@@ -1,8 +1,8 @@
-//! Regression: chocolate pudding's nominal yaw is ≈ π/2 from the gripper's start, half its symmetry period. The
-//! expert used to turn to the grasp yaw nearest the gripper's *current* yaw, so the ±0.3 rad init perturbation
-//! split its demonstrations between turns of about +1.5 and −1.3 rad; a behaviour-cloned policy averaged them
-//! and picked the pudding in 1–2 of 20 held-out episodes, against 19–20 of 20 for butter. Every demonstration
-//! of a task must turn the same way.
+//! Every demonstration of a task must turn the same way. Chocolate pudding's nominal yaw is ≈ π/2 from the
+//! gripper's start, half its symmetry period, so an expert turning to the grasp yaw nearest the gripper's
+//! *current* yaw would split its demonstrations, under the ±0.3 rad init perturbation, between turns of about +1.5
+//! and −1.3 rad. A behaviour-cloned policy averages the two: trained on such demonstrations it picks the pudding in
+//! 1–2 of 20 held-out episodes, against 19–20 of 20 for butter.
 
 use routerlt_core::ResetOptions;
 use routerlt_sim::pick_place::ITEMS;

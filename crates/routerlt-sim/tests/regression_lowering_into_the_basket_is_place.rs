@@ -1,8 +1,8 @@
-//! Regression: pick-place labelled a held item lowered into the basket as the *pickup* phase. Lowered, it is less
-//! than `PICK_LIFT` above its rest height, so it no longer counted as picked, and the "gripper near the item"
-//! test claimed it. Privileged routing then handed the place phase's last steps to the pickup specialist. The
-//! image-only specialist kept the item there until the time limit (35 of the seventh session's 52 image-only
-//! RouteRLT failures). Once an expert episode reaches the place phase, the phase must stay there.
+//! Once an expert episode reaches the place phase, the phase must stay there. A held item lowered into the basket
+//! is less than `PICK_LIFT` above its rest height, so it does not count as picked, and the "gripper near the item"
+//! pickup test would claim it: privileged routing would hand the place phase's last steps to the pickup
+//! specialist, and the image-only specialist holds the item there until the time limit (with that labelling, 35 of
+//! the 52 image-only RouteRLT failures of a pick-place reproduction).
 
 use routerlt_core::ResetOptions;
 use routerlt_sim::pick_place::PHASES;

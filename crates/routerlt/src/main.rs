@@ -38,6 +38,8 @@ enum Command {
     Eval(cmd::eval::CliArgs),
     /// Routing analysis from episode traces.
     Analyze(cmd::analyze::Args),
+    /// Provenance audit of episode traces: every executed action from the owner's current plan.
+    Audit(cmd::audit::Args),
     /// Run the paper's experiment end to end (all stages, every baseline, report).
     Reproduce(cmd::reproduce::Args),
     /// Benchmarks with known answers or throughput figures.
@@ -57,6 +59,7 @@ fn main() -> ExitCode {
         Command::Collect(c) => cmd::collect::run(c),
         Command::Eval(a) => cmd::eval::run_cli(a),
         Command::Analyze(a) => cmd::analyze::run(a),
+        Command::Audit(a) => cmd::audit::run(a),
         Command::Reproduce(a) => cmd::reproduce::run(a),
         Command::Bench(c) => cmd::bench::run(c),
     };

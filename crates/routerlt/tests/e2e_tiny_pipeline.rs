@@ -26,20 +26,20 @@ fn tiny_reproduction_report_is_consistent() {
     assert_eq!(report["task"], "pick-place");
     let methods = report["methods"].as_array().unwrap();
     let names: Vec<&str> = methods.iter().map(|m| m["method"].as_str().unwrap()).collect();
-    // A learned-router row may be reported as not evaluated (with its reason) when the tiny generalist never
-    // reaches the pickup phase, so the routing labels hold no positive decision; every other row must exist.
+    // The tiny profile starts every second routing episode at the pickup entry, so the labels hold π_1 decisions
+    // and both learned routers are fitted and evaluated: only an isolated pickup row may be skipped (when the
+    // tiny generalist enters pickup in none of the entry episodes), with its reason.
     let skipped: Vec<&str> = report["skipped"]
         .as_array()
         .map(|v| v.iter().map(|s| s["method"].as_str().unwrap()).collect())
         .unwrap_or_default();
     for s in report["skipped"].as_array().into_iter().flatten() {
-        // …and an isolated pickup row when the tiny generalist enters pickup in none of the entry episodes.
         let m = s["method"].as_str().unwrap();
-        assert!(
-            m.starts_with("routerlt") || m.ends_with("-entry-pickup"),
-            "only learned routers and isolated rows may be skipped: {s}"
-        );
+        assert!(m.ends_with("-entry-pickup"), "only isolated rows may be skipped: {s}");
         assert!(!s["reason"].as_str().unwrap().is_empty());
+    }
+    for want in ["routerlt", "routerlt-image-only"] {
+        assert!(names.contains(&want), "the learned router {want} was not evaluated: {names:?} / {skipped:?}");
     }
     for want in [
         "vla@5",
@@ -72,6 +72,8 @@ fn tiny_reproduction_report_is_consistent() {
     }
     let md = std::fs::read_to_string(run.join("report.md")).unwrap();
     assert!(md.contains("paper") && md.contains("Provenance audit"));
+    assert!(md.contains("## Stabilizer η") && md.contains("| 0 | routerlt |"), "η feasibility per seed:\n{md}");
+    assert!(md.contains("### Faults (clamped actions apart from real faults)"), "{md}");
     // Re-running skips every completed stage.
     let again = routerlt()
         .args(["reproduce", "--task", "pick-place", "--seeds", "1", "--profile", "tiny", "--run"])
@@ -199,7 +201,7 @@ fn train_vla_dagger_rounds_add_labelled_rollouts_and_steps() {
     let vla = dir.path().join("vla");
     let train = |extra: &[&str]| {
         routerlt()
-            .args(["train", "vla", "--profile", "tiny", "--steps", "3", "--data"])
+            .args(["train", "vla", "--profile", "tiny", "--steps", "3", "--force", "--data"])
             .arg(&demos)
             .arg("--out")
             .arg(&vla)

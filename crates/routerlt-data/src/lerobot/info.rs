@@ -66,6 +66,11 @@ impl Feature {
     pub fn numel(&self) -> usize {
         self.shape.iter().product()
     }
+
+    /// [`Self::numel`], or `None` when the shape's product overflows `usize` (a damaged info.json).
+    pub fn checked_numel(&self) -> Option<usize> {
+        self.shape.iter().try_fold(1usize, |a, &d| a.checked_mul(d))
+    }
 }
 
 /// Serialize a size in MB as an integer when whole (how LeRobot writes it) and as a float otherwise.
@@ -201,7 +206,9 @@ pub fn format_chunk_path(template: &str, chunk: u64, file: u64) -> String {
         };
         let field = &rest[open + 1..open + close];
         let (name, spec) = field.split_once(':').unwrap_or((field, ""));
-        let width: usize = spec.trim_start_matches('0').trim_end_matches('d').parse().unwrap_or(0);
+        // `format!` refuses widths above u16::MAX; a damaged template cannot ask for more than LeRobot's own
+        // paths could ever need.
+        let width: usize = spec.trim_start_matches('0').trim_end_matches('d').parse().unwrap_or(0).min(64);
         match name {
             "chunk_index" => out.push_str(&format!("{chunk:0width$}")),
             "file_index" => out.push_str(&format!("{file:0width$}")),

@@ -110,8 +110,13 @@ impl LeRobotDataset {
         let feature = |k: &str| {
             info.features.get(k).ok_or_else(|| DataError::invalid(&info_path, format!("no feature {k:?}")))
         };
-        let state_dim = feature(col::STATE)?.numel();
-        let action_dim = feature(col::ACTION)?.numel();
+        let dim = |k: &str| {
+            feature(k)?.checked_numel().ok_or_else(|| {
+                DataError::invalid(&info_path, format!("feature {k:?}: the shape's product overflows"))
+            })
+        };
+        let state_dim = dim(col::STATE)?;
+        let action_dim = dim(col::ACTION)?;
         let image_keys = info.image_keys();
         let image_shapes =
             image_keys.iter().map(|k| (info.features[k].shape[0], info.features[k].shape[1])).collect();

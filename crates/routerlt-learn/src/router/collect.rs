@@ -30,6 +30,23 @@ pub struct CollectOptions {
     pub reset: ResetOptions,
     /// Task variants taken in turn, episode by episode (empty: `reset.task` throughout).
     pub tasks: Vec<String>,
+    /// Every `entry_every`-th episode (i mod K = K − 1; 0: none) starts from the env's standardized entry state
+    /// of this phase (reset option `entry_state`) instead of a full reset. For a generalist that never reaches a
+    /// critical phase on its own (the tiny CI profile's), so both splits still hold decisions of its specialist.
+    pub entry: Option<(String, usize)>,
+}
+
+/// The reset options of routing episode `i`: the task variant in turn, and the entry state where `opts.entry`
+/// says so.
+fn episode_reset(opts: &CollectOptions, i: usize) -> ResetOptions {
+    let mut r = opts.reset.for_episode(&opts.tasks, i as u64);
+    if let Some((phase, every)) = &opts.entry
+        && *every > 0
+        && i % every == every - 1
+    {
+        r.entry_state = Some(phase.clone());
+    }
+    r
 }
 
 /// Which episodes are validation: the last ⌈N · fraction⌉ (at least 1, at most N − 1). Splitting by a contiguous
@@ -89,7 +106,7 @@ pub fn collect_routing_with(
     cfg.num_specialists = specialists.len();
     let d_z = generalist.spec().latent_dim;
     cfg.latent_dim = d_z;
-    let mut rt = Runtime::new(cfg.clone()).map_err(|e| RouterError(format!("runtime config: {}", e.0)))?;
+    let mut rt = Runtime::new(cfg.clone()).map_err(|e| RouterError::Invalid(format!("runtime config: {}", e.0)))?;
     if selector.num_controllers() != specialists.len() + 1 {
         router_bail!(
             "the routing selector has {} controllers, the bank {}",
@@ -103,13 +120,8 @@ pub fn collect_routing_with(
         let mut ctl =
             Controllers { generalist: &mut *generalist, specialists: &mut *specialists, selector: &mut *selector };
         let mut bad: Option<String> = None;
-        let summary = run_episode(
-            env,
-            &mut rt,
-            &mut ctl,
-            opts.seed + i as u64,
-            &opts.reset.for_episode(&opts.tasks, i as u64),
-            &mut |ctx| {
+        let summary =
+            run_episode(env, &mut rt, &mut ctl, opts.seed + i as u64, &episode_reset(opts, i), &mut |ctx| {
                 let t = ctx.output.t;
                 let fresh = ctx.encoding.t == t && ctx.encoding.z.len() == d_z;
                 if ctx.output.decision && !fresh && bad.is_none() {
@@ -125,11 +137,12 @@ pub fn collect_routing_with(
                     split,
                 });
                 true
-            },
-        )
-        .map_err(|e| RouterError(format!("routing episode {i} (seed {}): {e}", opts.seed + i as u64)))?;
+            })
+            .map_err(|e| {
+                RouterError::Invalid(format!("routing episode {i} (seed {}): {e}", opts.seed + i as u64))
+            })?;
         if let Some(b) = bad {
-            return Err(RouterError(b));
+            return Err(RouterError::Invalid(b));
         }
         on_episode(i, summary.steps, summary.stages.success);
     }
@@ -153,6 +166,25 @@ pub fn collect_routing_with(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn every_kth_routing_episode_starts_from_the_entry_state() {
+        let mut opts = CollectOptions {
+            episodes: 6,
+            val_fraction: 0.25,
+            seed: 0,
+            reset: ResetOptions::default(),
+            tasks: vec!["a".into(), "b".into()],
+            entry: None,
+        };
+        assert!((0..6).all(|i| episode_reset(&opts, i).entry_state.is_none()));
+        opts.entry = Some(("pickup".into(), 2));
+        let entries: Vec<bool> = (0..6).map(|i| episode_reset(&opts, i).entry_state.is_some()).collect();
+        assert_eq!(entries, [false, true, false, true, false, true]);
+        assert_eq!(episode_reset(&opts, 3).task.as_deref(), Some("b"), "the task variant still takes its turn");
+        opts.entry = Some(("pickup".into(), 0));
+        assert!((0..6).all(|i| episode_reset(&opts, i).entry_state.is_none()));
+    }
 
     #[test]
     fn split_is_a_contiguous_tail_with_both_sides_non_empty() {

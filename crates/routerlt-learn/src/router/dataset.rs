@@ -205,46 +205,47 @@ pub const ROUTING_FORMAT: &str = "routerlt-routing-jsonl/1";
 
 /// Write a routing dataset directory atomically: `meta.json` and `steps.jsonl` (one [`RoutingRow`] per line).
 pub fn write_routing_dataset(dir: &Path, meta: &RoutingMeta, rows: &[RoutingRow]) -> Result<(), RouterError> {
-    let io = |e: std::io::Error| RouterError(format!("writing routing dataset {}: {e}", dir.display()));
+    let io = |e: std::io::Error| RouterError::Invalid(format!("writing routing dataset {}: {e}", dir.display()));
     routerlt_data::write_dir_atomic(
         dir,
         routerlt_data::Existing::Replace,
         |tmp: &Path| -> Result<(), RouterError> {
-            let meta_bytes = serde_json::to_vec_pretty(meta).map_err(|e| RouterError(e.to_string()))?;
+            let meta_bytes = serde_json::to_vec_pretty(meta).map_err(|e| RouterError::Invalid(e.to_string()))?;
             std::fs::write(tmp.join("meta.json"), meta_bytes).map_err(io)?;
             let f = std::fs::File::create(tmp.join("steps.jsonl")).map_err(io)?;
             let mut w = std::io::BufWriter::new(f);
             for r in rows {
-                serde_json::to_writer(&mut w, r).map_err(|e| RouterError(e.to_string()))?;
+                serde_json::to_writer(&mut w, r).map_err(|e| RouterError::Invalid(e.to_string()))?;
                 w.write_all(b"\n").map_err(io)?;
             }
             w.flush().map_err(io)?;
             Ok(())
         },
     )
-    .map_err(|e| RouterError(format!("{}: {e}", dir.display())))?;
+    .map_err(|e| RouterError::Invalid(format!("{}: {e}", dir.display())))?;
     Ok(())
 }
 
 /// Read a routing dataset directory; errors name the file and line.
 pub fn read_routing_dataset(dir: &Path) -> Result<(RoutingMeta, Vec<RoutingRow>), RouterError> {
     let meta_path = dir.join("meta.json");
-    let bytes = std::fs::read(&meta_path).map_err(|e| RouterError(format!("{}: {e}", meta_path.display())))?;
-    let meta: RoutingMeta =
-        serde_json::from_slice(&bytes).map_err(|e| RouterError(format!("{}: {e}", meta_path.display())))?;
+    let bytes =
+        std::fs::read(&meta_path).map_err(|e| RouterError::Invalid(format!("{}: {e}", meta_path.display())))?;
+    let meta: RoutingMeta = serde_json::from_slice(&bytes)
+        .map_err(|e| RouterError::Invalid(format!("{}: {e}", meta_path.display())))?;
     if meta.format != ROUTING_FORMAT {
         router_bail!("{}: format {:?} is not {ROUTING_FORMAT:?}", meta_path.display(), meta.format);
     }
     let steps = dir.join("steps.jsonl");
-    let f = std::fs::File::open(&steps).map_err(|e| RouterError(format!("{}: {e}", steps.display())))?;
+    let f = std::fs::File::open(&steps).map_err(|e| RouterError::Invalid(format!("{}: {e}", steps.display())))?;
     let mut rows = Vec::new();
     for (i, line) in BufReader::new(f).lines().enumerate() {
-        let line = line.map_err(|e| RouterError(format!("{} line {}: {e}", steps.display(), i + 1)))?;
+        let line = line.map_err(|e| RouterError::Invalid(format!("{} line {}: {e}", steps.display(), i + 1)))?;
         if line.trim().is_empty() {
             continue;
         }
         let row: RoutingRow = serde_json::from_str(&line)
-            .map_err(|e| RouterError(format!("{} line {}: {e}", steps.display(), i + 1)))?;
+            .map_err(|e| RouterError::Invalid(format!("{} line {}: {e}", steps.display(), i + 1)))?;
         rows.push(row);
     }
     Ok((meta, rows))
@@ -276,7 +277,7 @@ mod tests {
     fn gap_in_steps_is_reported_with_episode() {
         let rows = vec![row(3, 0, Split::Train), row(3, 2, Split::Train), row(4, 0, Split::Val)];
         let err = build_splits(&rows, WindowSpec { w: 2, stride: 2, delta_r: 2 }, 1, 2).unwrap_err();
-        assert!(err.0.contains("episode 3"), "{err}");
+        assert!(err.to_string().contains("episode 3"), "{err}");
     }
 
     #[test]
@@ -301,7 +302,7 @@ mod tests {
         let (m2, r2) = read_routing_dataset(&dir).unwrap();
         assert_eq!((m2, r2), (meta, rows));
         std::fs::write(dir.join("steps.jsonl"), "{\"episode\": 0}\n").unwrap();
-        let err = read_routing_dataset(&dir).unwrap_err().0;
+        let err = read_routing_dataset(&dir).unwrap_err().to_string();
         assert!(err.contains("steps.jsonl line 1"), "{err}");
     }
 

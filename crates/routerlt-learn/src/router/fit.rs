@@ -188,6 +188,10 @@ pub fn predict_split(selector: &mut LearnedSelector, split: &WindowedSplit) -> V
     out
 }
 
+fn nothing_to_learn(split: &'static str, label: &'static str) -> RouterError {
+    RouterError::NoDecisionLabelled { split, label, consequence: "the selector has nothing to learn" }
+}
+
 fn class_weights(labels: &[u8], kind: SelectorKind) -> Result<Vec<f64>, RouterError> {
     let c = kind.num_controllers();
     let mut counts = vec![0usize; c];
@@ -199,16 +203,16 @@ fn class_weights(labels: &[u8], kind: SelectorKind) -> Result<Vec<f64>, RouterEr
         SelectorKind::Binary => {
             let pos = counts[1];
             if pos == 0 {
-                router_bail!("training split has no decision labelled π_1: the selector has nothing to learn");
+                return Err(nothing_to_learn("training", "π_1"));
             }
             if counts[0] == 0 {
-                router_bail!("training split has no decision labelled VLA: the selector has nothing to learn");
+                return Err(nothing_to_learn("training", "VLA"));
             }
             Ok(vec![1.0, (n - pos as f64) / pos as f64])
         }
         SelectorKind::Multi { .. } => {
             if counts[1..].iter().all(|&k| k == 0) {
-                router_bail!("training split has no decision labelled with a specialist");
+                return Err(nothing_to_learn("training", "with a specialist"));
             }
             Ok(counts.iter().map(|&k| if k == 0 { 0.0 } else { n / (c as f64 * k as f64) }).collect())
         }
@@ -235,9 +239,11 @@ pub fn fit_selector(
     standardization.validate(d)?;
     let weights_per_class = class_weights(&train.labels, kind)?;
     if val_auprc(&vec![0.0; val.len() * c], &val.labels, c).is_none() {
-        router_bail!(
-            "validation split has no decision labelled with a specialist: AUPRC early stopping is undefined"
-        );
+        return Err(RouterError::NoDecisionLabelled {
+            split: "validation",
+            label: "with a specialist",
+            consequence: "AUPRC early stopping is undefined",
+        });
     }
 
     let mut train_x = train.windows.clone();

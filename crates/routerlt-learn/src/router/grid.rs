@@ -142,7 +142,7 @@ pub fn replay_episode(
     eta: StabilizerParams,
     controllers: usize,
 ) -> Result<Vec<ControllerId>, RouterError> {
-    let mut stab = Stabilizer::new(eta, controllers - 1).map_err(|e| RouterError(e.to_string()))?;
+    let mut stab = Stabilizer::new(eta, controllers - 1).map_err(|e| RouterError::Invalid(e.to_string()))?;
     let mut out = Vec::with_capacity(ep.labels.len());
     let mut current = ControllerId::GENERALIST;
     let mut next = 0usize;

@@ -83,16 +83,19 @@ pub fn save_router(
         router_bail!("router config {config:?} does not describe the selector being saved");
     }
     let tensors = to_tensors(w, selector.standardization())?;
-    checkpoint::save(dir, ROUTER_KIND, config, &tensors, extra).map_err(|e| RouterError(e.to_string()))
+    checkpoint::save(dir, ROUTER_KIND, config, &tensors, extra).map_err(|e| RouterError::Invalid(e.to_string()))
 }
 
 /// Read `dir`: the config, and the deploy-time selector with every tensor's name and shape checked.
 pub fn load_router(dir: &Path) -> Result<(RouterConfig, LearnedSelector), RouterError> {
-    let ckpt = checkpoint::load::<RouterConfig>(dir, ROUTER_KIND).map_err(|e| RouterError(e.to_string()))?;
+    let ckpt =
+        checkpoint::load::<RouterConfig>(dir, ROUTER_KIND).map_err(|e| RouterError::Invalid(e.to_string()))?;
     let cfg = ckpt.config;
     let file = ckpt.weights_path.display();
-    cfg.window().validate().map_err(|e| RouterError(format!("{}: {e}", dir.join("config.json").display())))?;
-    eta_ok(&cfg.eta).map_err(|e| RouterError(format!("{}: {e}", dir.join("config.json").display())))?;
+    cfg.window()
+        .validate()
+        .map_err(|e| RouterError::Invalid(format!("{}: {e}", dir.join("config.json").display())))?;
+    eta_ok(&cfg.eta).map_err(|e| RouterError::Invalid(format!("{}: {e}", dir.join("config.json").display())))?;
     let outputs = if cfg.controllers == 2 { 1 } else { cfg.controllers };
     let mut tensors = ckpt.tensors;
     let mut take = |name: &str, shape: Vec<usize>| -> Result<Vec<f32>, RouterError> {
@@ -125,12 +128,12 @@ pub fn load_router(dir: &Path) -> Result<(RouterConfig, LearnedSelector), Router
     if st != cfg.standardization {
         router_bail!("{file}: the standardization tensors disagree with config.json's standardization");
     }
-    let selector = LearnedSelector::new(weights, st).map_err(|e| RouterError(format!("{file}: {e}")))?;
+    let selector = LearnedSelector::new(weights, st).map_err(|e| RouterError::Invalid(format!("{file}: {e}")))?;
     Ok((cfg, selector))
 }
 
 fn eta_ok(eta: &StabilizerParams) -> Result<(), RouterError> {
-    eta.validate().map_err(|e| RouterError(e.to_string()))
+    eta.validate().map_err(|e| RouterError::Invalid(e.to_string()))
 }
 
 #[cfg(test)]
@@ -180,7 +183,7 @@ mod tests {
         cfg.hidden = 5;
         let env = serde_json::json!({"kind": "router", "format_version": 1, "config": cfg});
         std::fs::write(path.join("config.json"), serde_json::to_vec(&env).unwrap()).unwrap();
-        let err = load_router(&path).unwrap_err().0;
+        let err = load_router(&path).unwrap_err().to_string();
         assert!(err.contains("model.safetensors") && err.contains("proj.weight"), "{err}");
     }
 }

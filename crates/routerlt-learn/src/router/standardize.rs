@@ -106,6 +106,6 @@ mod tests {
     #[test]
     fn non_finite_latent_is_named() {
         let err = Standardization::fit(&[0.0, f32::NAN], 1).unwrap_err();
-        assert!(err.0.contains("latent 1"), "{err}");
+        assert!(err.to_string().contains("latent 1"), "{err}");
     }
 }

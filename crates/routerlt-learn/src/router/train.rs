@@ -157,7 +157,8 @@ impl TrainedRouter {
 
     /// Write `dir` (`RUN/router`) atomically: weights, config, metrics and validation predictions.
     pub fn save(&self, dir: &Path) -> Result<(), RouterError> {
-        let metrics = serde_json::to_vec_pretty(&self.metrics_json(10)).map_err(|e| RouterError(e.to_string()))?;
+        let metrics =
+            serde_json::to_vec_pretty(&self.metrics_json(10)).map_err(|e| RouterError::Invalid(e.to_string()))?;
         save_router(
             dir,
             &self.config,

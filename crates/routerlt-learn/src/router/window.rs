@@ -24,7 +24,8 @@ impl WindowSpec {
     /// Check W ≥ 1, Δ_r ≥ 1, Δ ≥ 1 and Δ a multiple of Δ_r (DESIGN §4: a config error otherwise), with core's
     /// rule so a spec the runtime would reject is rejected here too.
     pub fn validate(&self) -> Result<(), RouterError> {
-        validate_window(self.w, self.stride, self.delta_r).map_err(|e| RouterError(format!("window spec: {}", e.0)))
+        validate_window(self.w, self.stride, self.delta_r)
+            .map_err(|e| RouterError::Invalid(format!("window spec: {}", e.0)))
     }
 
     /// Δ / Δ_r: the stride counted in decisions.
@@ -99,7 +100,7 @@ mod tests {
     fn stride_not_multiple_of_delta_r_is_rejected() {
         let spec = WindowSpec { w: 2, stride: 5, delta_r: 2 };
         let err = spec.validate().unwrap_err();
-        assert!(err.0.contains("multiple"), "{err}");
+        assert!(err.to_string().contains("multiple"), "{err}");
     }
 
     #[test]

@@ -33,9 +33,18 @@ use serde::{Deserialize, Serialize};
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
-/// First reset seed of the training-validation episodes (episode j uses `VALIDATION_SEED_BASE + j`). Online
-/// episodes use `seed · 100003 + i` (below 10¹¹ for every seed a profile uses), held-out evaluation 10¹² on.
+/// First reset seed of the training-validation episodes (episode j uses `VALIDATION_SEED_BASE + j`). Online and
+/// warm-up episodes use seeds below [`ONLINE_SEED_SPAN`], recorded entry states 6·10¹¹ on, held-out evaluation
+/// 10¹² on: the four ranges are disjoint for every training seed.
 pub const VALIDATION_SEED_BASE: u64 = 500_000_000_000;
+
+/// Online and warm-up reset seeds lie in `[0, ONLINE_SEED_SPAN)`.
+pub const ONLINE_SEED_SPAN: u64 = 100_000_000_000;
+
+/// [`TrainerConfig::episode_seed`] of a trainer seeded `seed`.
+fn online_episode_seed(seed: u64, i: u32) -> u64 {
+    seed.wrapping_mul(100_003).wrapping_add(u64::from(i)) % ONLINE_SEED_SPAN
+}
 
 /// How many online critic updates the run makes.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -114,9 +123,11 @@ impl TrainerConfig {
         Ok(())
     }
 
-    /// Reset seed of online (or warm-up) episode `i`.
+    /// Reset seed of online (or warm-up) episode `i`: `(seed · 100003 + i) mod 10¹¹`. The reduction keeps a large
+    /// training seed (a reproduction's seed 10 derives specialist seeds near 10⁷, whose products reach 10¹²) off
+    /// the validation and held-out seeds; for seeds below 999,970 it changes nothing.
     pub fn episode_seed(&self, i: u32) -> u64 {
-        self.seed.wrapping_mul(100_003).wrapping_add(u64::from(i))
+        online_episode_seed(self.seed, i)
     }
 }
 
@@ -851,6 +862,18 @@ pub fn read_curve_column(train_dir: &Path, column: &str) -> Option<Vec<Option<f6
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn online_seeds_stay_off_the_validation_and_held_out_seeds_for_any_training_seed() {
+        const { assert!(ONLINE_SEED_SPAN <= VALIDATION_SEED_BASE) };
+        for seed in [0, 31_676, 999_969, 5_000_000, 10_000_000, 10_031_706, u64::MAX] {
+            for i in [0, 1, 219, u32::MAX] {
+                let s = online_episode_seed(seed, i);
+                assert!(s < ONLINE_SEED_SPAN, "seed {seed} episode {i}: {s}");
+            }
+        }
+        assert_eq!(online_episode_seed(31_676, 3), 31_676 * 100_003 + 3, "small seeds keep their episodes");
+    }
 
     #[test]
     fn undefined_curve_values_survive_a_checkpoint_round_trip() {

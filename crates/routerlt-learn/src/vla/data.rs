@@ -199,8 +199,8 @@ impl DemoSet {
         let err = |e: routerlt_data::DataError| DemoError(e.to_string());
         let ds = routerlt_data::lerobot::LeRobotDataset::open(root).map_err(err)?;
         let mut set = DemoSet::new(ds.image_keys().to_vec(), image_size, ds.state_dim(), ds.action_dim());
-        // Each data file once: a recorder packs hundreds of episodes into one parquet file, and reading it again
-        // per episode made loading 300 demonstrations quadratic (26 s).
+        // Each data file once: a recorder packs hundreds of episodes into one parquet file, and re-reading it per
+        // episode makes loading quadratic in the episode count (26 s for 300 demonstrations).
         let mut episodes = ds.read_all().map_err(err)?;
         let n = max_episodes.unwrap_or(episodes.len()).min(episodes.len());
         episodes.truncate(n);

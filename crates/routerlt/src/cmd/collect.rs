@@ -93,6 +93,21 @@ pub struct RoutingArgs {
     /// Camera size of the embedded env.
     #[arg(long, default_value_t = 64)]
     pub image_size: u32,
+    /// With `--entry-every K`: every K-th episode starts from this phase's standardized entry state (reset option
+    /// `entry_state`) — for a generalist that never reaches the critical phase on its own, e.g. the tiny CI
+    /// profile's, so the labels still hold decisions of its specialist.
+    #[arg(long, requires = "entry_every")]
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub entry_state: Option<String>,
+    /// K of `--entry-state` (episode i starts from the entry when i mod K = K − 1).
+    #[arg(long, default_value_t = 0)]
+    #[serde(skip_serializing_if = "is_zero")]
+    pub entry_every: usize,
+}
+
+/// serde's `skip_serializing_if` for an unused count, so adding the option left existing stage keys as they were.
+fn is_zero(k: &usize) -> bool {
+    *k == 0
 }
 
 /// Run the command.
@@ -192,6 +207,7 @@ fn routing(args: RoutingArgs) -> anyhow::Result<()> {
         seed: args.seed,
         reset: ResetOptions::default(),
         tasks: args.task.clone(),
+        entry: args.entry_state.clone().map(|p| (p, args.entry_every)),
     };
     let bar = ProgressBar::new(args.episodes as u64);
     bar.set_style(

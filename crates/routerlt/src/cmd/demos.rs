@@ -13,17 +13,21 @@
 //! `--env libero:ADDR` records from a remote scene (real LIBERO through the bridge) instead, with the server's
 //! privileged scripted expert (`EnvService.Expert`); `--max-steps` caps an episode (the last frame is then
 //! marked done), which keeps a CI check of a slow renderer short.
+//!
+//! `--out` is checked before any episode runs ([`check_out`]): it may be absent, an empty folder, or (with
+//! `--force`) a dataset to replace (a folder with `meta/info.json`); a run directory, a checkpoint, any other
+//! folder or a plain file is refused (exit code 2) and left untouched, `--force` or not.
 
 use anyhow::Context;
 use indicatif::{ProgressBar, ProgressStyle};
 use rand::{RngCore, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use routerlt_core::{ControllerId, Env, EnvError, ResetOptions};
-use routerlt_data::Existing;
 use routerlt_data::lerobot::{DatasetConfig, DatasetSummary, DatasetWriter, FrameRecord};
+use routerlt_data::{Existing, Expected, Shape};
 use routerlt_sim::{SimConfig, SimEnv, make_env};
 use serde::Serialize;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 /// Tasks with a scripted expert worth demonstrating.
 const DEMO_TASKS: &[&str] = &["pick-place", "cable-insertion"];
@@ -43,7 +47,7 @@ pub struct Args {
     /// Seed of the episode seeds.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// Output dataset directory (must not exist unless --force).
+    /// Output dataset directory: new, empty, or (with --force) a dataset to replace.
     #[arg(long)]
     #[serde(skip)]
     pub out: PathBuf,
@@ -53,7 +57,7 @@ pub struct Args {
     /// Keep only episodes that reached task success.
     #[arg(long)]
     pub successes_only: bool,
-    /// Replace an existing output directory.
+    /// Replace an existing dataset at --out (a folder with meta/info.json; nothing else is ever replaced).
     #[arg(long)]
     #[serde(skip)]
     pub force: bool,
@@ -120,9 +124,7 @@ pub fn run_cli(cli: CliArgs) -> anyhow::Result<()> {
     if a.image_size == 0 || a.image_size > 1024 {
         crate::usage_bail!("--image-size {}: must be in 1..=1024", a.image_size);
     }
-    if !a.force && a.out.exists() {
-        crate::usage_bail!("--out {}: already exists (pass --force to replace it)", a.out.display());
-    }
+    check_out(&a.out, a.force)?;
     let c = collect_from(a, remote)?;
     let d = &c.dataset;
     let rate = c.successes as f64 / c.run as f64;
@@ -176,6 +178,17 @@ pub fn connect_remote_env(endpoint: &str) -> anyhow::Result<routerlt_bridge::Rem
     routerlt_bridge::RemoteEnv::connect(cfg).with_context(|| format!("connecting to the env server at {what}"))
 }
 
+/// Whether `demos` may write `out`, and how the dataset writer must treat what is there: absent, an empty folder,
+/// or (with `force`) a dataset (`meta/info.json`). Anything else is a usage error naming the path and what it
+/// holds.
+pub fn check_out(out: &Path, force: bool) -> anyhow::Result<Existing> {
+    let expected = Expected { what: "a dataset (meta/info.json)", shape: Shape::Dataset, flag: "--force" };
+    match routerlt_data::check_out_dir(out, &expected, force) {
+        Ok(o) => Ok(o.existing()),
+        Err(e) => crate::usage_bail!("--out {e}"),
+    }
+}
+
 /// Collect the episodes of `a` into `a.out` (the body of the command, callable from tests and the pipeline).
 pub fn collect(a: &Args) -> anyhow::Result<Collected> {
     collect_from(a, &RemoteArgs::default())
@@ -183,6 +196,7 @@ pub fn collect(a: &Args) -> anyhow::Result<Collected> {
 
 /// [`collect`] from the embedded env or, with `remote.env`, from a remote one.
 pub fn collect_from(a: &Args, remote: &RemoteArgs) -> anyhow::Result<Collected> {
+    let existing = check_out(&a.out, a.force)?;
     let mut source = match &remote.env {
         Some(endpoint) => Source::Remote(Box::new(connect_remote_env(endpoint)?)),
         None => {
@@ -192,7 +206,6 @@ pub fn collect_from(a: &Args, remote: &RemoteArgs) -> anyhow::Result<Collected> 
     };
     let spec = source.env().spec().clone();
     let config = DatasetConfig::from_spec(&spec)?;
-    let existing = if a.force { Existing::Replace } else { Existing::Fail };
     let mut writer = DatasetWriter::create(&a.out, config, existing)
         .with_context(|| format!("creating dataset {}", a.out.display()))?;
     let base = ResetOptions { protocol: a.protocol.clone(), ..Default::default() };
@@ -343,5 +356,60 @@ mod tests {
         a.task = "pendulum".into();
         let e = run_cli(CliArgs { base: a, remote: RemoteArgs::default() }).unwrap_err();
         assert!(e.downcast_ref::<crate::cmd::UsageError>().is_some(), "{e}");
+    }
+
+    fn cli(a: Args) -> anyhow::Result<()> {
+        run_cli(CliArgs { base: a, remote: RemoteArgs { env: None, max_steps: 20 } })
+    }
+
+    #[test]
+    fn demos_force_refuses_a_run_directory_and_a_file_and_leaves_them_untouched() {
+        use crate::cmd::train_vla::tests::{run_dir, snapshot, usage_error};
+        let run = run_dir();
+        let before = snapshot(run);
+        for force in [false, true] {
+            for out in [run.to_path_buf(), run.join("vla")] {
+                let mut a = args(out.clone(), 1);
+                a.force = force;
+                let e = usage_error(cli(a));
+                assert!(e.starts_with(&format!("--out {}: holds ", out.display())), "{e}");
+                assert!(e.contains("which is not a dataset (meta/info.json)"), "{e}");
+            }
+        }
+        assert!(snapshot(run) == before, "the run directory changed");
+        let d = tempfile::tempdir().unwrap();
+        let file = d.path().join("demos");
+        std::fs::write(&file, b"keep").unwrap();
+        let mut a = args(file.clone(), 1);
+        a.force = true;
+        let e = usage_error(cli(a));
+        assert!(e.contains("is a plain file (4 bytes), not a folder"), "{e}");
+        assert_eq!(std::fs::read(&file).unwrap(), b"keep");
+        assert_eq!(std::fs::read_dir(d.path()).unwrap().count(), 1);
+    }
+
+    #[test]
+    fn demos_replace_a_dataset_only_with_force_and_write_an_empty_folder() {
+        use crate::cmd::train_vla::tests::{copy_dir, run_dir, snapshot, usage_error};
+        let d = tempfile::tempdir().unwrap();
+        let out = d.path().join("demos");
+        copy_dir(&run_dir().join("demos"), &out);
+        let before = snapshot(&out);
+        let e = usage_error(cli(args(out.clone(), 1)));
+        let want = "already holds a dataset (meta/info.json); pass --force to replace it (nothing was changed)";
+        assert!(e.ends_with(want), "{e}");
+        assert!(snapshot(&out) == before);
+        let mut a = args(out.clone(), 1);
+        a.force = true;
+        a.seed = 11;
+        cli(a).unwrap();
+        assert!(snapshot(&out) != before, "the dataset was replaced");
+        LeRobotDataset::open(&out).unwrap();
+        let empty = d.path().join("empty");
+        std::fs::create_dir(&empty).unwrap();
+        cli(args(empty.clone(), 1)).unwrap();
+        LeRobotDataset::open(&empty).unwrap();
+        let names: Vec<_> = std::fs::read_dir(d.path()).unwrap().map(|e| e.unwrap().file_name()).collect();
+        assert_eq!(names.len(), 2, "no temporary or old folder is left: {names:?}");
     }
 }

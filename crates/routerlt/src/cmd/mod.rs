@@ -1,6 +1,7 @@
 //! One module per subcommand. Each exposes `Args` (or a `Cmd` enum for groups) and `run`.
 
 pub mod analyze;
+pub mod audit;
 pub mod bench;
 pub mod bench_pendulum;
 pub mod collect;

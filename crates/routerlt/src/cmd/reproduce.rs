@@ -74,6 +74,9 @@ pub struct Profile {
     pub specialist_batch: usize,
     /// Routing-label episodes.
     pub routing_episodes: usize,
+    /// Every K-th routing episode starts from the pickup entry state (0: none; see `collect routing
+    /// --entry-every`).
+    pub routing_entry_every: usize,
     /// Router epochs.
     pub router_epochs: usize,
     /// Held-out evaluation episodes.
@@ -93,14 +96,14 @@ impl Profile {
             name: name.into(),
             // 300 demonstrations, 100 per evaluated item: with 100 demonstrations over all ten items 12000 steps
             // gained nothing over 6000 (VLA@5 16/60 vs 17/60), with 300 over ten they reached 28–29/60, and with
-            // 300 over the three evaluated items 41/60 (BENCHMARKS.md, sixth and seventh sessions).
+            // 300 over the three evaluated items 41/60 (measured with the generalist-premise commands of BENCHMARKS.md).
             demo_episodes: 300,
             demo_noise: 0.15,
             dart: true,
             train_on_eval_items: true,
             cable_demo_noise: 0.01,
             vla_profile: "default".into(),
-            // 288k samples, sized to the issue's 8 minutes on 2 cores (2 shards, 5 actions per query, the ReLU-16
+            // 288k samples, sized to the stage's 8-minute budget on 2 cores (2 shards, 5 actions per query, the ReLU-16
             // keypoint stem); on the three evaluated items they reach VLA@10 44/60 and VLA@5 50/60 (BENCHMARKS.md).
             vla_steps: Some(9000),
             vla_lr: 2e-3,
@@ -112,9 +115,9 @@ impl Profile {
             vla_dagger_rounds: 0,
             vla_dagger_episodes: 100,
             vla_dagger_steps: 3000,
-            // 1800, not 2000: the stage then fits the issue's 4 minutes with margin (2000 took 210–232 s of training
-            // alone, 3 min 59.9 s in all), and held-out reconstruction goes from 17.5 % to 18.2 % of the mean-token
-            // predictor's MSE (BENCHMARKS.md, eighth session).
+            // 1800, not 2000: the stage fits its 4-minute budget with margin (2000 steps take 210–232 s of training
+            // alone, 3 min 59.9 s in all), at a held-out reconstruction of 18.2 % instead of 17.5 % of the
+            // mean-token predictor's MSE.
             encoder_steps: 1800,
             specialist_episodes: 200,
             specialist_eval_every: 4_000,
@@ -124,6 +127,7 @@ impl Profile {
             specialist_hidden: 256,
             specialist_batch: 256,
             routing_episodes: 60,
+            routing_entry_every: 0,
             router_epochs: 100,
             eval_episodes: 60,
             image_only: true,
@@ -133,7 +137,7 @@ impl Profile {
         Some(match name {
             "default" => base,
             // ≤ 5 minutes on 2 cores after the build: the small generalist, short RL, one seed. With 300 encoder
-            // steps it took 321 s on an idle machine (encoder 64 s); 150 steps buy back the overrun.
+            // steps it takes 321 s on an idle machine (encoder 64 s); 150 steps bring it under 5 minutes.
             // The demo keeps the generalist it was measured with (one query per action, one shard, the first
             // keypoint stem).
             "demo" => Profile {
@@ -170,6 +174,9 @@ impl Profile {
                 encoder_steps: 30,
                 specialist_episodes: 2,
                 routing_episodes: 4,
+                // The tiny generalist (30 steps on 4 demonstrations) never reaches the item, so without this its
+                // labels hold no π_1 decision and CI would never fit or evaluate a learned router.
+                routing_entry_every: 2,
                 router_epochs: 3,
                 eval_episodes: 2,
                 image_size: 32,
@@ -376,6 +383,7 @@ pub fn reproduce(args: &Args) -> anyhow::Result<Outcome> {
         }));
     }
     md.push_str(&specialists_markdown(&run, args.seeds));
+    md.push_str(&stabilizer_markdown(&run, args.seeds));
     let _ = writeln!(
         md,
         "\n## Stage timings\n\nWall time and the process's peak RSS when each stage ran (a cached stage shows what \
@@ -531,6 +539,8 @@ fn train_seed(
     // revision; every later stage's key chains it.
     st.run("demos", &(&demo_args, routerlt_sim::BENCHMARK_REVISION), |_| collect_demos(&demo_args))?;
     let vla_args = train_vla::Args {
+        // The stage runner hands each stage a fresh folder of its own.
+        force: true,
         data: demos.clone(),
         out: sd.join("vla"),
         profile: if prof.vla_profile == "tiny" {
@@ -568,6 +578,8 @@ fn train_seed(
         }
         let name = if image_only { "encoder-image-only" } else { "encoder" };
         let a = train_encoder::Args {
+            // The stage runner hands each stage a fresh folder of its own.
+            force: true,
             vla: sd.join("vla"),
             data: demos.clone(),
             out: sd.join(name),
@@ -608,8 +620,8 @@ fn train_seed(
                 lambda_delta,
                 stage_seed(seed, 4 + k as u64),
             );
-            // The cable generalist reaches the fixture in few full episodes (7 % in the default run), which left
-            // π_2 with 310 owned steps in 200 episodes: it practises from the standardized insertion entry instead.
+            // The cable generalist reaches the fixture in few full episodes (7 % in the default run), which would
+            // leave π_2 about 310 owned steps in 200 episodes: it practises from the standardized insertion entry instead.
             if args.task.starts_with("cable") && phase == "insertion" {
                 a.entry_state = Some(phase.clone());
             }
@@ -660,10 +672,14 @@ pub(crate) fn routing_and_router(
         c_spec: proto.c_spec,
         self_route: false,
         image_size: prof.image_size,
+        entry_state: (prof.routing_entry_every > 0).then(|| "pickup".to_string()),
+        entry_every: prof.routing_entry_every,
     };
     let key = stage_config(&c)?;
     st.run(&format!("{tag}routing"), &key, |_| collect::run(collect::Cmd::Routing(c)))?;
     let r = train_router::Args {
+        // The stage runner hands each stage a fresh folder of its own.
+        force: true,
         run: root.to_path_buf(),
         dataset: None,
         window: proto.window,
@@ -683,7 +699,12 @@ pub(crate) fn routing_and_router(
     st.run(&format!("{tag}router"), &key, |dir| match train_router::run(r) {
         // No critical-phase decision in the routing labels (the generalist never reached the phase under
         // privileged routing): there is nothing to fit.
-        Err(e) if format!("{e:#}").contains("split has no decision labelled") => {
+        Err(e)
+            if matches!(
+                e.downcast_ref::<routerlt_learn::router::RouterError>(),
+                Some(routerlt_learn::router::RouterError::NoDecisionLabelled { .. })
+            ) =>
+        {
             let why = serde_json::json!({ "reason": format!("{e:#}") });
             println!("router not trained: {e:#}");
             routerlt_data::atomic::write_atomic(dir.join(UNAVAILABLE), why.to_string().as_bytes())?;
@@ -872,6 +893,8 @@ fn write_markdown_section(md: &mut String, per: &Report, protocol: Option<&str>,
     }
     let _ = writeln!(md, "\n### Routing analysis\n");
     md.push_str(&report::routing_markdown(&per.methods));
+    let _ = writeln!(md, "\n### Faults (clamped actions apart from real faults)\n");
+    md.push_str(&report::faults_markdown(&per.methods));
     let checked: u64 = per.methods.iter().chain(&per.isolated).map(|m| m.provenance.episodes_checked).sum();
     let violations: u64 = per.methods.iter().chain(&per.isolated).map(|m| m.provenance.violations).sum();
     let _ = writeln!(md, "\nProvenance audit: {checked} episodes checked, {violations} violations.\n");
@@ -919,6 +942,64 @@ fn specialists_markdown(run: &Path, seeds: u64) -> String {
                 sum.episodes,
                 sum.online_updates,
                 sum.realized_utd
+            );
+        }
+    }
+    md
+}
+
+/// Per seed and router: the chosen η and whether it met the grid's constraints; when none did, which constraint
+/// was relaxed and by how much (the chosen η's value against the bound), from `router/metrics.json`.
+fn stabilizer_markdown(run: &Path, seeds: u64) -> String {
+    let mut md = String::from(
+        "\n## Stabilizer η (grid search on validation episodes)\n\n| seed | router | η (τ_enter, τ_exit, d_enter, d_exit, \
+         d_occ) | feasible grid points | entry recall (floor) | false entries / episode (ceiling) | relaxed |\n\
+         |---|---|---|---|---|---|---|\n",
+    );
+    for seed in 0..seeds {
+        let sd = run.join(format!("seed{seed}"));
+        for (tag, dir) in
+            [("routerlt", sd.join("router")), ("routerlt-image-only", sd.join("image-only").join("router"))]
+        {
+            let path = dir.join("metrics.json");
+            let Ok(text) = std::fs::read_to_string(&path) else { continue };
+            let Ok(m) = serde_json::from_str::<serde_json::Value>(&text) else {
+                let _ = writeln!(md, "| {seed} | {tag} | unreadable {} | | | | |", path.display());
+                continue;
+            };
+            let e = &m["eta"];
+            let eta = format!(
+                "{:.2}, {:.2}, {}, {}, {}",
+                e["tau_enter"].as_f64().unwrap_or(f64::NAN),
+                e["tau_exit"].as_f64().unwrap_or(f64::NAN),
+                e["d_enter"],
+                e["d_exit"],
+                e["d_occ"]
+            );
+            let g = &m["grid"];
+            let c = &g["constraints"];
+            let num = |v: &serde_json::Value| v.as_f64().unwrap_or(f64::NAN);
+            let (recall, floor) = (num(&m["entry_recall"]), num(&c["entry_recall_floor"]));
+            let (fe, ceil) = (num(&m["false_entries_per_episode"]), num(&c["false_entries_ceiling"]));
+            let relaxed = match g["relaxation"].as_str() {
+                None => "none".to_string(),
+                Some(r) => r
+                    .split(',')
+                    .map(|k| match k {
+                        "entry_recall_floor" => format!("entry recall floor: {recall:.2} < {floor:.2}"),
+                        "false_entries_ceiling" => format!("false-entry ceiling: {fe:.2} > {ceil:.2}"),
+                        other => other.to_string(),
+                    })
+                    .collect::<Vec<_>>()
+                    .join("; "),
+            };
+            let _ = writeln!(
+                md,
+                "| {seed} | {tag} | {eta} | {} of {} | {} ({floor:.2}) | {} ({ceil:.2}) | {relaxed} |",
+                g["feasible_count"],
+                g["size"],
+                cell(recall, 2),
+                cell(fe, 2)
             );
         }
     }
@@ -981,6 +1062,36 @@ mod tests {
     use super::*;
     use crate::pipeline::stages::StageRunner;
 
+    #[test]
+    fn the_report_says_per_seed_whether_eta_was_feasible_and_how_far_a_relaxed_constraint_was_missed() {
+        let tmp = tempfile::tempdir().unwrap();
+        let metrics = |recall: f64, fe: f64, relaxation: serde_json::Value, count: u64| {
+            serde_json::json!({
+                "eta": {"tau_enter": 0.6, "tau_exit": 0.4, "d_enter": 2, "d_exit": 3, "d_occ": 5},
+                "entry_recall": recall,
+                "false_entries_per_episode": fe,
+                "grid": {"size": 96, "feasible": count > 0, "feasible_count": count, "relaxation": relaxation,
+                         "constraints": {"entry_recall_floor": 1.0, "false_entries_ceiling": 0.1, "tolerance": 2}},
+            })
+        };
+        for (seed, m) in [
+            (0, metrics(1.0, 0.05, serde_json::Value::Null, 7)),
+            (1, metrics(1.0, 0.35, "false_entries_ceiling".into(), 0)),
+        ] {
+            let d = tmp.path().join(format!("seed{seed}")).join("router");
+            std::fs::create_dir_all(&d).unwrap();
+            std::fs::write(d.join("metrics.json"), m.to_string()).unwrap();
+        }
+        let md = stabilizer_markdown(tmp.path(), 3);
+        assert!(
+            md.contains("| 0 | routerlt | 0.60, 0.40, 2, 3, 5 | 7 of 96 | 1.00 (1.00) | 0.05 (0.10) | none |"),
+            "{md}"
+        );
+        assert!(md.contains("| 1 | routerlt |") && md.contains("0 of 96"), "{md}");
+        assert!(md.contains("false-entry ceiling: 0.35 > 0.10"), "{md}");
+        assert!(!md.contains("| 2 |"), "a seed without a router has no row: {md}");
+    }
+
     /// Every stage's key from its typed configuration, with `root` as the run directory.
     fn keys(root: &Path) -> Vec<String> {
         let prof = Profile::named("tiny").unwrap();
@@ -998,6 +1109,8 @@ mod tests {
         let demos = demo_args("pick-place", &prof, 0.1, 3, &root.join("demos"));
         let spec = specialist_args(&args, &prof, &proto, root, "pickup", false, 0.0, 4);
         let router = train_router::Args {
+            // The stage runner hands each stage a fresh folder of its own.
+            force: true,
             run: root.to_path_buf(),
             dataset: Some(root.join("routing")),
             window: 2,

@@ -4,14 +4,19 @@
 //! reconstruction decoder, drops the decoder and writes `OUT/{config.json, model.safetensors}` atomically, then
 //! `OUT/loss.{csv,svg}` and `OUT/metrics.json` with the held-out reconstruction MSE next to the mean-token
 //! predictor's.
+//!
+//! `--out` is checked before any work ([`check_out`]): it may be absent, an empty folder, or an encoder checkpoint
+//! to replace; a run directory, the generalist's checkpoint, a dataset, a user's folder or a plain file is refused
+//! (exit code 2) and left untouched.
 
 use super::train_vla::plot;
 use anyhow::Context;
 use indicatif::{ProgressBar, ProgressStyle};
+use routerlt_data::{Expected, OutDir, Shape};
 use routerlt_learn::encoder::{EncoderConfig, EncoderTrainConfig, FrozenEncoder, prefix_cache, train_encoder};
 use routerlt_learn::vla::{DemoSet, Vla};
 use serde::Serialize;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 /// Arguments of this command.
@@ -56,16 +61,44 @@ pub struct Args {
     /// Gradient shards per step, one thread each (the weights depend on this count, not on the cores).
     #[arg(long, default_value_t = 1)]
     pub grad_shards: usize,
+    /// Replace an existing encoder checkpoint at the output folder (anything else there is refused, with or without it).
+    #[arg(long)]
+    #[serde(skip)]
+    pub force: bool,
 }
 
-/// Run the command.
+/// Whether `train encoder` may write `out`: absent, an empty folder, or (with `force`) an encoder checkpoint —
+/// config.json of kind `encoder` whose `config` is an [`EncoderConfig`], and model.safetensors. Anything else is a
+/// usage error naming the path and what it holds.
+pub fn check_out(out: &Path, force: bool) -> anyhow::Result<OutDir> {
+    let is_encoder_config = |c: &serde_json::Value| serde_json::from_value::<EncoderConfig>(c.clone()).is_ok();
+    let expected = Expected {
+        what: "an encoder checkpoint (config.json of kind `encoder` + model.safetensors)",
+        shape: Shape::Checkpoint { kind: routerlt_learn::encoder::KIND, config: Some(&is_encoder_config) },
+        flag: "--force",
+    };
+    match routerlt_data::check_out_dir(out, &expected, force) {
+        Ok(o) => Ok(o),
+        Err(e) => crate::usage_bail!("--out {e}"),
+    }
+}
+
+/// Run the command: `--force` allows replacing an artifact of the same kind at the output; anything else that
+/// exists there is refused by [`check_out`].
 pub fn run(args: Args) -> anyhow::Result<()> {
+    let force = args.force;
+    run_with(args, force)
+}
+
+/// Run the command; `force` allows replacing an encoder checkpoint at `--out` (nothing else is ever replaced).
+pub fn run_with(args: Args, force: bool) -> anyhow::Result<()> {
     if args.d_z == 0 || args.steps == 0 || args.batch_size == 0 {
         crate::usage_bail!("--d-z, --steps and --batch-size must be ≥ 1");
     }
     if args.grad_shards == 0 || args.grad_shards > args.batch_size {
         crate::usage_bail!("--grad-shards {}: must be in 1..=--batch-size ({})", args.grad_shards, args.batch_size);
     }
+    check_out(&args.out, force)?;
     let vla =
         Vla::load(&args.vla).with_context(|| format!("loading the generalist from {}", args.vla.display()))?;
     let bar = ProgressBar::new(0).with_style(
@@ -113,6 +146,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let train_s = t0.elapsed().as_secs_f64();
     bar.finish_and_clear();
     let frozen = FrozenEncoder::new(trained.cfg.clone(), trained.encoder);
+    // Again: something may have appeared at --out while the encoder trained.
+    check_out(&args.out, force)?;
     frozen.save(&args.out).with_context(|| format!("writing {}", args.out.display()))?;
     let pts: Vec<(f64, f64)> = trained.curve.iter().map(|&(s, l)| (s as f64, f64::from(l))).collect();
     let base = f64::from(trained.mean_token_mse);
@@ -147,4 +182,71 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         args.out.display()
     );
     Ok(())
+}
+
+#[cfg(test)]
+pub(crate) mod tests {
+    use super::*;
+    use crate::cmd::train_vla::tests::{copy_dir, run_dir, snapshot, usage_error};
+
+    /// `train encoder --vla RUN/vla --data RUN/demos --out OUT --steps 2 --d-z 8` on the tiny run.
+    pub(crate) fn encoder_args(run: &Path, out: &Path) -> Args {
+        Args {
+            force: false,
+            vla: run.join("vla"),
+            data: run.join("demos"),
+            out: out.to_path_buf(),
+            image_only: false,
+            d_z: 8,
+            steps: 2,
+            batch_size: 8,
+            lr: 1e-3,
+            seed: 0,
+            max_frames: 20,
+            val_episodes: 0,
+            grad_shards: 1,
+        }
+    }
+
+    #[test]
+    fn train_encoder_refuses_a_run_directory_the_generalist_and_a_file_as_out() {
+        let run = run_dir();
+        let before = snapshot(run);
+        for force in [false, true] {
+            let e = usage_error(run_with(encoder_args(run, run), force));
+            assert!(e.starts_with(&format!("--out {}: holds demos/, encoder/", run.display())), "{e}");
+            assert!(e.contains("which is not an encoder checkpoint"), "{e}");
+            // `--out RUN/vla`: the generalist the encoder reads.
+            let e = usage_error(run_with(encoder_args(run, &run.join("vla")), force));
+            assert!(e.contains("holds a checkpoint of kind `vla`: config.json, loss.csv"), "{e}");
+        }
+        assert!(snapshot(run) == before, "the run directory changed");
+        let d = tempfile::tempdir().unwrap();
+        let file = d.path().join("encoder");
+        std::fs::write(&file, b"x").unwrap();
+        let e = usage_error(super::run(encoder_args(&d.path().join("no-run"), &file)));
+        assert!(
+            e.contains("is a plain file (1 bytes), not a folder; refusing to write an encoder checkpoint"),
+            "{e}"
+        );
+        assert_eq!(std::fs::read(&file).unwrap(), b"x");
+        assert_eq!(std::fs::read_dir(d.path()).unwrap().count(), 1);
+    }
+
+    #[test]
+    fn train_encoder_replaces_an_encoder_checkpoint_only_with_force() {
+        let run = run_dir();
+        let d = tempfile::tempdir().unwrap();
+        let enc = d.path().join("encoder");
+        copy_dir(&run.join("encoder"), &enc);
+        let before = snapshot(&enc);
+        let e = usage_error(run_with(encoder_args(run, &enc), false));
+        assert!(e.contains("already holds an encoder checkpoint") && e.contains("pass --force"), "{e}");
+        assert!(snapshot(&enc) == before);
+        let mut a = encoder_args(run, &enc);
+        a.seed = 5;
+        run_with(a, true).unwrap();
+        assert!(snapshot(&enc) != before, "the encoder was retrained");
+        routerlt_learn::encoder::FrozenEncoder::load(&enc).unwrap();
+    }
 }

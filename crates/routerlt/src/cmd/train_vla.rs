@@ -6,19 +6,24 @@
 //! (samples/s, wall time, final losses). With `--dagger-rounds R` the trained generalist is then rolled out on the
 //! embedded `--task`, the scripted expert labels what it visits, and it is fine-tuned on the aggregate, R times
 //! (see [`dagger`]).
+//!
+//! `--out` is checked before any work ([`check_out`]): it may be absent, an empty folder, or a VLA checkpoint to
+//! replace; a run directory, another kind of artifact, a user's folder or a plain file is refused (exit code 2) and
+//! left untouched.
 
 pub mod dagger;
 pub mod plot;
 
 use anyhow::Context;
 use indicatif::{ProgressBar, ProgressStyle};
+use routerlt_data::{Expected, OutDir, Shape};
 use routerlt_learn::tokenizer::Tokenizer;
 use routerlt_learn::vla::{
     ActionHead, DemoSet, LossPoint, Profile, StemActivation, VlaTrainConfig, config_for, profile_sizes, train_vla,
     train_vla_from,
 };
 use serde::Serialize;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 /// Action head choice on the command line.
@@ -33,7 +38,7 @@ pub enum Head {
 /// Activation of the keypoint stem on the command line.
 #[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq, Serialize)]
 pub enum KeypointActivationArg {
-    /// GELU (the stem of generalists trained before the seventh session).
+    /// GELU (the demo profile's stem, and what a config without the field loads as).
     Gelu,
     /// ReLU.
     Relu,
@@ -71,7 +76,7 @@ pub struct Args {
     /// Consecutive actions decoded from one action-expert token (must divide --horizon; 1 = one query per action).
     #[arg(long, default_value_t = 1)]
     pub actions_per_query: usize,
-    /// Hidden width of the per-pixel keypoint stem (32: the stem before the seventh session).
+    /// Hidden width of the per-pixel keypoint stem (32: the demo profile's GELU stem).
     #[arg(long, default_value_t = routerlt_learn::vla::KEYPOINT_HIDDEN)]
     pub keypoint_hidden: usize,
     /// Activation of the keypoint stem's hidden layer.
@@ -113,10 +118,38 @@ pub struct Args {
     /// Actions of each proposal the DAgger rollouts execute (C_VLA).
     #[arg(long, default_value_t = 10)]
     pub c_vla: usize,
+    /// Replace an existing VLA checkpoint at the output folder (anything else there is refused, with or without it).
+    #[arg(long)]
+    #[serde(skip)]
+    pub force: bool,
 }
 
-/// Run the command.
+/// Whether `train vla` may write `out`: absent, an empty folder, or (with `force`) a VLA checkpoint — config.json
+/// of kind `vla` whose `config` is a [`VlaConfig`], and model.safetensors. Anything else is a usage error naming
+/// the path and what it holds.
+pub fn check_out(out: &Path, force: bool) -> anyhow::Result<OutDir> {
+    let is_vla_config =
+        |c: &serde_json::Value| serde_json::from_value::<routerlt_learn::vla::VlaConfig>(c.clone()).is_ok();
+    let expected = Expected {
+        what: "a VLA checkpoint (config.json of kind `vla` + model.safetensors)",
+        shape: Shape::Checkpoint { kind: routerlt_learn::vla::KIND, config: Some(&is_vla_config) },
+        flag: "--force",
+    };
+    match routerlt_data::check_out_dir(out, &expected, force) {
+        Ok(o) => Ok(o),
+        Err(e) => crate::usage_bail!("--out {e}"),
+    }
+}
+
+/// Run the command: `--force` allows replacing an artifact of the same kind at the output; anything else that
+/// exists there is refused by [`check_out`].
 pub fn run(args: Args) -> anyhow::Result<()> {
+    let force = args.force;
+    run_with(args, force)
+}
+
+/// Run the command; `force` allows replacing a VLA checkpoint at `--out` (nothing else is ever replaced).
+pub fn run_with(args: Args, force: bool) -> anyhow::Result<()> {
     if args.grad_shards == 0 || args.grad_shards > args.batch_size {
         crate::usage_bail!("--grad-shards {}: must be in 1..=--batch-size ({})", args.grad_shards, args.batch_size);
     }
@@ -161,6 +194,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             seed_base: 2_000_000_000 + args.seed * 1_000_000,
         }),
     };
+    check_out(&args.out, force)?;
     let image_size = profile_sizes(profile).0;
     let t0 = Instant::now();
     let bar = ProgressBar::new(0).with_style(
@@ -257,6 +291,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let steps = steps + rounds.len() * dagger_steps;
     let train_s = t1.elapsed().as_secs_f64();
     bar.finish_and_clear();
+    // Again: something may have appeared at --out while the generalist trained.
+    check_out(&args.out, force)?;
     trained.vla.save(&args.out).with_context(|| format!("writing {}", args.out.display()))?;
 
     let train_pts: Vec<(f64, f64)> = trained.curve.iter().map(|p| (p.step as f64, f64::from(p.train))).collect();
@@ -301,4 +337,182 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         args.out.display()
     );
     Ok(())
+}
+
+#[cfg(test)]
+pub(crate) mod tests {
+    use super::*;
+    use crate::cmd::UsageError;
+    use std::collections::BTreeMap;
+    use std::sync::OnceLock;
+
+    /// A tiny run directory shared by the `--out` tests of the training commands (read-only: a test that writes
+    /// works on a copy): `demos/` (1 episode of 20 frames at 16 px), `vla/` (tiny, 2 steps), `encoder/` (2 steps)
+    /// and a `report.json`, as a reproduction leaves them.
+    pub(crate) fn run_dir() -> &'static Path {
+        static RUN: OnceLock<(tempfile::TempDir, PathBuf)> = OnceLock::new();
+        &RUN.get_or_init(|| {
+            let d = tempfile::tempdir().unwrap();
+            let run = d.path().join("run");
+            let demos = crate::cmd::demos::Args {
+                task: "pick-place".into(),
+                episodes: 1,
+                noise: 0.0,
+                seed: 3,
+                out: run.join("demos"),
+                image_size: 16,
+                successes_only: false,
+                force: false,
+                item: Vec::new(),
+                protocol: None,
+                quiet: true,
+                dart: false,
+            };
+            let remote = crate::cmd::demos::RemoteArgs { env: None, max_steps: 20 };
+            crate::cmd::demos::collect_from(&demos, &remote).unwrap();
+            run_with(vla_args(&run.join("demos"), &run.join("vla"), 0), false).unwrap();
+            crate::cmd::train_encoder::run_with(
+                crate::cmd::train_encoder::tests::encoder_args(&run, &run.join("encoder")),
+                false,
+            )
+            .unwrap();
+            std::fs::write(run.join("report.json"), br#"{"task": "pick-place", "methods": []}"#).unwrap();
+            (d, run)
+        })
+        .1
+    }
+
+    /// `train vla --profile tiny --steps 2 --batch-size 8 --data DATA --out OUT --seed SEED`.
+    pub(crate) fn vla_args(data: &Path, out: &Path, seed: u64) -> Args {
+        Args {
+            force: false,
+            data: data.to_path_buf(),
+            out: out.to_path_buf(),
+            profile: ProfileArg::Tiny,
+            head: Head::Regression,
+            horizon: 10,
+            actions_per_query: 1,
+            keypoint_hidden: 8,
+            keypoint_activation: KeypointActivationArg::Relu,
+            steps: Some(2),
+            batch_size: 8,
+            lr: 1e-3,
+            grad_shards: 1,
+            seed,
+            val_episodes: 0,
+            max_episodes: None,
+            dagger_rounds: 0,
+            dagger_episodes: 1,
+            dagger_steps: None,
+            task: None,
+            c_vla: 10,
+        }
+    }
+
+    /// Every file under `root` (relative path → bytes), folders as empty entries: what "untouched" compares.
+    pub(crate) fn snapshot(root: &Path) -> BTreeMap<PathBuf, Vec<u8>> {
+        fn walk(root: &Path, dir: &Path, out: &mut BTreeMap<PathBuf, Vec<u8>>) {
+            for e in std::fs::read_dir(dir).unwrap() {
+                let p = e.unwrap().path();
+                let rel = p.strip_prefix(root).unwrap().to_path_buf();
+                if p.is_dir() {
+                    out.insert(rel, Vec::new());
+                    walk(root, &p, out);
+                } else {
+                    out.insert(rel, std::fs::read(&p).unwrap());
+                }
+            }
+        }
+        let mut out = BTreeMap::new();
+        if root.is_dir() {
+            walk(root, root, &mut out);
+        } else {
+            out.insert(PathBuf::new(), std::fs::read(root).unwrap());
+        }
+        out
+    }
+
+    /// A copy of the folder `from` at `to`.
+    pub(crate) fn copy_dir(from: &Path, to: &Path) {
+        std::fs::create_dir_all(to).unwrap();
+        for (rel, bytes) in snapshot(from) {
+            if from.join(&rel).is_dir() {
+                std::fs::create_dir_all(to.join(rel)).unwrap();
+            } else {
+                std::fs::write(to.join(rel), bytes).unwrap();
+            }
+        }
+    }
+
+    /// The usage error (exit code 2) of `r`, as text.
+    pub(crate) fn usage_error(r: anyhow::Result<()>) -> String {
+        let e = r.unwrap_err();
+        assert!(e.downcast_ref::<UsageError>().is_some(), "not a usage error: {e:#}");
+        e.to_string()
+    }
+
+    #[test]
+    fn train_vla_refuses_a_run_directory_as_out_and_leaves_it_untouched() {
+        let run = run_dir();
+        let parent = snapshot(run.parent().unwrap()).into_keys().collect::<Vec<_>>();
+        let before = snapshot(run);
+        // `train vla --data RUN/demos --out RUN` (meant RUN/vla), with and without the force of `run_with`.
+        for force in [false, true] {
+            let e = usage_error(run_with(vla_args(&run.join("demos"), run, 1), force));
+            assert!(
+                e.starts_with(&format!("--out {}: holds demos/, encoder/, report.json, vla/", run.display())),
+                "{e}"
+            );
+            assert!(e.contains("which is not a VLA checkpoint"), "{e}");
+        }
+        assert!(snapshot(run) == before, "the run directory changed");
+        assert_eq!(snapshot(run.parent().unwrap()).into_keys().collect::<Vec<_>>(), parent, "a sibling appeared");
+        // The CLI entry point refuses it the same way.
+        usage_error(super::run(vla_args(&run.join("demos"), run, 1)));
+        // Its dataset and the encoder are not VLA checkpoints either.
+        for other in ["demos", "encoder"] {
+            let e = usage_error(super::run(vla_args(&run.join("demos"), &run.join(other), 1)));
+            assert!(e.contains("which is not a VLA checkpoint"), "{e}");
+        }
+        assert!(snapshot(run) == before, "the run directory changed");
+    }
+
+    #[test]
+    fn train_vla_refuses_a_plain_file_as_out_before_any_work() {
+        let d = tempfile::tempdir().unwrap();
+        let file = d.path().join("notes.txt");
+        std::fs::write(&file, b"my notes").unwrap();
+        // The data does not exist: the --out check comes first.
+        let e = usage_error(run(vla_args(&d.path().join("no-such-dataset"), &file, 0)));
+        assert_eq!(
+            e,
+            format!(
+                "--out {}: is a plain file (8 bytes), not a folder; refusing to write a VLA checkpoint \
+                 (config.json of kind `vla` + model.safetensors) over it (nothing was changed)",
+                file.display()
+            )
+        );
+        assert_eq!(std::fs::read(&file).unwrap(), b"my notes");
+        assert_eq!(std::fs::read_dir(d.path()).unwrap().count(), 1, "no hidden copy of the file was left");
+    }
+
+    #[test]
+    fn train_vla_replaces_a_vla_checkpoint_only_with_force_and_writes_an_empty_folder() {
+        let run = run_dir();
+        let d = tempfile::tempdir().unwrap();
+        let vla = d.path().join("vla");
+        copy_dir(&run.join("vla"), &vla);
+        let before = snapshot(&vla);
+        let e = usage_error(run_with(vla_args(&run.join("demos"), &vla, 7), false));
+        assert!(e.contains(": already holds a VLA checkpoint (config.json of kind `vla`"), "{e}");
+        assert!(e.ends_with("pass --force to replace it (nothing was changed)"), "{e}");
+        assert!(snapshot(&vla) == before);
+        run_with(vla_args(&run.join("demos"), &vla, 7), true).unwrap();
+        assert!(snapshot(&vla) != before, "the checkpoint was retrained");
+        routerlt_learn::vla::Vla::load(&vla).unwrap();
+        let empty = d.path().join("empty");
+        std::fs::create_dir(&empty).unwrap();
+        run_with(vla_args(&run.join("demos"), &empty, 7), false).unwrap();
+        assert_eq!(snapshot(&empty).get(Path::new("config.json")), snapshot(&vla).get(Path::new("config.json")));
+    }
 }

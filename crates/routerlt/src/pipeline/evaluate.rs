@@ -35,6 +35,13 @@ pub struct EpisodeRecord {
     pub switches: u32,
     /// Steps with a fault event.
     pub fault_steps: u32,
+    /// Steps per fault kind (the trace's names: `clamped`, `bad_proposal`, …).
+    #[serde(default)]
+    pub faults: BTreeMap<String, u32>,
+    /// Steps with a fault other than `clamped`: a ±1 action space under a regression head clamps routinely,
+    /// while these mean something went wrong (a bad proposal or chunk, a hold, a non-finite latent or posterior).
+    #[serde(default)]
+    pub real_fault_steps: u32,
     /// c_t per executed step.
     pub controllers: Vec<ControllerId>,
     /// ȳ_t = g(y_t) per executed step (privileged).
@@ -195,6 +202,12 @@ fn run_one(
     rec.stages = summary.stages;
     rec.switches = summary.switches;
     rec.fault_steps = summary.fault_steps;
+    for r in &ep_trace.records {
+        for f in &r.faults {
+            *rec.faults.entry(f.clone()).or_default() += 1;
+        }
+        rec.real_fault_steps += u32::from(r.faults.iter().any(|f| f != "clamped"));
+    }
     Ok((rec, ep_trace))
 }
 

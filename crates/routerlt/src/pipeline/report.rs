@@ -40,8 +40,16 @@ pub struct MethodReport {
     pub episode_seeds: Vec<u64>,
     /// Mean switches per episode.
     pub switches_per_episode: f64,
-    /// Fault steps over all episodes.
+    /// Fault steps over all episodes (clamped actions included).
     pub fault_steps: u64,
+    /// Steps per fault kind over all episodes (`clamped`, `bad_proposal`, `bad_specialist_chunk`, `hold`,
+    /// `encode_failed`, `nonfinite_posterior`).
+    #[serde(default)]
+    pub faults: BTreeMap<String, u64>,
+    /// Steps with a fault other than `clamped` (a clamp is expected where a regression head meets a ±1 action
+    /// space; the others mean a component misbehaved).
+    #[serde(default)]
+    pub real_fault_steps: u64,
 }
 
 /// DESIGN §5 provenance block.
@@ -127,6 +135,11 @@ pub fn method_report(
             eps.iter().map(|e| e.switches as f64).sum::<f64>() / n as f64
         },
         fault_steps: eps.iter().map(|e| e.fault_steps as u64).sum(),
+        faults: eps.iter().flat_map(|e| &e.faults).fold(BTreeMap::new(), |mut m, (k, v)| {
+            *m.entry(k.clone()).or_default() += u64::from(*v);
+            m
+        }),
+        real_fault_steps: eps.iter().map(|e| u64::from(e.real_fault_steps)).sum(),
         ..Default::default()
     };
     let mut put = |name: &str, k: u64| {
@@ -146,6 +159,35 @@ pub fn method_report(
         r.rates.insert("conversion".into(), metrics::rate(ins, fix));
     }
     r
+}
+
+/// Clamped actions apart from real faults, per method (summed over seeds): a reader sees whether anything went
+/// wrong, rather than a fault count dominated by routine clamping.
+pub fn faults_markdown(reports: &[MethodReport]) -> String {
+    let mut s = String::from(
+        "| Method | steps | clamped steps (%) | real fault steps | real faults by kind |\n|---|---|---|---|---|\n",
+    );
+    for m in method_names(reports) {
+        let rs: Vec<&MethodReport> = reports.iter().filter(|r| r.method == m).collect();
+        let steps: u64 = rs.iter().map(|r| r.total_steps).sum();
+        let clamped: u64 = rs.iter().map(|r| r.faults.get("clamped").copied().unwrap_or(0)).sum();
+        let real: u64 = rs.iter().map(|r| r.real_fault_steps).sum();
+        let mut kinds: BTreeMap<&str, u64> = BTreeMap::new();
+        for (k, v) in rs.iter().flat_map(|r| &r.faults).filter(|(k, _)| k.as_str() != "clamped") {
+            *kinds.entry(k).or_default() += v;
+        }
+        let kinds = if kinds.is_empty() {
+            "none".to_string()
+        } else {
+            kinds.iter().map(|(k, v)| format!("{k} {v}")).collect::<Vec<_>>().join(", ")
+        };
+        let _ = writeln!(
+            s,
+            "| {m} | {steps} | {clamped} ({:.1}) | {real} | {kinds} |",
+            100.0 * metrics::rate(clamped, steps)
+        );
+    }
+    s
 }
 
 /// The paper's Table II (LIBERO-Object, SmolVLA), for side-by-side display: (full-task, pickup, per 1k steps).
@@ -229,7 +271,7 @@ pub fn table2_markdown(reports: &[MethodReport]) -> String {
 }
 
 /// Where the failures happen: failed episodes per method (summed over seeds) by the furthest privileged phase they
-/// reached — the issue-5 premise is that most VLA failures are pickup failures.
+/// reached — the premise is that most VLA failures are pickup failures.
 pub fn failures_markdown(reports: &[MethodReport]) -> String {
     let mut s = String::new();
     let _ =
@@ -310,8 +352,8 @@ pub fn isolated_pick_place_markdown(reports: &[MethodReport]) -> String {
     s
 }
 
-/// The paper's headline claims, checked on this run's numbers (means over seeds): issue 8 asks the report to say
-/// where ours differ. Pick-place: RouteRLT ≥ oracle-routed RLT − 1 pp, ≥ VLA@10 + 5 pp, and the most successes per
+/// The paper's headline claims, checked on this run's numbers (means over seeds), saying where ours differ from
+/// the paper's. Pick-place: RouteRLT ≥ oracle-routed RLT − 1 pp, ≥ VLA@10 + 5 pp, and the most successes per
 /// 1,000 steps. Cable-insertion: RouteRLT's final insertion ≥ 3× VLA@10's (a 0 % vs 0 % tie does not count).
 pub fn claims_markdown(reports: &[MethodReport], cable: bool) -> String {
     let mean = |m: &str, rate: &str| over_seeds(reports, m, rate).map(|x| x.mean * 100.0);
@@ -407,6 +449,29 @@ mod tests {
     use super::*;
     use crate::pipeline::evaluate::EpisodeRecord;
     use routerlt_core::{ControllerId, StageFlags};
+
+    #[test]
+    fn clamped_actions_are_told_apart_from_real_faults() {
+        let ep = |faults: &[(&str, u32)], real: u32| EpisodeRecord {
+            steps: 100,
+            faults: faults.iter().map(|(k, v)| (k.to_string(), *v)).collect(),
+            real_fault_steps: real,
+            ..Default::default()
+        };
+        let eval = MethodEval {
+            episodes: vec![ep(&[("clamped", 40)], 0), ep(&[("clamped", 10), ("bad_proposal", 2), ("hold", 1)], 2)],
+            ..Default::default()
+        };
+        let r = method_report("pick-place", "vla@10", 0, &["pickup".into()], &eval, 2);
+        assert_eq!(
+            (r.faults["clamped"], r.faults["bad_proposal"], r.faults["hold"], r.real_fault_steps),
+            (50, 2, 1, 2)
+        );
+        let md = faults_markdown(&[r]);
+        assert!(md.contains("| vla@10 | 200 | 50 (25.0) | 2 | bad_proposal 2, hold 1 |"), "{md}");
+        let clean = method_report("pick-place", "vla@5", 0, &[], &MethodEval::default(), 2);
+        assert!(faults_markdown(&[clean]).contains("| vla@5 | 0 | 0 (0.0) | 0 | none |"));
+    }
 
     #[test]
     fn counts_add_up() {

@@ -4,8 +4,9 @@
 //! are not part of any key, so a moved run directory, or one named by a relative instead of an absolute path, is
 //! still cached. A re-run skips a stage whose marker matches; a killed or reconfigured stage is
 //! redone from scratch (its folder is cleared first), and so is everything after it — a retrained generalist
-//! invalidates the encoder, specialists, routing data and evaluations built on it. (Keying a stage by its own
-//! configuration alone once let a re-run report evaluations of specialists it had just replaced.)
+//! invalidates the encoder, specialists, routing data and evaluations built on it. (Keyed by its own
+//! configuration alone, an evaluation would stay cached after its specialists were retrained, and a re-run would
+//! report the replaced specialists' numbers.)
 
 use anyhow::Context;
 use serde::Serialize;
@@ -30,8 +31,8 @@ pub struct StageTiming {
     pub seconds: f64,
     /// Peak resident set of the process so far (MiB), from /proc/self/status `VmHWM`.
     pub peak_rss_mib: Option<f64>,
-    /// For a cached stage: the wall seconds and peak RSS its marker recorded when it ran (markers written before
-    /// stages recorded them have none).
+    /// For a cached stage: the wall seconds and peak RSS its marker recorded when it ran (`None` for a marker
+    /// without them: the fields are optional in `.stage.json`).
     pub when_run: Option<(f64, Option<f64>)>,
 }
 
@@ -201,8 +202,9 @@ mod tests {
         assert!(!runner().is_complete("b", &0u32).unwrap());
     }
 
-    /// Regression: a re-run that retrained an upstream stage (the cable specialists) kept the cached evaluations
-    /// of the old ones, because each stage was keyed by its own configuration only.
+    /// A retrained upstream stage redoes every stage after it, even one whose own configuration is unchanged (the
+    /// eval here): keyed by its own configuration only, an evaluation of retrained specialists would stay cached
+    /// and report the replaced ones.
     #[test]
     fn regression_a_redone_stage_invalidates_every_later_stage() {
         let dir = tempfile::tempdir().unwrap();

@@ -4,8 +4,9 @@
 //!
 //! Why: behaviour cloning on expert demonstrations (DART-perturbed or not) only sees states near the expert's own
 //! paths. The chunked generalist executes C_VLA actions open loop, overshoots by a few centimetres and lands in
-//! states no demonstration covers, where it regresses to the mean motion (BENCHMARKS.md, issue 5). This changes
-//! the *demonstrations*, in every phase alike — the issue's allowed lever — not the policy.
+//! states no demonstration covers, where it regresses to the mean motion. DAgger changes the *demonstrations*, in
+//! every phase alike, not the policy: the generalist gets no help aimed at the critical phases, which stay the
+//! specialists' part of the comparison.
 
 use anyhow::Context;
 use indicatif::ProgressBar;

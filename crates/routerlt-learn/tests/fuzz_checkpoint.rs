@@ -1,0 +1,264 @@
+//! Fuzzing the safetensors checkpoint loader on stable Rust: `checkpoint::load` + `checkpoint::load_module` on a
+//! small burn module, and `router::load_router` (the deploy-time router, shapes checked against config.json), with
+//! `model.safetensors` mutated — its JSON header structurally (a dtype, shape or data offset replaced by an edge
+//! value; the 8-byte length prefix recomputed, or not) and the whole file byte by byte (header and payload).
+//! config.json stays valid: sizes read from config.json are issue 21's item 4, not this test's. Every case must
+//! load or return an error, never panic. Case counts are in the test names; proptest reports (and shrinks) any
+//! input that panics.
+
+use burn::module::Module;
+use burn::nn::{Linear, LinearConfig};
+use burn::tensor::Device;
+use proptest::prelude::*;
+use rand::SeedableRng;
+use routerlt_core::StabilizerParams;
+use routerlt_learn::checkpoint::{self, WEIGHTS_FILE};
+use routerlt_learn::router::{
+    LearnedSelector, RouterConfig, SelectorNet, Standardization, load_router, save_router,
+};
+use serde::{Deserialize, Serialize};
+use serde_json::Value;
+use std::path::{Path, PathBuf};
+use std::sync::OnceLock;
+
+#[derive(Module, Debug)]
+struct Tiny {
+    a: Linear,
+    b: Linear,
+}
+
+#[derive(Serialize, Deserialize, Debug, PartialEq)]
+#[serde(deny_unknown_fields)]
+struct TinyCfg {
+    width: usize,
+}
+
+fn tiny(width: usize) -> Tiny {
+    let device = Device::flex();
+    Tiny {
+        a: LinearConfig::new(3, width).init(&device),
+        b: LinearConfig::new(width, 2).with_bias(false).init(&device),
+    }
+}
+
+/// The pristine checkpoints, written once per test binary: `tiny/` (a burn module) and `router/`.
+fn pristine() -> &'static (tempfile::TempDir, PathBuf, PathBuf) {
+    static DIR: OnceLock<(tempfile::TempDir, PathBuf, PathBuf)> = OnceLock::new();
+    DIR.get_or_init(|| {
+        let d = tempfile::tempdir().unwrap();
+        let tiny_dir = d.path().join("tiny");
+        checkpoint::save(&tiny_dir, "tiny", &TinyCfg { width: 4 }, &checkpoint::module_to_tensors(&tiny(4)), &[])
+            .unwrap();
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
+        let w = SelectorNet::init(3, 2, 4, 1, &mut rng);
+        let st = Standardization { mean: vec![0.1, 0.2, 0.3], std: vec![1.0, 2.0, 3.0] };
+        let cfg = RouterConfig {
+            w: 2,
+            stride: 10,
+            delta_r: 5,
+            d_z: 3,
+            hidden: 4,
+            controllers: 2,
+            standardization: st.clone(),
+            eta: StabilizerParams::default(),
+            critical_phases: vec!["pickup".into()],
+        };
+        let router_dir = d.path().join("router");
+        save_router(&router_dir, &cfg, &LearnedSelector::new(w, st).unwrap(), &[]).unwrap();
+        (d, tiny_dir, router_dir)
+    })
+}
+
+/// Load `dir` as what it is; `Err` is fine, a panic fails the test.
+fn load(dir: &Path, router: bool) -> Result<(), String> {
+    if router {
+        return load_router(dir).map(drop).map_err(|e| e.to_string());
+    }
+    let ck = checkpoint::load::<TinyCfg>(dir, "tiny").map_err(|e| e.to_string())?;
+    checkpoint::load_module(tiny(ck.config.width), &ck.tensors, &ck.weights_path)
+        .map(drop)
+        .map_err(|e| e.to_string())
+}
+
+/// A private copy of one pristine checkpoint, with `model.safetensors` replaced by `weights`.
+fn with_weights(router: bool, weights: &[u8]) -> (tempfile::TempDir, PathBuf) {
+    let (_, tiny_dir, router_dir) = pristine();
+    let from = if router { router_dir } else { tiny_dir };
+    let d = tempfile::tempdir().unwrap();
+    let dir = d.path().join("ck");
+    std::fs::create_dir(&dir).unwrap();
+    std::fs::copy(from.join("config.json"), dir.join("config.json")).unwrap();
+    std::fs::write(dir.join(WEIGHTS_FILE), weights).unwrap();
+    (d, dir)
+}
+
+fn pristine_weights(router: bool) -> Vec<u8> {
+    let (_, tiny_dir, router_dir) = pristine();
+    std::fs::read((if router { router_dir } else { tiny_dir }).join(WEIGHTS_FILE)).unwrap()
+}
+
+/// `(header JSON, payload)` of a safetensors file.
+fn split(bytes: &[u8]) -> (Value, Vec<u8>) {
+    let n = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
+    (serde_json::from_slice(&bytes[8..8 + n]).unwrap(), bytes[8 + n..].to_vec())
+}
+
+/// Edge values a header value is replaced by (dtypes, shapes, offsets, names).
+fn edge_values() -> Vec<Value> {
+    serde_json::from_str(
+        r#"[null, true, 0, -1, 1, 3, 4, 12, 4294967296, 18446744073709551615, 1e39, 0.5, "", "F32", "F64", "F16",
+            "BF16", "I64", "U8", "BOOL", "F8_E4M3", "x", [], [0], [1], [3, 4], [4, 3], [2, 4], [4], [4, 4], [0, 0],
+            [18446744073709551615, 2], [4294967296, 4294967296], [18446744073709551615], [0, 18446744073709551615],
+            [48, 0], [0, 48], [0, 1000000], [3, 2], {}, {"dtype": "F32", "shape": [1], "data_offsets": [0, 4]}]"#,
+    )
+    .unwrap()
+}
+
+/// Every JSON pointer inside `v` (the root included).
+fn pointers(v: &Value, at: String, out: &mut Vec<String>) {
+    match v {
+        Value::Object(m) => {
+            for (k, x) in m {
+                pointers(x, format!("{at}/{}", k.replace('~', "~0").replace('/', "~1")), out);
+            }
+        }
+        Value::Array(a) => {
+            for (i, x) in a.iter().enumerate() {
+                pointers(x, format!("{at}/{i}"), out);
+            }
+        }
+        _ => {}
+    }
+    out.push(at);
+}
+
+/// One structural mutation of `v`: at the `target`-th value, `op` 0 replaces it by an edge value, 1 removes it
+/// from its parent, 2 adds an edge value next to it (a new key or array element), 3 renames an object key.
+fn mutate_value(v: &mut Value, target: usize, op: u8, pick: usize) {
+    let mut ps = Vec::new();
+    pointers(v, String::new(), &mut ps);
+    let p = ps[target % ps.len()].clone();
+    let edges = edge_values();
+    let edge = edges[pick % edges.len()].clone();
+    let (parent, key) = match p.rfind('/') {
+        Some(i) => (p[..i].to_string(), p[i + 1..].replace("~1", "/").replace("~0", "~")),
+        None => (String::new(), String::new()),
+    };
+    match op % 4 {
+        0 => {
+            if let Some(x) = v.pointer_mut(&p) {
+                *x = edge;
+            }
+        }
+        1 => match v.pointer_mut(&parent) {
+            Some(Value::Object(m)) => {
+                m.remove(&key);
+            }
+            Some(Value::Array(a)) => {
+                if let Ok(i) = key.parse::<usize>()
+                    && i < a.len()
+                {
+                    a.remove(i);
+                }
+            }
+            _ => {}
+        },
+        2 => match v.pointer_mut(&parent) {
+            Some(Value::Object(m)) => {
+                m.insert(format!("{key}_extra"), edge);
+            }
+            Some(Value::Array(a)) => a.push(edge),
+            _ => {}
+        },
+        _ => {
+            if let Some(Value::Object(m)) = v.pointer_mut(&parent)
+                && let Some(x) = m.remove(&key)
+            {
+                let names = ["a.weight", "a.bias", "b.weight", "proj.weight", "head.bias", "__metadata__", ""];
+                m.insert(names[pick % names.len()].to_string(), x);
+            }
+        }
+    }
+}
+
+/// Byte-level mutations: (position, op, byte) — op 0 sets, 1 flips a bit, 2 inserts, 3 deletes, 4 truncates,
+/// 5 overwrites eight bytes with a little-endian edge u64. Even positions fall in the header (the 8-byte length
+/// and the JSON), odd ones anywhere.
+fn mutate_bytes(bytes: &mut Vec<u8>, header_end: usize, edits: &[(usize, u8, u8)]) {
+    const EDGE_U64: [u64; 6] = [0, 1, 7, u32::MAX as u64, 1 << 40, u64::MAX];
+    for &(pos, op, b) in edits {
+        if bytes.is_empty() {
+            bytes.push(b);
+            continue;
+        }
+        let n = bytes.len();
+        let i = if pos % 2 == 0 { (pos / 2) % n.min(header_end.max(1)) } else { (pos / 2) % n };
+        match op % 6 {
+            0 => bytes[i] = b,
+            1 => bytes[i] ^= 1 << (b % 8),
+            2 => bytes.insert(i, b),
+            3 => {
+                bytes.remove(i);
+            }
+            4 => bytes.truncate(i),
+            _ => {
+                let v = EDGE_U64[b as usize % EDGE_U64.len()].to_le_bytes();
+                for (k, x) in v.iter().enumerate() {
+                    if i + k < n {
+                        bytes[i + k] = *x;
+                    }
+                }
+            }
+        }
+    }
+}
+
+#[test]
+fn the_unmutated_checkpoints_load() {
+    for router in [false, true] {
+        let (_d, dir) = with_weights(router, &pristine_weights(router));
+        assert_eq!(load(&dir, router), Ok(()), "router: {router}");
+    }
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 256, ..ProptestConfig::default() })]
+
+    /// 256 cases: one to four structural mutations of the safetensors header, its length prefix recomputed (or,
+    /// one case in four, left as it was).
+    #[test]
+    fn fuzz_checkpoint_header_mutations_never_panic_256_cases(
+        router in any::<bool>(),
+        keep_length in 0u8..4,
+        edits in prop::collection::vec((any::<usize>(), any::<u8>(), any::<usize>()), 1..5),
+    ) {
+        let original = pristine_weights(router);
+        let (mut header, payload) = split(&original);
+        for (target, op, pick) in edits {
+            mutate_value(&mut header, target, op, pick);
+        }
+        let json = header.to_string().into_bytes();
+        let len =
+            if keep_length == 0 { original[..8].to_vec() } else { (json.len() as u64).to_le_bytes().to_vec() };
+        let bytes = [len, json, payload].concat();
+        let (_d, dir) = with_weights(router, &bytes);
+        let _ = load(&dir, router);
+    }
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 256, ..ProptestConfig::default() })]
+
+    /// 256 cases: one to eight byte edits of model.safetensors, half of them in the header.
+    #[test]
+    fn fuzz_checkpoint_byte_mutations_never_panic_256_cases(
+        router in any::<bool>(),
+        edits in prop::collection::vec((any::<usize>(), any::<u8>(), any::<u8>()), 1..9),
+    ) {
+        let mut bytes = pristine_weights(router);
+        let header_end = 8 + u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
+        mutate_bytes(&mut bytes, header_end, &edits);
+        let (_d, dir) = with_weights(router, &bytes);
+        let _ = load(&dir, router);
+    }
+}

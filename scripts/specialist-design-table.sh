@@ -1,0 +1,47 @@
+#!/bin/bash
+# The specialist design table of BENCHMARKS.md (issue 18 item 6): one pickup specialist per (variant, RL seed) on
+# the same generalist, encoder, demonstrations and entry states — the shipped seed-0 stack — then oracle-routed
+# RLT on the 60 held-out episodes and the isolated pickup from VLA@10's recorded entries. Deciding uses the
+# validation column (training-validation seeds); the held-out columns are reported, not tuned on.
+#
+#   scripts/specialist-design-table.sh [ROOT]          # all cells (≈ 15 min each on one core; run two at once:
+#   JOBS=2 scripts/specialist-design-table.sh runs     #   JOBS cells in parallel)
+#   python3 scripts/specialist-design-table.py ROOT/design
+set -euo pipefail
+ROOT=${1:-runs}
+JOBS=${JOBS:-1}
+B=${ROUTERLT:-target/release/routerlt}
+ITEMS="tomato sauce,butter,chocolate pudding"
+base=$ROOT/base
+if [ ! -e "$base/entries-pickup.json" ]; then
+  mkdir -p "$base"
+  cp -r crates/routerlt/assets/demo-stack/vla crates/routerlt/assets/demo-stack/encoder "$base/"
+  # Stage 0 of `reproduce --profile default --only-seed 0` (seed = stage_seed(0, 1) = 7919).
+  $B demos --task pick-place --episodes 300 --noise 0.15 --dart --seed 7919 --successes-only --out "$base/demos" \
+    --item "$ITEMS" --image-size 64 --quiet
+  $B collect entries --run "$base" --phase pickup --episodes 60
+  $B eval --run "$base" --method vla@10 --entry-state pickup --entry-offsets "$base/entries-pickup.json"
+  $B eval --run "$base" --method vla@10
+fi
+
+cell() { # NAME SEED FLAGS...
+  local name=$1 seed=$2; shift 2
+  local d=$ROOT/design/$name-s$seed
+  mkdir -p "$d"
+  for p in vla encoder demos entries-pickup.json; do [ -e "$d/$p" ] || ln -s "../../base/$p" "$d/$p"; done
+  if [ ! -e "$d/specialist-pickup/.done" ]; then
+    /usr/bin/time -f "%e s wall" -o "$d/train.time" $B train specialist --task pick-place --phase pickup --run "$d" \
+      --item "$ITEMS" --offline-demos "$d/demos" --seed "$seed" --force "$@" > "$d/train.log" 2>&1
+    touch "$d/specialist-pickup/.done"
+  fi
+  $B eval --run "$d" --method oracle-rlt --entry-state pickup --entry-offsets "$d/entries-pickup.json" --workers 1 > "$d/iso.log" 2>&1
+  $B eval --run "$d" --method oracle-rlt --workers 1 > "$d/full.log" 2>&1
+  echo "$name s$seed done"
+}
+
+CELLS=()
+for s in 101 102 103; do
+  CELLS+=("D $s" "R $s --residual-bound 0.25" "S05 $s --action-std 0.05" "Q $s --q-normalize")
+done
+export -f cell; export ROOT B ITEMS
+printf '%s\n' "${CELLS[@]}" | xargs -P "$JOBS" -I{} bash -c 'cell {}'
