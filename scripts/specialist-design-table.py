@@ -78,3 +78,16 @@ print("| variant | seeds | validation | isolated pickup % | oracle-RLT full % | 
 print("|---|---|---|---|---|---|")
 for v, cs in cells.items():
     print(f"| {v} | {len(cs)} | {ms([c['val'] for c in cs])} | {ms([c['iso'][0] for c in cs])} | {ms([c['full'][0] for c in cs])} | {ms([c['pick'][0] for c in cs])} |")
+
+rl = []
+for v, cs in cells.items():
+    for c in sorted(cs, key=lambda c: c["seed"]):
+        rep = rows_of(os.path.join(root, f"{v}-s{c['seed']}", "report.json"))
+        if "routerlt" in rep:
+            rl.append((v, c["seed"], pct(rep["routerlt"], "success")[0], pct(rep["routerlt"], "pickup")[0], c["full"][0], c["pick"][0]))
+if rl:
+    print()
+    print("| variant | RL seed | RouteRLT full % | RouteRLT pickup % | oracle-RLT full % | oracle-RLT pickup % |")
+    print("|---|---|---|---|---|---|")
+    for r in rl:
+        print(f"| {r[0]} | {r[1]} | {r[2]:.1f} | {r[3]:.1f} | {r[4]:.1f} | {r[5]:.1f} |")

@@ -25,6 +25,7 @@ if [ ! -e "$base/entries-pickup.json" ]; then
 fi
 
 cell() { # NAME SEED FLAGS...
+  set -euo pipefail  # xargs' `bash -c` does not inherit the script's options
   local name=$1 seed=$2; shift 2
   local d=$ROOT/design/$name-s$seed
   mkdir -p "$d"
@@ -36,6 +37,15 @@ cell() { # NAME SEED FLAGS...
   fi
   $B eval --run "$d" --method oracle-rlt --entry-state pickup --entry-offsets "$d/entries-pickup.json" --workers 1 > "$d/iso.log" 2>&1
   $B eval --run "$d" --method oracle-rlt --workers 1 > "$d/full.log" 2>&1
+  if [ "$name" = D ]; then
+    # Stage 4 as `reproduce` runs it for training seed 0 (seeds stage_seed(0, 10) and stage_seed(0, 11)), under
+    # this cell's specialist, then RouteRLT on the same held-out episodes.
+    $B collect routing --run "$d" --episodes 60 --env pick-place --task "$ITEMS" --seed 79190 --val-fraction 0.25 \
+      --delta-r 1 --c-vla 10 --c-spec 5 --image-size 64 > "$d/routing.log" 2>&1
+    $B train router --run "$d" --window 2 --stride-seconds 0.5 --delta-r 1 --epochs 100 --batch-size 256 --lr 1e-3 \
+      --patience 15 --seed 87109 --recall-floor 1 --false-entry-ceiling 0.1 --tolerance 2 --force > "$d/router.log" 2>&1
+    $B eval --run "$d" --method routerlt --workers 1 > "$d/routerlt.log" 2>&1
+  fi
   echo "$name s$seed done"
 }
 

@@ -125,6 +125,12 @@ impl Stabilizer {
         if num_specialists == 0 {
             return Err(InvalidParams("the controller bank needs at least one specialist".into()));
         }
+        // ControllerId is a u8 with 0 = π_VLA: a larger bank could not name its specialists.
+        if num_specialists > usize::from(u8::MAX) {
+            return Err(InvalidParams(format!(
+                "{num_specialists} specialists: the controller bank holds at most 255"
+            )));
+        }
         Ok(Self {
             params,
             n_plus: vec![0; num_specialists],

@@ -162,30 +162,36 @@ impl EpisodeTrace {
     pub fn verify_provenance(&self) -> ProvenanceReport {
         let mut rep = ProvenanceReport::default();
         let mut prev: Option<&TraceRecord> = None;
-        // The step at which the current owner took control (the episode's first step for its first owner).
-        let mut owner_since = 0u64;
+        // The step at which the current owner took control within this trace; unknown at an episode's first record
+        // (a trace may start mid-episode), so only a change seen in the trace starts the stale-action rule.
+        let mut owner_since: Option<u64> = None;
         for r in &self.records {
             let new_episode = prev.is_none_or(|p| p.episode != r.episode);
             if new_episode {
                 rep.episodes_checked += 1;
-                owner_since = r.t;
+                owner_since = None;
             } else if prev.is_some_and(|p| p.controller != r.controller) {
-                owner_since = r.t;
+                owner_since = Some(r.t);
             }
             rep.steps_checked += 1;
             let mut bad = |msg: String| rep.violations.push(format!("episode {} t {}: {msg}", r.episode, r.t));
             if r.plan_controller != r.controller && !r.fallback {
                 bad(format!("action of {} executed while {} owns control", r.plan_controller, r.controller));
             }
-            if r.plan_created_at < owner_since {
-                bad(format!(
-                    "stale action: plan {} was issued at t {} before {} took control at t {owner_since}",
-                    r.plan_id, r.plan_created_at, r.controller
-                ));
-            }
             let continues = !new_episode && prev.is_some_and(|p| p.plan_id == r.plan_id);
             if continues {
                 let p = prev.expect("checked");
+                // A plan that starts at its creation step is checked below; one that goes on must have been issued
+                // at or after its owner took control (one violation per step: not when the owner check fired).
+                if let Some(since) = owner_since
+                    && r.plan_created_at < since
+                    && (r.plan_controller == r.controller || r.fallback)
+                {
+                    bad(format!(
+                        "stale action: plan {} was issued at t {} before {} took control at t {since}",
+                        r.plan_id, r.plan_created_at, r.controller
+                    ));
+                }
                 // Checked: a damaged trace may hold u32::MAX / u64::MAX here.
                 if p.action_index.checked_add(1) != Some(r.action_index) || p.t.checked_add(1) != Some(r.t) {
                     bad(format!("plan {} resumed out of order", r.plan_id));

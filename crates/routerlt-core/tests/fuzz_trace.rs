@@ -197,9 +197,8 @@ proptest! {
     }
 }
 
-/// Found by the fuzzing: `EpisodeTrace::verify_provenance` (what `routerlt audit` and `analyze` run on a trace
-/// they read) on two lines of one plan whose first has `"action_index": 4294967295` reports a violation instead
-/// of overflowing `+ 1`.
+/// `EpisodeTrace::verify_provenance` (what `routerlt audit` runs on a trace it reads) on two lines of one plan
+/// whose first has `"action_index": 4294967295` reports a violation instead of overflowing `+ 1`.
 #[test]
 fn verify_provenance_on_a_trace_with_u32_max_action_index_does_not_panic() {
     let mut lines: Vec<Value> = valid_trace().lines().map(|l| serde_json::from_str(l).unwrap()).collect();

@@ -34,12 +34,12 @@ use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
 /// First reset seed of the training-validation episodes (episode j uses `VALIDATION_SEED_BASE + j`). Online and
-/// warm-up episodes use seeds below [`ONLINE_SEED_SPAN`], recorded entry states 6·10¹¹ on, held-out evaluation
-/// 10¹² on: the four ranges are disjoint for every training seed.
+/// warm-up episodes use seeds below it ([`TrainerConfig::episode_seed`]), recorded entry states 6·10¹¹ on,
+/// held-out evaluation 10¹² on: the four ranges are disjoint for every training seed.
 pub const VALIDATION_SEED_BASE: u64 = 500_000_000_000;
 
-/// Online and warm-up reset seeds lie in `[0, ONLINE_SEED_SPAN)`.
-pub const ONLINE_SEED_SPAN: u64 = 100_000_000_000;
+/// Online and warm-up reset seeds lie in `[0, ONLINE_SEED_SPAN)`, below the validation seeds.
+pub const ONLINE_SEED_SPAN: u64 = VALIDATION_SEED_BASE;
 
 /// [`TrainerConfig::episode_seed`] of a trainer seeded `seed`.
 fn online_episode_seed(seed: u64, i: u32) -> u64 {
@@ -123,9 +123,10 @@ impl TrainerConfig {
         Ok(())
     }
 
-    /// Reset seed of online (or warm-up) episode `i`: `(seed · 100003 + i) mod 10¹¹`. The reduction keeps a large
-    /// training seed (a reproduction's seed 10 derives specialist seeds near 10⁷, whose products reach 10¹²) off
-    /// the validation and held-out seeds; for seeds below 999,970 it changes nothing.
+    /// Reset seed of online (or warm-up) episode `i`: `(seed · 100003 + i) mod 5·10¹¹`. The reduction keeps a large
+    /// trainer seed (a reproduction's training seed 10 derives one near 10⁷, whose product reaches 10¹²) off the
+    /// validation, entry and held-out seeds; below it (every seed of a reproduction's training seeds 0–4) the
+    /// seeds are the plain product, so their runs are unchanged.
     pub fn episode_seed(&self, i: u32) -> u64 {
         online_episode_seed(self.seed, i)
     }
@@ -865,14 +866,15 @@ mod tests {
 
     #[test]
     fn online_seeds_stay_off_the_validation_and_held_out_seeds_for_any_training_seed() {
-        const { assert!(ONLINE_SEED_SPAN <= VALIDATION_SEED_BASE) };
-        for seed in [0, 31_676, 999_969, 5_000_000, 10_000_000, 10_031_706, u64::MAX] {
+        for seed in [0, 31_676, 4_999_969, 5_000_000, 10_000_000, 10_031_706, u64::MAX] {
             for i in [0, 1, 219, u32::MAX] {
                 let s = online_episode_seed(seed, i);
                 assert!(s < ONLINE_SEED_SPAN, "seed {seed} episode {i}: {s}");
             }
         }
         assert_eq!(online_episode_seed(31_676, 3), 31_676 * 100_003 + 3, "small seeds keep their episodes");
+        // Training seed 4's pickup specialist (stage_seed(4, 4) = 4_031_688) keeps its episodes too.
+        assert_eq!(online_episode_seed(4_031_688, 0), 4_031_688 * 100_003);
     }
 
     #[test]

@@ -42,6 +42,10 @@ pub fn audit(paths: &[PathBuf]) -> anyhow::Result<Vec<FileAudit>> {
             Ok(t) => t,
             Err(e) => crate::usage_bail!("{}: {e}", path.display()),
         };
+        if trace.records.is_empty() {
+            // A wrong path to an empty file must not pass as a clean audit.
+            crate::usage_bail!("{}: the trace holds no executed step", path.display());
+        }
         out.push(FileAudit { path: path.clone(), report: trace.verify_provenance() });
     }
     Ok(out)
@@ -69,7 +73,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         violations += r.violations.len();
     }
     if violations > 0 {
-        anyhow::bail!("provenance audit failed: {violations} violations in {} files", audits.len());
+        anyhow::bail!("provenance audit failed: {violations} violation(s) in {} file(s)", audits.len());
     }
     Ok(())
 }
@@ -97,7 +101,10 @@ mod tests {
         let dirty = dir.path().join("dirty.jsonl");
         std::fs::write(&dirty, [line(0, 0, 0, 0, 0), line(1, 1, 0, 0, 0)].join("\n")).unwrap();
         let err = run(Args { traces: vec![clean, dirty.clone()], show: 5 }).unwrap_err().to_string();
-        assert!(err.contains("provenance audit failed: 2 violations in 2 files"), "{err}");
+        assert!(err.contains("provenance audit failed: 1 violation(s) in 2 file(s)"), "{err}");
+        std::fs::write(&dirty, "").unwrap();
+        let err = format!("{:#}", audit(std::slice::from_ref(&dirty)).unwrap_err());
+        assert!(err.contains("holds no executed step"), "{err}");
         std::fs::write(&dirty, "{not json").unwrap();
         let err = format!("{:#}", audit(std::slice::from_ref(&dirty)).unwrap_err());
         assert!(err.contains("dirty.jsonl: line 1"), "{err}");

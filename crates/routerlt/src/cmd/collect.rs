@@ -99,8 +99,8 @@ pub struct RoutingArgs {
     #[arg(long, requires = "entry_every")]
     #[serde(skip_serializing_if = "Option::is_none")]
     pub entry_state: Option<String>,
-    /// K of `--entry-state` (episode i starts from the entry when i mod K = K − 1).
-    #[arg(long, default_value_t = 0)]
+    /// K of `--entry-state` (episode i starts from the entry when i mod K = K − 1; 1: every episode).
+    #[arg(long, default_value_t = 0, requires = "entry_state")]
     #[serde(skip_serializing_if = "is_zero")]
     pub entry_every: usize,
 }
@@ -160,6 +160,9 @@ fn load_specialists(args: &RoutingArgs, critical: &[String]) -> anyhow::Result<V
 }
 
 fn routing(args: RoutingArgs) -> anyhow::Result<()> {
+    if args.entry_state.is_some() && args.entry_every == 0 {
+        crate::usage_bail!("--entry-every 0 with --entry-state: no episode would start from the entry (use K ≥ 1)");
+    }
     if args.episodes < 2 {
         crate::usage_bail!(
             "--episodes must be at least 2 (one training and one validation episode), got {}",

@@ -152,7 +152,8 @@ pub fn replay(eta: StabilizerParams, input: &mut dyn BufRead, out: &mut dyn Writ
         if stab.is_none() {
             match Stabilizer::new(eta, post.len() - 1) {
                 Ok(s) => stab = Some(s),
-                Err(e) => usage_bail!("{e}"),
+                // η was validated, so this is the bank size the line's posterior implies.
+                Err(e) => usage_bail!("line {n}: a posterior of {} values: {e}", post.len()),
             }
         }
         let s = stab.as_mut().expect("set above");

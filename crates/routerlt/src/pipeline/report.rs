@@ -169,6 +169,17 @@ pub fn faults_markdown(reports: &[MethodReport]) -> String {
     );
     for m in method_names(reports) {
         let rs: Vec<&MethodReport> = reports.iter().filter(|r| r.method == m).collect();
+        if rs.iter().any(|r| r.faults.is_empty() && r.fault_steps > 0) {
+            // An entry evaluated before faults were counted by kind (cached in report.json): only the total is
+            // known, so claiming "none" would be false.
+            let total: u64 = rs.iter().map(|r| r.fault_steps).sum();
+            let _ = writeln!(
+                s,
+                "| {m} | {} | not recorded by kind ({total} fault steps in all) | – | – |",
+                rs.iter().map(|r| r.total_steps).sum::<u64>()
+            );
+            continue;
+        }
         let steps: u64 = rs.iter().map(|r| r.total_steps).sum();
         let clamped: u64 = rs.iter().map(|r| r.faults.get("clamped").copied().unwrap_or(0)).sum();
         let real: u64 = rs.iter().map(|r| r.real_fault_steps).sum();
@@ -471,6 +482,12 @@ mod tests {
         assert!(md.contains("| vla@10 | 200 | 50 (25.0) | 2 | bad_proposal 2, hold 1 |"), "{md}");
         let clean = method_report("pick-place", "vla@5", 0, &[], &MethodEval::default(), 2);
         assert!(faults_markdown(&[clean]).contains("| vla@5 | 0 | 0 (0.0) | 0 | none |"));
+        // An entry from before per-kind counts says so instead of claiming no faults.
+        let old =
+            MethodReport { method: "vla@10".into(), total_steps: 900, fault_steps: 400, ..Default::default() };
+        assert!(
+            faults_markdown(&[old]).contains("| vla@10 | 900 | not recorded by kind (400 fault steps in all) |")
+        );
     }
 
     #[test]
