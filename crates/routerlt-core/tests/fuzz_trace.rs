@@ -5,6 +5,7 @@
 
 use proptest::prelude::*;
 use routerlt_core::{ControllerId, EpisodeTrace, PosteriorRecord, TraceRecord};
+use routerlt_fuzz::{Op3, anywhere, mutate_bytes, mutate_value};
 use serde_json::Value;
 
 /// A clean two-episode trace: the VLA's plan, a switch to π_1, a multi posterior, a fallback, faults.
@@ -54,93 +55,6 @@ fn edge_values() -> Vec<Value> {
     v
 }
 
-/// Every JSON pointer inside `v` (the root included).
-fn pointers(v: &Value, at: String, out: &mut Vec<String>) {
-    match v {
-        Value::Object(m) => {
-            for (k, x) in m {
-                pointers(x, format!("{at}/{}", k.replace('~', "~0").replace('/', "~1")), out);
-            }
-        }
-        Value::Array(a) => {
-            for (i, x) in a.iter().enumerate() {
-                pointers(x, format!("{at}/{i}"), out);
-            }
-        }
-        _ => {}
-    }
-    out.push(at);
-}
-
-/// One structural mutation of `v`: at the `target`-th value, `op` 0 replaces it by an edge value, 1 removes it
-/// from its parent, 2 adds an edge value next to it (a new key or array element), 3 scales a number.
-fn mutate_value(v: &mut Value, target: usize, op: u8, pick: usize) {
-    let mut ps = Vec::new();
-    pointers(v, String::new(), &mut ps);
-    let p = ps[target % ps.len()].clone();
-    let edges = edge_values();
-    let edge = edges[pick % edges.len()].clone();
-    let (parent, key) = match p.rfind('/') {
-        Some(i) => (p[..i].to_string(), p[i + 1..].replace("~1", "/").replace("~0", "~")),
-        None => (String::new(), String::new()),
-    };
-    match op % 4 {
-        0 => {
-            if let Some(x) = v.pointer_mut(&p) {
-                *x = edge;
-            }
-        }
-        1 => match v.pointer_mut(&parent) {
-            Some(Value::Object(m)) => {
-                m.remove(&key);
-            }
-            Some(Value::Array(a)) => {
-                if let Ok(i) = key.parse::<usize>()
-                    && i < a.len()
-                {
-                    a.remove(i);
-                }
-            }
-            _ => {}
-        },
-        2 => match v.pointer_mut(&parent) {
-            Some(Value::Object(m)) => {
-                m.insert(format!("{key}_extra"), edge);
-            }
-            Some(Value::Array(a)) => a.push(edge),
-            _ => {}
-        },
-        _ => {
-            if let Some(x) = v.pointer_mut(&p)
-                && let Some(f) = x.as_f64()
-            {
-                *x = serde_json::Number::from_f64(f * [-1.0, 1e6, 1e-6, 0.5][pick % 4])
-                    .map_or(Value::Null, Value::Number);
-            }
-        }
-    }
-}
-
-/// Byte-level mutations: (position, op, byte) — op 0 sets, 1 flips a bit, 2 inserts, 3 deletes, 4 truncates.
-fn mutate_bytes(bytes: &mut Vec<u8>, edits: &[(usize, u8, u8)]) {
-    for &(pos, op, b) in edits {
-        if bytes.is_empty() {
-            bytes.push(b);
-            continue;
-        }
-        let i = pos % bytes.len();
-        match op % 5 {
-            0 => bytes[i] = b,
-            1 => bytes[i] ^= 1 << (b % 8),
-            2 => bytes.insert(i, b),
-            3 => {
-                bytes.remove(i);
-            }
-            _ => bytes.truncate(i),
-        }
-    }
-}
-
 fn read(text: &[u8]) -> Result<EpisodeTrace, String> {
     EpisodeTrace::read_jsonl(&mut &text[..])
 }
@@ -162,7 +76,7 @@ proptest! {
         let mut lines: Vec<Value> =
             valid_trace().lines().map(|l| serde_json::from_str(l).unwrap()).collect();
         for (line, target, op, pick) in edits {
-            mutate_value(&mut lines[line], target, op, pick);
+            mutate_value(&mut lines[line], target, op, pick, &edge_values(), Op3::Scale(&[-1.0, 1e6, 1e-6, 0.5]));
         }
         let text: String = lines.iter().map(|v| format!("{v}\n")).collect();
         if let Err(e) = read(text.as_bytes()) {
@@ -176,7 +90,7 @@ proptest! {
         edits in prop::collection::vec((any::<usize>(), any::<u8>(), any::<u8>()), 1..7),
     ) {
         let mut bytes = valid_trace().into_bytes();
-        mutate_bytes(&mut bytes, &edits);
+        mutate_bytes(&mut bytes, &edits, anywhere, &[]);
         if let Err(e) = read(&bytes) {
             prop_assert!(e.starts_with("line "), "{e}");
         }

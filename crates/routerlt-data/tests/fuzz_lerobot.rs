@@ -8,6 +8,7 @@ use proptest::prelude::*;
 use routerlt_core::{ControllerId, Image, Observation};
 use routerlt_data::Existing;
 use routerlt_data::lerobot::{DatasetConfig, DatasetWriter, FrameRecord, LeRobotDataset};
+use routerlt_fuzz::{Op3, mutate_bytes, mutate_value};
 use serde_json::Value;
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
@@ -122,103 +123,15 @@ fn edge_values() -> Vec<Value> {
     .unwrap()
 }
 
-/// Every JSON pointer inside `v` (the root included).
-fn pointers(v: &Value, at: String, out: &mut Vec<String>) {
-    match v {
-        Value::Object(m) => {
-            for (k, x) in m {
-                pointers(x, format!("{at}/{}", k.replace('~', "~0").replace('/', "~1")), out);
-            }
-        }
-        Value::Array(a) => {
-            for (i, x) in a.iter().enumerate() {
-                pointers(x, format!("{at}/{i}"), out);
-            }
-        }
-        _ => {}
-    }
-    out.push(at);
+/// Where a byte edit lands: even positions anywhere, odd ones in the last 64 bytes, where a parquet footer keeps
+/// its metadata length and the end of its metadata.
+fn footer_heavy(pos: usize, n: usize) -> usize {
+    if pos.is_multiple_of(2) { (pos / 2) % n } else { n - 1 - (pos / 2) % n.min(64) }
 }
 
-/// One structural mutation of `v`: at the `target`-th value, `op` 0 replaces it by an edge value, 1 removes it
-/// from its parent, 2 adds an edge value next to it (a new key or array element), 3 scales a number.
-fn mutate_value(v: &mut Value, target: usize, op: u8, pick: usize) {
-    let mut ps = Vec::new();
-    pointers(v, String::new(), &mut ps);
-    let p = ps[target % ps.len()].clone();
-    let edges = edge_values();
-    let edge = edges[pick % edges.len()].clone();
-    let (parent, key) = match p.rfind('/') {
-        Some(i) => (p[..i].to_string(), p[i + 1..].replace("~1", "/").replace("~0", "~")),
-        None => (String::new(), String::new()),
-    };
-    match op % 4 {
-        0 => {
-            if let Some(x) = v.pointer_mut(&p) {
-                *x = edge;
-            }
-        }
-        1 => match v.pointer_mut(&parent) {
-            Some(Value::Object(m)) => {
-                m.remove(&key);
-            }
-            Some(Value::Array(a)) => {
-                if let Ok(i) = key.parse::<usize>()
-                    && i < a.len()
-                {
-                    a.remove(i);
-                }
-            }
-            _ => {}
-        },
-        2 => match v.pointer_mut(&parent) {
-            Some(Value::Object(m)) => {
-                m.insert(format!("{key}_extra"), edge);
-            }
-            Some(Value::Array(a)) => a.push(edge),
-            _ => {}
-        },
-        _ => {
-            if let Some(x) = v.pointer_mut(&p)
-                && let Some(f) = x.as_f64()
-            {
-                *x = serde_json::Number::from_f64(f * [-1.0, 1e6, 1e-6, 0.5][pick % 4])
-                    .map_or(Value::Null, Value::Number);
-            }
-        }
-    }
-}
-
-/// Byte-level mutations: (position, op, byte) — op 0 sets, 1 flips a bit, 2 inserts, 3 deletes, 4 truncates,
-/// 5 overwrites four bytes with a little-endian edge u32 (a thrift length, an offset). Half of the positions
-/// fall in the last 64 bytes, where a parquet footer keeps its metadata length and the end of its metadata.
-fn mutate_bytes(bytes: &mut Vec<u8>, edits: &[(usize, u8, u8)]) {
-    const EDGE_U32: [u32; 6] = [0, 1, 0x7fff_ffff, 0xffff_ffff, 0x8000_0000, 0x0001_0000];
-    for &(pos, op, b) in edits {
-        if bytes.is_empty() {
-            bytes.push(b);
-            continue;
-        }
-        let n = bytes.len();
-        let i = if pos % 2 == 0 { (pos / 2) % n } else { n - 1 - (pos / 2) % n.min(64) };
-        match op % 6 {
-            0 => bytes[i] = b,
-            1 => bytes[i] ^= 1 << (b % 8),
-            2 => bytes.insert(i, b),
-            3 => {
-                bytes.remove(i);
-            }
-            4 => bytes.truncate(i),
-            _ => {
-                let v = EDGE_U32[b as usize % EDGE_U32.len()].to_le_bytes();
-                for (k, x) in v.iter().enumerate() {
-                    if i + k < n {
-                        bytes[i + k] = *x;
-                    }
-                }
-            }
-        }
-    }
+/// Little-endian u32 edge values a byte edit may write (a thrift length, an offset).
+fn edge_words() -> Vec<Vec<u8>> {
+    [0u32, 1, 0x7fff_ffff, 0xffff_ffff, 0x8000_0000, 0x0001_0000].map(|w| w.to_le_bytes().to_vec()).to_vec()
 }
 
 #[test]
@@ -238,7 +151,7 @@ proptest! {
         let (_d, root) = copy();
         let mut info: Value = serde_json::from_slice(&std::fs::read(root.join(INFO)).unwrap()).unwrap();
         for (target, op, pick) in edits {
-            mutate_value(&mut info, target, op, pick);
+            mutate_value(&mut info, target, op, pick, &edge_values(), Op3::Scale(&[-1.0, 1e6, 1e-6, 0.5]));
         }
         let text = info.to_string();
         std::fs::write(root.join(INFO), text).unwrap();
@@ -256,7 +169,7 @@ proptest! {
     ) {
         let (_d, root) = copy();
         let mut bytes = std::fs::read(root.join(INFO)).unwrap();
-        mutate_bytes(&mut bytes, &edits);
+        mutate_bytes(&mut bytes, &edits, footer_heavy, &edge_words());
         std::fs::write(root.join(INFO), bytes).unwrap();
         let _ = read_everything(&root);
     }
@@ -274,7 +187,7 @@ proptest! {
         let (_d, root) = copy();
         let path = root.join([DATA, EPISODES, TASKS][file]);
         let mut bytes = std::fs::read(&path).unwrap();
-        mutate_bytes(&mut bytes, &edits);
+        mutate_bytes(&mut bytes, &edits, footer_heavy, &edge_words());
         std::fs::write(&path, bytes).unwrap();
         let _ = read_everything(&root);
     }

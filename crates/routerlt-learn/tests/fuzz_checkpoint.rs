@@ -12,6 +12,7 @@ use burn::tensor::Device;
 use proptest::prelude::*;
 use rand::SeedableRng;
 use routerlt_core::StabilizerParams;
+use routerlt_fuzz::{Op3, mutate_bytes, mutate_value};
 use routerlt_learn::checkpoint::{self, WEIGHTS_FILE};
 use routerlt_learn::router::{
     LearnedSelector, RouterConfig, SelectorNet, Standardization, load_router, save_router,
@@ -114,103 +115,12 @@ fn edge_values() -> Vec<Value> {
     .unwrap()
 }
 
-/// Every JSON pointer inside `v` (the root included).
-fn pointers(v: &Value, at: String, out: &mut Vec<String>) {
-    match v {
-        Value::Object(m) => {
-            for (k, x) in m {
-                pointers(x, format!("{at}/{}", k.replace('~', "~0").replace('/', "~1")), out);
-            }
-        }
-        Value::Array(a) => {
-            for (i, x) in a.iter().enumerate() {
-                pointers(x, format!("{at}/{i}"), out);
-            }
-        }
-        _ => {}
-    }
-    out.push(at);
-}
+/// Tensor names op 3 renames a header key to.
+const NAMES: [&str; 7] = ["a.weight", "a.bias", "b.weight", "proj.weight", "head.bias", "__metadata__", ""];
 
-/// One structural mutation of `v`: at the `target`-th value, `op` 0 replaces it by an edge value, 1 removes it
-/// from its parent, 2 adds an edge value next to it (a new key or array element), 3 renames an object key.
-fn mutate_value(v: &mut Value, target: usize, op: u8, pick: usize) {
-    let mut ps = Vec::new();
-    pointers(v, String::new(), &mut ps);
-    let p = ps[target % ps.len()].clone();
-    let edges = edge_values();
-    let edge = edges[pick % edges.len()].clone();
-    let (parent, key) = match p.rfind('/') {
-        Some(i) => (p[..i].to_string(), p[i + 1..].replace("~1", "/").replace("~0", "~")),
-        None => (String::new(), String::new()),
-    };
-    match op % 4 {
-        0 => {
-            if let Some(x) = v.pointer_mut(&p) {
-                *x = edge;
-            }
-        }
-        1 => match v.pointer_mut(&parent) {
-            Some(Value::Object(m)) => {
-                m.remove(&key);
-            }
-            Some(Value::Array(a)) => {
-                if let Ok(i) = key.parse::<usize>()
-                    && i < a.len()
-                {
-                    a.remove(i);
-                }
-            }
-            _ => {}
-        },
-        2 => match v.pointer_mut(&parent) {
-            Some(Value::Object(m)) => {
-                m.insert(format!("{key}_extra"), edge);
-            }
-            Some(Value::Array(a)) => a.push(edge),
-            _ => {}
-        },
-        _ => {
-            if let Some(Value::Object(m)) = v.pointer_mut(&parent)
-                && let Some(x) = m.remove(&key)
-            {
-                let names = ["a.weight", "a.bias", "b.weight", "proj.weight", "head.bias", "__metadata__", ""];
-                m.insert(names[pick % names.len()].to_string(), x);
-            }
-        }
-    }
-}
-
-/// Byte-level mutations: (position, op, byte) — op 0 sets, 1 flips a bit, 2 inserts, 3 deletes, 4 truncates,
-/// 5 overwrites eight bytes with a little-endian edge u64. Even positions fall in the header (the 8-byte length
-/// and the JSON), odd ones anywhere.
-fn mutate_bytes(bytes: &mut Vec<u8>, header_end: usize, edits: &[(usize, u8, u8)]) {
-    const EDGE_U64: [u64; 6] = [0, 1, 7, u32::MAX as u64, 1 << 40, u64::MAX];
-    for &(pos, op, b) in edits {
-        if bytes.is_empty() {
-            bytes.push(b);
-            continue;
-        }
-        let n = bytes.len();
-        let i = if pos % 2 == 0 { (pos / 2) % n.min(header_end.max(1)) } else { (pos / 2) % n };
-        match op % 6 {
-            0 => bytes[i] = b,
-            1 => bytes[i] ^= 1 << (b % 8),
-            2 => bytes.insert(i, b),
-            3 => {
-                bytes.remove(i);
-            }
-            4 => bytes.truncate(i),
-            _ => {
-                let v = EDGE_U64[b as usize % EDGE_U64.len()].to_le_bytes();
-                for (k, x) in v.iter().enumerate() {
-                    if i + k < n {
-                        bytes[i + k] = *x;
-                    }
-                }
-            }
-        }
-    }
+/// Little-endian u64 edge values a byte edit may write over eight bytes (the header length, an offset).
+fn edge_words() -> Vec<Vec<u8>> {
+    [0u64, 1, 7, u32::MAX as u64, 1 << 40, u64::MAX].map(|w| w.to_le_bytes().to_vec()).to_vec()
 }
 
 #[test]
@@ -235,7 +145,7 @@ proptest! {
         let original = pristine_weights(router);
         let (mut header, payload) = split(&original);
         for (target, op, pick) in edits {
-            mutate_value(&mut header, target, op, pick);
+            mutate_value(&mut header, target, op, pick, &edge_values(), Op3::Rename(&NAMES));
         }
         let json = header.to_string().into_bytes();
         let len =
@@ -257,7 +167,11 @@ proptest! {
     ) {
         let mut bytes = pristine_weights(router);
         let header_end = 8 + u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
-        mutate_bytes(&mut bytes, header_end, &edits);
+        // Even positions fall in the header (the 8-byte length and the JSON), odd ones anywhere.
+        let at = |pos: usize, n: usize| {
+            if pos.is_multiple_of(2) { (pos / 2) % n.min(header_end.max(1)) } else { (pos / 2) % n }
+        };
+        mutate_bytes(&mut bytes, &edits, at, &edge_words());
         let (_d, dir) = with_weights(router, &bytes);
         let _ = load(&dir, router);
     }

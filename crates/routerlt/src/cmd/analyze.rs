@@ -9,7 +9,7 @@ use anyhow::Context;
 use routerlt_core::EpisodeTrace;
 use routerlt_learn::router::{analyze_routing, episodes_from_trace};
 use std::io::BufReader;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 /// Arguments of this command.
 #[derive(clap::Args, Debug)]
@@ -29,18 +29,23 @@ pub struct Args {
     pub out: Option<PathBuf>,
 }
 
+/// Read one trace file; an unreadable file or line is a usage error naming it.
+pub(crate) fn read_trace(path: &Path) -> anyhow::Result<EpisodeTrace> {
+    let f = match std::fs::File::open(path) {
+        Ok(f) => f,
+        Err(e) => crate::usage_bail!("cannot open trace {}: {e}", path.display()),
+    };
+    match EpisodeTrace::read_jsonl(&mut BufReader::new(f)) {
+        Ok(t) => Ok(t),
+        Err(e) => crate::usage_bail!("{}: {e}", path.display()),
+    }
+}
+
 /// Run the command.
 pub fn run(args: Args) -> anyhow::Result<()> {
     let mut episodes = Vec::new();
     for path in &args.traces {
-        let f = match std::fs::File::open(path) {
-            Ok(f) => f,
-            Err(e) => crate::usage_bail!("cannot open trace {}: {e}", path.display()),
-        };
-        let trace = match EpisodeTrace::read_jsonl(&mut BufReader::new(f)) {
-            Ok(t) => t,
-            Err(e) => crate::usage_bail!("{}: {e}", path.display()),
-        };
+        let trace = read_trace(path)?;
         match episodes_from_trace(&trace.records, &path.display().to_string()) {
             Ok(eps) => episodes.extend(eps),
             Err(e) => crate::usage_bail!("{e}"),

@@ -2,12 +2,10 @@
 //!
 //! Every executed action must come from the plan of the controller that owned that step, issued at or after that
 //! controller took control, with the plan's actions executed consecutively from its first. The rules are
-//! [`EpisodeTrace::verify_provenance`]'s, the same function whose counts `report.json`'s `provenance` blocks hold;
+//! [`routerlt_core::EpisodeTrace::verify_provenance`]'s, the same function whose counts `report.json`'s `provenance` blocks hold;
 //! this command applies them to any trace (one written by another runtime, a bridge run, or an edited file).
 //! Exit status 0 when clean, 1 when a violation is found (each is printed), 2 on unreadable input.
 
-use routerlt_core::EpisodeTrace;
-use std::io::BufReader;
 use std::path::PathBuf;
 
 /// Arguments of this command.
@@ -34,14 +32,7 @@ pub struct FileAudit {
 pub fn audit(paths: &[PathBuf]) -> anyhow::Result<Vec<FileAudit>> {
     let mut out = Vec::new();
     for path in paths {
-        let f = match std::fs::File::open(path) {
-            Ok(f) => f,
-            Err(e) => crate::usage_bail!("cannot open trace {}: {e}", path.display()),
-        };
-        let trace = match EpisodeTrace::read_jsonl(&mut BufReader::new(f)) {
-            Ok(t) => t,
-            Err(e) => crate::usage_bail!("{}: {e}", path.display()),
-        };
+        let trace = super::analyze::read_trace(path)?;
         if trace.records.is_empty() {
             // A wrong path to an empty file must not pass as a clean audit.
             crate::usage_bail!("{}: the trace holds no executed step", path.display());

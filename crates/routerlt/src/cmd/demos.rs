@@ -268,7 +268,7 @@ pub fn collect_from(a: &Args, remote: &RemoteArgs) -> anyhow::Result<Collected> 
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use routerlt_data::lerobot::LeRobotDataset;
     use std::path::Path;
@@ -283,7 +283,9 @@ mod tests {
         Ok(total)
     }
 
-    fn args(out: PathBuf, episodes: u32) -> Args {
+    /// `episodes` noiseless pick-place demonstrations at 16 px into `out`, quietly (other commands' tests build
+    /// their datasets with it too).
+    pub(crate) fn args(out: PathBuf, episodes: u32) -> Args {
         Args {
             task: "pick-place".into(),
             episodes,

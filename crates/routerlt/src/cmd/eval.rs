@@ -332,22 +332,27 @@ mod tests {
         }
     }
 
-    #[test]
-    fn nonsense_evaluations_are_refused_before_any_file_is_touched() {
-        let run = tempfile::tempdir().unwrap();
-        let base = Args {
-            run: run.path().to_path_buf(),
+    /// One held-out pick-place episode of VLA@10 at 16 px into `run`, on every core.
+    fn vla10_args(run: &Path) -> Args {
+        Args {
+            run: run.to_path_buf(),
             method: "vla@10".into(),
             task: "pick-place".into(),
-            episodes: 0,
+            episodes: 1,
             episode_seed: 1_000_000_000_000,
             seed: 0,
             protocol: None,
             entry_state: None,
             entry_offsets: None,
             image_size: 16,
-            workers: 1,
-        };
+            workers: 0,
+        }
+    }
+
+    #[test]
+    fn nonsense_evaluations_are_refused_before_any_file_is_touched() {
+        let run = tempfile::tempdir().unwrap();
+        let base = Args { episodes: 0, workers: 1, ..vla10_args(run.path()) };
         let usage = |a: &Args| {
             let e = evaluate_method(a).unwrap_err();
             assert!(e.downcast_ref::<crate::cmd::UsageError>().is_some(), "{e}");
@@ -379,19 +384,7 @@ mod tests {
         };
         let g = serve_generalist(Box::new(Still), spec, &ServeOptions::default()).unwrap();
         let run = tempfile::tempdir().unwrap();
-        let args = Args {
-            run: run.path().to_path_buf(),
-            method: "vla@10".into(),
-            task: "ignored".into(),
-            episodes: 1,
-            episode_seed: 1_000_000_000_000,
-            seed: 0,
-            protocol: None,
-            entry_state: None,
-            entry_offsets: None,
-            image_size: 16,
-            workers: 0,
-        };
+        let args = Args { task: "ignored".into(), ..vla10_args(run.path()) };
         let remote = RemoteArgs {
             env: Some(format!("libero:{}", env.addr())),
             generalist: Some(format!("smolvla:{}", g.addr())),

@@ -19,6 +19,7 @@ pub mod train_specialist;
 pub mod train_vla;
 
 use std::fmt;
+use std::path::Path;
 
 /// Bad user input (a malformed file, an invalid parameter): reported with exit code 2.
 #[derive(Debug)]
@@ -36,4 +37,25 @@ impl std::error::Error for UsageError {}
 #[macro_export]
 macro_rules! usage_bail {
     ($($arg:tt)*) => { return Err(anyhow::Error::new($crate::cmd::UsageError(format!($($arg)*)))) };
+}
+
+/// Whether a training command may write its checkpoint folder `out`: absent, an empty folder, or (with `force`) a
+/// checkpoint of `kind` whose `config` parses as `C`, described to the user as `what`. Anything else is a usage
+/// error naming the path and what it holds.
+pub(crate) fn check_checkpoint_out<C: serde::de::DeserializeOwned>(
+    out: &Path,
+    force: bool,
+    kind: &'static str,
+    what: &'static str,
+) -> anyhow::Result<routerlt_data::OutDir> {
+    let is_config = |c: &serde_json::Value| serde_json::from_value::<C>(c.clone()).is_ok();
+    let expected = routerlt_data::Expected {
+        what,
+        shape: routerlt_data::Shape::Checkpoint { kind, config: Some(&is_config) },
+        flag: "--force",
+    };
+    match routerlt_data::check_out_dir(out, &expected, force) {
+        Ok(o) => Ok(o),
+        Err(e) => crate::usage_bail!("--out {e}"),
+    }
 }

@@ -282,90 +282,22 @@ mod tests {
             v
         }
 
-        fn pointers(v: &Value, at: String, out: &mut Vec<String>) {
-            match v {
-                Value::Object(m) => {
-                    for (k, x) in m {
-                        pointers(x, format!("{at}/{}", k.replace('~', "~0").replace('/', "~1")), out);
-                    }
-                }
-                Value::Array(a) => {
-                    for (i, x) in a.iter().enumerate() {
-                        pointers(x, format!("{at}/{i}"), out);
-                    }
-                }
-                _ => {}
-            }
-            out.push(at);
-        }
-
-        /// At the `target`-th value: `op` 0 replaces it by an edge value, 1 removes it from its parent, 2 adds an
-        /// edge value next to it, 3 scales a number.
+        /// [`routerlt_fuzz::mutate_value`] with these edge values; op 3 scales a number.
         pub fn value(v: &mut Value, target: usize, op: u8, pick: usize) {
-            let mut ps = Vec::new();
-            pointers(v, String::new(), &mut ps);
-            let p = ps[target % ps.len()].clone();
             let edges = edge_values();
-            let edge = edges[pick % edges.len()].clone();
-            let (parent, key) = match p.rfind('/') {
-                Some(i) => (p[..i].to_string(), p[i + 1..].replace("~1", "/").replace("~0", "~")),
-                None => (String::new(), String::new()),
-            };
-            match op % 4 {
-                0 => {
-                    if let Some(x) = v.pointer_mut(&p) {
-                        *x = edge;
-                    }
-                }
-                1 => match v.pointer_mut(&parent) {
-                    Some(Value::Object(m)) => {
-                        m.remove(&key);
-                    }
-                    Some(Value::Array(a)) => {
-                        if let Ok(i) = key.parse::<usize>()
-                            && i < a.len()
-                        {
-                            a.remove(i);
-                        }
-                    }
-                    _ => {}
-                },
-                2 => match v.pointer_mut(&parent) {
-                    Some(Value::Object(m)) => {
-                        m.insert(format!("{key}_extra"), edge);
-                    }
-                    Some(Value::Array(a)) => a.push(edge),
-                    _ => {}
-                },
-                _ => {
-                    if let Some(x) = v.pointer_mut(&p)
-                        && let Some(f) = x.as_f64()
-                    {
-                        let scaled = f * [-1.0, 1e6, 1e-6, 1.0005][pick % 4];
-                        *x = serde_json::Number::from_f64(scaled).map_or(Value::Null, Value::Number);
-                    }
-                }
-            }
+            routerlt_fuzz::mutate_value(
+                v,
+                target,
+                op,
+                pick,
+                &edges,
+                routerlt_fuzz::Op3::Scale(&[-1.0, 1e6, 1e-6, 1.0005]),
+            );
         }
 
-        /// (position, op, byte): op 0 sets, 1 flips a bit, 2 inserts, 3 deletes, 4 truncates.
+        /// [`routerlt_fuzz::mutate_bytes`] anywhere in the input, without edge words.
         pub fn bytes(bytes: &mut Vec<u8>, edits: &[(usize, u8, u8)]) {
-            for &(pos, op, b) in edits {
-                if bytes.is_empty() {
-                    bytes.push(b);
-                    continue;
-                }
-                let i = pos % bytes.len();
-                match op % 5 {
-                    0 => bytes[i] = b,
-                    1 => bytes[i] ^= 1 << (b % 8),
-                    2 => bytes.insert(i, b),
-                    3 => {
-                        bytes.remove(i);
-                    }
-                    _ => bytes.truncate(i),
-                }
-            }
+            routerlt_fuzz::mutate_bytes(bytes, edits, routerlt_fuzz::anywhere, &[]);
         }
     }
 

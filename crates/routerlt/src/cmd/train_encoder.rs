@@ -12,7 +12,7 @@
 use super::train_vla::plot;
 use anyhow::Context;
 use indicatif::{ProgressBar, ProgressStyle};
-use routerlt_data::{Expected, OutDir, Shape};
+use routerlt_data::OutDir;
 use routerlt_learn::encoder::{EncoderConfig, EncoderTrainConfig, FrozenEncoder, prefix_cache, train_encoder};
 use routerlt_learn::vla::{DemoSet, Vla};
 use serde::Serialize;
@@ -71,27 +71,18 @@ pub struct Args {
 /// config.json of kind `encoder` whose `config` is an [`EncoderConfig`], and model.safetensors. Anything else is a
 /// usage error naming the path and what it holds.
 pub fn check_out(out: &Path, force: bool) -> anyhow::Result<OutDir> {
-    let is_encoder_config = |c: &serde_json::Value| serde_json::from_value::<EncoderConfig>(c.clone()).is_ok();
-    let expected = Expected {
-        what: "an encoder checkpoint (config.json of kind `encoder` + model.safetensors)",
-        shape: Shape::Checkpoint { kind: routerlt_learn::encoder::KIND, config: Some(&is_encoder_config) },
-        flag: "--force",
-    };
-    match routerlt_data::check_out_dir(out, &expected, force) {
-        Ok(o) => Ok(o),
-        Err(e) => crate::usage_bail!("--out {e}"),
-    }
+    super::check_checkpoint_out::<EncoderConfig>(
+        out,
+        force,
+        routerlt_learn::encoder::KIND,
+        "an encoder checkpoint (config.json of kind `encoder` + model.safetensors)",
+    )
 }
 
 /// Run the command: `--force` allows replacing an artifact of the same kind at the output; anything else that
 /// exists there is refused by [`check_out`].
 pub fn run(args: Args) -> anyhow::Result<()> {
     let force = args.force;
-    run_with(args, force)
-}
-
-/// Run the command; `force` allows replacing an encoder checkpoint at `--out` (nothing else is ever replaced).
-pub fn run_with(args: Args, force: bool) -> anyhow::Result<()> {
     if args.d_z == 0 || args.steps == 0 || args.batch_size == 0 {
         crate::usage_bail!("--d-z, --steps and --batch-size must be ≥ 1");
     }
@@ -213,11 +204,11 @@ pub(crate) mod tests {
         let run = run_dir();
         let before = snapshot(run);
         for force in [false, true] {
-            let e = usage_error(run_with(encoder_args(run, run), force));
+            let e = usage_error(super::run(Args { force, ..encoder_args(run, run) }));
             assert!(e.starts_with(&format!("--out {}: holds demos/, encoder/", run.display())), "{e}");
             assert!(e.contains("which is not an encoder checkpoint"), "{e}");
             // `--out RUN/vla`: the generalist the encoder reads.
-            let e = usage_error(run_with(encoder_args(run, &run.join("vla")), force));
+            let e = usage_error(super::run(Args { force, ..encoder_args(run, &run.join("vla")) }));
             assert!(e.contains("holds a checkpoint of kind `vla`: config.json, loss.csv"), "{e}");
         }
         assert!(snapshot(run) == before, "the run directory changed");
@@ -240,12 +231,12 @@ pub(crate) mod tests {
         let enc = d.path().join("encoder");
         copy_dir(&run.join("encoder"), &enc);
         let before = snapshot(&enc);
-        let e = usage_error(run_with(encoder_args(run, &enc), false));
+        let e = usage_error(super::run(encoder_args(run, &enc)));
         assert!(e.contains("already holds an encoder checkpoint") && e.contains("pass --force"), "{e}");
         assert!(snapshot(&enc) == before);
         let mut a = encoder_args(run, &enc);
         a.seed = 5;
-        run_with(a, true).unwrap();
+        super::run(Args { force: true, ..a }).unwrap();
         assert!(snapshot(&enc) != before, "the encoder was retrained");
         routerlt_learn::encoder::FrozenEncoder::load(&enc).unwrap();
     }

@@ -109,11 +109,6 @@ pub fn check_out(out: &Path, force: bool) -> anyhow::Result<OutDir> {
 /// exists there is refused by [`check_out`].
 pub fn run(args: Args) -> anyhow::Result<()> {
     let force = args.force;
-    run_with(args, force)
-}
-
-/// Run the command; `force` allows replacing a router at `RUN/router` (nothing else is ever replaced).
-pub fn run_with(args: Args, force: bool) -> anyhow::Result<()> {
     let out = args.run.join("router");
     check_out(&out, force)?;
     let dataset = args.dataset.clone().unwrap_or_else(|| args.run.join("routing"));
@@ -285,14 +280,13 @@ mod tests {
         std::fs::write(run.join("router").join("report.json"), b"{}").unwrap();
         let before = snapshot(&run);
         for force in [false, true] {
-            let e = usage_error(run_with(args(&run), force));
+            let e = usage_error(super::run(Args { force, ..args(&run) }));
             let want = format!(
                 "{}: holds report.json, vla/, which is not a router checkpoint",
                 run.join("router").display()
             );
             assert!(e.starts_with(&want), "{e}");
         }
-        usage_error(super::run(args(&run)));
         assert!(snapshot(&run) == before, "the folder changed");
         // RUN/router as a plain file: refused before the (missing) routing dataset is even looked for.
         let file_run = d.path().join("file-run");
@@ -310,11 +304,11 @@ mod tests {
         let run = d.path().join("run");
         router_checkpoint(&run.join("router"));
         let before = snapshot(&run);
-        let e = usage_error(run_with(args(&run), false));
+        let e = usage_error(super::run(args(&run)));
         assert!(e.contains("already holds a router checkpoint") && e.contains("pass --force"), "{e}");
         assert!(snapshot(&run) == before);
         // With force the folder is accepted: the command goes on to the routing dataset (absent here).
-        let e = usage_error(run_with(args(&run), true));
+        let e = usage_error(super::run(Args { force: true, ..args(&run) }));
         assert!(e.starts_with("no routing dataset at"), "{e}");
         assert!(snapshot(&run) == before, "nothing is replaced before a router is trained");
         // The note reproduce leaves when no router could be fitted is the router stage's own output.

@@ -16,7 +16,7 @@ pub mod plot;
 
 use anyhow::Context;
 use indicatif::{ProgressBar, ProgressStyle};
-use routerlt_data::{Expected, OutDir, Shape};
+use routerlt_data::OutDir;
 use routerlt_learn::tokenizer::Tokenizer;
 use routerlt_learn::vla::{
     ActionHead, DemoSet, LossPoint, Profile, StemActivation, VlaTrainConfig, config_for, profile_sizes, train_vla,
@@ -128,28 +128,18 @@ pub struct Args {
 /// of kind `vla` whose `config` is a [`VlaConfig`], and model.safetensors. Anything else is a usage error naming
 /// the path and what it holds.
 pub fn check_out(out: &Path, force: bool) -> anyhow::Result<OutDir> {
-    let is_vla_config =
-        |c: &serde_json::Value| serde_json::from_value::<routerlt_learn::vla::VlaConfig>(c.clone()).is_ok();
-    let expected = Expected {
-        what: "a VLA checkpoint (config.json of kind `vla` + model.safetensors)",
-        shape: Shape::Checkpoint { kind: routerlt_learn::vla::KIND, config: Some(&is_vla_config) },
-        flag: "--force",
-    };
-    match routerlt_data::check_out_dir(out, &expected, force) {
-        Ok(o) => Ok(o),
-        Err(e) => crate::usage_bail!("--out {e}"),
-    }
+    super::check_checkpoint_out::<routerlt_learn::vla::VlaConfig>(
+        out,
+        force,
+        routerlt_learn::vla::KIND,
+        "a VLA checkpoint (config.json of kind `vla` + model.safetensors)",
+    )
 }
 
 /// Run the command: `--force` allows replacing an artifact of the same kind at the output; anything else that
 /// exists there is refused by [`check_out`].
 pub fn run(args: Args) -> anyhow::Result<()> {
     let force = args.force;
-    run_with(args, force)
-}
-
-/// Run the command; `force` allows replacing a VLA checkpoint at `--out` (nothing else is ever replaced).
-pub fn run_with(args: Args, force: bool) -> anyhow::Result<()> {
     if args.grad_shards == 0 || args.grad_shards > args.batch_size {
         crate::usage_bail!("--grad-shards {}: must be in 1..=--batch-size ({})", args.grad_shards, args.batch_size);
     }
@@ -354,27 +344,14 @@ pub(crate) mod tests {
         &RUN.get_or_init(|| {
             let d = tempfile::tempdir().unwrap();
             let run = d.path().join("run");
-            let demos = crate::cmd::demos::Args {
-                task: "pick-place".into(),
-                episodes: 1,
-                noise: 0.0,
-                seed: 3,
-                out: run.join("demos"),
-                image_size: 16,
-                successes_only: false,
-                force: false,
-                item: Vec::new(),
-                protocol: None,
-                quiet: true,
-                dart: false,
-            };
+            let demos = crate::cmd::demos::tests::args(run.join("demos"), 1);
             let remote = crate::cmd::demos::RemoteArgs { env: None, max_steps: 20 };
             crate::cmd::demos::collect_from(&demos, &remote).unwrap();
-            run_with(vla_args(&run.join("demos"), &run.join("vla"), 0), false).unwrap();
-            crate::cmd::train_encoder::run_with(
-                crate::cmd::train_encoder::tests::encoder_args(&run, &run.join("encoder")),
-                false,
-            )
+            super::run(vla_args(&run.join("demos"), &run.join("vla"), 0)).unwrap();
+            crate::cmd::train_encoder::run(crate::cmd::train_encoder::tests::encoder_args(
+                &run,
+                &run.join("encoder"),
+            ))
             .unwrap();
             std::fs::write(run.join("report.json"), br#"{"task": "pick-place", "methods": []}"#).unwrap();
             (d, run)
@@ -456,9 +433,9 @@ pub(crate) mod tests {
         let run = run_dir();
         let parent = snapshot(run.parent().unwrap()).into_keys().collect::<Vec<_>>();
         let before = snapshot(run);
-        // `train vla --data RUN/demos --out RUN` (meant RUN/vla), with and without the force of `run_with`.
+        // `train vla --data RUN/demos --out RUN` (meant RUN/vla), with and without `--force`.
         for force in [false, true] {
-            let e = usage_error(run_with(vla_args(&run.join("demos"), run, 1), force));
+            let e = usage_error(super::run(Args { force, ..vla_args(&run.join("demos"), run, 1) }));
             assert!(
                 e.starts_with(&format!("--out {}: holds demos/, encoder/, report.json, vla/", run.display())),
                 "{e}"
@@ -467,8 +444,6 @@ pub(crate) mod tests {
         }
         assert!(snapshot(run) == before, "the run directory changed");
         assert_eq!(snapshot(run.parent().unwrap()).into_keys().collect::<Vec<_>>(), parent, "a sibling appeared");
-        // The CLI entry point refuses it the same way.
-        usage_error(super::run(vla_args(&run.join("demos"), run, 1)));
         // Its dataset and the encoder are not VLA checkpoints either.
         for other in ["demos", "encoder"] {
             let e = usage_error(super::run(vla_args(&run.join("demos"), &run.join(other), 1)));
@@ -503,16 +478,16 @@ pub(crate) mod tests {
         let vla = d.path().join("vla");
         copy_dir(&run.join("vla"), &vla);
         let before = snapshot(&vla);
-        let e = usage_error(run_with(vla_args(&run.join("demos"), &vla, 7), false));
+        let e = usage_error(super::run(vla_args(&run.join("demos"), &vla, 7)));
         assert!(e.contains(": already holds a VLA checkpoint (config.json of kind `vla`"), "{e}");
         assert!(e.ends_with("pass --force to replace it (nothing was changed)"), "{e}");
         assert!(snapshot(&vla) == before);
-        run_with(vla_args(&run.join("demos"), &vla, 7), true).unwrap();
+        super::run(Args { force: true, ..vla_args(&run.join("demos"), &vla, 7) }).unwrap();
         assert!(snapshot(&vla) != before, "the checkpoint was retrained");
         routerlt_learn::vla::Vla::load(&vla).unwrap();
         let empty = d.path().join("empty");
         std::fs::create_dir(&empty).unwrap();
-        run_with(vla_args(&run.join("demos"), &empty, 7), false).unwrap();
+        super::run(vla_args(&run.join("demos"), &empty, 7)).unwrap();
         assert_eq!(snapshot(&empty).get(Path::new("config.json")), snapshot(&vla).get(Path::new("config.json")));
     }
 }
