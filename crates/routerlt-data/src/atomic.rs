@@ -181,6 +181,118 @@ pub fn write_dir_atomic<E: From<io::Error>>(
     Ok(dir.commit(existing)?)
 }
 
+/// A file being written under a temporary name in its final directory (`.NAME.tmp-<pid>-<n>`, hidden, so no
+/// reader that lists `*.jsonl` picks it up) that replaces `NAME` only on [`AtomicFile::commit`]. Dropping it
+/// uncommitted removes the temporary file: an evaluation that fails leaves the previous trace untouched.
+#[derive(Debug)]
+pub struct AtomicFile {
+    tmp: PathBuf,
+    target: PathBuf,
+    file: File,
+    committed: bool,
+}
+
+impl AtomicFile {
+    /// Start writing the file that will become `target`; temporaries a killed process of ours left for the same
+    /// target (same name, a pid that no longer runs) are removed first.
+    pub fn create(target: impl AsRef<Path>) -> io::Result<Self> {
+        let target = target.as_ref().to_path_buf();
+        let name = target.file_name().ok_or_else(|| {
+            io::Error::new(io::ErrorKind::InvalidInput, format!("{} has no file name", target.display()))
+        })?;
+        remove_dead_temps(parent_of(&target), &format!(".{}.tmp-", name.to_string_lossy()))?;
+        let mut hidden = std::ffi::OsString::from(".");
+        hidden.push(name);
+        let tmp = tmp_sibling(&target.with_file_name(hidden), "tmp")?;
+        let file = File::create(&tmp).map_err(|e| with_path(e, "cannot create", &tmp))?;
+        Ok(Self { tmp, target, file, committed: false })
+    }
+
+    /// The open temporary file.
+    pub fn file(&mut self) -> &mut File {
+        &mut self.file
+    }
+
+    /// The final name.
+    pub fn target(&self) -> &Path {
+        &self.target
+    }
+
+    /// fsync and rename over the target (replacing it), then fsync the directory.
+    pub fn commit(mut self) -> io::Result<PathBuf> {
+        self.file.sync_all().map_err(|e| with_path(e, "cannot fsync", &self.tmp))?;
+        fs::rename(&self.tmp, &self.target).map_err(|e| with_path(e, "cannot rename into", &self.target))?;
+        self.committed = true;
+        sync_dir(parent_of(&self.target));
+        Ok(self.target.clone())
+    }
+}
+
+impl Drop for AtomicFile {
+    fn drop(&mut self) {
+        if !self.committed {
+            let _ = fs::remove_file(&self.tmp);
+        }
+    }
+}
+
+/// Whether process `pid` may still be running. Only Linux can tell (`/proc`); elsewhere every pid counts as alive,
+/// so nothing is removed that a live writer might still commit.
+fn pid_alive(pid: u32) -> bool {
+    if pid == std::process::id() {
+        return true;
+    }
+    if cfg!(target_os = "linux") { Path::new("/proc").join(pid.to_string()).exists() } else { true }
+}
+
+/// Remove files in `dir` named `PREFIX<pid>-<n>` whose pid no longer runs (temporaries of killed writers).
+fn remove_dead_temps(dir: &Path, prefix: &str) -> io::Result<()> {
+    let entries = match fs::read_dir(dir) {
+        Ok(e) => e,
+        Err(e) if e.kind() == io::ErrorKind::NotFound => return Ok(()),
+        Err(e) => return Err(with_path(e, "cannot read", dir)),
+    };
+    for entry in entries {
+        let entry = entry?;
+        let name = entry.file_name();
+        let Some(rest) = name.to_str().and_then(|n| n.strip_prefix(prefix)) else { continue };
+        let Some(pid) = rest.split('-').next().and_then(|p| p.parse::<u32>().ok()) else { continue };
+        if !pid_alive(pid) && entry.file_type()?.is_file() {
+            let p = entry.path();
+            fs::remove_file(&p).map_err(|e| with_path(e, "cannot remove stale", &p))?;
+        }
+    }
+    Ok(())
+}
+
+/// An exclusive advisory lock on `.NAME.lock` beside `DIR/NAME` (hidden; created if missing, never deleted: removing a lock file another
+/// process has open would let a third one lock a different inode). Read-modify-write updates of a shared file
+/// (a run's `report.json`) hold it so concurrent writers never lose each other's entries. Released on drop.
+#[derive(Debug)]
+pub struct FileLock {
+    _file: File,
+}
+
+impl FileLock {
+    /// Block until the lock beside `path` is held.
+    pub fn acquire(path: impl AsRef<Path>) -> io::Result<Self> {
+        let path = path.as_ref();
+        let mut name = std::ffi::OsString::from(".");
+        name.push(path.file_name().unwrap_or_default());
+        name.push(".lock");
+        let lock = path.with_file_name(name);
+        fs::create_dir_all(parent_of(&lock)).map_err(|e| with_path(e, "cannot create", parent_of(&lock)))?;
+        let file = fs::OpenOptions::new()
+            .create(true)
+            .truncate(false)
+            .write(true)
+            .open(&lock)
+            .map_err(|e| with_path(e, "cannot open", &lock))?;
+        file.lock().map_err(|e| with_path(e, "cannot lock", &lock))?;
+        Ok(Self { _file: file })
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -268,5 +380,59 @@ mod tests {
         assert!(r.is_err());
         assert!(!target.exists());
         assert_eq!(fs::read_dir(d.path()).unwrap().count(), 0);
+    }
+
+    #[test]
+    fn atomic_file_appears_only_on_commit_and_vanishes_on_drop() {
+        let d = tempfile::tempdir().unwrap();
+        let p = d.path().join("t.jsonl");
+        fs::write(&p, b"old").unwrap();
+        let mut f = AtomicFile::create(&p).unwrap();
+        f.file().write_all(b"new").unwrap();
+        assert_eq!(fs::read(&p).unwrap(), b"old", "the target is untouched until commit");
+        drop(f);
+        assert_eq!(fs::read(&p).unwrap(), b"old");
+        assert_eq!(fs::read_dir(d.path()).unwrap().count(), 1, "an abandoned write leaves no temporary");
+        let mut f = AtomicFile::create(&p).unwrap();
+        f.file().write_all(b"new").unwrap();
+        f.commit().unwrap();
+        assert_eq!(fs::read(&p).unwrap(), b"new");
+        assert_eq!(fs::read_dir(d.path()).unwrap().count(), 1);
+    }
+
+    #[test]
+    fn atomic_file_removes_temporaries_of_dead_writers_only() {
+        let d = tempfile::tempdir().unwrap();
+        let p = d.path().join("t.jsonl");
+        // pid 0 is never a user process; our own pid is alive; another target's temporary is not ours to touch.
+        let dead = d.path().join(".t.jsonl.tmp-0-0");
+        let alive = d.path().join(format!(".t.jsonl.tmp-{}-99", std::process::id()));
+        let other = d.path().join(".u.jsonl.tmp-0-0");
+        for f in [&dead, &alive, &other] {
+            fs::write(f, b"x").unwrap();
+        }
+        let f = AtomicFile::create(&p).unwrap();
+        drop(f);
+        assert_eq!((dead.exists(), alive.exists(), other.exists()), (cfg!(not(target_os = "linux")), true, true));
+    }
+
+    #[test]
+    fn file_lock_serializes_read_modify_write() {
+        let d = tempfile::tempdir().unwrap();
+        let p = d.path().join("count");
+        fs::write(&p, b"0").unwrap();
+        std::thread::scope(|s| {
+            for _ in 0..8 {
+                s.spawn(|| {
+                    for _ in 0..20 {
+                        let _l = FileLock::acquire(&p).unwrap();
+                        let n: u32 = fs::read_to_string(&p).unwrap().parse().unwrap();
+                        write_atomic(&p, (n + 1).to_string().as_bytes()).unwrap();
+                    }
+                });
+            }
+        });
+        assert_eq!(fs::read_to_string(&p).unwrap(), "160");
+        assert!(d.path().join(".count.lock").exists());
     }
 }

@@ -16,6 +16,6 @@ pub mod lerobot;
 pub mod loader;
 pub mod out_dir;
 
-pub use atomic::{AtomicDir, Existing, write_atomic, write_atomic_with, write_dir_atomic};
+pub use atomic::{AtomicDir, AtomicFile, Existing, FileLock, write_atomic, write_atomic_with, write_dir_atomic};
 pub use error::{DataError, Result};
 pub use out_dir::{Expected, OutDir, OutDirError, Shape, check_out_dir};

@@ -138,13 +138,42 @@ fn connect_generalist(
     Ok(g.with_encoder(Box::new(routerlt_bridge::MeanPool { dim })))
 }
 
-/// Evaluate a method on the held-out episodes (traces go to `RUN/traces/`); returns its report entry.
-pub fn evaluate_method(args: &Args) -> anyhow::Result<MethodReport> {
+/// A finished evaluation whose trace is still under a temporary name: [`Evaluated::record`] puts the trace and the
+/// report entry in place together, so a failed or killed evaluation leaves the previous trace and entry intact.
+#[derive(Debug)]
+#[must_use = "an evaluation is only kept once it is recorded"]
+pub struct Evaluated {
+    /// The report entry.
+    pub entry: MethodReport,
+    trace: routerlt_data::AtomicFile,
+}
+
+impl Evaluated {
+    /// Under the lock of `report` (`.report.json.lock`): move the trace into place and merge the entry (replacing an
+    /// earlier one of the same method and seed). Two overlapping evaluations of one method thus leave the trace
+    /// and the entry of the same (the later) run; of different methods, both entries.
+    pub fn record(self, report: &Path, task: &str, isolated: bool) -> anyhow::Result<MethodReport> {
+        let _lock = lock_report(report)?;
+        let path = self.trace.target().to_path_buf();
+        self.trace.commit().with_context(|| format!("writing {}", path.display()))?;
+        let entry = self.entry.clone();
+        update_report_locked(report, task, |r| {
+            let list = if isolated { &mut r.isolated } else { &mut r.methods };
+            list.retain(|x| !(x.method == entry.method && x.seed == entry.seed));
+            list.push(entry);
+        })?;
+        Ok(self.entry)
+    }
+}
+
+/// Evaluate a method on the held-out episodes; the trace (for `RUN/traces/`) and entry are recorded by
+/// [`Evaluated::record`].
+pub fn evaluate_method(args: &Args) -> anyhow::Result<Evaluated> {
     evaluate_method_on(args, &RemoteArgs::default())
 }
 
 /// [`evaluate_method`] on the embedded env or, per `remote`, on a remote env and/or with a remote generalist.
-pub fn evaluate_method_on(args: &Args, remote: &RemoteArgs) -> anyhow::Result<MethodReport> {
+pub fn evaluate_method_on(args: &Args, remote: &RemoteArgs) -> anyhow::Result<Evaluated> {
     let method: Method = match args.method.parse() {
         Ok(m) => m,
         Err(e) => usage_bail!("--method: {e}"),
@@ -220,9 +249,9 @@ pub fn evaluate_method_on(args: &Args, remote: &RemoteArgs) -> anyhow::Result<Me
     std::fs::create_dir_all(&traces)?;
     let suffix = args.entry_state.as_deref().map(|e| format!("-entry-{e}")).unwrap_or_default();
     let trace_path = traces.join(format!("{method}{suffix}-seed{}.jsonl", args.seed));
-    let mut trace = std::io::BufWriter::new(
-        std::fs::File::create(&trace_path).with_context(|| format!("creating {}", trace_path.display()))?,
-    );
+    let mut trace_file = routerlt_data::AtomicFile::create(&trace_path)
+        .with_context(|| format!("creating a temporary for {}", trace_path.display()))?;
+    let mut trace = std::io::BufWriter::new(trace_file.file());
     let pb = ProgressBar::new(episodes.len() as u64).with_style(
         ProgressStyle::with_template("{prefix:>24} [{bar:30}] {pos}/{len} episodes {elapsed}")
             .unwrap()
@@ -249,25 +278,29 @@ pub fn evaluate_method_on(args: &Args, remote: &RemoteArgs) -> anyhow::Result<Me
         }
     };
     pb.finish();
+    std::io::Write::flush(&mut trace).with_context(|| format!("writing {}", trace_path.display()))?;
+    drop(trace);
     let name = format!("{method}{suffix}");
-    Ok(method_report(report_task, &name, args.seed, &spec.critical_phases, &eval, proto.tolerance))
+    let entry = method_report(report_task, &name, args.seed, &spec.critical_phases, &eval, proto.tolerance);
+    Ok(Evaluated { entry, trace: trace_file })
 }
 
-/// Read-modify-write `report.json` atomically (created for `task` if missing).
+fn lock_report(path: &Path) -> anyhow::Result<routerlt_data::FileLock> {
+    routerlt_data::FileLock::acquire(path).with_context(|| format!("locking {}", path.display()))
+}
+
+/// Read-modify-write `report.json` atomically under its lock (created for `task` if missing).
 pub fn update_report(path: &Path, task: &str, f: impl FnOnce(&mut Report)) -> anyhow::Result<()> {
+    let _lock = lock_report(path)?;
+    update_report_locked(path, task, f)
+}
+
+/// [`update_report`] for a caller that holds the lock (a second lock from this process would wait on itself).
+fn update_report_locked(path: &Path, task: &str, f: impl FnOnce(&mut Report)) -> anyhow::Result<()> {
     let mut r = read_report(path)?.unwrap_or_else(|| Report { task: task.into(), ..Default::default() });
     f(&mut r);
     routerlt_data::atomic::write_atomic(path, serde_json::to_string_pretty(&r)?.as_bytes())
         .with_context(|| format!("writing {}", path.display()))
-}
-
-/// Put `entry` into the report at `path`, replacing an earlier entry of the same method and seed.
-pub fn merge_entry(path: &Path, task: &str, entry: MethodReport, isolated: bool) -> anyhow::Result<()> {
-    update_report(path, task, |r| {
-        let list = if isolated { &mut r.isolated } else { &mut r.methods };
-        list.retain(|x| !(x.method == entry.method && x.seed == entry.seed));
-        list.push(entry);
-    })
 }
 
 /// Read `report.json` if it exists.
@@ -283,10 +316,10 @@ pub fn read_report(path: &Path) -> anyhow::Result<Option<Report>> {
 pub fn run_cli(cli: CliArgs) -> anyhow::Result<()> {
     let (args, remote) = (&cli.base, &cli.remote);
     let report = args.run.join("report.json");
-    let r = evaluate_method_on(args, remote)?;
+    let evaluated = evaluate_method_on(args, remote)?;
     // A remote scene's report is keyed by where it ran (the env endpoint), not by an embedded task name.
     let task = remote.env.clone().unwrap_or_else(|| args.task.clone());
-    merge_entry(&report, &task, r.clone(), args.entry_state.is_some())?;
+    let r = evaluated.record(&report, &task, args.entry_state.is_some())?;
     println!(
         "{}: success {}/{} ({:.1} %), stages {:?}, {:.2} successes / 1k steps, provenance {} episodes, {} violations",
         r.method,
@@ -364,13 +397,12 @@ mod tests {
         update_report(&run.path().join("report.json"), "pick-place", |_| {}).unwrap();
         let e = usage(&Args { episodes: 2, task: "cable-insertion".into(), ..base.clone() });
         assert!(e.contains("holds results of pick-place"), "{e}");
-        assert!(std::fs::read_dir(run.path()).unwrap().count() == 1, "nothing but the report we wrote");
+        let names: Vec<_> = std::fs::read_dir(run.path()).unwrap().map(|e| e.unwrap().file_name()).collect();
+        assert_eq!(names.len(), 2, "nothing but the report we wrote and its lock: {names:?}");
     }
 
-    #[test]
-    fn eval_against_a_remote_env_and_generalist_writes_report_and_traces() {
-        let sim = routerlt_sim::SimConfig { image_size: 16, ..Default::default() };
-        let env = serve_env(routerlt_sim::make_env("pick-place", &sim).unwrap(), &ServeOptions::default()).unwrap();
+    /// A remote "still" generalist on loopback (the embedded env needs no trained stage with it).
+    fn still_server() -> (routerlt_bridge::ServerHandle, RemoteArgs) {
         let cams =
             ["agentview", "wrist"].map(|n| pb::CameraSpec { name: n.into(), width: 16, height: 16 }).to_vec();
         let spec = pb::GeneralistSpec {
@@ -383,13 +415,76 @@ mod tests {
             state_dim: 8,
         };
         let g = serve_generalist(Box::new(Still), spec, &ServeOptions::default()).unwrap();
-        let run = tempfile::tempdir().unwrap();
-        let args = Args { task: "ignored".into(), ..vla10_args(run.path()) };
         let remote = RemoteArgs {
-            env: Some(format!("libero:{}", env.addr())),
+            env: None,
             generalist: Some(format!("smolvla:{}", g.addr())),
             generalist_deadline_ms: 5_000,
         };
+        (g, remote)
+    }
+
+    fn trace_lines(run: &Path, method: &str) -> u64 {
+        std::fs::read_to_string(run.join(format!("traces/{method}-seed0.jsonl"))).unwrap().lines().count() as u64
+    }
+
+    #[test]
+    fn concurrent_evaluations_keep_every_entry_and_matching_traces() {
+        let (_g, remote) = still_server();
+        let run = tempfile::tempdir().unwrap();
+        let report = run.path().join("report.json");
+        let base = Args { workers: 1, ..vla10_args(run.path()) };
+        // Different methods at once: both entries survive. The same method twice with different episode counts:
+        // whichever records last owns both the trace and the entry, never a trace of one and an entry of the other.
+        let jobs = [("vla@10", 1), ("vla@5", 1), ("vla@10", 2)];
+        std::thread::scope(|s| {
+            for (m, n) in jobs {
+                let (a, remote, report) =
+                    (Args { method: m.into(), episodes: n, ..base.clone() }, &remote, &report);
+                s.spawn(move || {
+                    evaluate_method_on(&a, remote).unwrap().record(report, "pick-place", false).unwrap()
+                });
+            }
+        });
+        let r = read_report(&report).unwrap().unwrap();
+        let mut names: Vec<_> = r.methods.iter().map(|m| m.method.as_str()).collect();
+        names.sort_unstable();
+        assert_eq!(names, ["vla@10", "vla@5"]);
+        for m in &r.methods {
+            assert_eq!(trace_lines(run.path(), &m.method), m.total_steps, "{}", m.method);
+        }
+        let leftovers: Vec<_> = std::fs::read_dir(run.path().join("traces"))
+            .unwrap()
+            .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+            .filter(|n| n.starts_with('.'))
+            .collect();
+        assert!(leftovers.is_empty(), "{leftovers:?}");
+    }
+
+    #[test]
+    fn an_evaluation_that_is_not_recorded_leaves_the_previous_trace_and_entry() {
+        let (_g, remote) = still_server();
+        let run = tempfile::tempdir().unwrap();
+        let report = run.path().join("report.json");
+        let a = Args { workers: 1, ..vla10_args(run.path()) };
+        let first = evaluate_method_on(&a, &remote).unwrap().record(&report, "pick-place", false).unwrap();
+        let (trace, entry) = (trace_lines(run.path(), "vla@10"), read_report(&report).unwrap());
+        // A second run that fails (or is killed) after writing its whole trace: nothing it wrote is visible.
+        let second = evaluate_method_on(&Args { episodes: 2, ..a.clone() }, &remote).unwrap();
+        assert!(second.entry.total_steps > first.total_steps);
+        drop(second);
+        assert_eq!(trace_lines(run.path(), "vla@10"), trace);
+        assert_eq!(read_report(&report).unwrap(), entry);
+        assert_eq!(std::fs::read_dir(run.path().join("traces")).unwrap().count(), 1, "no temporary left");
+    }
+
+    #[test]
+    fn eval_against_a_remote_env_and_generalist_writes_report_and_traces() {
+        let sim = routerlt_sim::SimConfig { image_size: 16, ..Default::default() };
+        let env = serve_env(routerlt_sim::make_env("pick-place", &sim).unwrap(), &ServeOptions::default()).unwrap();
+        let (_g, still) = still_server();
+        let run = tempfile::tempdir().unwrap();
+        let args = Args { task: "ignored".into(), ..vla10_args(run.path()) };
+        let remote = RemoteArgs { env: Some(format!("libero:{}", env.addr())), ..still };
         run_cli(CliArgs { base: args.clone(), remote: remote.clone() }).unwrap();
         let report = read_report(&run.path().join("report.json")).unwrap().unwrap();
         assert_eq!(report.methods.len(), 1);

@@ -338,7 +338,7 @@ pub fn reproduce(args: &Args) -> anyhow::Result<Outcome> {
                             Some(entry_state.into()),
                             prof.image_size,
                         );
-                        eval::merge_entry(&report_path, &args.task, eval::evaluate_method(&a)?, true)
+                        eval::evaluate_method(&a)?.record(&report_path, &args.task, true).map(drop)
                     })?;
                 }
             }
@@ -432,7 +432,7 @@ pub(crate) fn evaluate_methods(
         let cfg = (m.to_string(), &prof.eval_episodes, protocol, proto);
         st.run(&format!("eval{tag}-{m}"), &cfg, |_| {
             let a = eval_args(sd, m, task, prof.eval_episodes, seed, protocol.cloned(), None, prof.image_size);
-            eval::merge_entry(report_path, task, eval::evaluate_method(&a)?, false)
+            eval::evaluate_method(&a)?.record(report_path, task, false).map(drop)
         })?;
     }
     Ok(())
@@ -486,7 +486,7 @@ pub(crate) fn isolated_pickup(
             let mut a =
                 eval_args(sd, method, task, prof.eval_episodes, seed, None, Some("pickup".into()), prof.image_size);
             a.entry_offsets = Some(entries.clone());
-            eval::merge_entry(report_path, task, eval::evaluate_method(&a)?, true)
+            eval::evaluate_method(&a)?.record(report_path, task, true).map(drop)
         })?;
     }
     Ok(())
