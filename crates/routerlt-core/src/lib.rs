@@ -37,4 +37,4 @@ pub use runtime::{ConfigError, Controllers, Faults, Runtime, RuntimeConfig, Runt
 pub use selectors::{ConstantSelector, PrivilegedSelector, ReferenceSpecialist, RuleSelector};
 pub use stabilizer::{InvalidParams, Phase, Stabilizer, StabilizerParams};
 pub use trace::{EpisodeTrace, PosteriorRecord, ProvenanceReport, TraceRecord};
-pub use window::{LatentWindow, WindowError, validate_window, window_source_steps};
+pub use window::{LatentWindow, MAX_WINDOW, WindowError, validate_window, window_source_steps};

@@ -17,10 +17,17 @@ impl fmt::Display for WindowError {
 
 impl std::error::Error for WindowError {}
 
+/// Largest W: every routing sample holds W·d_z values, so a W of 10⁵ (a typo) would fill the memory of any
+/// machine before the first epoch (the paper uses 2).
+pub const MAX_WINDOW: usize = 256;
+
 /// Check (W, Δ, Δ_r): W ≥ 1, Δ_r ≥ 1, Δ a positive multiple of Δ_r.
 pub fn validate_window(w: usize, stride: usize, delta_r: usize) -> Result<(), WindowError> {
     if w == 0 {
         return Err(WindowError("W must be at least 1".into()));
+    }
+    if w > MAX_WINDOW {
+        return Err(WindowError(format!("W = {w} exceeds the supported maximum {MAX_WINDOW}")));
     }
     if delta_r == 0 {
         return Err(WindowError("delta_r must be at least 1".into()));

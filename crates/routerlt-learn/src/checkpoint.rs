@@ -47,6 +47,7 @@ use std::path::{Path, PathBuf};
 
 /// File name of the weights inside a checkpoint folder.
 pub const WEIGHTS_FILE: &str = "model.safetensors";
+
 /// File name of the configuration inside a checkpoint folder.
 pub const CONFIG_FILE: &str = "config.json";
 /// Version of the `config.json` envelope this crate writes and accepts.

@@ -19,10 +19,11 @@
 //! per-position mean of the training prefix tokens ([`mean_token_mse`]).
 
 use crate::checkpoint::{self, CheckpointError};
+use crate::limits;
 use crate::vla::{DemoSet, Vla, seeded_init};
 use burn::module::{Module, Param};
 use burn::nn::transformer::{TransformerEncoder, TransformerEncoderConfig, TransformerEncoderInput};
-use burn::nn::{LayerNorm, LayerNormConfig, Linear, LinearConfig};
+use burn::nn::{Initializer, LayerNorm, LayerNormConfig, Linear, LinearConfig};
 use burn::optim::{AdamConfig, GradientsParams};
 use burn::tensor::{Device, Int, Tensor, TensorData};
 use rand::{Rng, SeedableRng};
@@ -100,6 +101,20 @@ impl EncoderConfig {
         if self.lang_start + self.lang_len > self.prefix_len {
             return Err("`lang_start + lang_len` exceeds `prefix_len`".into());
         }
+        for (v, max, n) in [
+            (self.d_z, limits::MAX_WIDTH, "d_z"),
+            (self.d_prefix, limits::MAX_WIDTH, "d_prefix"),
+            (self.prefix_len, limits::MAX_WIDTH, "prefix_len"),
+            (self.d_ff, limits::MAX_WIDTH, "d_ff"),
+            (self.n_heads, limits::MAX_WIDTH, "n_heads"),
+            (self.layers, limits::MAX_LAYERS, "layers"),
+            (self.decoder_layers, limits::MAX_LAYERS, "decoder_layers"),
+        ] {
+            if v > max {
+                return Err(format!("`{n}` {v} exceeds the supported maximum {max}"));
+            }
+        }
+        limits::check_param_budget(RlTokenEncoder::skeleton(self, &Device::flex()).num_params())?;
         Ok(())
     }
 
@@ -157,18 +172,23 @@ pub struct RlTokenDecoder {
 impl RlTokenEncoder {
     /// Fresh, seeded parameters.
     pub fn new(cfg: &EncoderConfig, seed: u64, device: &Device) -> Self {
+        seeded_init(Self::skeleton(cfg, device), seed)
+    }
+
+    /// The architecture with uninitialized (lazy) parameters: what a checkpoint is loaded into, so its tensors
+    /// are checked before anything config-sized is allocated (see `VlaModel::skeleton`).
+    pub fn skeleton(cfg: &EncoderConfig, device: &Device) -> Self {
         let l_in = cfg.input_indices().len();
-        let m = Self {
+        Self {
             in_proj: LinearConfig::new(cfg.d_prefix, cfg.d_z).init(device),
-            pos_emb: Param::from_tensor(Tensor::zeros([l_in, cfg.d_z], device)),
-            rl_token_emb: Param::from_tensor(Tensor::zeros([1, cfg.d_z], device)),
+            pos_emb: Initializer::Zeros.init([l_in, cfg.d_z], device),
+            rl_token_emb: Initializer::Zeros.init([1, cfg.d_z], device),
             tf: TransformerEncoderConfig::new(cfg.d_z, cfg.d_ff, cfg.n_heads, cfg.layers)
                 .with_dropout(0.0)
                 .with_norm_first(true)
                 .init(device),
             norm: LayerNormConfig::new(cfg.d_z).init(device),
-        };
-        seeded_init(m, seed)
+        }
     }
 
     /// z_t [B, d_z] from the kept prefix tokens [B, L_in, d].
@@ -187,7 +207,7 @@ impl RlTokenDecoder {
     pub fn new(cfg: &EncoderConfig, seed: u64, device: &Device) -> Self {
         let l_in = cfg.input_indices().len();
         let m = Self {
-            query_emb: Param::from_tensor(Tensor::zeros([l_in, cfg.d_z], device)),
+            query_emb: Initializer::Zeros.init([l_in, cfg.d_z], device),
             z_proj: LinearConfig::new(cfg.d_z, cfg.d_z).init(device),
             tf: TransformerEncoderConfig::new(cfg.d_z, cfg.d_ff, cfg.n_heads, cfg.decoder_layers)
                 .with_dropout(0.0)
@@ -436,7 +456,7 @@ impl FrozenEncoder {
         ck.config
             .validate()
             .map_err(|message| CheckpointError::Config { path: dir.join(checkpoint::CONFIG_FILE), message })?;
-        let fresh = RlTokenEncoder::new(&ck.config, 0, &Device::flex());
+        let fresh = RlTokenEncoder::skeleton(&ck.config, &Device::flex());
         let model = checkpoint::load_module(fresh, &ck.tensors, &ck.weights_path)?;
         Ok(Self::new(ck.config, model))
     }

@@ -7,6 +7,7 @@
 
 pub mod checkpoint;
 pub mod encoder;
+pub mod limits;
 pub mod replay;
 pub mod router;
 pub mod shard;

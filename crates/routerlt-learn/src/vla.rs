@@ -41,13 +41,14 @@ pub use generalist::{EmbeddedGeneralist, GeneralistError};
 pub use init::seeded_init;
 
 use crate::checkpoint::{self, CheckpointError};
+use crate::limits;
 use crate::tokenizer::Tokenizer;
 use burn::module::{Module, Param};
 use burn::nn::transformer::{
     TransformerDecoder, TransformerDecoderConfig, TransformerDecoderInput, TransformerEncoder,
     TransformerEncoderConfig, TransformerEncoderInput,
 };
-use burn::nn::{LayerNorm, LayerNormConfig, Linear, LinearConfig};
+use burn::nn::{Initializer, LayerNorm, LayerNormConfig, Linear, LinearConfig};
 use burn::optim::{AdamConfig, GradientsParams};
 use burn::tensor::{Device, Tensor, TensorData};
 use rand::{Rng, SeedableRng};
@@ -230,6 +231,27 @@ impl VlaConfig {
         if let ActionHead::Flow { steps: 0 } = self.head {
             return Err("`head.steps` must be ≥ 1".into());
         }
+        for (v, max, n) in [
+            (self.image_size, MAX_IMAGE_SIZE, "image_size"),
+            (self.keypoints, limits::MAX_WIDTH, "keypoints"),
+            (self.keypoint_hidden, limits::MAX_WIDTH, "keypoint_hidden"),
+            (self.d_model, limits::MAX_WIDTH, "d_model"),
+            (self.d_ff, limits::MAX_WIDTH, "d_ff"),
+            (self.n_heads, limits::MAX_WIDTH, "n_heads"),
+            (self.prefix_layers, limits::MAX_LAYERS, "prefix_layers"),
+            (self.expert_layers, limits::MAX_LAYERS, "expert_layers"),
+            (self.horizon, limits::MAX_WIDTH, "horizon"),
+            (self.max_lang_tokens, limits::MAX_WIDTH, "max_lang_tokens"),
+            (self.vocab_size, limits::MAX_VOCAB, "vocab_size"),
+            (self.proprio_dim, limits::MAX_WIDTH, "proprio_dim"),
+            (self.action_dim, limits::MAX_WIDTH, "action_dim"),
+            (self.cameras.len(), 16, "cameras"),
+        ] {
+            if v > max {
+                return Err(format!("`{n}` {v} exceeds the supported maximum {max}"));
+            }
+        }
+        limits::check_param_budget(VlaModel::skeleton(self, &Device::flex()).num_params())?;
         let n = &self.normalization;
         if n.state_mean.len() != self.proprio_dim || n.state_std.len() != self.proprio_dim {
             return Err("`normalization.state_*` must have `proprio_dim` values".into());
@@ -243,6 +265,9 @@ impl VlaConfig {
         Ok(())
     }
 }
+
+/// Largest camera image side (pixels) a VLA config may ask for: the patch tokens grow with its square.
+pub const MAX_IMAGE_SIZE: usize = 512;
 
 /// Model size presets.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -410,9 +435,21 @@ pub fn horizon_weight(k: usize) -> f32 {
 impl VlaModel {
     /// Fresh parameters for `cfg`, seeded.
     pub fn new(cfg: &VlaConfig, seed: u64, device: &Device) -> Self {
+        let mut m = seeded_init(Self::skeleton(cfg, device), seed);
+        m.img_pos_emb = Param::from_tensor(Tensor::<2>::from_data(
+            TensorData::new(image_position_code(cfg, seed), [cfg.patch_tokens(), cfg.d_model]),
+            device,
+        ));
+        m
+    }
+
+    /// The architecture of `cfg` with every parameter uninitialized (burn's lazy parameters): nothing the size of
+    /// the model is allocated until a value is assigned, so a checkpoint's tensors are checked against it before
+    /// any allocation a corrupted config.json could make huge, and the parameter count is known for free.
+    pub fn skeleton(cfg: &VlaConfig, device: &Device) -> Self {
         let d = cfg.d_model;
-        let z = |shape: [usize; 2]| Param::from_tensor(Tensor::<2>::zeros(shape, device));
-        let m = Self {
+        let z = |shape: [usize; 2]| Initializer::Zeros.init(shape, device);
+        Self {
             patch_embed: LinearConfig::new(cfg.patch_dim(), d).init(device),
             patch_film: LinearConfig::new(d, 2 * d).init(device),
             patch_out: LinearConfig::new(d, d).init(device),
@@ -439,13 +476,7 @@ impl VlaModel {
                 .with_norm_first(true)
                 .init(device),
             action_out: LinearConfig::new(d, cfg.action_dim * cfg.actions_per_query).init(device),
-        };
-        let mut m = seeded_init(m, seed);
-        m.img_pos_emb = Param::from_tensor(Tensor::<2>::from_data(
-            TensorData::new(image_position_code(cfg, seed), [cfg.patch_tokens(), d]),
-            device,
-        ));
-        m
+        }
     }
 
     /// The prefix pass: `patches` [B, n_img, p²·3] (normalized pixels), `lang` [B, L_ℓ, V] one-hot, `state`
@@ -889,8 +920,8 @@ impl Vla {
             });
         }
         let device = Device::flex();
-        let fresh = VlaModel::new(&ck.config, 0, &device);
-        let model = checkpoint::load_module(fresh, &ck.tensors, &ck.weights_path)?;
+        let model =
+            checkpoint::load_module(VlaModel::skeleton(&ck.config, &device), &ck.tensors, &ck.weights_path)?;
         Ok(Self { cfg: ck.config, tokenizer, model })
     }
 
@@ -1155,6 +1186,36 @@ pub(crate) mod tests {
     fn loading_with_mismatched_config_names_the_tensor() {
         let err = load_error_after_config_edit("\"horizon\": 4", "\"horizon\": 5");
         assert!(err.contains("model.safetensors") && err.contains("action_query_emb"), "{err}");
+    }
+
+    #[test]
+    fn oversized_configs_are_refused_naming_the_field_before_anything_is_allocated() {
+        let (t, _) = tiny_vla(ActionHead::Regression, 1, 3);
+        let d = t.vla.cfg.d_model;
+        let err = load_error_after_config_edit(&format!("\"d_model\": {d}"), "\"d_model\": 40000");
+        assert!(err.contains("config.json") && err.contains("d_model") && err.contains("maximum"), "{err}");
+        let k = t.vla.cfg.keypoints;
+        let err = load_error_after_config_edit(&format!("\"keypoints\": {k}"), "\"keypoints\": 100000000");
+        assert!(err.contains("keypoints"), "{err}");
+        // Every width within bounds, the product not: ≈ 10¹⁰ parameters are refused by the budget, counted on
+        // the lazy skeleton (an eager build would need tens of GB and abort this test).
+        let mut c = t.vla.cfg.clone();
+        (c.d_model, c.d_ff, c.n_heads, c.prefix_layers, c.expert_layers) = (8192, 8192, 8, 16, 16);
+        assert!(c.validate().unwrap_err().contains("parameters"));
+    }
+
+    #[test]
+    fn a_config_within_bounds_that_disagrees_with_the_weights_fails_on_the_first_tensor_without_allocating_it() {
+        // d_model 4096 with 64 + 64 layers is ≈ 10¹⁰ parameters (tens of GB eagerly); the skeleton costs nothing
+        // and loading stops at the first tensor whose shape differs.
+        let (t, _) = tiny_vla(ActionHead::Regression, 1, 3);
+        let mut c = t.vla.cfg.clone();
+        (c.d_model, c.d_ff, c.prefix_layers, c.expert_layers) = (4096, 4096, 64, 64);
+        let skeleton = VlaModel::skeleton(&c, &Device::flex());
+        assert!(skeleton.num_params() > 5_000_000_000);
+        let tensors = checkpoint::module_to_tensors(&t.vla.model);
+        let err = checkpoint::load_module(skeleton, &tensors, Path::new("x/model.safetensors")).unwrap_err();
+        assert!(matches!(err, CheckpointError::ShapeMismatch { .. }), "{err}");
     }
 
     #[test]

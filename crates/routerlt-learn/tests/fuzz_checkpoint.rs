@@ -2,8 +2,10 @@
 //! small burn module, and `router::load_router` (the deploy-time router, shapes checked against config.json), with
 //! `model.safetensors` mutated — its JSON header structurally (a dtype, shape or data offset replaced by an edge
 //! value; the 8-byte length prefix recomputed, or not) and the whole file byte by byte (header and payload).
-//! config.json stays valid: sizes read from config.json are issue 21's item 4, not this test's. Every case must
-//! load or return an error, never panic. Case counts are in the test names; proptest reports (and shrinks) any
+//! A third test mutates a real (tiny) generalist's config.json the same way, with size edge values (0, 8192,
+//! 2³², u64::MAX, 1e39, …): the model is built as a lazy skeleton and checked against the bounds and the weights
+//! before anything config-sized is allocated, so no value aborts on allocation. Every case must load or return an
+//! error, never panic or abort. Case counts are in the test names; proptest reports (and shrinks) any
 //! input that panics.
 
 use burn::module::Module;
@@ -118,6 +120,42 @@ fn edge_values() -> Vec<Value> {
 /// Tensor names op 3 renames a header key to.
 const NAMES: [&str; 7] = ["a.weight", "a.bias", "b.weight", "proj.weight", "head.bias", "__metadata__", ""];
 
+/// A tiny generalist checkpoint (1 training step on 2 frames), written once per test binary.
+fn pristine_vla() -> &'static (tempfile::TempDir, PathBuf) {
+    use routerlt_learn::tokenizer::Tokenizer;
+    use routerlt_learn::vla::{
+        ActionHead, DemoEpisode, DemoFrame, DemoSet, Profile, VlaTrainConfig, config_for, profile_sizes, train_vla,
+    };
+    static DIR: OnceLock<(tempfile::TempDir, PathBuf)> = OnceLock::new();
+    DIR.get_or_init(|| {
+        let size = profile_sizes(Profile::Tiny).0;
+        let mut demos = DemoSet::new(vec!["agentview".into(), "wrist".into()], size, 2, 2);
+        let frame = |v: f32| DemoFrame {
+            images: vec![vec![(v * 200.0) as u8; size * size * 3]; 2],
+            state: vec![v, -v],
+            action: vec![v, 1.0 - v],
+        };
+        demos.push(DemoEpisode { task: "pick it".into(), frames: vec![frame(0.2), frame(0.8)] }).unwrap();
+        let tok = Tokenizer::build(demos.tasks(), None);
+        let cfg = config_for(&demos, &tok, Profile::Tiny, ActionHead::Regression, 4);
+        let tc = VlaTrainConfig { steps: 1, batch_size: 2, lr: 1e-3, seed: 0, grad_shards: 1 };
+        let t = train_vla(cfg, tok, &demos, None, &tc, |_, _| {}).unwrap();
+        let d = tempfile::tempdir().unwrap();
+        let dir = d.path().join("vla");
+        t.vla.save(&dir).unwrap();
+        (d, dir)
+    })
+}
+
+/// Edge values a config.json value is replaced by: sizes at and far beyond the bounds, and wrong types.
+fn config_edge_values() -> Vec<Value> {
+    serde_json::from_str(
+        r#"[null, true, 0, -1, 1, 2, 3, 7, 64, 8192, 8193, 40000, 100000000, 4294967296, 18446744073709551615,
+            1e39, 0.5, "", "x", [], [0], [1e39], ["agentview"], {}]"#,
+    )
+    .unwrap()
+}
+
 /// Little-endian u64 edge values a byte edit may write over eight bytes (the header length, an offset).
 fn edge_words() -> Vec<Vec<u8>> {
     [0u64, 1, 7, u32::MAX as u64, 1 << 40, u64::MAX].map(|w| w.to_le_bytes().to_vec()).to_vec()
@@ -174,5 +212,36 @@ proptest! {
         mutate_bytes(&mut bytes, &edits, at, &edge_words());
         let (_d, dir) = with_weights(router, &bytes);
         let _ = load(&dir, router);
+    }
+}
+
+#[test]
+fn the_unmutated_generalist_loads() {
+    routerlt_learn::vla::Vla::load(&pristine_vla().1).unwrap();
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 256, ..ProptestConfig::default() })]
+
+    /// 256 cases: one to four structural mutations of a generalist's config.json (sizes, layout, normalization).
+    #[test]
+    fn fuzz_generalist_config_mutations_never_panic_or_abort_256_cases(
+        edits in prop::collection::vec((any::<usize>(), any::<u8>(), any::<usize>()), 1..5),
+    ) {
+        let from = &pristine_vla().1;
+        let mut config: Value =
+            serde_json::from_slice(&std::fs::read(from.join("config.json")).unwrap()).unwrap();
+        for (target, op, pick) in edits {
+            mutate_value(&mut config, target, op, pick, &config_edge_values(), Op3::Scale(&[0.0, 2.0, 1e3, 1e9]));
+        }
+        let d = tempfile::tempdir().unwrap();
+        let dir = d.path().join("vla");
+        std::fs::create_dir(&dir).unwrap();
+        for f in std::fs::read_dir(from).unwrap() {
+            let f = f.unwrap();
+            std::fs::copy(f.path(), dir.join(f.file_name())).unwrap();
+        }
+        std::fs::write(dir.join("config.json"), config.to_string()).unwrap();
+        let _ = routerlt_learn::vla::Vla::load(&dir);
     }
 }

@@ -157,6 +157,17 @@ fn only_seed_trains_and_reports_that_seed_alone() {
     let methods = report["methods"].as_array().unwrap();
     assert!(!methods.is_empty());
     assert!(methods.iter().all(|m| m["seed"] == 1), "only seed 1 was run: {methods:?}");
+    // Another task over this run is refused before anything is touched.
+    let before = std::fs::read(run.join("report.json")).unwrap();
+    let other = routerlt()
+        .args(["reproduce", "--task", "cable-insertion", "--seeds", "2", "--profile", "tiny", "--run"])
+        .arg(&run)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&other.stderr);
+    assert_eq!(other.status.code(), Some(2), "{err}");
+    assert!(err.contains("holds results of pick-place"), "{err}");
+    assert_eq!(std::fs::read(run.join("report.json")).unwrap(), before);
 }
 
 #[test]

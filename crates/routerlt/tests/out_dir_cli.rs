@@ -161,3 +161,33 @@ fn stabilize_refuses_posteriors_that_are_not_probabilities_echoing_what_was_writ
     let out = stabilize(ok, "{\"p\": [0.2, 0.7, 0.1]}\n");
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
 }
+
+#[test]
+fn sizes_beyond_their_bounds_are_usage_errors_before_any_work() {
+    let root = tempfile::tempdir().unwrap();
+    let run = run_dir(root.path());
+    let before = snapshot(&run);
+    let cases: [(&[&str], &str); 5] = [
+        (&["train", "router", "--window", "100000"], "--window"),
+        (&["train", "vla", "--batch-size", "100000000", "--out", "/nonexistent/vla"], "--batch-size"),
+        (&["train", "encoder", "--d-z", "40000", "--out", "/nonexistent/enc"], "--d-z"),
+        (&["train", "specialist", "--task", "pick-place", "--phase", "pickup", "--hidden", "100000"], "--hidden"),
+        (&["eval", "--method", "vla@10", "--image-size", "100000"], "--image-size"),
+    ];
+    let (demos, vla) = (run.join("demos"), run.join("vla"));
+    let (run_s, demos_s, vla_s) = (run.to_str().unwrap(), demos.to_str().unwrap(), vla.to_str().unwrap());
+    for (args, flag) in cases {
+        let mut all = args.to_vec();
+        if !all.contains(&"--out") {
+            all.extend(["--run", run_s]);
+        } else {
+            all.extend(["--data", demos_s]);
+            if args[1] == "encoder" {
+                all.extend(["--vla", vla_s]);
+            }
+        }
+        let err = refused(&routerlt(&all, &[]), flag);
+        assert!(err.contains("is not in"), "{err}");
+    }
+    assert_eq!(snapshot(&run), before);
+}

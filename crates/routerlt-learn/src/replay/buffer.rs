@@ -69,6 +69,8 @@ pub fn chunk_return(rewards: &[f32], gamma: f32, done: bool) -> (f32, f32) {
 pub enum ReplayError {
     /// A transition's field has the wrong length.
     Shape(String),
+    /// A transition holds a NaN or an infinity.
+    NonFinite(String),
     /// Reading or writing the replay file failed.
     Io(std::path::PathBuf, std::io::Error),
     /// The replay file is malformed.
@@ -79,6 +81,7 @@ impl fmt::Display for ReplayError {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         match self {
             Self::Shape(s) => write!(f, "transition shape mismatch: {s}"),
+            Self::NonFinite(s) => write!(f, "non-finite transition: {s}"),
             Self::Io(p, e) => write!(f, "{}: {e}", p.display()),
             Self::Format(p, s) => write!(f, "{}: malformed replay file: {s}", p.display()),
         }
@@ -189,6 +192,20 @@ impl ReplayBuffer {
         }
         if tr.controllers.len() != l {
             return bad("controllers", tr.controllers.len(), l);
+        }
+        // A NaN would pass the clamp of the action normalization and poison every later update: refuse it here,
+        // where offline demonstrations and online rollouts both enter.
+        for (what, v) in [
+            ("state", &tr.state),
+            ("next_state", &tr.next_state),
+            ("reference", &tr.reference),
+            ("next_reference", &tr.next_reference),
+            ("actions", &tr.actions),
+            ("rewards", &tr.rewards),
+        ] {
+            if let Some(i) = v.iter().position(|x| !x.is_finite()) {
+                return Err(ReplayError::NonFinite(format!("transition at t={}: {what}[{i}] = {}", tr.t, v[i])));
+            }
         }
         Ok(())
     }
@@ -400,7 +417,7 @@ mod tests {
     }
 
     #[test]
-    fn ring_overwrites_oldest_and_rejects_bad_shapes() {
+    fn ring_overwrites_oldest_and_rejects_bad_shapes_and_non_finite_values() {
         let mut b = ReplayBuffer::new(2, 3, 2, 2);
         for t in 0..3 {
             b.push(tr(t, 3, false)).unwrap();
@@ -413,6 +430,14 @@ mod tests {
         let e = b.push(bad).unwrap_err().to_string();
         assert!(e.contains("actions"), "{e}");
         assert!(b.push(tr(9, 4, false)).is_err());
+        let mut nan = tr(9, 3, false);
+        nan.actions[4] = f32::NAN;
+        let e = b.push(nan).unwrap_err().to_string();
+        assert!(e.contains("t=9: actions[4] = NaN"), "{e}");
+        let mut inf = tr(9, 3, false);
+        inf.rewards[1] = f32::INFINITY;
+        assert!(b.push(inf).unwrap_err().to_string().contains("rewards[1]"));
+        assert_eq!((b.len(), b.pushed()), (2, 3), "refused transitions are not stored");
     }
 
     #[test]

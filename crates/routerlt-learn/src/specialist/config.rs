@@ -264,6 +264,27 @@ impl SpecialistConfig {
         if self.actor_hidden.contains(&0) || self.critic_hidden.contains(&0) {
             return bad("actor_hidden/critic_hidden", "a hidden width is 0".into());
         }
+        // Upper bounds: the networks and the batch are allocated from these, and a config.json is a file users
+        // move between machines — a typo must be this error, not an allocation abort.
+        use crate::limits::{MAX_BATCH, MAX_LAYERS, MAX_WIDTH};
+        for (v, f) in [
+            (self.action_dim, "action_dim"),
+            (self.chunk_len, "chunk_len"),
+            (self.latent_dim, "latent_dim"),
+            (self.proprio_dim, "proprio_dim"),
+        ] {
+            if v > MAX_WIDTH {
+                return bad(f, format!("{v} exceeds the supported maximum {MAX_WIDTH}"));
+            }
+        }
+        for (h, f) in [(&self.actor_hidden, "actor_hidden"), (&self.critic_hidden, "critic_hidden")] {
+            if h.len() > MAX_LAYERS || h.iter().any(|&w| w > MAX_WIDTH) {
+                return bad(f, format!("at most {MAX_LAYERS} layers of at most {MAX_WIDTH} units"));
+            }
+        }
+        if self.batch_size > MAX_BATCH {
+            return bad("batch_size", format!("{} exceeds the supported maximum {MAX_BATCH}", self.batch_size));
+        }
         if !(self.action_std.is_finite() && self.action_std >= 0.0) {
             return bad("action_std", format!("{} is not ≥ 0", self.action_std));
         }

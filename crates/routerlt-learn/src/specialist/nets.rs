@@ -5,7 +5,7 @@
 
 use super::config::SpecialistConfig;
 use burn::module::{Module, ModuleMapper, ModuleVisitor, Param};
-use burn::nn::{LayerNorm, LayerNormConfig, Linear};
+use burn::nn::{LayerNorm, LayerNormConfig, Linear, LinearConfig};
 use burn::tensor::activation::{relu, tanh};
 use burn::tensor::{Device, Tensor, TensorData};
 use rand::Rng;
@@ -51,6 +51,21 @@ impl Mlp {
         Self { layers, norms }
     }
 
+    /// The same architecture with uninitialized (lazy) parameters, to load a checkpoint into: its tensors are
+    /// checked against these shapes before anything config-sized is allocated.
+    pub fn skeleton(input: usize, hidden: &[usize], output: usize, layer_norm: bool, device: &Device) -> Self {
+        let mut dims = vec![input];
+        dims.extend_from_slice(hidden);
+        dims.push(output);
+        let layers = dims.windows(2).map(|w| LinearConfig::new(w[0], w[1]).init(device)).collect();
+        let norms = if layer_norm {
+            hidden.iter().map(|&h| LayerNormConfig::new(h).init(device)).collect()
+        } else {
+            Vec::new()
+        };
+        Self { layers, norms }
+    }
+
     /// Forward pass, `[B, input] → [B, output]`.
     pub fn forward(&self, x: Tensor<2>) -> Tensor<2> {
         let last = self.layers.len() - 1;
@@ -79,6 +94,12 @@ impl Actor {
     pub fn new(cfg: &SpecialistConfig, rng: &mut ChaCha8Rng, device: &Device) -> Self {
         let input = cfg.state_dim() + cfg.chunk_dim();
         Self { mlp: Mlp::new(input, &cfg.actor_hidden, cfg.chunk_dim(), false, rng, device) }
+    }
+
+    /// The actor of `cfg` with lazy parameters (see [`Mlp::skeleton`]).
+    pub fn skeleton(cfg: &SpecialistConfig, device: &Device) -> Self {
+        let input = cfg.state_dim() + cfg.chunk_dim();
+        Self { mlp: Mlp::skeleton(input, &cfg.actor_hidden, cfg.chunk_dim(), false, device) }
     }
 
     /// μ for states `[B, d_s]` and (possibly zeroed) references `[B, C·d_a]`, normalised units: the direct actor

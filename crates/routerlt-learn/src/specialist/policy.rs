@@ -7,8 +7,6 @@ use super::nets::Actor;
 use crate::checkpoint::{self, CheckpointError};
 use burn::module::Module;
 use burn::tensor::{Device, Tensor, TensorData};
-use rand::SeedableRng;
-use rand_chacha::ChaCha8Rng;
 use routerlt_core::{ActionChunk, ControllerError, Specialist};
 use std::path::Path;
 
@@ -47,7 +45,7 @@ impl RlSpecialist {
             .validate()
             .map_err(|e| CheckpointError::Config { path: dir.join("config.json"), message: e.to_string() })?;
         let device = Device::flex();
-        let fresh = Actor::new(&ckpt.config, &mut ChaCha8Rng::seed_from_u64(0), &device);
+        let fresh = Actor::skeleton(&ckpt.config, &device);
         let actor = checkpoint::load_module(fresh, &ckpt.tensors, &ckpt.weights_path)?;
         Ok(Self::new(ckpt.config, actor))
     }
@@ -113,6 +111,8 @@ impl Specialist for RlSpecialist {
 mod tests {
     use super::*;
     use crate::specialist::Learner;
+    use rand::SeedableRng;
+    use rand_chacha::ChaCha8Rng;
 
     #[test]
     fn save_load_round_trip_acts_identically_and_rejects_bad_input() {

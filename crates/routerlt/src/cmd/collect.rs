@@ -43,10 +43,10 @@ pub struct EntriesArgs {
     #[arg(long, default_value = "pickup")]
     pub phase: String,
     /// Episodes run (those that never enter the phase add no entry).
-    #[arg(long, default_value_t = 60)]
+    #[arg(long, value_parser = super::bounded::<u32>(1, 100_000), default_value_t = 60)]
     pub episodes: u32,
     /// Camera size of the embedded env (the evaluation's).
-    #[arg(long, default_value_t = 64)]
+    #[arg(long, value_parser = super::bounded::<u32>(8, super::MAX_IMAGE_SIZE), default_value_t = 64)]
     pub image_size: u32,
     /// Output file (default RUN/entries-<phase>.json).
     #[arg(long)]
@@ -62,7 +62,7 @@ pub struct RoutingArgs {
     #[serde(skip)]
     pub run: PathBuf,
     /// Episodes to collect (train + validation).
-    #[arg(long)]
+    #[arg(long, value_parser = super::bounded::<usize>(1, 100_000))]
     pub episodes: usize,
     /// Embedded env.
     #[arg(long, default_value = "pick-place")]
@@ -91,7 +91,7 @@ pub struct RoutingArgs {
     #[arg(long)]
     pub self_route: bool,
     /// Camera size of the embedded env.
-    #[arg(long, default_value_t = 64)]
+    #[arg(long, value_parser = super::bounded::<u32>(8, super::MAX_IMAGE_SIZE), default_value_t = 64)]
     pub image_size: u32,
     /// With `--entry-every K`: every K-th episode starts from this phase's standardized entry state (reset option
     /// `entry_state`) — for a generalist that never reaches the critical phase on its own, e.g. the tiny CI

@@ -39,7 +39,7 @@ pub struct Args {
     #[arg(long, default_value = "pick-place")]
     pub task: String,
     /// Number of episodes to run (with --successes-only, fewer may be kept).
-    #[arg(long, default_value_t = 50)]
+    #[arg(long, value_parser = super::bounded::<u32>(1, 100_000), default_value_t = 50)]
     pub episodes: u32,
     /// σ of the expert's Gaussian action noise (normalized action units).
     #[arg(long, default_value_t = 0.0)]
@@ -52,7 +52,7 @@ pub struct Args {
     #[serde(skip)]
     pub out: PathBuf,
     /// Camera width and height in pixels.
-    #[arg(long, default_value_t = 64)]
+    #[arg(long, value_parser = super::bounded::<u32>(8, super::MAX_IMAGE_SIZE), default_value_t = 64)]
     pub image_size: u32,
     /// Keep only episodes that reached task success.
     #[arg(long)]

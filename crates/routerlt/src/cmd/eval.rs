@@ -48,10 +48,10 @@ pub struct Args {
     #[arg(long)]
     pub entry_offsets: Option<PathBuf>,
     /// Camera size of the embedded env.
-    #[arg(long, default_value_t = 64)]
+    #[arg(long, value_parser = super::bounded::<u32>(8, super::MAX_IMAGE_SIZE), default_value_t = 64)]
     pub image_size: u32,
     /// Evaluation threads on the embedded env (0 = one per core). The results do not depend on it, bitwise.
-    #[arg(long, default_value_t = 0)]
+    #[arg(long, value_parser = super::bounded::<usize>(0, 1024), default_value_t = 0)]
     pub workers: usize,
 }
 

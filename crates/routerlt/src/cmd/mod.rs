@@ -21,6 +21,19 @@ pub mod train_vla;
 use std::fmt;
 use std::path::Path;
 
+/// Largest `--image-size`: the generalist's patch tokens grow with its square.
+pub const MAX_IMAGE_SIZE: u64 = routerlt_learn::vla::MAX_IMAGE_SIZE as u64;
+
+/// A flag's parser that accepts only `lo..=hi` (clap names the flag and the range on anything else, exit 2):
+/// every size a user types is bounded, so a slip of the keyboard is a usage error, not an allocation abort.
+pub(crate) fn bounded<T>(lo: u64, hi: u64) -> clap::builder::RangedU64ValueParser<T>
+where
+    T: TryFrom<u64> + Clone + Send + Sync + 'static,
+    <T as TryFrom<u64>>::Error: std::error::Error + Send + Sync + 'static,
+{
+    clap::builder::RangedU64ValueParser::<T>::new().range(lo..=hi)
+}
+
 /// Bad user input (a malformed file, an invalid parameter): reported with exit code 2.
 #[derive(Debug)]
 pub struct UsageError(pub String);

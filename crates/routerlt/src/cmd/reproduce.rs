@@ -272,6 +272,23 @@ pub fn reproduce(args: &Args) -> anyhow::Result<Outcome> {
     }
     let cable = args.task.starts_with("cable");
     let run = args.run.clone().unwrap_or_else(|| PathBuf::from(format!("runs/{}-{}", args.task, prof.name)));
+    // A run of another task would get this task's entries mixed into its reports: refuse before touching it.
+    let reports = std::iter::once(run.join("report.json")).chain((0..args.seeds).flat_map(|s| {
+        ["report.json", "report-operator-aligned.json", "report-autonomous.json"]
+            .map(|f| run.join(format!("seed{s}")).join(f))
+    }));
+    for path in reports {
+        if let Some(r) = eval::read_report(&path).ok().flatten()
+            && r.task != args.task
+        {
+            usage_bail!(
+                "--task {}: {} holds results of {}; reproduce that task, or use another --run",
+                args.task,
+                path.display(),
+                r.task
+            );
+        }
+    }
     std::fs::create_dir_all(&run)?;
     let started = Instant::now();
     let env = routerlt_sim::make_env(&args.task, &routerlt_sim::SimConfig::default())?;
@@ -532,8 +549,6 @@ fn train_seed(
     let (with_image_only, with_full) = (prof.image_only && pick_place, prof.full_trajectory && pick_place);
     let demos = sd.join("demos");
     let noise = if args.task.starts_with("cable") { prof.cable_demo_noise } else { prof.demo_noise };
-    // The demonstrations' key is their whole command line (DART and the items included) and the benchmark's
-    // revision, and every later stage's key contains it.
     let demo_args = demo_args(&args.task, prof, noise, stage_seed(seed, 1), &demos);
     // The demonstrations' key is their typed configuration (DART and the items included) and the benchmark's
     // revision; every later stage's key chains it.
@@ -541,6 +556,7 @@ fn train_seed(
     let vla_args = train_vla::Args {
         // The stage runner hands each stage a fresh folder of its own.
         force: true,
+        allow_out_of_range: false,
         data: demos.clone(),
         out: sd.join("vla"),
         profile: if prof.vla_profile == "tiny" {

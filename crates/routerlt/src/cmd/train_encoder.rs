@@ -38,13 +38,13 @@ pub struct Args {
     #[arg(long)]
     pub image_only: bool,
     /// d_z.
-    #[arg(long, default_value_t = 64)]
+    #[arg(long, value_parser = super::bounded::<usize>(1, routerlt_learn::limits::MAX_WIDTH as u64), default_value_t = 64)]
     pub d_z: usize,
     /// Optimizer steps.
     #[arg(long, default_value_t = 2000)]
     pub steps: usize,
     /// Mini-batch size.
-    #[arg(long, default_value_t = 64)]
+    #[arg(long, value_parser = super::bounded::<usize>(1, routerlt_learn::limits::MAX_BATCH as u64), default_value_t = 64)]
     pub batch_size: usize,
     /// Learning rate.
     #[arg(long, default_value_t = 1e-3)]
@@ -53,13 +53,13 @@ pub struct Args {
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     /// Frames whose prefix is cached for training (evenly spaced over the dataset).
-    #[arg(long, default_value_t = 8000)]
+    #[arg(long, value_parser = super::bounded::<usize>(1, 1_000_000), default_value_t = 8000)]
     pub max_frames: usize,
     /// Held-out episodes (the last ones) for the reconstruction metric.
     #[arg(long, default_value_t = 5)]
     pub val_episodes: usize,
     /// Gradient shards per step, one thread each (the weights depend on this count, not on the cores).
-    #[arg(long, default_value_t = 1)]
+    #[arg(long, value_parser = super::bounded::<usize>(1, 1024), default_value_t = 1)]
     pub grad_shards: usize,
     /// Replace an existing encoder checkpoint at the output folder (anything else there is refused, with or without it).
     #[arg(long)]

@@ -30,7 +30,7 @@ pub struct Args {
     #[serde(skip)]
     pub dataset: Option<PathBuf>,
     /// W: latents per window.
-    #[arg(long, default_value_t = 2)]
+    #[arg(long, value_parser = super::bounded::<usize>(1, routerlt_core::MAX_WINDOW as u64), default_value_t = 2)]
     pub window: usize,
     /// Δ: window stride in seconds (converted with the dataset's control rate; must be a multiple of Δ_r).
     #[arg(long, default_value_t = 0.5)]
@@ -42,7 +42,7 @@ pub struct Args {
     #[arg(long, default_value_t = 100)]
     pub epochs: usize,
     /// Minibatch size.
-    #[arg(long, default_value_t = 256)]
+    #[arg(long, value_parser = super::bounded::<usize>(1, routerlt_learn::limits::MAX_BATCH as u64), default_value_t = 256)]
     pub batch_size: usize,
     /// Adam learning rate.
     #[arg(long, default_value_t = 1e-3)]

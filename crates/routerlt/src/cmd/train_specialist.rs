@@ -35,7 +35,7 @@ pub struct Args {
     #[serde(skip)]
     pub run: PathBuf,
     /// Online episodes.
-    #[arg(long, default_value_t = 200)]
+    #[arg(long, value_parser = super::bounded::<u32>(1, 1_000_000), default_value_t = 200)]
     pub episodes: u32,
     /// Warm-up episodes executing the VLA reference (offline data).
     #[arg(long, default_value_t = 20)]
@@ -59,7 +59,7 @@ pub struct Args {
     #[arg(long)]
     pub update_budget: Option<u64>,
     /// Online updates begin once the offline and online buffers hold this many transitions.
-    #[arg(long, default_value_t = 256)]
+    #[arg(long, value_parser = super::bounded::<usize>(1, 10_000_000), default_value_t = 256)]
     pub min_buffer: usize,
     /// Validate the deterministic actor every N online updates (and after the offline fit and at the end); the
     /// deployed actor is the best point. 0: only those two.
@@ -73,10 +73,10 @@ pub struct Args {
     #[arg(long, default_value_t = 0.5)]
     pub offline_fraction: f32,
     /// C, the specialist chunk length (default: the task protocol's, as evaluation deploys it).
-    #[arg(long)]
+    #[arg(long, value_parser = super::bounded::<usize>(1, 1024))]
     pub chunk: Option<usize>,
     /// Δ_b, the transition anchor stride.
-    #[arg(long, default_value_t = 2)]
+    #[arg(long, value_parser = super::bounded::<usize>(1, 1024), default_value_t = 2)]
     pub anchor_stride: usize,
     /// C_VLA, actions queued per generalist proposal (default: the task protocol's).
     #[arg(long)]
@@ -85,10 +85,10 @@ pub struct Args {
     #[arg(long)]
     pub delta_r: Option<usize>,
     /// Hidden width of the 2-layer actor and critics.
-    #[arg(long, default_value_t = 256)]
+    #[arg(long, value_parser = super::bounded::<usize>(1, routerlt_learn::limits::MAX_WIDTH as u64), default_value_t = 256)]
     pub hidden: usize,
     /// Mini-batch size.
-    #[arg(long, default_value_t = 256)]
+    #[arg(long, value_parser = super::bounded::<usize>(1, routerlt_learn::limits::MAX_BATCH as u64), default_value_t = 256)]
     pub batch: usize,
     /// Checkpoint every N critic updates (checked at episode ends).
     #[arg(long, default_value_t = 1_000)]

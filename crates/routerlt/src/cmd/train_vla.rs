@@ -71,13 +71,13 @@ pub struct Args {
     #[arg(long, value_enum, default_value_t = Head::Regression)]
     pub head: Head,
     /// H, the proposal horizon.
-    #[arg(long, default_value_t = 50)]
+    #[arg(long, value_parser = super::bounded::<usize>(1, 1024), default_value_t = 50)]
     pub horizon: usize,
     /// Consecutive actions decoded from one action-expert token (must divide --horizon; 1 = one query per action).
-    #[arg(long, default_value_t = 1)]
+    #[arg(long, value_parser = super::bounded::<usize>(1, 1024), default_value_t = 1)]
     pub actions_per_query: usize,
     /// Hidden width of the per-pixel keypoint stem (32: the demo profile's GELU stem).
-    #[arg(long, default_value_t = routerlt_learn::vla::KEYPOINT_HIDDEN)]
+    #[arg(long, value_parser = super::bounded::<usize>(1, routerlt_learn::limits::MAX_WIDTH as u64), default_value_t = routerlt_learn::vla::KEYPOINT_HIDDEN)]
     pub keypoint_hidden: usize,
     /// Activation of the keypoint stem's hidden layer.
     #[arg(long, value_enum, default_value_t = KeypointActivationArg::Relu)]
@@ -86,13 +86,13 @@ pub struct Args {
     #[arg(long)]
     pub steps: Option<usize>,
     /// Mini-batch size.
-    #[arg(long, default_value_t = 32)]
+    #[arg(long, value_parser = super::bounded::<usize>(1, routerlt_learn::limits::MAX_BATCH as u64), default_value_t = 32)]
     pub batch_size: usize,
     /// Peak learning rate.
     #[arg(long, default_value_t = 1e-3)]
     pub lr: f64,
     /// Gradient shards per step, one thread each (the weights depend on this count, not on the cores).
-    #[arg(long, default_value_t = 1)]
+    #[arg(long, value_parser = super::bounded::<usize>(1, 1024), default_value_t = 1)]
     pub grad_shards: usize,
     /// Seed.
     #[arg(long, default_value_t = 0)]
@@ -122,6 +122,67 @@ pub struct Args {
     #[arg(long)]
     #[serde(skip)]
     pub force: bool,
+    /// Train on actions outside the env's action bounds (warned about) instead of refusing the dataset.
+    #[arg(long)]
+    #[serde(skip)]
+    pub allow_out_of_range: bool,
+}
+
+/// Largest |action component| accepted from a dataset whose env is not known: anything beyond is a corrupted
+/// value (a 1e30 would make the action std 1e28 and silently flatten every other action to 0 after normalizing).
+pub const MAX_ABS_ACTION: f32 = 1e4;
+
+/// Refuse demonstrations whose actions leave the bounds of the env they were recorded in (`info.json`'s
+/// `robot_type` when it names an embedded env, else `task`), or exceed [`MAX_ABS_ACTION`] when no env is known;
+/// with `allow` the count is warned about and training goes on. States and actions are finite already
+/// ([`DemoSet::push`]).
+pub fn check_action_range(demos: &DemoSet, data: &Path, task: Option<&str>, allow: bool) -> anyhow::Result<()> {
+    let robot = routerlt_data::lerobot::Info::load(data).ok().and_then(|i| i.robot_type);
+    let sim = routerlt_sim::SimConfig { image_size: 8, ..Default::default() };
+    let env = [robot.as_deref(), task].into_iter().flatten().find_map(|name| {
+        routerlt_sim::make_env(name, &sim)
+            .ok()
+            .map(|e| (name.to_string(), routerlt_core::Env::spec(e.as_ref()).clone()))
+    });
+    let d = demos.action_dim;
+    let (low, high, what) = match &env {
+        Some((name, spec)) if spec.action_dim == d => {
+            (spec.action_low.clone(), spec.action_high.clone(), format!("the action bounds of {name}"))
+        }
+        Some((name, spec)) => crate::usage_bail!(
+            "{}: actions have {d} components, the env {name} takes {}",
+            data.display(),
+            spec.action_dim
+        ),
+        None => (vec![-MAX_ABS_ACTION; d], vec![MAX_ABS_ACTION; d], format!("±{MAX_ABS_ACTION} (no env known)")),
+    };
+    // Recorded actions are the env's clipped commands; allow float slack of the recording, not real excursions.
+    let slack = |i: usize| 1e-4 * (high[i] - low[i]).abs().max(1.0);
+    let mut first = None;
+    let mut count = 0usize;
+    for (e, ep) in demos.episodes.iter().enumerate() {
+        for (t, f) in ep.frames.iter().enumerate() {
+            for (i, &v) in f.action.iter().enumerate() {
+                if v < low[i] - slack(i) || v > high[i] + slack(i) {
+                    count += 1;
+                    first.get_or_insert((e, t, i, v));
+                }
+            }
+        }
+    }
+    let Some((e, t, i, v)) = first else { return Ok(()) };
+    let msg = format!(
+        "{}: {count} action component(s) outside {what}; the first: episode {e} frame {t} component {i} = {v} \
+         (bounds [{}, {}])",
+        data.display(),
+        low[i],
+        high[i]
+    );
+    if !allow {
+        crate::usage_bail!("{msg}; pass --allow-out-of-range to train on them anyway");
+    }
+    eprintln!("warning: {msg}; training on them (--allow-out-of-range)");
+    Ok(())
 }
 
 /// Whether `train vla` may write `out`: absent, an empty folder, or (with `force`) a VLA checkpoint — config.json
@@ -199,6 +260,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         Ok(d) => d,
         Err(e) => crate::usage_bail!("reading demonstrations: {e}"),
     };
+    check_action_range(&demos, &args.data, args.task.as_deref(), args.allow_out_of_range)?;
     if demos.episodes.len() <= args.val_episodes {
         crate::usage_bail!(
             "{} has {} episodes, need more than --val-episodes {}",
@@ -336,6 +398,44 @@ pub(crate) mod tests {
     use std::collections::BTreeMap;
     use std::sync::OnceLock;
 
+    /// One episode of two frames with the given actions, cameras at 2 px.
+    fn demos_with(actions: [Vec<f32>; 2]) -> DemoSet {
+        let mut set = DemoSet::new(vec!["agentview".into(), "wrist".into()], 2, 1, actions[0].len());
+        let frames = actions
+            .into_iter()
+            .map(|action| routerlt_learn::vla::DemoFrame { images: vec![vec![0; 12]; 2], state: vec![0.0], action })
+            .collect();
+        set.push(routerlt_learn::vla::DemoEpisode { task: "t".into(), frames }).unwrap();
+        set
+    }
+
+    #[test]
+    fn actions_outside_the_env_bounds_are_refused_unless_allowed() {
+        let spec =
+            routerlt_sim::make_env("pick-place", &routerlt_sim::SimConfig { image_size: 8, ..Default::default() })
+                .unwrap()
+                .spec()
+                .clone();
+        let inside = spec.action_high.clone();
+        let mut outside = spec.action_low.clone();
+        outside[3] -= 0.5;
+        let nowhere = Path::new("/nonexistent/demos");
+        check_action_range(&demos_with([inside.clone(), inside.clone()]), nowhere, Some("pick-place"), false)
+            .unwrap();
+        let bad = demos_with([inside.clone(), outside]);
+        let e = check_action_range(&bad, nowhere, Some("pick-place"), false).unwrap_err();
+        assert!(e.downcast_ref::<UsageError>().is_some(), "{e}");
+        let msg = e.to_string();
+        assert!(msg.contains("episode 0 frame 1 component 3") && msg.contains("--allow-out-of-range"), "{msg}");
+        check_action_range(&bad, nowhere, Some("pick-place"), true).unwrap();
+        // No env known: only absurd magnitudes (a corrupted 1e30) are refused.
+        let mut absurd = inside.clone();
+        absurd[0] = 1e30;
+        check_action_range(&demos_with([inside.clone(), inside.clone()]), nowhere, None, false).unwrap();
+        let e = check_action_range(&demos_with([inside, absurd]), nowhere, None, false).unwrap_err().to_string();
+        assert!(e.contains("no env known") && e.contains("1000000000000000000000000000000"), "{e}");
+    }
+
     /// A tiny run directory shared by the `--out` tests of the training commands (read-only: a test that writes
     /// works on a copy): `demos/` (1 episode of 20 frames at 16 px), `vla/` (tiny, 2 steps), `encoder/` (2 steps)
     /// and a `report.json`, as a reproduction leaves them.
@@ -363,6 +463,7 @@ pub(crate) mod tests {
     pub(crate) fn vla_args(data: &Path, out: &Path, seed: u64) -> Args {
         Args {
             force: false,
+            allow_out_of_range: false,
             data: data.to_path_buf(),
             out: out.to_path_buf(),
             profile: ProfileArg::Tiny,

@@ -109,6 +109,41 @@ fn oracle_selector(task: &str, spec: &EnvSpec) -> Box<dyn PhaseSelector> {
     }
 }
 
+/// A generalist trained for another env would run, fault on every step and still "complete" an evaluation:
+/// refuse one whose cameras, proprioception or action width differ from the env's. Cameras match in order, each
+/// named either as the env names it or by its LeRobot dataset key at that position (`observation.images.image`,
+/// `…image2`: what a generalist trained on a LeRobot dataset records).
+pub fn check_fits_env(cfg: &routerlt_learn::vla::VlaConfig, spec: &EnvSpec, file: &Path) -> anyhow::Result<()> {
+    let env_cams: Vec<&str> = spec.cameras.iter().map(|c| c.name.as_str()).collect();
+    let same = cfg.cameras.len() == env_cams.len()
+        && cfg
+            .cameras
+            .iter()
+            .zip(&env_cams)
+            .enumerate()
+            .all(|(i, (c, e))| c == e || *c == routerlt_data::lerobot::columns::camera_key(i));
+    if !same {
+        crate::usage_bail!(
+            "{}: the generalist reads cameras {:?}, the env {} renders {env_cams:?}",
+            file.display(),
+            cfg.cameras,
+            spec.name
+        );
+    }
+    if (cfg.action_dim, cfg.proprio_dim) != (spec.action_dim, spec.proprio_dim) {
+        crate::usage_bail!(
+            "{}: the generalist has action_dim {} and proprio_dim {}, the env {} has {} and {}",
+            file.display(),
+            cfg.action_dim,
+            cfg.proprio_dim,
+            spec.name,
+            spec.action_dim,
+            spec.proprio_dim
+        );
+    }
+    Ok(())
+}
+
 /// Components and runtime configuration of `method` on `task` from `run`.
 pub fn build(
     method: Method,
@@ -125,6 +160,7 @@ pub fn build(
         routerlt_learn::vla::EmbeddedGeneralist::load(&run.join("vla"), &encoder).with_context(|| {
             format!("loading the generalist from {} and {}", run.join("vla").display(), encoder.display())
         })?;
+    check_fits_env(&generalist.vla().cfg, spec, &run.join("vla").join(routerlt_learn::checkpoint::CONFIG_FILE))?;
     let gspec = routerlt_core::Generalist::spec(&generalist);
     let d_z = gspec.latent_dim;
     if let Method::Vla(k) = method
@@ -194,6 +230,33 @@ pub fn build(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_generalist_of_another_env_layout_is_refused_naming_its_config() {
+        use routerlt_learn::vla::{DemoSet, Profile, config_for};
+        let sim = routerlt_sim::SimConfig { image_size: 8, ..Default::default() };
+        let spec = routerlt_sim::make_env("pick-place", &sim).unwrap().spec().clone();
+        let cams = |names: &[&str]| names.iter().map(|n| n.to_string()).collect::<Vec<_>>();
+        let cfg = |cameras: Vec<String>, action_dim: usize| {
+            let demos = DemoSet::new(cameras, 64, spec.proprio_dim, action_dim);
+            let tok = routerlt_learn::tokenizer::Tokenizer::build(["pick"], None);
+            config_for(&demos, &tok, Profile::Tiny, routerlt_learn::vla::ActionHead::Regression, 10)
+        };
+        let file = Path::new("RUN/vla/config.json");
+        let fits = |c| check_fits_env(&c, &spec, file);
+        // The env's names and the LeRobot keys of the same positions both fit.
+        fits(cfg(cams(&["agentview", "wrist"]), 7)).unwrap();
+        fits(cfg(cams(&["observation.images.image", "observation.images.image2"]), 7)).unwrap();
+        for bad in [
+            cfg(cams(&["observation.images.image", "observation.images.wrist"]), 7),
+            cfg(cams(&["wrist", "agentview"]), 7),
+            cfg(cams(&["agentview"]), 7),
+            cfg(cams(&["agentview", "wrist"]), 6),
+        ] {
+            let e = fits(bad).unwrap_err();
+            assert!(e.downcast_ref::<crate::cmd::UsageError>().is_some() && e.to_string().contains("config.json"));
+        }
+    }
 
     #[test]
     fn a_specialist_of_another_chunk_length_is_refused_naming_its_folder() {

@@ -54,7 +54,11 @@ pub fn timeline(
     let mut env = routerlt_sim::make_env(&report.task, &routerlt_sim::SimConfig::default())?;
     let spec = env.spec().clone();
     let proto = Protocol::for_task(&report.task, spec.control_hz);
-    let episodes = held_out_episodes(&report.task, entry.episode_seeds.len(), entry.episode_seeds[0], protocol);
+    // An entry of 0 episodes (a cached report from before `--episodes 0` was refused) has nothing to show.
+    let Some(&first_seed) = entry.episode_seeds.first() else {
+        anyhow::bail!("the {name} entry for seed {seed} holds no episodes");
+    };
+    let episodes = held_out_episodes(&report.task, entry.episode_seeds.len(), first_seed, protocol);
     // The traces tell which episode to show without re-running them all: the first success, else the first
     // episode in which a specialist held control, else episode 0.
     let trace_path = run_seed_dir.join("traces").join(format!("{name}-seed{seed}.jsonl"));
