@@ -158,6 +158,8 @@ pub struct PickPlace {
     renderer: Renderer,
     instruction: String,
     t: u32,
+    /// Steps after which the episode is truncated: [`MAX_STEPS`], or the reset option [`TIME_LIMIT`].
+    time_limit: u32,
     running: bool,
     noise_rng: ChaCha8Rng,
     mode: Mode,
@@ -178,6 +180,7 @@ impl PickPlace {
             renderer: Renderer::default(),
             instruction: String::new(),
             t: 0,
+            time_limit: MAX_STEPS,
             running: false,
             noise_rng: ChaCha8Rng::seed_from_u64(0),
             mode: Mode::Approach,
@@ -507,6 +510,22 @@ impl PickPlace {
 /// within π.
 pub const ENTRY_OFFSET: &str = "entry_offset";
 
+/// Reset option (`ResetOptions::extra`) that truncates the episode after this many steps instead of [`MAX_STEPS`]
+/// (1..=100000). An isolated evaluation that replays a generalist's rollout up to its phase entry sets it to the
+/// replayed steps + [`MAX_STEPS`], so the evaluated controller gets the same 300 steps after the handover as from
+/// a teleported entry state. The spec's `max_steps` stays [`MAX_STEPS`].
+pub const TIME_LIMIT: &str = "time_limit";
+
+fn parse_time_limit(options: &ResetOptions) -> Result<u32, EnvError> {
+    match options.extra.get(TIME_LIMIT) {
+        None => Ok(MAX_STEPS),
+        Some(text) => match text.trim().parse::<u32>() {
+            Ok(n) if (1..=100_000).contains(&n) => Ok(n),
+            _ => Err(EnvError::BadOption(format!("{TIME_LIMIT} {text:?}: expected a step count in 1..=100000"))),
+        },
+    }
+}
+
 fn parse_entry_offset(text: &str) -> Result<(Vector, Option<f32>), EnvError> {
     let bad = || {
         EnvError::BadOption(format!(
@@ -543,7 +562,9 @@ impl Env for PickPlace {
         if options.init_state.is_some() {
             return Err(EnvError::BadOption("init_state: pick-place has no low-dimensional state".into()));
         }
+        let time_limit = parse_time_limit(options)?;
         self.build(seed, options)?;
+        self.time_limit = time_limit;
         self.noise_rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5eed_0fe4_be47);
         match options.entry_state.as_deref() {
             None => {}
@@ -600,7 +621,7 @@ impl Env for PickPlace {
         self.update_pinch();
         let (stages, phase, fell) = self.flags_and_phase();
         let terminated = stages.success || fell;
-        let truncated = !terminated && self.t >= MAX_STEPS;
+        let truncated = !terminated && self.t >= self.time_limit;
         if terminated || truncated {
             self.running = false;
         }

@@ -394,3 +394,34 @@ fn a_recorded_pickup_entry_puts_the_tcp_at_its_offset_and_yaw_from_the_item() {
         }
     }
 }
+
+#[test]
+fn the_time_limit_option_moves_the_truncation_step_and_bad_values_are_named() {
+    use routerlt_sim::pick_place::{MAX_STEPS, TIME_LIMIT};
+    let mut pp = make_env("pick-place", &no_render()).unwrap();
+    let steps_until_truncated = |pp: &mut Box<dyn routerlt_sim::SimEnv>, opts: &ResetOptions| {
+        pp.reset(5, opts).unwrap();
+        let still = [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0];
+        let mut n = 0u32;
+        loop {
+            n += 1;
+            let s = pp.step(&still).unwrap();
+            assert!(!s.terminated, "holding still above the table ends nothing");
+            if s.truncated {
+                return n;
+            }
+        }
+    };
+    let mut opts = ResetOptions { task: Some("butter".into()), ..Default::default() };
+    assert_eq!(steps_until_truncated(&mut pp, &opts), MAX_STEPS);
+    opts.extra.insert(TIME_LIMIT.into(), "17".into());
+    assert_eq!(steps_until_truncated(&mut pp, &opts), 17);
+    assert_eq!(pp.spec().max_steps, MAX_STEPS, "the spec's horizon is unchanged");
+    for bad in ["0", "-3", "x", "100001"] {
+        opts.extra.insert(TIME_LIMIT.into(), bad.into());
+        match pp.reset(5, &opts) {
+            Err(EnvError::BadOption(m)) => assert!(m.contains(TIME_LIMIT) && m.contains(bad), "{m}"),
+            other => panic!("{bad}: {other:?}"),
+        }
+    }
+}
