@@ -7,7 +7,8 @@
 //! need neither are available (`vla@K`, `oracle-self-route`; z_t is then the mean prefix token, which nothing
 //! reads). Its late or failed calls are runtime faults, recorded in the trace.
 
-use crate::pipeline::components::{Protocol, build, held_out_episodes};
+use crate::pipeline::components::{HELD_OUT_SEED_BASE, Protocol, build, held_out_episodes};
+use crate::pipeline::entries::{EntryMode, EntryStates, ReplayEnv};
 use crate::pipeline::evaluate::{Components, evaluate, evaluate_parallel};
 use crate::pipeline::method::Method;
 use crate::pipeline::report::{MethodReport, Report, method_report};
@@ -32,7 +33,7 @@ pub struct Args {
     #[arg(long, default_value_t = 60)]
     pub episodes: usize,
     /// Seed of the first held-out episode (episode i uses SEED + i).
-    #[arg(long, default_value_t = 1_000_000_000_000)]
+    #[arg(long, default_value_t = HELD_OUT_SEED_BASE)]
     pub episode_seed: u64,
     /// Training seed of the stack in RUN (recorded in the report).
     #[arg(long, default_value_t = 0)]
@@ -44,9 +45,15 @@ pub struct Args {
     #[arg(long)]
     pub entry_state: Option<String>,
     /// With `--entry-state pickup` on pick-place: the recorded entries (`RUN/entries-pickup.json`, written by
-    /// `routerlt collect entries`) that isolated episode j starts from (offset j mod n from its item).
+    /// `routerlt collect entries`) that isolated episode j starts from, per `--entry-mode`.
     #[arg(long)]
     pub entry_offsets: Option<PathBuf>,
+    /// How isolated episode j starts from the recorded entries: `replay` (entry j's own seed: RUN's VLA@10 runs up
+    /// to its recorded entry step and hands over the live state; `--episode-seed` is unused) or `offset` (held-out
+    /// episode j, arm at rest at the recorded TCP offset and yaw, fingers open). Both give the evaluated
+    /// controller the env's full horizon from the entry.
+    #[arg(long, value_enum, default_value_t = EntryMode::Replay)]
+    pub entry_mode: EntryMode,
     /// Camera size of the embedded env.
     #[arg(long, default_value_t = 64)]
     pub image_size: u32,
@@ -202,20 +209,59 @@ pub fn evaluate_method_on(args: &Args, remote: &RemoteArgs) -> anyhow::Result<Me
     let mut episodes = held_out_episodes(task, args.episodes, args.episode_seed, args.protocol.as_deref());
     let entries = match &args.entry_offsets {
         Some(p) if args.entry_state.is_none() => usage_bail!("--entry-offsets {} needs --entry-state", p.display()),
-        Some(p) => Some(crate::pipeline::entries::EntryStates::read(p)?),
+        Some(p) => Some((EntryStates::read(p)?, p.clone())),
         None => None,
     };
-    if let (Some(e), Some(s)) = (&entries, &args.entry_state)
+    if let (Some((e, _)), Some(s)) = (&entries, &args.entry_state)
         && (e.phase != *s || e.task != task)
     {
         usage_bail!("--entry-offsets were recorded for {} / {}, not {task} / {s}", e.task, e.phase);
     }
-    for (j, (_, o)) in episodes.iter_mut().enumerate() {
-        o.entry_state.clone_from(&args.entry_state);
-        if let Some(e) = &entries {
-            e.apply(j, o);
+    // The replay's source controller and its runtime, built from this run (checked here, on this thread).
+    let replay = match &entries {
+        Some((e, path)) if args.entry_mode == EntryMode::Replay => {
+            if remote.env.is_some() || remote.generalist.is_some() {
+                usage_bail!(
+                    "--entry-mode replay runs RUN's generalist on the embedded env; use --entry-mode offset"
+                );
+            }
+            if let Some(size) = e.image_size
+                && size != args.image_size
+            {
+                usage_bail!(
+                    "--image-size {}: {} was recorded at {size} px, and a replay must see the same images",
+                    args.image_size,
+                    path.display()
+                );
+            }
+            let source: Method =
+                e.source.parse().map_err(|m| anyhow::anyhow!("{}: `source`: {m}", path.display()))?;
+            match episodes_of_replay(e, path, args.episodes) {
+                Ok(eps) => episodes = eps,
+                Err(m) => usage_bail!("{m}"),
+            }
+            let cfg = build(source, &args.run, task, &spec, &proto)?.1;
+            Some((e, path, source, cfg))
         }
-    }
+        Some((e, _)) => {
+            for (j, (_, o)) in episodes.iter_mut().enumerate() {
+                o.entry_state.clone_from(&args.entry_state);
+                e.apply(j, o);
+            }
+            None
+        }
+        None => {
+            for (_, o) in &mut episodes {
+                o.entry_state.clone_from(&args.entry_state);
+            }
+            None
+        }
+    };
+    let entry_mode = match (&args.entry_state, &entries) {
+        (None, _) => None,
+        (Some(_), None) => Some("standardized".to_string()),
+        (Some(_), Some(_)) => Some(args.entry_mode.as_str().to_string()),
+    };
     let traces = args.run.join("traces");
     std::fs::create_dir_all(&traces)?;
     let suffix = args.entry_state.as_deref().map(|e| format!("-entry-{e}")).unwrap_or_default();
@@ -232,7 +278,15 @@ pub fn evaluate_method_on(args: &Args, remote: &RemoteArgs) -> anyhow::Result<Me
     let eval = match (remote_env, remote_comps) {
         (None, None) => {
             let make = || -> anyhow::Result<(Box<dyn routerlt_core::Env>, Components)> {
-                Ok((make_embedded()?, local()?.0))
+                let env = make_embedded()?;
+                let env: Box<dyn routerlt_core::Env> = match &replay {
+                    Some((e, path, source, cfg)) => {
+                        let comps = build(*source, &args.run, task, &spec, &proto)?.0;
+                        Box::new(ReplayEnv::new(env, comps, cfg.clone(), e, path)?)
+                    }
+                    None => env,
+                };
+                Ok((env, local()?.0))
             };
             evaluate_parallel(&make, &rt_cfg, &episodes, Some(&mut trace), &pb, args.workers)?
         }
@@ -250,7 +304,18 @@ pub fn evaluate_method_on(args: &Args, remote: &RemoteArgs) -> anyhow::Result<Me
     };
     pb.finish();
     let name = format!("{method}{suffix}");
-    Ok(method_report(report_task, &name, args.seed, &spec.critical_phases, &eval, proto.tolerance))
+    let mut r = method_report(report_task, &name, args.seed, &spec.critical_phases, &eval, proto.tolerance);
+    r.entry_mode = entry_mode;
+    Ok(r)
+}
+
+/// The replayed isolated episodes, or the reason there are none (a usage error: the file or `--episodes`).
+fn episodes_of_replay(
+    e: &EntryStates,
+    path: &Path,
+    n: usize,
+) -> Result<Vec<(u64, routerlt_core::ResetOptions)>, String> {
+    e.replay_episodes(path, n).map_err(|m| m.to_string())
 }
 
 /// Read-modify-write `report.json` atomically (created for `task` if missing).
@@ -344,6 +409,7 @@ mod tests {
             protocol: None,
             entry_state: None,
             entry_offsets: None,
+            entry_mode: EntryMode::Replay,
             image_size: 16,
             workers: 0,
         }

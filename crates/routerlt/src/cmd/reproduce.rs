@@ -439,7 +439,7 @@ pub(crate) fn evaluate_methods(
 }
 
 /// Isolated pickup on pick-place: π₁ vs VLA@10 from the entries the generalist's own rollouts produce (recorded
-/// on entry seeds), router bypassed, the same entry list for both.
+/// on entry seeds and replayed up to the handover), router bypassed, the same entry list for both.
 pub(crate) fn isolated_pickup(
     st: &mut StageRunner,
     sd: &Path,
@@ -457,8 +457,8 @@ pub(crate) fn isolated_pickup(
         image_size: prof.image_size,
         out: Some(entries.clone()),
     };
-    // The entries' format: item-frame x, y, z and yaw, with the item of each.
-    let key = (stage_config(&ecfg)?, "offsets: item-frame x, y, z, yaw; items");
+    // The entries' format: item-frame x, y, z and yaw, with the item, reset seed and options and entry step of each.
+    let key = (stage_config(&ecfg)?, "offsets: item-frame x, y, z, yaw; items; seeds, steps, reset options");
     st.run("entries-pickup", &key, |_| collect::entries(&ecfg))?;
     let recorded: crate::pipeline::entries::EntryStates = serde_json::from_str(
         &std::fs::read_to_string(&entries).with_context(|| format!("reading {}", entries.display()))?,
@@ -481,11 +481,13 @@ pub(crate) fn isolated_pickup(
             })?;
             continue;
         }
-        let cfg = ("pickup", method.to_string(), &prof.eval_episodes, "recorded-entries");
+        // Every recorded entry once (a replayed entry is one deterministic episode; repeating it adds nothing).
+        let n = prof.eval_episodes.min(recorded.seeds.len());
+        let cfg = ("pickup", method.to_string(), &n, "replayed-entries");
         st.run(&format!("isolated-pickup-{method}"), &cfg, |_| {
-            let mut a =
-                eval_args(sd, method, task, prof.eval_episodes, seed, None, Some("pickup".into()), prof.image_size);
+            let mut a = eval_args(sd, method, task, n, seed, None, Some("pickup".into()), prof.image_size);
             a.entry_offsets = Some(entries.clone());
+            a.entry_mode = crate::pipeline::entries::EntryMode::Replay;
             eval::merge_entry(report_path, task, eval::evaluate_method(&a)?, true)
         })?;
     }
@@ -513,6 +515,7 @@ fn eval_args(
         protocol,
         entry_state,
         entry_offsets: None,
+        entry_mode: crate::pipeline::entries::EntryMode::Replay,
         image_size,
         workers: 0,
     }
@@ -879,7 +882,7 @@ fn write_markdown_section(md: &mut String, per: &Report, protocol: Option<&str>,
         if !per.isolated.is_empty() {
             let _ = writeln!(
                 md,
-                "\n### Isolated pickup (entries recorded from VLA@10's own rollouts on entry seeds, router bypassed)\n"
+                "\n### Isolated pickup (from VLA@10's own phase entries on entry seeds, router bypassed)\n"
             );
             md.push_str(&report::isolated_pick_place_markdown(&per.isolated));
         }

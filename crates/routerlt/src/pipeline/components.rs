@@ -55,6 +55,10 @@ impl Protocol {
 /// The pick-place items the paper evaluates on (§V-A), in the order held-out episodes cycle through them.
 pub const PICK_PLACE_EVAL_ITEMS: [&str; 3] = ["tomato sauce", "butter", "chocolate pudding"];
 
+/// First reset seed of the held-out evaluation episodes (10¹²): no training or recording stage uses a seed at or
+/// above it.
+pub const HELD_OUT_SEED_BASE: u64 = 1_000_000_000_000;
+
 /// The held-out evaluation episodes of a task: fixed seeds, fixed order, the same for every method.
 /// Pick-place cycles the paper's three objects ([`PICK_PLACE_EVAL_ITEMS`]).
 pub fn held_out_episodes(task: &str, n: usize, base_seed: u64, protocol: Option<&str>) -> Vec<(u64, ResetOptions)> {

@@ -50,6 +50,12 @@ pub struct MethodReport {
     /// space; the others mean a component misbehaved).
     #[serde(default)]
     pub real_fault_steps: u64,
+    /// Isolated evaluations: how the episodes started — `replay` (the generalist's own rollout replayed to its
+    /// recorded phase entry, live state handed over), `offset` (arm at rest at a recorded TCP offset),
+    /// `standardized` (the env's standardized entry state). Absent for full episodes and in entries evaluated
+    /// before the field existed (those are offset-mode on pick-place).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub entry_mode: Option<String>,
 }
 
 /// DESIGN §5 provenance block.
@@ -351,14 +357,22 @@ pub fn cable_markdown(reports: &[MethodReport]) -> String {
 /// Pick-place isolated evaluations (from recorded phase entries of the generalist, router bypassed): pickup
 /// success with its Wilson interval per method and seed.
 pub fn isolated_pick_place_markdown(reports: &[MethodReport]) -> String {
-    let mut s = String::from("| Method | seed | trials | Pickup (%) [Wilson 95 %] |\n|---|---|---|---|\n");
+    let mut s =
+        String::from("| Method | seed | entries | trials | Pickup (%) [Wilson 95 %] |\n|---|---|---|---|---|\n");
     for r in reports {
+        let mode = match r.entry_mode.as_deref() {
+            Some("replay") => "replayed VLA@10 handover",
+            Some("offset") => "recorded offset, arm at rest",
+            Some("standardized") => "standardized",
+            Some(other) => other,
+            None => "recorded offset, arm at rest (no mode recorded)",
+        };
         let rate = r.rates.get("pickup").copied().unwrap_or(0.0) * 100.0;
         let w = match r.wilson95.get("pickup") {
             Some([lo, hi]) => format!("{rate:.1} [{:.1}, {:.1}]", lo * 100.0, hi * 100.0),
             None => format!("{rate:.1}"),
         };
-        let _ = writeln!(s, "| {} | {} | {} | {w} |", r.method, r.seed, r.episodes);
+        let _ = writeln!(s, "| {} | {} | {mode} | {} | {w} |", r.method, r.seed, r.episodes);
     }
     s
 }
