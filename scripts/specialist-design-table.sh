@@ -1,7 +1,8 @@
 #!/bin/bash
 # The specialist design table of BENCHMARKS.md (issue 18 item 6): one pickup specialist per (variant, RL seed) on
 # the same generalist, encoder, demonstrations and entry states — the shipped seed-0 stack — then oracle-routed
-# RLT on the 60 held-out episodes and the isolated pickup from VLA@10's recorded entries. Deciding uses the
+# RLT on the 60 held-out episodes and the isolated pickup from VLA@10's recorded entry offsets (--entry-mode offset;
+# scripts/isolated-replay.sh gives the replayed-handover numbers). Deciding uses the
 # validation column (training-validation seeds); the held-out columns are reported, not tuned on.
 #
 #   scripts/specialist-design-table.sh [ROOT]          # all cells (≈ 15 min each on one core; run two at once:
@@ -20,7 +21,7 @@ if [ ! -e "$base/entries-pickup.json" ]; then
   $B demos --task pick-place --episodes 300 --noise 0.15 --dart --seed 7919 --successes-only --out "$base/demos" \
     --item "$ITEMS" --image-size 64 --quiet
   $B collect entries --run "$base" --phase pickup --episodes 60
-  $B eval --run "$base" --method vla@10 --entry-state pickup --entry-offsets "$base/entries-pickup.json"
+  $B eval --run "$base" --method vla@10 --entry-state pickup --entry-offsets "$base/entries-pickup.json" --entry-mode offset
   $B eval --run "$base" --method vla@10
 fi
 
@@ -35,7 +36,8 @@ cell() { # NAME SEED FLAGS...
       --item "$ITEMS" --offline-demos "$d/demos" --seed "$seed" --force "$@" > "$d/train.log" 2>&1
     touch "$d/specialist-pickup/.done"
   fi
-  $B eval --run "$d" --method oracle-rlt --entry-state pickup --entry-offsets "$d/entries-pickup.json" --workers 1 > "$d/iso.log" 2>&1
+  $B eval --run "$d" --method oracle-rlt --entry-state pickup --entry-offsets "$d/entries-pickup.json" --entry-mode offset \
+    --workers 1 > "$d/iso.log" 2>&1
   $B eval --run "$d" --method oracle-rlt --workers 1 > "$d/full.log" 2>&1
   if [ "$name" = D ]; then
     # Stage 4 as `reproduce` runs it for training seed 0 (seeds stage_seed(0, 10) and stage_seed(0, 11)), under
