@@ -192,21 +192,7 @@ pub fn evaluate_method_on(args: &Args, remote: &RemoteArgs) -> anyhow::Result<Me
     let task = if remote.env.is_some() { "pick-place" } else { args.task.as_str() };
     let report_task = if remote.env.is_some() { spec.name.as_str() } else { args.task.as_str() };
     let proto = Protocol::for_task(task, spec.control_hz);
-    // A remote generalist is one connection too, so its components are built here.
-    let remote_comps = match &remote.generalist {
-        Some(endpoint) => {
-            let g = connect_generalist(endpoint, remote.generalist_deadline_ms, &spec)?;
-            Some(remote_components(method, &spec, &proto, g)?)
-        }
-        None => None,
-    };
-    let local = || build(method, &args.run, task, &spec, &proto);
-    // The runtime configuration; building it here also fails early, on this thread, when a stage is missing.
-    let rt_cfg = match &remote_comps {
-        Some((_, cfg)) => cfg.clone(),
-        None => local()?.1,
-    };
-    let mut episodes = held_out_episodes(task, args.episodes, args.episode_seed, args.protocol.as_deref());
+    // The entries are checked before any stage is loaded: a bad file is a usage error naming it.
     let entries = match &args.entry_offsets {
         Some(p) if args.entry_state.is_none() => usage_bail!("--entry-offsets {} needs --entry-state", p.display()),
         Some(p) => Some((EntryStates::read(p)?, p.clone())),
@@ -217,8 +203,7 @@ pub fn evaluate_method_on(args: &Args, remote: &RemoteArgs) -> anyhow::Result<Me
     {
         usage_bail!("--entry-offsets were recorded for {} / {}, not {task} / {s}", e.task, e.phase);
     }
-    // The replay's source controller and its runtime, built from this run (checked here, on this thread).
-    let replay = match &entries {
+    let replayed = match &entries {
         Some((e, path)) if args.entry_mode == EntryMode::Replay => {
             if remote.env.is_some() || remote.generalist.is_some() {
                 usage_bail!(
@@ -234,23 +219,47 @@ pub fn evaluate_method_on(args: &Args, remote: &RemoteArgs) -> anyhow::Result<Me
                     path.display()
                 );
             }
-            let source: Method =
-                e.source.parse().map_err(|m| anyhow::anyhow!("{}: `source`: {m}", path.display()))?;
+            let source: Method = match e.source.parse() {
+                Ok(m) => m,
+                Err(m) => usage_bail!("{}: `source`: {m}", path.display()),
+            };
             match episodes_of_replay(e, path, args.episodes) {
-                Ok(eps) => episodes = eps,
+                Ok(eps) => Some((eps, source)),
                 Err(m) => usage_bail!("{m}"),
             }
+        }
+        _ => None,
+    };
+    // A remote generalist is one connection too, so its components are built here.
+    let remote_comps = match &remote.generalist {
+        Some(endpoint) => {
+            let g = connect_generalist(endpoint, remote.generalist_deadline_ms, &spec)?;
+            Some(remote_components(method, &spec, &proto, g)?)
+        }
+        None => None,
+    };
+    let local = || build(method, &args.run, task, &spec, &proto);
+    // The runtime configuration; building it here also fails early, on this thread, when a stage is missing.
+    let rt_cfg = match &remote_comps {
+        Some((_, cfg)) => cfg.clone(),
+        None => local()?.1,
+    };
+    let mut episodes = held_out_episodes(task, args.episodes, args.episode_seed, args.protocol.as_deref());
+    // The replay's source controller and its runtime, built from this run (checked here, on this thread).
+    let replay = match (&entries, replayed) {
+        (Some((e, path)), Some((eps, source))) => {
+            episodes = eps;
             let cfg = build(source, &args.run, task, &spec, &proto)?.1;
             Some((e, path, source, cfg))
         }
-        Some((e, _)) => {
+        (Some((e, _)), None) => {
             for (j, (_, o)) in episodes.iter_mut().enumerate() {
                 o.entry_state.clone_from(&args.entry_state);
                 e.apply(j, o);
             }
             None
         }
-        None => {
+        (None, _) => {
             for (_, o) in &mut episodes {
                 o.entry_state.clone_from(&args.entry_state);
             }
@@ -431,6 +440,49 @@ mod tests {
         let e = usage(&Args { episodes: 2, task: "cable-insertion".into(), ..base.clone() });
         assert!(e.contains("holds results of pick-place"), "{e}");
         assert!(std::fs::read_dir(run.path()).unwrap().count() == 1, "nothing but the report we wrote");
+    }
+
+    #[test]
+    fn replayed_entries_that_cannot_replay_are_refused_naming_the_file_before_any_stage_loads() {
+        let run = tempfile::tempdir().unwrap();
+        let e = EntryStates {
+            source: "vla@10".into(),
+            task: "pick-place".into(),
+            phase: "pickup".into(),
+            first_seed: crate::pipeline::entries::ENTRY_SEED_BASE,
+            episodes: 1,
+            offsets: vec![[0.002, -0.007, 0.057, 0.107]],
+            items: vec!["butter".into()],
+            seeds: vec![crate::pipeline::entries::ENTRY_SEED_BASE],
+            steps: vec![13],
+            reset_options: vec![routerlt_core::ResetOptions { task: Some("butter".into()), ..Default::default() }],
+            image_size: Some(64),
+        };
+        let path = run.path().join("entries-pickup.json");
+        let base = Args {
+            entry_state: Some("pickup".into()),
+            entry_offsets: Some(path.clone()),
+            workers: 1,
+            ..vla10_args(run.path())
+        };
+        let usage = |a: &Args, want: &str| {
+            let err = evaluate_method(a).unwrap_err();
+            assert!(err.downcast_ref::<crate::cmd::UsageError>().is_some(), "{err}");
+            let m = err.to_string();
+            assert!(m.contains(&path.display().to_string()) && m.contains(want), "{want}: {m}");
+        };
+        std::fs::write(&path, serde_json::to_string(&e).unwrap()).unwrap();
+        // Recorded at 64 px, evaluated at 16 px; more episodes than entries.
+        usage(&base, "recorded at 64 px");
+        usage(&Args { image_size: 64, episodes: 2, ..base.clone() }, "1 replayable entries, 2 episodes asked");
+        // A file from before replayable entries: refused in replay mode, naming the missing field.
+        let old = EntryStates { seeds: vec![], steps: vec![], reset_options: vec![], image_size: None, ..e };
+        std::fs::write(&path, serde_json::to_string(&old).unwrap()).unwrap();
+        usage(&Args { image_size: 64, ..base.clone() }, "`seeds`");
+        // Offset mode takes it (and then fails only for the missing generalist of this empty run).
+        let err = evaluate_method(&Args { entry_mode: EntryMode::Offset, ..base }).unwrap_err().to_string();
+        assert!(err.contains("loading the generalist"), "{err}");
+        assert!(!run.path().join("traces").exists(), "nothing written");
     }
 
     #[test]

@@ -505,6 +505,33 @@ mod tests {
     }
 
     #[test]
+    fn the_isolated_pickup_table_says_how_its_episodes_started() {
+        let row = |method: &str, mode: Option<&str>| MethodReport {
+            method: method.into(),
+            episodes: 60,
+            rates: BTreeMap::from([("pickup".to_string(), 0.9)]),
+            wilson95: BTreeMap::from([("pickup".to_string(), [0.8, 0.95])]),
+            entry_mode: mode.map(String::from),
+            ..Default::default()
+        };
+        let md = isolated_pick_place_markdown(&[
+            row("oracle-rlt-entry-pickup", Some("replay")),
+            row("vla@10-entry-pickup", Some("offset")),
+            row("vla@10-entry-pickup", None),
+        ]);
+        let lines: Vec<&str> = md.lines().collect();
+        assert!(lines[0].contains("| entries |"), "{md}");
+        assert!(lines[2].contains("replayed VLA@10 handover") && lines[2].contains("90.0 [80.0, 95.0]"), "{md}");
+        assert!(lines[3].contains("recorded offset, arm at rest |"), "{md}");
+        assert!(lines[4].contains("(no mode recorded)"), "{md}");
+        // The mode round-trips through report.json, and an entry without it still parses.
+        let json = serde_json::to_string(&row("x", Some("replay"))).unwrap();
+        assert!(json.contains("\"entry_mode\":\"replay\""), "{json}");
+        let back: MethodReport = serde_json::from_str(&serde_json::to_string(&row("x", None)).unwrap()).unwrap();
+        assert_eq!(back.entry_mode, None);
+    }
+
+    #[test]
     fn counts_add_up() {
         let ep = |success: bool, picked: bool, steps: u64| EpisodeRecord {
             seed: steps,
