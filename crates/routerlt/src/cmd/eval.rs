@@ -7,7 +7,8 @@
 //! need neither are available (`vla@K`, `oracle-self-route`; z_t is then the mean prefix token, which nothing
 //! reads). Its late or failed calls are runtime faults, recorded in the trace.
 
-use crate::pipeline::components::{Protocol, build, held_out_episodes};
+use crate::pipeline::components::{HELD_OUT_SEED_BASE, Protocol, build, held_out_episodes};
+use crate::pipeline::entries::{EntryMode, EntryStates, ReplayEnv};
 use crate::pipeline::evaluate::{Components, evaluate, evaluate_parallel};
 use crate::pipeline::method::Method;
 use crate::pipeline::report::{MethodReport, Report, method_report};
@@ -32,7 +33,7 @@ pub struct Args {
     #[arg(long, default_value_t = 60)]
     pub episodes: usize,
     /// Seed of the first held-out episode (episode i uses SEED + i).
-    #[arg(long, default_value_t = 1_000_000_000_000)]
+    #[arg(long, default_value_t = HELD_OUT_SEED_BASE)]
     pub episode_seed: u64,
     /// Training seed of the stack in RUN (recorded in the report).
     #[arg(long, default_value_t = 0)]
@@ -44,9 +45,15 @@ pub struct Args {
     #[arg(long)]
     pub entry_state: Option<String>,
     /// With `--entry-state pickup` on pick-place: the recorded entries (`RUN/entries-pickup.json`, written by
-    /// `routerlt collect entries`) that isolated episode j starts from (offset j mod n from its item).
+    /// `routerlt collect entries`) that isolated episode j starts from, per `--entry-mode`.
     #[arg(long)]
     pub entry_offsets: Option<PathBuf>,
+    /// How isolated episode j starts from the recorded entries: `replay` (entry j's own seed: RUN's VLA@10 runs up
+    /// to its recorded entry step and hands over the live state; `--episode-seed` is unused) or `offset` (held-out
+    /// episode j, arm at rest at the recorded TCP offset and yaw, fingers open). Both give the evaluated
+    /// controller the env's full horizon from the entry.
+    #[arg(long, value_enum, default_value_t = EntryMode::Replay)]
+    pub entry_mode: EntryMode,
     /// Camera size of the embedded env.
     #[arg(long, value_parser = super::bounded::<u32>(8, super::MAX_IMAGE_SIZE), default_value_t = 64)]
     pub image_size: u32,
@@ -214,6 +221,44 @@ pub fn evaluate_method_on(args: &Args, remote: &RemoteArgs) -> anyhow::Result<Ev
     let task = if remote.env.is_some() { "pick-place" } else { args.task.as_str() };
     let report_task = if remote.env.is_some() { spec.name.as_str() } else { args.task.as_str() };
     let proto = Protocol::for_task(task, spec.control_hz);
+    // The entries are checked before any stage is loaded: a bad file is a usage error naming it.
+    let entries = match &args.entry_offsets {
+        Some(p) if args.entry_state.is_none() => usage_bail!("--entry-offsets {} needs --entry-state", p.display()),
+        Some(p) => Some((EntryStates::read(p)?, p.clone())),
+        None => None,
+    };
+    if let (Some((e, _)), Some(s)) = (&entries, &args.entry_state)
+        && (e.phase != *s || e.task != task)
+    {
+        usage_bail!("--entry-offsets were recorded for {} / {}, not {task} / {s}", e.task, e.phase);
+    }
+    let replayed = match &entries {
+        Some((e, path)) if args.entry_mode == EntryMode::Replay => {
+            if remote.env.is_some() || remote.generalist.is_some() {
+                usage_bail!(
+                    "--entry-mode replay runs RUN's generalist on the embedded env; use --entry-mode offset"
+                );
+            }
+            if let Some(size) = e.image_size
+                && size != args.image_size
+            {
+                usage_bail!(
+                    "--image-size {}: {} was recorded at {size} px, and a replay must see the same images",
+                    args.image_size,
+                    path.display()
+                );
+            }
+            let source: Method = match e.source.parse() {
+                Ok(m) => m,
+                Err(m) => usage_bail!("{}: `source`: {m}", path.display()),
+            };
+            match episodes_of_replay(e, path, args.episodes) {
+                Ok(eps) => Some((eps, source)),
+                Err(m) => usage_bail!("{m}"),
+            }
+        }
+        _ => None,
+    };
     // A remote generalist is one connection too, so its components are built here.
     let remote_comps = match &remote.generalist {
         Some(endpoint) => {
@@ -229,22 +274,32 @@ pub fn evaluate_method_on(args: &Args, remote: &RemoteArgs) -> anyhow::Result<Ev
         None => local()?.1,
     };
     let mut episodes = held_out_episodes(task, args.episodes, args.episode_seed, args.protocol.as_deref());
-    let entries = match &args.entry_offsets {
-        Some(p) if args.entry_state.is_none() => usage_bail!("--entry-offsets {} needs --entry-state", p.display()),
-        Some(p) => Some(crate::pipeline::entries::EntryStates::read(p)?),
-        None => None,
-    };
-    if let (Some(e), Some(s)) = (&entries, &args.entry_state)
-        && (e.phase != *s || e.task != task)
-    {
-        usage_bail!("--entry-offsets were recorded for {} / {}, not {task} / {s}", e.task, e.phase);
-    }
-    for (j, (_, o)) in episodes.iter_mut().enumerate() {
-        o.entry_state.clone_from(&args.entry_state);
-        if let Some(e) = &entries {
-            e.apply(j, o);
+    // The replay's source controller and its runtime, built from this run (checked here, on this thread).
+    let replay = match (&entries, replayed) {
+        (Some((e, path)), Some((eps, source))) => {
+            episodes = eps;
+            let cfg = build(source, &args.run, task, &spec, &proto)?.1;
+            Some((e, path, source, cfg))
         }
-    }
+        (Some((e, _)), None) => {
+            for (j, (_, o)) in episodes.iter_mut().enumerate() {
+                o.entry_state.clone_from(&args.entry_state);
+                e.apply(j, o);
+            }
+            None
+        }
+        (None, _) => {
+            for (_, o) in &mut episodes {
+                o.entry_state.clone_from(&args.entry_state);
+            }
+            None
+        }
+    };
+    let entry_mode = match (&args.entry_state, &entries) {
+        (None, _) => None,
+        (Some(_), None) => Some("standardized".to_string()),
+        (Some(_), Some(_)) => Some(args.entry_mode.as_str().to_string()),
+    };
     let traces = args.run.join("traces");
     std::fs::create_dir_all(&traces)?;
     let suffix = args.entry_state.as_deref().map(|e| format!("-entry-{e}")).unwrap_or_default();
@@ -261,7 +316,15 @@ pub fn evaluate_method_on(args: &Args, remote: &RemoteArgs) -> anyhow::Result<Ev
     let eval = match (remote_env, remote_comps) {
         (None, None) => {
             let make = || -> anyhow::Result<(Box<dyn routerlt_core::Env>, Components)> {
-                Ok((make_embedded()?, local()?.0))
+                let env = make_embedded()?;
+                let env: Box<dyn routerlt_core::Env> = match &replay {
+                    Some((e, path, source, cfg)) => {
+                        let comps = build(*source, &args.run, task, &spec, &proto)?.0;
+                        Box::new(ReplayEnv::new(env, comps, cfg.clone(), e, path)?)
+                    }
+                    None => env,
+                };
+                Ok((env, local()?.0))
             };
             evaluate_parallel(&make, &rt_cfg, &episodes, Some(&mut trace), &pb, args.workers)?
         }
@@ -281,8 +344,18 @@ pub fn evaluate_method_on(args: &Args, remote: &RemoteArgs) -> anyhow::Result<Ev
     std::io::Write::flush(&mut trace).with_context(|| format!("writing {}", trace_path.display()))?;
     drop(trace);
     let name = format!("{method}{suffix}");
-    let entry = method_report(report_task, &name, args.seed, &spec.critical_phases, &eval, proto.tolerance);
+    let mut entry = method_report(report_task, &name, args.seed, &spec.critical_phases, &eval, proto.tolerance);
+    entry.entry_mode = entry_mode;
     Ok(Evaluated { entry, trace: trace_file })
+}
+
+/// The replayed isolated episodes, or the reason there are none (a usage error: the file or `--episodes`).
+fn episodes_of_replay(
+    e: &EntryStates,
+    path: &Path,
+    n: usize,
+) -> Result<Vec<(u64, routerlt_core::ResetOptions)>, String> {
+    e.replay_episodes(path, n).map_err(|m| m.to_string())
 }
 
 fn lock_report(path: &Path) -> anyhow::Result<routerlt_data::FileLock> {
@@ -377,6 +450,7 @@ mod tests {
             protocol: None,
             entry_state: None,
             entry_offsets: None,
+            entry_mode: EntryMode::Replay,
             image_size: 16,
             workers: 0,
         }
@@ -399,6 +473,49 @@ mod tests {
         assert!(e.contains("holds results of pick-place"), "{e}");
         let names: Vec<_> = std::fs::read_dir(run.path()).unwrap().map(|e| e.unwrap().file_name()).collect();
         assert_eq!(names.len(), 2, "nothing but the report we wrote and its lock: {names:?}");
+    }
+
+    #[test]
+    fn replayed_entries_that_cannot_replay_are_refused_naming_the_file_before_any_stage_loads() {
+        let run = tempfile::tempdir().unwrap();
+        let e = EntryStates {
+            source: "vla@10".into(),
+            task: "pick-place".into(),
+            phase: "pickup".into(),
+            first_seed: crate::pipeline::entries::ENTRY_SEED_BASE,
+            episodes: 1,
+            offsets: vec![[0.002, -0.007, 0.057, 0.107]],
+            items: vec!["butter".into()],
+            seeds: vec![crate::pipeline::entries::ENTRY_SEED_BASE],
+            steps: vec![13],
+            reset_options: vec![routerlt_core::ResetOptions { task: Some("butter".into()), ..Default::default() }],
+            image_size: Some(64),
+        };
+        let path = run.path().join("entries-pickup.json");
+        let base = Args {
+            entry_state: Some("pickup".into()),
+            entry_offsets: Some(path.clone()),
+            workers: 1,
+            ..vla10_args(run.path())
+        };
+        let usage = |a: &Args, want: &str| {
+            let err = evaluate_method(a).unwrap_err();
+            assert!(err.downcast_ref::<crate::cmd::UsageError>().is_some(), "{err}");
+            let m = err.to_string();
+            assert!(m.contains(&path.display().to_string()) && m.contains(want), "{want}: {m}");
+        };
+        std::fs::write(&path, serde_json::to_string(&e).unwrap()).unwrap();
+        // Recorded at 64 px, evaluated at 16 px; more episodes than entries.
+        usage(&base, "recorded at 64 px");
+        usage(&Args { image_size: 64, episodes: 2, ..base.clone() }, "1 replayable entries, 2 episodes asked");
+        // A file from before replayable entries: refused in replay mode, naming the missing field.
+        let old = EntryStates { seeds: vec![], steps: vec![], reset_options: vec![], image_size: None, ..e };
+        std::fs::write(&path, serde_json::to_string(&old).unwrap()).unwrap();
+        usage(&Args { image_size: 64, ..base.clone() }, "`seeds`");
+        // Offset mode takes it (and then fails only for the missing generalist of this empty run).
+        let err = evaluate_method(&Args { entry_mode: EntryMode::Offset, ..base }).unwrap_err().to_string();
+        assert!(err.contains("loading the generalist"), "{err}");
+        assert!(!run.path().join("traces").exists(), "nothing written");
     }
 
     /// A remote "still" generalist on loopback (the embedded env needs no trained stage with it).
