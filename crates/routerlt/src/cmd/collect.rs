@@ -17,7 +17,7 @@ use routerlt_learn::router::{CollectOptions, collect_routing_with, write_routing
 use routerlt_learn::vla::EmbeddedGeneralist;
 use routerlt_sim::{SimConfig, make_env};
 use serde::Serialize;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 /// Collection commands.
 #[derive(clap::Subcommand, Debug)]
@@ -52,6 +52,10 @@ pub struct EntriesArgs {
     #[arg(long)]
     #[serde(skip)]
     pub out: Option<PathBuf>,
+    /// Replace an existing entries file at the output path (anything else there is refused, with or without it).
+    #[arg(long)]
+    #[serde(skip)]
+    pub force: bool,
 }
 
 /// Arguments of `collect routing`.
@@ -118,13 +122,39 @@ pub fn run(cmd: Cmd) -> anyhow::Result<()> {
     }
 }
 
+/// Whether `collect entries` may write `path`: absent, or (with `force`) an entries file it wrote before. A
+/// folder, a link or any other file is refused, with or without `force` (nothing was changed).
+fn check_entries_out(path: &Path, force: bool) -> anyhow::Result<()> {
+    let Ok(meta) = path.symlink_metadata() else { return Ok(()) };
+    let ours = meta.is_file()
+        && std::fs::read_to_string(path)
+            .ok()
+            .and_then(|t| serde_json::from_str::<crate::pipeline::entries::EntryStates>(&t).ok())
+            .is_some();
+    match (ours, force) {
+        (true, true) => Ok(()),
+        (true, false) => crate::usage_bail!(
+            "--out {}: already holds recorded entries; pass --force to replace them (nothing was changed)",
+            path.display()
+        ),
+        (false, _) => crate::usage_bail!(
+            "--out {}: exists and is not an entries file; refusing to replace it, even with --force (nothing was \
+             changed; choose a new path)",
+            path.display()
+        ),
+    }
+}
+
 /// `collect entries`: record and write `RUN/entries-<phase>.json`.
 pub fn entries(a: &EntriesArgs) -> anyhow::Result<()> {
     if a.episodes == 0 || a.episodes > 100_000 {
         crate::usage_bail!("--episodes {}: must be in 1..=100000", a.episodes);
     }
-    let e = crate::pipeline::entries::collect(&a.run, &a.task, &a.phase, a.episodes, a.image_size)?;
     let path = a.out.clone().unwrap_or_else(|| a.run.join(format!("entries-{}.json", a.phase)));
+    check_entries_out(&path, a.force)?;
+    let e = crate::pipeline::entries::collect(&a.run, &a.task, &a.phase, a.episodes, a.image_size)?;
+    // Again just before the write: a file that appeared while the rollouts ran is not replaced either.
+    check_entries_out(&path, a.force)?;
     routerlt_data::atomic::write_atomic(&path, serde_json::to_string_pretty(&e)?.as_bytes())?;
     println!(
         "{}: {} of {} {} rollouts entered {} (first seed {})",
@@ -257,4 +287,42 @@ fn routing(args: RoutingArgs) -> anyhow::Result<()> {
         out.display()
     );
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn entries_replace_only_an_entries_file_and_only_with_force() {
+        let d = tempfile::tempdir().unwrap();
+        let usage = |p: &Path, force: bool| {
+            let e = check_entries_out(p, force).unwrap_err();
+            assert!(e.downcast_ref::<crate::cmd::UsageError>().is_some(), "{e}");
+            e.to_string()
+        };
+        let fresh = d.path().join("entries.json");
+        check_entries_out(&fresh, false).unwrap();
+        let e = crate::pipeline::entries::EntryStates {
+            source: "vla@10".into(),
+            task: "pick-place".into(),
+            phase: "pickup".into(),
+            first_seed: crate::pipeline::entries::ENTRY_SEED_BASE,
+            episodes: 1,
+            offsets: vec![[0.0, 0.0, 0.05, 0.0]],
+            items: vec!["butter".into()],
+            seeds: vec![],
+            steps: vec![],
+            reset_options: vec![],
+            image_size: None,
+        };
+        std::fs::write(&fresh, serde_json::to_string(&e).unwrap()).unwrap();
+        assert!(usage(&fresh, false).contains("--force"));
+        check_entries_out(&fresh, true).unwrap();
+        let notes = d.path().join("notes.json");
+        std::fs::write(&notes, b"{\"mine\": 1}").unwrap();
+        assert!(usage(&notes, true).contains("not an entries file"));
+        assert!(usage(d.path(), true).contains("not an entries file"));
+        assert_eq!(std::fs::read(&notes).unwrap(), b"{\"mine\": 1}");
+    }
 }

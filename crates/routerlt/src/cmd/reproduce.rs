@@ -467,6 +467,8 @@ pub(crate) fn isolated_pickup(
 ) -> anyhow::Result<()> {
     let entries = sd.join("entries-pickup").join("entries.json");
     let ecfg = collect::EntriesArgs {
+        // A fresh stage folder; a re-run of the stage replaces its own file.
+        force: true,
         run: sd.to_path_buf(),
         task: task.into(),
         phase: "pickup".into(),
