@@ -406,6 +406,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         protocol: vec![],
         only_seed: None,
         grad_shards: None,
+        no_ablations: false,
     };
     let out = super::reproduce::reproduce(&r)?;
     super::reproduce::print_summary(&out.report, &["vla@10", "oracle-rlt", "routerlt"]);

@@ -216,6 +216,10 @@ pub struct Args {
     /// Faster on several cores; the trained weights, and so the tables, depend on the count.
     #[arg(long)]
     pub grad_shards: Option<usize>,
+    /// Skip Table II's ablation rows (the image-only encoder, specialist and router; the full-trajectory
+    /// specialist): the main rows in about half the time. Their rows are then reported as not evaluated.
+    #[arg(long)]
+    pub no_ablations: bool,
 }
 
 /// What a reproduction produced.
@@ -261,6 +265,9 @@ pub fn reproduce(args: &Args) -> anyhow::Result<Outcome> {
             usage_bail!("--grad-shards {g}: must be in 1..=32 (the generalist's batch size)");
         }
         prof.grad_shards = g;
+    }
+    if args.no_ablations {
+        (prof.image_only, prof.full_trajectory) = (false, false);
     }
     if !routerlt_sim::TASKS.contains(&args.task.as_str()) || args.task == "pendulum" {
         usage_bail!("--task {:?}: expected pick-place or cable-insertion", args.task);
@@ -1125,6 +1132,7 @@ mod tests {
             protocol: vec![],
             only_seed: None,
             grad_shards: None,
+            no_ablations: false,
         };
         let proto = Protocol::for_task("pick-place", 20.0);
         let demos = demo_args("pick-place", &prof, 0.1, 3, &root.join("demos"));
@@ -1184,6 +1192,7 @@ mod tests {
             protocol: vec![],
             only_seed: None,
             grad_shards: None,
+            no_ablations: false,
         };
         let a = specialist_args(&args, &prof, &proto, Path::new("r"), "pickup", false, 0.0, 4);
         let mut b = a.clone();
