@@ -39,10 +39,10 @@
 use burn::module::{Module, ModuleMapper, ModuleVisitor, Param};
 use burn::tensor::{Tensor, TensorData};
 use serde::{Deserialize, Serialize, de::DeserializeOwned};
+use routerlt_data::{AtomicDir, Existing};
 use std::collections::BTreeMap;
 use std::fmt;
 use std::fs;
-use std::io::Write;
 use std::path::{Path, PathBuf};
 
 /// File name of the weights inside a checkpoint folder.
@@ -307,19 +307,6 @@ impl<C> Checkpoint<C> {
     }
 }
 
-fn write_synced(path: &Path, bytes: &[u8]) -> Result<(), CheckpointError> {
-    let mut f = fs::File::create(path).map_err(io_err(path))?;
-    f.write_all(bytes).map_err(io_err(path))?;
-    f.sync_all().map_err(io_err(path))
-}
-
-fn unique_sibling(dir: &Path, tag: &str) -> PathBuf {
-    let nanos =
-        std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_nanos()).unwrap_or(0);
-    let name = dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "checkpoint".into());
-    dir.with_file_name(format!(".{name}.{tag}-{}-{nanos}", std::process::id()))
-}
-
 /// Write a checkpoint folder atomically: `config.json` (`{"kind", "format_version", "config"}`),
 /// `model.safetensors` and the `extra` files (name, bytes). An existing folder at `dir` is replaced.
 pub fn save<C: Serialize>(
@@ -341,35 +328,23 @@ pub fn save<C: Serialize>(
             });
         }
     }
-    let tmp = unique_sibling(dir, "tmp");
-    fs::create_dir(&tmp).map_err(io_err(&tmp))?;
-    let result = (|| {
-        let cfg_path = dir.join(CONFIG_FILE);
-        let json = serde_json::to_vec_pretty(&EnvelopeOut { kind, format_version: FORMAT_VERSION, config })
-            .map_err(|e| CheckpointError::Config { path: cfg_path.clone(), message: e.to_string() })?;
-        write_synced(&tmp.join(CONFIG_FILE), &json)?;
-        let bytes = tensors.to_safetensors(&dir.join(WEIGHTS_FILE))?;
-        write_synced(&tmp.join(WEIGHTS_FILE), &bytes)?;
-        for (name, bytes) in extra {
-            write_synced(&tmp.join(name), bytes)?;
-        }
-        let old = if dir.exists() {
-            let old = unique_sibling(dir, "old");
-            fs::rename(dir, &old).map_err(io_err(dir))?;
-            Some(old)
-        } else {
-            None
-        };
-        fs::rename(&tmp, dir).map_err(io_err(dir))?;
-        if let Some(old) = old {
-            fs::remove_dir_all(&old).map_err(io_err(&old))?;
-        }
-        Ok(())
-    })();
-    if result.is_err() {
-        let _ = fs::remove_dir_all(&tmp);
+    // One atomic directory commit for every artifact (data's `AtomicDir`): written under a temporary name,
+    // fsynced, renamed over `dir` (an old folder is moved aside first and removed after); on error nothing changes.
+    let out = AtomicDir::begin(dir).map_err(io_err(dir))?;
+    let tmp = out.path();
+    let cfg_path = dir.join(CONFIG_FILE);
+    let json = serde_json::to_vec_pretty(&EnvelopeOut { kind, format_version: FORMAT_VERSION, config })
+        .map_err(|e| CheckpointError::Config { path: cfg_path.clone(), message: e.to_string() })?;
+    let put = |name: &str, bytes: &[u8]| {
+        fs::write(tmp.join(name), bytes).map_err(|source| CheckpointError::Io { path: dir.join(name), source })
+    };
+    put(CONFIG_FILE, &json)?;
+    put(WEIGHTS_FILE, &tensors.to_safetensors(&dir.join(WEIGHTS_FILE))?)?;
+    for (name, bytes) in extra {
+        put(name, bytes)?;
     }
-    result
+    out.commit(Existing::Replace).map_err(io_err(dir))?;
+    Ok(())
 }
 
 /// Read a checkpoint folder: the envelope must say `kind` and [`FORMAT_VERSION`], the config must parse as `C`
