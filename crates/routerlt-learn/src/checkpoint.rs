@@ -38,8 +38,8 @@
 
 use burn::module::{Module, ModuleMapper, ModuleVisitor, Param};
 use burn::tensor::{Tensor, TensorData};
-use serde::{Deserialize, Serialize, de::DeserializeOwned};
 use routerlt_data::{AtomicDir, Existing};
+use serde::{Deserialize, Serialize, de::DeserializeOwned};
 use std::collections::BTreeMap;
 use std::fmt;
 use std::fs;

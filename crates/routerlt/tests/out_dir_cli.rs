@@ -191,3 +191,30 @@ fn sizes_beyond_their_bounds_are_usage_errors_before_any_work() {
     }
     assert_eq!(snapshot(&run), before);
 }
+
+#[test]
+fn single_file_outputs_replace_only_their_own_kind_and_only_with_force() {
+    let root = tempfile::tempdir().unwrap();
+    let notes = root.path().join("notes.txt");
+    std::fs::write(&notes, b"my notes").unwrap();
+    let png = root.path().join("scene.png");
+    let render = |out: &Path, force: bool| {
+        let mut a = vec!["env", "render", "--task", "pick-place", "--size", "16"];
+        if force {
+            a.push("--force");
+        }
+        routerlt(&a, &[("--out", out)])
+    };
+    assert!(render(&png, false).status.success());
+    refused(&render(&png, false), "pass --force");
+    assert!(render(&png, true).status.success());
+    refused(&render(&notes, true), "is not a PNG image");
+    // analyze: a trace, then its analysis; a user's file at --out is never replaced.
+    let trace = root.path().join("t.jsonl");
+    std::fs::write(&trace, b"").unwrap();
+    refused(
+        &routerlt(&["analyze", "--force"], &[("--traces", &trace), ("--out", &notes)]),
+        "not a routing analysis",
+    );
+    assert_eq!(std::fs::read(&notes).unwrap(), b"my notes");
+}

@@ -27,6 +27,17 @@ pub struct Args {
     /// Where to write the JSON (default: routing_analysis.json beside the first trace).
     #[arg(long)]
     pub out: Option<PathBuf>,
+    /// Replace an existing routing analysis at the output path (anything else there is refused, with or without it).
+    #[arg(long)]
+    pub force: bool,
+}
+
+/// Whether `analyze` may write `out` (see [`super::check_file_out`]): a routing analysis it wrote before.
+fn check_out(out: &Path, force: bool) -> anyhow::Result<()> {
+    super::check_file_out(out, force, "a routing analysis", |b| {
+        serde_json::from_slice::<serde_json::Value>(b)
+            .is_ok_and(|v| v.get("episodes_without_phase_labels").is_some())
+    })
 }
 
 /// Read one trace file; an unreadable file or line is a usage error naming it.
@@ -43,6 +54,15 @@ pub(crate) fn read_trace(path: &Path) -> anyhow::Result<EpisodeTrace> {
 
 /// Run the command.
 pub fn run(args: Args) -> anyhow::Result<()> {
+    let out = args.out.clone().unwrap_or_else(|| {
+        args.traces
+            .first()
+            .and_then(|t| t.parent())
+            .map(|p| p.join("routing_analysis.json"))
+            .unwrap_or_else(|| "routing_analysis.json".into())
+    });
+    // Before any work, and again just before the write.
+    check_out(&out, args.force)?;
     let mut episodes = Vec::new();
     for path in &args.traces {
         let trace = read_trace(path)?;
@@ -64,13 +84,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         eprintln!("warning: no trace step carries a privileged_phase: there are no target intervals to score");
     }
     print!("{}", analysis.table());
-    let out = args.out.clone().unwrap_or_else(|| {
-        args.traces[0]
-            .parent()
-            .map(|p| p.join("routing_analysis.json"))
-            .unwrap_or_else(|| "routing_analysis.json".into())
-    });
     let json = serde_json::to_vec_pretty(&analysis)?;
+    check_out(&out, args.force)?;
     routerlt_data::write_atomic(&out, &json).with_context(|| format!("writing {}", out.display()))?;
     println!("wrote {}", out.display());
     Ok(())

@@ -122,27 +122,11 @@ pub fn run(cmd: Cmd) -> anyhow::Result<()> {
     }
 }
 
-/// Whether `collect entries` may write `path`: absent, or (with `force`) an entries file it wrote before. A
-/// folder, a link or any other file is refused, with or without `force` (nothing was changed).
+/// Whether `collect entries` may write `path` (see [`super::check_file_out`]): an entries file it wrote before.
 fn check_entries_out(path: &Path, force: bool) -> anyhow::Result<()> {
-    let Ok(meta) = path.symlink_metadata() else { return Ok(()) };
-    let ours = meta.is_file()
-        && std::fs::read_to_string(path)
-            .ok()
-            .and_then(|t| serde_json::from_str::<crate::pipeline::entries::EntryStates>(&t).ok())
-            .is_some();
-    match (ours, force) {
-        (true, true) => Ok(()),
-        (true, false) => crate::usage_bail!(
-            "--out {}: already holds recorded entries; pass --force to replace them (nothing was changed)",
-            path.display()
-        ),
-        (false, _) => crate::usage_bail!(
-            "--out {}: exists and is not an entries file; refusing to replace it, even with --force (nothing was \
-             changed; choose a new path)",
-            path.display()
-        ),
-    }
+    super::check_file_out(path, force, "recorded entries", |b| {
+        serde_json::from_slice::<crate::pipeline::entries::EntryStates>(b).is_ok()
+    })
 }
 
 /// `collect entries`: record and write `RUN/entries-<phase>.json`.
@@ -321,8 +305,8 @@ mod tests {
         check_entries_out(&fresh, true).unwrap();
         let notes = d.path().join("notes.json");
         std::fs::write(&notes, b"{\"mine\": 1}").unwrap();
-        assert!(usage(&notes, true).contains("not an entries file"));
-        assert!(usage(d.path(), true).contains("not an entries file"));
+        assert!(usage(&notes, true).contains("not recorded entries"));
+        assert!(usage(d.path(), true).contains("not recorded entries"));
         assert_eq!(std::fs::read(&notes).unwrap(), b"{\"mine\": 1}");
     }
 }

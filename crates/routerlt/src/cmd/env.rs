@@ -24,6 +24,9 @@ pub struct RenderArgs {
     /// Output PNG (both cameras side by side: agent view, then wrist).
     #[arg(long)]
     pub out: PathBuf,
+    /// Replace an existing PNG at the output path (anything else there is refused, with or without it).
+    #[arg(long)]
+    pub force: bool,
     /// Camera width and height in pixels.
     #[arg(long, default_value_t = 64)]
     pub size: u32,
@@ -49,6 +52,8 @@ fn render(a: RenderArgs) -> anyhow::Result<()> {
     if a.size == 0 || a.size > 1024 {
         crate::usage_bail!("--size {}: must be in 1..=1024", a.size);
     }
+    let is_png = |b: &[u8]| b.starts_with(b"\x89PNG\r\n\x1a\n");
+    super::check_file_out(&a.out, a.force, "a PNG image", is_png)?;
     let cfg = SimConfig { image_size: a.size, ..Default::default() };
     let mut env = make_env(&a.task, &cfg)?;
     if env.spec().cameras.is_empty() {
@@ -68,6 +73,7 @@ fn render(a: RenderArgs) -> anyhow::Result<()> {
         }
     }
     let png = encode_png_side_by_side(&obs.images).map_err(|e| anyhow::anyhow!("encoding the PNG failed: {e}"))?;
+    super::check_file_out(&a.out, a.force, "a PNG image", is_png)?;
     routerlt_data::write_atomic(&a.out, &png).with_context(|| format!("writing {}", a.out.display()))?;
     eprintln!("{} (seed {}, t {}): \"{}\" -> {}", a.task, a.seed, obs.t, obs.instruction, a.out.display());
     Ok(())

@@ -34,6 +34,31 @@ where
     clap::builder::RangedU64ValueParser::<T>::new().range(lo..=hi)
 }
 
+/// Whether a command may write its one output file `path` (`what` names the artifact in messages): absent, or
+/// (with `force`) a file for which `ours` says it holds an artifact of that kind. A folder, a link or any other
+/// file is refused, with or without `force` — nothing a command did not create is replaced.
+pub(crate) fn check_file_out(
+    path: &Path,
+    force: bool,
+    what: &str,
+    ours: impl FnOnce(&[u8]) -> bool,
+) -> anyhow::Result<()> {
+    let Ok(meta) = path.symlink_metadata() else { return Ok(()) };
+    let same_kind = meta.is_file() && std::fs::read(path).is_ok_and(|b| ours(&b));
+    match (same_kind, force) {
+        (true, true) => Ok(()),
+        (true, false) => crate::usage_bail!(
+            "--out {}: already holds {what}; pass --force to replace it (nothing was changed)",
+            path.display()
+        ),
+        (false, _) => crate::usage_bail!(
+            "--out {}: exists and is not {what}; refusing to replace it, even with --force (nothing was changed; \
+             choose a new path)",
+            path.display()
+        ),
+    }
+}
+
 /// Bad user input (a malformed file, an invalid parameter): reported with exit code 2.
 #[derive(Debug)]
 pub struct UsageError(pub String);
