@@ -9,8 +9,8 @@ use routerlt_core::{ActionChunk, Encoding, Generalist, Image, Observation};
 use routerlt_learn::encoder::{EncoderConfig, FrozenEncoder, RlTokenEncoder};
 use routerlt_learn::tokenizer::Tokenizer;
 use routerlt_learn::vla::{
-    ActionHead, EmbeddedGeneralist, KEYPOINT_HIDDEN, Normalization, Profile, StemActivation, Vla, VlaConfig,
-    VlaModel, profile_keypoints, profile_sizes,
+    ActionHead, EmbeddedGeneralist, KEYPOINT_HIDDEN, Normalization, Profile, StateAttention, StemActivation, Vla,
+    VlaConfig, VlaModel, profile_keypoints, profile_sizes,
 };
 
 fn generalist(head: ActionHead) -> (EmbeddedGeneralist, Observation) {
@@ -24,6 +24,7 @@ fn generalist(head: ActionHead) -> (EmbeddedGeneralist, Observation) {
         keypoint_hidden: KEYPOINT_HIDDEN,
         keypoint_activation: StemActivation::Relu,
         proprio_dim: 8,
+        state_attention: StateAttention::Isolated,
         action_dim: 7,
         horizon: 50,
         actions_per_query: 1,

@@ -48,6 +48,11 @@ pub struct EncoderConfig {
     pub lang_len: usize,
     /// The image-only ablation: the encoder does not see the language tokens.
     pub image_only: bool,
+    /// Position of the VLA's state token, left out of the encoder's input: set for a generalist whose state token
+    /// is isolated ([`StateAttention::Isolated`](crate::vla::StateAttention)), so z_t is computed from the
+    /// image–language prefix only. `None` (the serde default): the encoder reads every prefix token.
+    #[serde(default)]
+    pub state_token: Option<usize>,
     /// d_z, the width of z_t (default 64).
     pub d_z: usize,
     /// Attention heads.
@@ -70,6 +75,7 @@ impl EncoderConfig {
             lang_start: r.start,
             lang_len: r.len(),
             image_only,
+            state_token: vla.isolates_state().then(|| vla.cfg.state_index()),
             d_z,
             n_heads: 4,
             d_ff: 2 * d_z,
@@ -82,6 +88,7 @@ impl EncoderConfig {
     pub fn input_indices(&self) -> Vec<usize> {
         (0..self.prefix_len)
             .filter(|&i| !(self.image_only && i >= self.lang_start && i < self.lang_start + self.lang_len))
+            .filter(|&i| Some(i) != self.state_token)
             .collect()
     }
 
@@ -135,6 +142,15 @@ impl EncoderConfig {
                 vla.cfg.prefix_len(),
                 vla.cfg.d_model,
                 r
+            ));
+        }
+        // An encoder that reads an isolated state token would hand q_t to the router again; one that skips a
+        // token the VLA does not isolate would read a different prefix than it was trained on.
+        let state = vla.isolates_state().then(|| vla.cfg.state_index());
+        if self.state_token != state {
+            return Err(format!(
+                "encoder `state_token` is {:?}, the VLA's state attention ({:?}) needs {state:?}",
+                self.state_token, vla.cfg.state_attention
             ));
         }
         Ok(())
@@ -512,12 +528,15 @@ mod tests {
     }
 
     #[test]
-    fn image_only_drops_language_tokens() {
+    fn image_only_drops_language_tokens_and_the_isolated_state_token() {
+        // The generalist isolates its state token, so the encoder reads neither it nor (image-only) language.
         let (vla, enc, cache) = setup(true, 2);
-        assert_eq!(cache.len, vla.cfg.prefix_len() - vla.cfg.max_lang_tokens);
+        assert!(vla.isolates_state());
+        assert_eq!(cache.len, vla.cfg.prefix_len() - vla.cfg.max_lang_tokens - 1);
         let idx = enc.cfg.input_indices();
         assert!(idx.iter().all(|i| !vla.cfg.lang_range().contains(i)));
-        assert!(idx.contains(&(vla.cfg.prefix_len() - 1)), "the state token stays");
+        assert!(!idx.contains(&vla.cfg.state_index()), "the isolated state token is not read");
+        assert_eq!(idx.len(), vla.cfg.image_tokens());
     }
 
     #[test]

@@ -50,7 +50,7 @@ use burn::nn::transformer::{
 };
 use burn::nn::{Initializer, LayerNorm, LayerNormConfig, Linear, LinearConfig};
 use burn::optim::{AdamConfig, GradientsParams};
-use burn::tensor::{Device, Tensor, TensorData};
+use burn::tensor::{Bool, Device, Tensor, TensorData};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
@@ -73,6 +73,20 @@ pub enum ActionHead {
         /// Euler steps (SmolVLA: 10).
         steps: usize,
     },
+}
+
+/// What the prefix's image and language tokens may attend to (issue 19: z_t must not see proprioception).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum StateAttention {
+    /// Full self-attention over image, keypoint, language and state tokens, so every prefix token can carry
+    /// q_t. The serde default: a config without the field describes a generalist trained this way.
+    #[default]
+    Full,
+    /// SmolVLA's block mask: image, keypoint and language tokens do not attend to the state token (which still
+    /// attends to them, and which the action expert reads). Their outputs, and so z_t computed from them, are
+    /// independent of q_t bit for bit: the phase selector's sole input is then image–language, as the paper states.
+    Isolated,
 }
 
 /// Activation of a FiLM-modulated stem layer (the keypoint stem's is configurable).
@@ -121,6 +135,9 @@ pub struct VlaConfig {
     pub keypoint_activation: StemActivation,
     /// Dimension of q_t.
     pub proprio_dim: usize,
+    /// Whether image and language tokens attend to the state token.
+    #[serde(default)]
+    pub state_attention: StateAttention,
     /// d_a.
     pub action_dim: usize,
     /// H, the proposal horizon.
@@ -182,6 +199,11 @@ impl VlaConfig {
     /// L, the prefix length: image tokens, language tokens, one state token.
     pub fn prefix_len(&self) -> usize {
         self.image_tokens() + self.max_lang_tokens + 1
+    }
+
+    /// Position of the state token inside the prefix (the last).
+    pub fn state_index(&self) -> usize {
+        self.prefix_len() - 1
     }
 
     /// Range of the language tokens inside the prefix (the RL-token encoder's image-only ablation drops it).
@@ -315,6 +337,9 @@ pub struct VlaModel {
     /// Activation of the keypoint stem (from the config; not a parameter).
     #[module(skip)]
     pub kp_activation: StemActivation,
+    /// [`VlaConfig::state_attention`] (from the config; not a parameter).
+    #[module(skip)]
+    pub state_attention: StateAttention,
     /// Expected (x, y) of a keypoint → d.
     pub kp_embed: Linear,
     /// Identity of each (camera, keypoint) token, [n_cam·K, d].
@@ -458,6 +483,7 @@ impl VlaModel {
             kp_film: LinearConfig::new(d, 2 * cfg.keypoint_hidden).init(device),
             kp_logits: LinearConfig::new(cfg.keypoint_hidden, cfg.keypoints).init(device),
             kp_activation: cfg.keypoint_activation,
+            state_attention: cfg.state_attention,
             kp_embed: LinearConfig::new(2, d).init(device),
             kp_cam_emb: z([cfg.cameras.len() * cfg.keypoints, d]),
             lang_embed: LinearConfig::new(cfg.vocab_size, d).with_bias(false).init(device),
@@ -500,8 +526,16 @@ impl VlaModel {
         let lang = words + self.lang_pos_emb.val().unsqueeze::<3>();
         let st = self.state_embed.forward(state).unsqueeze_dim::<3>(1);
         let x = Tensor::cat(vec![img, kp, lang, st], 1);
-        let x = self.prefix_tf.forward(TransformerEncoderInput::new(x));
-        self.prefix_norm.forward(x)
+        let mut input = TransformerEncoderInput::new(x.clone());
+        if self.state_attention == StateAttention::Isolated {
+            let [b, l, _] = x.dims();
+            // Row i, column j true = token i does not attend to token j: every token but the state token itself
+            // is blind to the state token (the last); a masked score is −∞ in effect, its softmax weight exactly 0.
+            let mask: Vec<bool> = (0..l * l).map(|k| k % l == l - 1 && k / l != l - 1).collect();
+            let mask = Tensor::<2, Bool>::from_data(TensorData::new(mask, [l, l]), &x.device());
+            input = input.mask_attn(mask.unsqueeze::<3>().expand([b, l, l]));
+        }
+        self.prefix_norm.forward(self.prefix_tf.forward(input))
     }
 
     /// Spatial-softmax keypoint tokens (deep visuomotor policies' keypoint layer): a language-FiLMed per-pixel
@@ -925,6 +959,11 @@ impl Vla {
         Ok(Self { cfg: ck.config, tokenizer, model })
     }
 
+    /// Whether the prefix's image and language tokens are blind to q_t ([`StateAttention::Isolated`]).
+    pub fn isolates_state(&self) -> bool {
+        self.cfg.state_attention == StateAttention::Isolated
+    }
+
     /// Prefix input of one observation (resized frames, tokens, normalized state).
     pub fn prefix_input(&self, frames: &[Vec<u8>], instruction: &str, state: &[f32]) -> PrefixInput {
         let mut p = PrefixInput::default();
@@ -993,6 +1032,7 @@ pub fn config_for(
         keypoint_hidden: KEYPOINT_HIDDEN,
         keypoint_activation: StemActivation::Relu,
         proprio_dim: demos.proprio_dim,
+        state_attention: StateAttention::Isolated,
         action_dim: demos.action_dim,
         horizon,
         actions_per_query: 1,

@@ -174,7 +174,13 @@ mod tests {
     use routerlt_core::Image;
 
     fn generalist() -> (EmbeddedGeneralist, Observation) {
-        let (t, demos) = crate::vla::tests::tiny_vla(ActionHead::Flow { steps: 2 }, 3, 5);
+        generalist_with(crate::vla::StateAttention::Isolated)
+    }
+
+    /// A tiny trained generalist whose prefix uses `attention` (the encoder built to match it).
+    fn generalist_with(attention: crate::vla::StateAttention) -> (EmbeddedGeneralist, Observation) {
+        let (mut t, demos) = crate::vla::tests::tiny_vla(ActionHead::Flow { steps: 2 }, 3, 5);
+        (t.vla.cfg.state_attention, t.vla.model.state_attention) = (attention, attention);
         let cfg = EncoderConfig {
             n_heads: 2,
             d_ff: 16,
@@ -220,6 +226,43 @@ mod tests {
         let later = Observation { t: 4, ..obs.clone() };
         g.propose(&later, &enc, &mut again).unwrap();
         assert_eq!(g.prefix_passes(), 2);
+    }
+
+    /// z_t of `g` on `obs` with q_t shifted by `dq`, as bits.
+    fn z_bits(g: &mut EmbeddedGeneralist, obs: &Observation, dq: f32) -> Vec<u32> {
+        let o = Observation { proprio: obs.proprio.iter().map(|v| v + dq).collect(), ..obs.clone() };
+        g.encode_tensors(&o).unwrap().1.iter().map(|v| v.to_bits()).collect()
+    }
+
+    #[test]
+    fn z_t_of_an_isolated_generalist_is_bitwise_blind_to_proprioception() {
+        let (mut g, obs) = generalist();
+        assert!(g.vla().isolates_state() && g.encoder().cfg.state_token == Some(g.vla().cfg.state_index()));
+        for dq in [0.37, -2.0, 10.0] {
+            assert_eq!(z_bits(&mut g, &obs, 0.0), z_bits(&mut g, &obs, dq), "dq = {dq}");
+        }
+        // The action chunk still reads q_t (through the state token, which attends to everything).
+        let chunk = |g: &mut EmbeddedGeneralist, dq: f32| {
+            let o = Observation { proprio: obs.proprio.iter().map(|v| v + dq).collect(), ..obs.clone() };
+            let mut enc = Encoding::default();
+            g.encode(&o, &mut enc).unwrap();
+            let mut c = ActionChunk::empty(2);
+            g.propose(&o, &enc, &mut c).unwrap();
+            c
+        };
+        assert_ne!(chunk(&mut g, 0.0), chunk(&mut g, 10.0));
+        // With full attention (and an encoder reading every token) the same shift moves z_t.
+        let (mut full, obs) = generalist_with(crate::vla::StateAttention::Full);
+        assert_eq!(full.encoder().cfg.state_token, None);
+        assert_ne!(z_bits(&mut full, &obs, 0.0), z_bits(&mut full, &obs, 10.0));
+    }
+
+    #[test]
+    fn an_encoder_that_reads_an_isolated_state_token_is_refused() {
+        let (g, _) = generalist();
+        let mut cfg = g.encoder().cfg.clone();
+        cfg.state_token = None;
+        assert!(cfg.check_vla(g.vla()).unwrap_err().contains("state_token"));
     }
 
     #[test]

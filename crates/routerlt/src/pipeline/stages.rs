@@ -18,7 +18,7 @@ const MARKER: &str = ".stage.json";
 
 /// Revision of the pipeline's stage semantics, part of every stage key: raise it when a stage's code changes
 /// what it produces for the same configuration (the benchmark's own revision is part of the demonstrations' key).
-pub const PIPELINE_REVISION: u32 = 1;
+pub const PIPELINE_REVISION: u32 = 2;
 
 /// Wall time and memory of one stage.
 #[derive(Clone, Debug, Serialize)]
