@@ -13,6 +13,8 @@
 //! * [`collect`]: routing-label rollouts under privileged routing with the specialists frozen.
 //! * [`dataset`]: turning routing-dataset rows into train/validation windows.
 //! * [`train`]: stage 4 end to end, producing everything `RUN/router/` holds.
+//! * [`relabel`]: router labels from the deployed policy — rollouts of the fitted RouteRLT labelled with the
+//!   privileged phase of the states they reach, added to the routing set, f_φ and η refitted, N rounds.
 
 pub mod analysis;
 pub mod collect;
@@ -21,23 +23,34 @@ pub mod fit;
 pub mod grid;
 pub mod io;
 pub mod net;
+pub mod relabel;
 pub mod selector;
 pub mod standardize;
 pub mod train;
 pub mod window;
 
 pub use analysis::{RoutingAnalysis, TraceEpisode, analyze_routing, episodes_from_trace};
-pub use collect::{CollectOptions, collect_routing, collect_routing_with, split_of};
+pub use collect::{
+    CollectOptions, LabelledEpisode, RolloutOutcome, collect_routing, collect_routing_with, label_rollouts,
+    split_of,
+};
 pub use dataset::{
-    ROUTING_FORMAT, RoutingMeta, RoutingRow, RoutingSplits, Split, ValLayout, build_splits, read_routing_dataset,
-    write_routing_dataset,
+    ROUTING_FORMAT, ROUTING_FORMATS_READ, RoutingMeta, RoutingRow, RoutingSplits, RowSource, Split, ValLayout,
+    build_splits, read_routing_dataset, write_routing_dataset,
 };
 pub use fit::{
     EpochStats, FitConfig, FitReport, SelectorKind, WindowedSplit, fit_selector, predict_split, val_auprc,
 };
-pub use grid::{GridConstraints, GridRow, GridSelection, StabilizerGrid, ValEpisode, replay_episode, select_eta};
+pub use grid::{
+    GridConstraints, GridRow, GridSelection, StabilizerGrid, ValEpisode, pooled_routing_episode, replay_episode,
+    score_eta, select_eta,
+};
 pub use io::{ROUTER_KIND, RouterConfig, load_router, save_router};
 pub use net::SelectorNet;
+pub use relabel::{
+    DeployedRouting, MAX_RELABEL_ROUNDS, RELABEL_SEED_BASE, RELABEL_SEED_SPAN, RelabelOptions, RelabelRollouts,
+    Relabelled, RoundMetrics, relabel, relabel_seed,
+};
 pub use selector::{LearnedSelector, SelectorWeights};
 pub use standardize::Standardization;
 pub use train::{RouterTrainOptions, TrainedRouter, ValPrediction, train_router};

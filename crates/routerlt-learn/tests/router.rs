@@ -9,7 +9,7 @@ use rand_distr::{Distribution, StandardNormal};
 use routerlt_core::{ControllerId, LatentWindow, Observation, PhaseSelector, SelectorInput, Stabilizer};
 use routerlt_learn::router::grid::score_eta;
 use routerlt_learn::router::{
-    FitConfig, GridConstraints, RouterTrainOptions, RoutingRow, SelectorKind, Split, StabilizerGrid,
+    FitConfig, GridConstraints, RouterTrainOptions, RoutingRow, RowSource, SelectorKind, Split, StabilizerGrid,
     Standardization, ValEpisode, WindowSpec, build_splits, fit_selector, load_router, select_eta, train_router,
 };
 
@@ -46,6 +46,7 @@ fn two_position_rows(
                 label,
                 privileged_phase: None,
                 split,
+                source: RowSource::Privileged,
             });
         }
     }
@@ -120,7 +121,8 @@ fn multi_controller_routing_picks_each_specialist_in_its_phase() {
         let (zs, labels) = three_phase_episode(&mut rng, d_z);
         let split = if e < 30 { Split::Train } else { Split::Val };
         for (t, (z, l)) in zs.into_iter().zip(labels).enumerate() {
-            rows.push(RoutingRow { episode: e, t: t as u64, z, label: l, privileged_phase: None, split });
+            let source = RowSource::Privileged;
+            rows.push(RoutingRow { episode: e, t: t as u64, z, label: l, privileged_phase: None, split, source });
         }
     }
     let opts = RouterTrainOptions {

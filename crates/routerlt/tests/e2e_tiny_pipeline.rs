@@ -38,7 +38,7 @@ fn tiny_reproduction_report_is_consistent() {
         assert!(m.ends_with("-entry-pickup"), "only isolated rows may be skipped: {s}");
         assert!(!s["reason"].as_str().unwrap().is_empty());
     }
-    for want in ["routerlt", "routerlt-image-only"] {
+    for want in ["routerlt", "routerlt-relabel", "routerlt-image-only"] {
         assert!(names.contains(&want), "the learned router {want} was not evaluated: {names:?} / {skipped:?}");
     }
     for want in [
@@ -47,6 +47,7 @@ fn tiny_reproduction_report_is_consistent() {
         "oracle-self-route",
         "oracle-rlt",
         "routerlt",
+        "routerlt-relabel",
         "routerlt-image-only",
         "full-trajectory-rl",
     ] {
@@ -70,8 +71,35 @@ fn tiny_reproduction_report_is_consistent() {
         let rate = m["rates"]["success"].as_f64().unwrap();
         assert!((rate - successes as f64 / episodes as f64).abs() < 1e-12);
     }
+    // The relabel round of the tiny profile: recorded per round in metrics.json and in the union routing set,
+    // on relabel seeds (never held-out ones), with every row's source.
+    let relabel = run.join("seed0").join("router-relabel");
+    let rm: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(relabel.join("metrics.json")).unwrap()).unwrap();
+    assert_eq!(rm["relabel_rounds"], 1, "{rm}");
+    let rounds = rm["rounds"].as_array().unwrap();
+    assert_eq!(rounds.len(), 2);
+    for r in rounds {
+        for k in ["val_auprc", "eta", "val", "privileged_val"] {
+            assert!(!r[k].is_null(), "round {}: no {k}", r["round"]);
+        }
+        assert!(r["val"]["false_entries_per_episode"].is_number() && r["val"]["entry_recall"].is_number());
+    }
+    let meta: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(relabel.join("routing").join("meta.json")).unwrap()).unwrap();
+    assert_eq!(meta["format"], "routerlt-routing-jsonl/2");
+    let seeds = meta["relabel"][0]["seeds"].as_array().unwrap();
+    assert_eq!(seeds.len(), 2);
+    assert!(seeds.iter().all(|s| (700_000_000_000..800_000_000_000).contains(&s.as_u64().unwrap())), "{seeds:?}");
+    let steps = std::fs::read_to_string(relabel.join("routing").join("steps.jsonl")).unwrap();
+    let sources: std::collections::BTreeSet<String> = steps
+        .lines()
+        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap()["source"].as_str().unwrap().to_string())
+        .collect();
+    assert_eq!(sources.into_iter().collect::<Vec<_>>(), ["privileged", "relabel-1"]);
     let md = std::fs::read_to_string(run.join("report.md")).unwrap();
     assert!(md.contains("paper") && md.contains("Provenance audit"));
+    assert!(md.contains("## Relabel rounds") && md.contains("| 0 | 1 |"), "the relabel rounds per seed:\n{md}");
     assert!(md.contains("## Stabilizer η") && md.contains("| 0 | routerlt |"), "η feasibility per seed:\n{md}");
     assert!(md.contains("### Faults (clamped actions apart from real faults)"), "{md}");
     // Re-running skips every completed stage.

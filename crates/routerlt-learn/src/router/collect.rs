@@ -11,10 +11,10 @@
 //! at other steps the row's `z` is empty, because the runtime's latest encoding there belongs to an earlier
 //! observation and recording it would mislabel it.
 
-use super::{ROUTING_FORMAT, RouterError, RoutingMeta, RoutingRow, Split, router_bail};
+use super::{ROUTING_FORMAT, RouterError, RoutingMeta, RoutingRow, RowSource, Split, router_bail};
 use routerlt_core::{
-    Controllers, Env, Generalist, PhaseSelector, PrivilegedSelector, ResetOptions, Runtime, RuntimeConfig,
-    Specialist, StabilizerParams, run_episode,
+    ControllerId, Controllers, Env, Generalist, PhaseSelector, PrivilegedSelector, ResetOptions, Runtime,
+    RuntimeConfig, Specialist, StabilizerParams, run_episode,
 };
 
 /// What to collect.
@@ -114,38 +114,26 @@ pub fn collect_routing_with(
             specialists.len() + 1
         );
     }
+    let plan: Vec<LabelledEpisode> = (0..opts.episodes)
+        .map(|i| LabelledEpisode {
+            episode: i as u64,
+            seed: opts.seed + i as u64,
+            reset: episode_reset(opts, i),
+            split: split_of(i, opts.episodes, opts.val_fraction),
+        })
+        .collect();
     let mut rows = Vec::new();
-    for i in 0..opts.episodes {
-        let split = split_of(i, opts.episodes, opts.val_fraction);
-        let mut ctl =
-            Controllers { generalist: &mut *generalist, specialists: &mut *specialists, selector: &mut *selector };
-        let mut bad: Option<String> = None;
-        let summary =
-            run_episode(env, &mut rt, &mut ctl, opts.seed + i as u64, &episode_reset(opts, i), &mut |ctx| {
-                let t = ctx.output.t;
-                let fresh = ctx.encoding.t == t && ctx.encoding.z.len() == d_z;
-                if ctx.output.decision && !fresh && bad.is_none() {
-                    bad = Some(format!("episode {i} step {t}: the runtime made a decision without encoding o_t"));
-                }
-                let phase = ctx.info.privileged_phase;
-                rows.push(RoutingRow {
-                    episode: i as u64,
-                    t,
-                    z: if fresh { ctx.encoding.z.clone() } else { Vec::new() },
-                    label: phase.map(|p| spec.controller_of_phase(p).0).unwrap_or(0),
-                    privileged_phase: phase,
-                    split,
-                });
-                true
-            })
-            .map_err(|e| {
-                RouterError::Invalid(format!("routing episode {i} (seed {}): {e}", opts.seed + i as u64))
-            })?;
-        if let Some(b) = bad {
-            return Err(RouterError::Invalid(b));
-        }
-        on_episode(i, summary.steps, summary.stages.success);
-    }
+    label_rollouts(
+        env,
+        &mut rt,
+        generalist,
+        specialists,
+        selector,
+        &plan,
+        RowSource::Privileged,
+        &mut rows,
+        &mut |i, o| on_episode(i, o.steps, o.success),
+    )?;
     let n_val = (0..opts.episodes).filter(|&i| split_of(i, opts.episodes, opts.val_fraction) == Split::Val).count();
     let meta = RoutingMeta {
         format: ROUTING_FORMAT.to_string(),
@@ -159,8 +147,94 @@ pub fn collect_routing_with(
         train_episodes: opts.episodes - n_val,
         val_episodes: n_val,
         seed: opts.seed,
+        tasks: opts.tasks.clone(),
+        image_size: None,
+        relabel: Vec::new(),
+        rounds: Vec::new(),
     };
     Ok((meta, rows))
+}
+
+/// One rollout to label: its episode index in the routing dataset, reset seed and options, and split.
+#[derive(Clone, Debug, PartialEq)]
+pub struct LabelledEpisode {
+    /// Episode index in the dataset (unique across the privileged set and every relabel round).
+    pub episode: u64,
+    /// Reset seed.
+    pub seed: u64,
+    /// Reset options.
+    pub reset: ResetOptions,
+    /// The episode's split.
+    pub split: Split,
+}
+
+/// What one labelled rollout did: for progress, and for the routing statistics of the selector that ran it.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct RolloutOutcome {
+    /// Executed steps.
+    pub steps: u64,
+    /// Full-task success.
+    pub success: bool,
+    /// c_t per executed step.
+    pub controllers: Vec<ControllerId>,
+    /// ȳ_t = g(y_t) per executed step.
+    pub labels: Vec<ControllerId>,
+}
+
+/// The labelling of every routing dataset: run `episodes` through `rt` with whatever selector and η it was
+/// built with (privileged routing for `collect routing`, the deployed RouteRLT for a relabel round) and append
+/// one row per executed step, labelled ȳ_t = g(y_t) with the privileged phase of the state the rollout reached,
+/// with z_t where the runtime encoded o_t. `on_episode` sees (position in `episodes`, outcome).
+#[allow(clippy::too_many_arguments)]
+pub fn label_rollouts(
+    env: &mut dyn Env,
+    rt: &mut Runtime,
+    generalist: &mut dyn Generalist,
+    specialists: &mut [&mut dyn Specialist],
+    selector: &mut dyn PhaseSelector,
+    episodes: &[LabelledEpisode],
+    source: RowSource,
+    rows: &mut Vec<RoutingRow>,
+    on_episode: &mut dyn FnMut(usize, &RolloutOutcome),
+) -> Result<(), RouterError> {
+    let spec = env.spec().clone();
+    let d_z = generalist.spec().latent_dim;
+    for (i, ep) in episodes.iter().enumerate() {
+        let mut ctl =
+            Controllers { generalist: &mut *generalist, specialists: &mut *specialists, selector: &mut *selector };
+        let mut bad: Option<String> = None;
+        let mut outcome = RolloutOutcome::default();
+        let e = ep.episode;
+        let summary = run_episode(env, rt, &mut ctl, ep.seed, &ep.reset, &mut |ctx| {
+            let t = ctx.output.t;
+            let fresh = ctx.encoding.t == t && ctx.encoding.z.len() == d_z;
+            if ctx.output.decision && !fresh && bad.is_none() {
+                bad = Some(format!("episode {e} step {t}: the runtime made a decision without encoding o_t"));
+            }
+            let phase = ctx.info.privileged_phase;
+            let label = phase.map_or(ControllerId::GENERALIST, |p| spec.controller_of_phase(p));
+            outcome.controllers.push(ctx.output.controller);
+            outcome.labels.push(label);
+            rows.push(RoutingRow {
+                episode: e,
+                t,
+                z: if fresh { ctx.encoding.z.clone() } else { Vec::new() },
+                label: label.0,
+                privileged_phase: phase,
+                split: ep.split,
+                source,
+            });
+            true
+        })
+        .map_err(|err| RouterError::Invalid(format!("routing episode {e} (seed {}): {err}", ep.seed)))?;
+        if let Some(b) = bad {
+            return Err(RouterError::Invalid(b));
+        }
+        outcome.steps = summary.steps;
+        outcome.success = summary.stages.success;
+        on_episode(i, &outcome);
+    }
+    Ok(())
 }
 
 #[cfg(test)]

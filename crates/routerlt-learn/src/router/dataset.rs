@@ -1,5 +1,10 @@
-//! From routing-dataset rows (one per control step: episode, t, z_t, ȳ_t, y_t, split) to the decision windows
-//! the selector is fitted on and the per-episode layout the stabilizer grid search replays.
+//! From routing-dataset rows (one per control step: episode, t, z_t, ȳ_t, y_t, split, source) to the decision
+//! windows the selector is fitted on and the per-episode layout the stabilizer grid search replays.
+//!
+//! Format `routerlt-routing-jsonl/2` adds, beside `/1`'s fields, each row's `source` (`"privileged"`: collected
+//! under privileged routing; `"relabel-R"`: a rollout of the deployed RouteRLT in relabel round R, labelled with
+//! the privileged phase of the state it reached) and, in `meta.json`, the collection's task variants and camera
+//! size, the relabel rounds' rollouts and each round's fit. A `/1` dataset reads as privileged rows only.
 //!
 //! Only decision steps (t mod Δ_r = 0) become windows — the selector is queried there and nowhere else, and z_t
 //! is freshly encoded there — while every step's label is kept for J_val and the routing metrics.
@@ -37,6 +42,54 @@ pub struct RoutingRow {
     pub privileged_phase: Option<u32>,
     /// The episode's split.
     pub split: Split,
+    /// Where the row came from (absent in format `/1`: privileged routing).
+    #[serde(default)]
+    pub source: RowSource,
+}
+
+/// Where a routing row came from: the analysis can weight or drop either kind.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
+#[serde(into = "String", try_from = "String")]
+pub enum RowSource {
+    /// A rollout under privileged routing (`collect routing`), written `"privileged"`.
+    #[default]
+    Privileged,
+    /// A rollout of the deployed RouteRLT (learned router + stabilizer + specialists) in relabel round R ≥ 1,
+    /// written `"relabel-R"`; its labels are the privileged phase of the states that rollout reached.
+    Relabel(u32),
+}
+
+impl RowSource {
+    /// 0 for privileged rows, R for relabel round R.
+    pub fn round(self) -> u32 {
+        match self {
+            Self::Privileged => 0,
+            Self::Relabel(r) => r,
+        }
+    }
+}
+
+impl From<RowSource> for String {
+    fn from(s: RowSource) -> String {
+        match s {
+            RowSource::Privileged => "privileged".into(),
+            RowSource::Relabel(r) => format!("relabel-{r}"),
+        }
+    }
+}
+
+impl TryFrom<String> for RowSource {
+    type Error = String;
+
+    fn try_from(s: String) -> Result<Self, String> {
+        if s == "privileged" {
+            return Ok(Self::Privileged);
+        }
+        match s.strip_prefix("relabel-").map(str::parse::<u32>) {
+            Some(Ok(r)) if r >= 1 => Ok(Self::Relabel(r)),
+            _ => Err(format!("source {s:?}: expected \"privileged\" or \"relabel-R\" with a round R ≥ 1")),
+        }
+    }
 }
 
 /// A validation episode's place in [`RoutingSplits::val`].
@@ -196,12 +249,29 @@ pub struct RoutingMeta {
     pub train_episodes: usize,
     /// Episodes per split.
     pub val_episodes: usize,
-    /// Seed of the collection.
+    /// Seed of the collection: privileged episode i was reset with seed `seed + i`.
     pub seed: u64,
+    /// Task variants the privileged episodes took in turn (empty: the env's choice; absent in format `/1`).
+    #[serde(default)]
+    pub tasks: Vec<String>,
+    /// Camera size of the rollouts (absent in format `/1`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub image_size: Option<u32>,
+    /// The relabel rounds' rollouts, round 1 first (empty: privileged rows only).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub relabel: Vec<super::relabel::RelabelRollouts>,
+    /// The fit of each round on the rows up to it: round 0 on the privileged rows, round R on the union with
+    /// relabel rounds 1…R (empty: never refitted by `train router --relabel-rounds`).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub rounds: Vec<super::relabel::RoundMetrics>,
 }
 
 /// Format tag of the routing dataset written by [`write_routing_dataset`].
-pub const ROUTING_FORMAT: &str = "routerlt-routing-jsonl/1";
+pub const ROUTING_FORMAT: &str = "routerlt-routing-jsonl/2";
+
+/// Format tags [`read_routing_dataset`] reads: `/1` has no row sources and no relabel rounds (every row is
+/// privileged).
+pub const ROUTING_FORMATS_READ: [&str; 2] = ["routerlt-routing-jsonl/1", ROUTING_FORMAT];
 
 /// Write a routing dataset directory atomically: `meta.json` and `steps.jsonl` (one [`RoutingRow`] per line).
 pub fn write_routing_dataset(dir: &Path, meta: &RoutingMeta, rows: &[RoutingRow]) -> Result<(), RouterError> {
@@ -233,8 +303,8 @@ pub fn read_routing_dataset(dir: &Path) -> Result<(RoutingMeta, Vec<RoutingRow>)
         std::fs::read(&meta_path).map_err(|e| RouterError::Invalid(format!("{}: {e}", meta_path.display())))?;
     let meta: RoutingMeta = serde_json::from_slice(&bytes)
         .map_err(|e| RouterError::Invalid(format!("{}: {e}", meta_path.display())))?;
-    if meta.format != ROUTING_FORMAT {
-        router_bail!("{}: format {:?} is not {ROUTING_FORMAT:?}", meta_path.display(), meta.format);
+    if !ROUTING_FORMATS_READ.contains(&meta.format.as_str()) {
+        router_bail!("{}: format {:?} is not one of {ROUTING_FORMATS_READ:?}", meta_path.display(), meta.format);
     }
     let steps = dir.join("steps.jsonl");
     let f = std::fs::File::open(&steps).map_err(|e| RouterError::Invalid(format!("{}: {e}", steps.display())))?;
@@ -256,7 +326,15 @@ mod tests {
     use super::*;
 
     fn row(ep: u64, t: u64, split: Split) -> RoutingRow {
-        RoutingRow { episode: ep, t, z: vec![t as f32], label: u8::from(t >= 4), privileged_phase: None, split }
+        RoutingRow {
+            episode: ep,
+            t,
+            z: vec![t as f32],
+            label: u8::from(t >= 4),
+            privileged_phase: None,
+            split,
+            source: RowSource::Privileged,
+        }
     }
 
     #[test]
@@ -295,6 +373,10 @@ mod tests {
             train_episodes: 1,
             val_episodes: 0,
             seed: 0,
+            tasks: Vec::new(),
+            image_size: None,
+            relabel: Vec::new(),
+            rounds: Vec::new(),
         };
         let rows: Vec<_> = (0..3).map(|t| row(0, t, Split::Train)).collect();
         let dir = d.path().join("routing");
@@ -304,6 +386,39 @@ mod tests {
         std::fs::write(dir.join("steps.jsonl"), "{\"episode\": 0}\n").unwrap();
         let err = read_routing_dataset(&dir).unwrap_err().to_string();
         assert!(err.contains("steps.jsonl line 1"), "{err}");
+    }
+
+    #[test]
+    fn a_format_1_dataset_reads_as_privileged_rows_and_a_bad_source_is_named() {
+        let d = tempfile::tempdir().unwrap();
+        let dir = d.path().join("routing");
+        std::fs::create_dir_all(&dir).unwrap();
+        let meta = r#"{"format": "routerlt-routing-jsonl/1", "env": "pick-place", "phase_names": ["a", "b"],
+            "critical_phases": ["b"], "control_hz": 20.0, "delta_r": 1, "d_z": 1, "controllers": 2,
+            "train_episodes": 1, "val_episodes": 1, "seed": 7}"#;
+        std::fs::write(dir.join("meta.json"), meta).unwrap();
+        let line = r#"{"episode": 0, "t": 0, "z": [0.5], "label": 0, "privileged_phase": 0, "split": "train"}"#;
+        std::fs::write(dir.join("steps.jsonl"), format!("{line}\n")).unwrap();
+        let (m, rows) = read_routing_dataset(&dir).unwrap();
+        assert!(m.relabel.is_empty() && m.rounds.is_empty() && m.tasks.is_empty());
+        assert_eq!(rows[0].source, RowSource::Privileged);
+        let bad = line.replace(r#""split": "train""#, r#""split": "train", "source": "relabel-0""#);
+        std::fs::write(dir.join("steps.jsonl"), format!("{bad}\n")).unwrap();
+        let err = read_routing_dataset(&dir).unwrap_err().to_string();
+        assert!(err.contains("steps.jsonl line 1") && err.contains("relabel-0") && err.contains("R ≥ 1"), "{err}");
+        std::fs::write(dir.join("meta.json"), meta.replace("jsonl/1", "jsonl/9")).unwrap();
+        let err = read_routing_dataset(&dir).unwrap_err().to_string();
+        assert!(err.contains("meta.json") && err.contains("jsonl/9"), "{err}");
+    }
+
+    #[test]
+    fn row_sources_round_trip_as_strings() {
+        for s in [RowSource::Privileged, RowSource::Relabel(1), RowSource::Relabel(12)] {
+            let j = serde_json::to_string(&s).unwrap();
+            assert_eq!(serde_json::from_str::<RowSource>(&j).unwrap(), s, "{j}");
+        }
+        assert_eq!(serde_json::to_string(&RowSource::Relabel(2)).unwrap(), "\"relabel-2\"");
+        assert!(serde_json::from_str::<RowSource>("\"relabel-x\"").is_err());
     }
 
     #[test]

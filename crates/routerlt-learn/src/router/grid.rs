@@ -180,6 +180,27 @@ fn check_episodes(episodes: &[ValEpisode], controllers: usize) -> Result<(), Rou
     Ok(())
 }
 
+/// The routing statistics of one episode with every specialist of a bank of `controllers` = |𝒞| pooled into
+/// one record (switches counted once): `controllers_t` are the executed c_t, `labels` ȳ_t, `tol` the tolerance k.
+pub fn pooled_routing_episode(
+    controllers_t: &[ControllerId],
+    labels: &[ControllerId],
+    controllers: usize,
+    tol: usize,
+) -> RoutingEpisode {
+    let mut merged = RoutingEpisode::default();
+    for k in 1..controllers {
+        let r = routing_episode(controllers_t, labels, ControllerId(k as u8), tol);
+        merged.target_intervals += r.target_intervals;
+        merged.covered += r.covered;
+        merged.entry_delays.extend(r.entry_delays);
+        merged.entries += r.entries;
+        merged.false_entries += r.false_entries;
+        merged.switches = r.switches;
+    }
+    merged
+}
+
 /// Score one η on every episode.
 pub fn score_eta(
     episodes: &[ValEpisode],
@@ -193,18 +214,7 @@ pub fn score_eta(
         let ctl = replay_episode(ep, eta, controllers)?;
         correct += ctl.iter().zip(&ep.labels).filter(|(a, b)| a == b).count();
         steps += ctl.len();
-        // All specialists of the bank pooled into one per-episode record; switches counted once.
-        let mut merged = RoutingEpisode::default();
-        for k in 1..controllers {
-            let r = routing_episode(&ctl, &ep.labels, ControllerId(k as u8), constraints.tolerance);
-            merged.target_intervals += r.target_intervals;
-            merged.covered += r.covered;
-            merged.entry_delays.extend(r.entry_delays);
-            merged.entries += r.entries;
-            merged.false_entries += r.false_entries;
-            merged.switches = r.switches;
-        }
-        per_ep.push(merged);
+        per_ep.push(pooled_routing_episode(&ctl, &ep.labels, controllers, constraints.tolerance));
     }
     let s = summarize_routing(&per_ep);
     let entry_recall = s.entry_recall.unwrap_or(1.0);

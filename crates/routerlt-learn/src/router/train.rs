@@ -56,6 +56,10 @@ pub struct TrainedRouter {
     pub val_predictions: Vec<ValPrediction>,
     /// Episodes per split (train, val).
     pub episodes: (usize, usize),
+    /// The validation episodes the grid search replayed, with their dataset episode index, in split order.
+    pub val_replay: Vec<(u64, ValEpisode)>,
+    /// With `train router --relabel-rounds N`: the fit of every round, 0 (privileged rows) to N (this one).
+    pub rounds: Vec<super::RoundMetrics>,
 }
 
 /// Fit f_φ and choose η* from routing rows of a bank of `controllers` = |𝒞| controllers with latents of d_z.
@@ -74,6 +78,7 @@ pub fn train_router(
     let post = predict_split(&mut selector, &splits.val);
     let c = controllers;
     let mut episodes = Vec::with_capacity(splits.val_episodes.len());
+    let mut ids = Vec::with_capacity(splits.val_episodes.len());
     let mut val_predictions = Vec::with_capacity(splits.val.len());
     for lay in &splits.val_episodes {
         let n = lay.decision_steps.len();
@@ -87,6 +92,7 @@ pub fn train_router(
                 posterior: post[i * c..(i + 1) * c].to_vec(),
             });
         }
+        ids.push(lay.episode);
         episodes.push(ValEpisode {
             labels: lay.labels.clone(),
             decision_steps: lay.decision_steps.clone(),
@@ -105,15 +111,26 @@ pub fn train_router(
         eta: grid.chosen.eta,
         critical_phases: opts.critical_phases.clone(),
     };
-    Ok(TrainedRouter { config, selector, fit, grid, val_predictions, episodes: splits.episodes })
+    let val_replay = ids.into_iter().zip(episodes).collect();
+    Ok(TrainedRouter {
+        config,
+        selector,
+        fit,
+        grid,
+        val_predictions,
+        episodes: splits.episodes,
+        val_replay,
+        rounds: Vec::new(),
+    })
 }
 
 impl TrainedRouter {
     /// `router/metrics.json`: validation AUPRC per epoch and at φ*, the grid's `top` best rows, η* with its
-    /// entry recall, false entries and switches.
+    /// entry recall, false entries and switches; after relabel rounds also `relabel_rounds` and `rounds` (one
+    /// [`super::RoundMetrics`] per fit, round 0 first), the top-level fields being the last round's.
     pub fn metrics_json(&self, top: usize) -> serde_json::Value {
         let g = &self.grid;
-        json!({
+        let mut m = json!({
             "val_auprc": self.fit.best_val_auprc,
             "best_epoch": self.fit.best_epoch,
             "stopped_early": self.fit.stopped_early,
@@ -136,7 +153,12 @@ impl TrainedRouter {
                 "constraints": g.constraints,
                 "top": &g.rows[..g.rows.len().min(top)],
             },
-        })
+        });
+        if !self.rounds.is_empty() {
+            m["relabel_rounds"] = json!(self.rounds.len() - 1);
+            m["rounds"] = json!(self.rounds);
+        }
+        m
     }
 
     /// `router/val_predictions.jsonl`: `{"label": 0|1, "score": p}` per validation decision (multi:

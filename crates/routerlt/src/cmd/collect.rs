@@ -234,7 +234,7 @@ fn routing(args: RoutingArgs) -> anyhow::Result<()> {
         bar.set_position(i as u64 + 1);
         bar.set_message(format!("{steps} steps, {successes} successes"));
     };
-    let (meta, rows) = collect_routing_with(
+    let (mut meta, rows) = collect_routing_with(
         env.as_mut(),
         &runtime,
         &mut generalist,
@@ -244,6 +244,7 @@ fn routing(args: RoutingArgs) -> anyhow::Result<()> {
         &mut on_episode,
     )
     .map_err(|e| anyhow::anyhow!(e))?;
+    meta.image_size = Some(args.image_size);
     bar.finish_and_clear();
     let out = args.run.join("routing");
     write_routing_dataset(&out, &meta, &rows).map_err(|e| anyhow::anyhow!(e))?;

@@ -165,6 +165,8 @@ fn deploy(args: &Args) -> anyhow::Result<()> {
     let mut prof = super::reproduce::Profile::named("default").expect("the default profile exists");
     prof.eval_episodes = args.episodes;
     prof.routing_episodes = args.routing_episodes;
+    // The demo deploys the shipped stack as the README describes it: no relabel rounds.
+    prof.relabel_rounds = 0;
     let env = routerlt_sim::make_env(task, &routerlt_sim::SimConfig::default())?;
     let proto = Protocol::for_task(task, env.spec().control_hz);
     drop(env);

@@ -22,7 +22,8 @@ pub struct Args {
     /// Run directory holding the trained stages.
     #[arg(long)]
     pub run: PathBuf,
-    /// Method (vla@K, oracle-self-route, oracle-rlt, routerlt, routerlt-image-only, full-trajectory-rl).
+    /// Method (vla@K, oracle-self-route, oracle-rlt, routerlt, routerlt-relabel, routerlt-image-only,
+    /// full-trajectory-rl).
     #[arg(long)]
     pub method: String,
     /// Embedded task.

@@ -79,6 +79,10 @@ pub struct Profile {
     pub routing_entry_every: usize,
     /// Router epochs.
     pub router_epochs: usize,
+    /// Relabel rounds of the `routerlt-relabel` router (`train router --relabel-rounds`; 0: no such row).
+    pub relabel_rounds: u32,
+    /// Deployed-RouteRLT rollouts per relabel round (0: as many as the routing episodes).
+    pub relabel_episodes: usize,
     /// Held-out evaluation episodes.
     pub eval_episodes: usize,
     /// Whether to run the image-only ablation (a second encoder, specialist and router).
@@ -129,6 +133,8 @@ impl Profile {
             routing_episodes: 60,
             routing_entry_every: 0,
             router_epochs: 100,
+            relabel_rounds: 1,
+            relabel_episodes: 0,
             eval_episodes: 60,
             image_only: true,
             full_trajectory: true,
@@ -157,6 +163,7 @@ impl Profile {
                 specialist_batch: 128,
                 routing_episodes: 16,
                 router_epochs: 40,
+                relabel_rounds: 0,
                 eval_episodes: 20,
                 image_only: false,
                 full_trajectory: false,
@@ -178,6 +185,9 @@ impl Profile {
                 // labels hold no π_1 decision and CI would never fit or evaluate a learned router.
                 routing_entry_every: 2,
                 router_epochs: 3,
+                // One round of two rollouts: CI exercises the relabel path and its evaluation in seconds.
+                relabel_rounds: 1,
+                relabel_episodes: 2,
                 eval_episodes: 2,
                 image_size: 32,
                 ..base
@@ -234,6 +244,7 @@ fn unavailable(seed_dir: &Path, m: Method) -> Option<String> {
     let dir = match m {
         Method::RouterLt => seed_dir.join("router"),
         Method::RouterLtImageOnly => seed_dir.join("image-only").join("router"),
+        Method::RouterLtRelabel => seed_dir.join("router-relabel"),
         _ => return None,
     };
     let text = std::fs::read_to_string(dir.join(UNAVAILABLE)).ok()?;
@@ -299,6 +310,7 @@ pub fn reproduce(args: &Args) -> anyhow::Result<Outcome> {
                 .into_iter()
                 .filter(|m| match m {
                     Method::RouterLtImageOnly => prof.image_only && !cable,
+                    Method::RouterLtRelabel => prof.relabel_rounds > 0,
                     Method::FullTrajectoryRl => prof.full_trajectory && !cable,
                     Method::Vla(5) | Method::OracleSelfRoute => !cable,
                     _ => true,
@@ -384,6 +396,7 @@ pub fn reproduce(args: &Args) -> anyhow::Result<Outcome> {
     }
     md.push_str(&specialists_markdown(&run, args.seeds));
     md.push_str(&stabilizer_markdown(&run, args.seeds));
+    md.push_str(&relabel_markdown(&run, args.seeds));
     let _ = writeln!(
         md,
         "\n## Stage timings\n\nWall time and the process's peak RSS when each stage ran (a cached stage shows what \
@@ -694,11 +707,32 @@ pub(crate) fn routing_and_router(
         recall_floor: 1.0,
         false_entry_ceiling: 0.1,
         tolerance: proto.tolerance,
+        relabel_rounds: 0,
+        relabel_episodes: None,
+        task: Vec::new(),
+        image_size: None,
     };
+    // The relabelled router (ours, beyond the paper) for the main representation only: the same fit, then
+    // `relabel_rounds` rounds of labels from its own deployed rollouts, into `router-relabel/`.
+    let relabel = (prof.relabel_rounds > 0 && tag.is_empty()).then(|| train_router::Args {
+        relabel_rounds: prof.relabel_rounds,
+        relabel_episodes: (prof.relabel_episodes > 0).then_some(prof.relabel_episodes),
+        task: training_items(task, prof),
+        image_size: Some(prof.image_size),
+        ..r.clone()
+    });
+    router_stage(st, &format!("{tag}router"), r)?;
+    if let Some(a) = relabel {
+        router_stage(st, &format!("{tag}router-relabel"), a)?;
+    }
+    Ok(())
+}
+
+/// One router stage; when the routing labels hold no decision of the critical phase (the generalist never
+/// reached it under privileged routing) there is nothing to fit, and the folder records why.
+fn router_stage(st: &mut StageRunner, name: &str, r: train_router::Args) -> anyhow::Result<()> {
     let key = stage_config(&r)?;
-    st.run(&format!("{tag}router"), &key, |dir| match train_router::run(r) {
-        // No critical-phase decision in the routing labels (the generalist never reached the phase under
-        // privileged routing): there is nothing to fit.
+    st.run(name, &key, |dir| match train_router::run(r) {
         Err(e)
             if matches!(
                 e.downcast_ref::<routerlt_learn::router::RouterError>(),
@@ -958,9 +992,11 @@ fn stabilizer_markdown(run: &Path, seeds: u64) -> String {
     );
     for seed in 0..seeds {
         let sd = run.join(format!("seed{seed}"));
-        for (tag, dir) in
-            [("routerlt", sd.join("router")), ("routerlt-image-only", sd.join("image-only").join("router"))]
-        {
+        for (tag, dir) in [
+            ("routerlt", sd.join("router")),
+            ("routerlt-relabel", sd.join("router-relabel")),
+            ("routerlt-image-only", sd.join("image-only").join("router")),
+        ] {
             let path = dir.join("metrics.json");
             let Ok(text) = std::fs::read_to_string(&path) else { continue };
             let Ok(m) = serde_json::from_str::<serde_json::Value>(&text) else {
@@ -1004,6 +1040,69 @@ fn stabilizer_markdown(run: &Path, seeds: u64) -> String {
         }
     }
     md
+}
+
+/// Per seed and relabel round of `routerlt-relabel`: how the deployed router of the previous round routed that
+/// round's rollouts (strict, against their privileged labels), then the refit's validation numbers on every
+/// validation episode and on the privileged ones alone (`router-relabel/metrics.json`, `…/routing/meta.json`).
+fn relabel_markdown(run: &Path, seeds: u64) -> String {
+    use routerlt_learn::router::{RelabelRollouts, RoundMetrics};
+    let mut md = String::from(
+        "\n## Relabel rounds (routerlt-relabel: labels from the deployed router's own rollouts)\n\nRound 0 is the fit on \
+         the privileged labels (the `routerlt` router); round R adds R's rollouts of the deployed RouteRLT on relabel \
+         seeds (7·10¹¹ on). Deployed: that round's rollouts, strict (k = 0). Validation: η* on every validation \
+         episode / on the privileged validation episodes alone.\n\n| seed | round | rollouts (successes) | deployed: \
+         false entries / episode | deployed: entry recall | val AUPRC | η | val: false entries / episode | val: entry \
+         recall | privileged val: false entries / episode | privileged val: entry recall |\n\
+         |---|---|---|---|---|---|---|---|---|---|---|\n",
+    );
+    let mut any = false;
+    for seed in 0..seeds {
+        let dir = run.join(format!("seed{seed}")).join("router-relabel");
+        let Ok(text) = std::fs::read_to_string(dir.join("metrics.json")) else { continue };
+        let rounds: Option<Vec<RoundMetrics>> = serde_json::from_str::<serde_json::Value>(&text)
+            .ok()
+            .and_then(|m| serde_json::from_value(m.get("rounds")?.clone()).ok());
+        let Some(rounds) = rounds else {
+            let _ =
+                writeln!(md, "| {seed} | unreadable {} | | | | | | | | | |", dir.join("metrics.json").display());
+            continue;
+        };
+        let rollouts: Vec<RelabelRollouts> = std::fs::read_to_string(dir.join("routing").join("meta.json"))
+            .ok()
+            .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
+            .and_then(|m| serde_json::from_value(m.get("relabel")?.clone()).ok())
+            .unwrap_or_default();
+        for r in rounds {
+            any = true;
+            let d = rollouts.iter().find(|x| x.round == r.round);
+            let (n, dfe, drec) = match d {
+                Some(d) => (
+                    format!("{} ({})", d.seeds.len(), d.successes),
+                    cell(d.deployed.strict.false_entries_per_episode, 2),
+                    cell(d.deployed.strict.entry_recall.unwrap_or(f64::NAN), 3),
+                ),
+                None => ("privileged set".into(), "–".into(), "–".into()),
+            };
+            let e = r.eta;
+            let _ = writeln!(
+                md,
+                "| {seed} | {} | {n} | {dfe} | {drec} | {:.4} | {:.2}, {:.2}, {}, {}, {} | {} | {} | {} | {} |",
+                r.round,
+                r.val_auprc,
+                e.tau_enter,
+                e.tau_exit,
+                e.d_enter,
+                e.d_exit,
+                e.d_occ,
+                cell(r.val.false_entries_per_episode, 2),
+                cell(r.val.entry_recall, 3),
+                cell(r.privileged_val.false_entries_per_episode, 2),
+                cell(r.privileged_val.entry_recall, 3)
+            );
+        }
+    }
+    if any { md } else { String::new() }
 }
 
 /// A table cell: `–` where the value is undefined (e.g. entry recall without any target interval).
@@ -1125,7 +1224,14 @@ mod tests {
             recall_floor: 1.0,
             false_entry_ceiling: 0.1,
             tolerance: 2,
+            relabel_rounds: 0,
+            relabel_episodes: None,
+            task: Vec::new(),
+            image_size: None,
         };
+        // Unused relabel options stay out of the key, so routers fitted before they existed stay cached.
+        let key = stage_config(&router).unwrap();
+        assert!(key.get("relabel_rounds").is_none() && key.get("image_size").is_none(), "{key}");
         vec![
             crate::pipeline::stages::config_hash(&stage_config(&demos).unwrap()).unwrap(),
             crate::pipeline::stages::config_hash(&stage_config(&spec).unwrap()).unwrap(),

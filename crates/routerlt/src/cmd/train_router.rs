@@ -7,19 +7,29 @@
 //! `RUN/router` is checked before any work ([`check_out`]): it may be absent, an empty folder, a router checkpoint
 //! or the note `reproduce` leaves when no router could be fitted (`unavailable.json`); anything else there, or a
 //! plain file, is refused (exit code 2) and left untouched.
+//!
+//! `--relabel-rounds N` (router labels from the deployed policy, `routerlt_learn::router::relabel`): after the
+//! first fit, N times, the deployed RouteRLT — this fit's f_φ and η*, the run's generalist (`RUN/vla` +
+//! `RUN/encoder`) and specialists (`RUN/specialist-<phase>`), the task's evaluation protocol (C_VLA, C) — runs on
+//! fresh relabel seeds (7·10¹¹ on), every step is labelled with the privileged phase of the state it reached,
+//! the rows join the routing set (`source: "relabel-R"`), f_φ is refitted on the union and η searched again. The
+//! result goes to `RUN/router-relabel` (the method `routerlt-relabel`), with the union routing set in
+//! `RUN/router-relabel/routing/` and every round's numbers in `metrics.json` (`rounds`); `RUN/router` is left as
+//! it is.
 
 use anyhow::Context;
 use indicatif::{ProgressBar, ProgressStyle};
 use routerlt_data::{Expected, OutDir, Shape};
 use routerlt_learn::router::{
-    FitConfig, GridConstraints, RouterTrainOptions, StabilizerGrid, WindowSpec, read_routing_dataset, train_router,
+    FitConfig, GridConstraints, RelabelOptions, Relabelled, RouterTrainOptions, RoutingMeta, RoutingRow,
+    StabilizerGrid, WindowSpec, read_routing_dataset, relabel, train_router, write_routing_dataset,
 };
 use serde::Serialize;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 /// Arguments of this command.
-#[derive(clap::Args, Debug, Serialize)]
+#[derive(clap::Args, Clone, Debug, Serialize)]
 pub struct Args {
     /// Run directory (reads RUN/routing, writes RUN/router).
     #[arg(long)]
@@ -71,6 +81,34 @@ pub struct Args {
     #[arg(long)]
     #[serde(skip)]
     pub force: bool,
+    /// Relabel rounds N (0: none): refit on labels from the deployed RouteRLT's own rollouts N times and write
+    /// `RUN/router-relabel` instead of `RUN/router` (at most 10).
+    #[arg(long, default_value_t = 0)]
+    #[serde(skip_serializing_if = "is_zero")]
+    pub relabel_rounds: u32,
+    /// Rollouts per relabel round (default: as many as the routing set's episodes).
+    #[arg(long, requires = "relabel_rounds")]
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub relabel_episodes: Option<usize>,
+    /// Task variants the relabel rollouts take in turn (e.g. `--task "tomato sauce,butter"`; default: the routing
+    /// set's, which `meta.json` records from format `/2` on).
+    #[arg(long, value_delimiter = ',', requires = "relabel_rounds")]
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub task: Vec<String>,
+    /// Camera size of the relabel rollouts (default: the routing set's, else 64).
+    #[arg(long, requires = "relabel_rounds")]
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub image_size: Option<u32>,
+}
+
+/// serde's `skip_serializing_if` for an unused count, so adding the option left existing stage keys as they were.
+fn is_zero(k: &u32) -> bool {
+    *k == 0
+}
+
+/// Where `train router` writes: `RUN/router`, or `RUN/router-relabel` with relabel rounds.
+pub fn out_dir(args: &Args) -> PathBuf {
+    args.run.join(if args.relabel_rounds > 0 { "router-relabel" } else { "router" })
 }
 
 /// What `reproduce` writes into `RUN/router` when the routing labels hold no critical-phase decision.
@@ -109,7 +147,28 @@ pub fn check_out(out: &Path, force: bool) -> anyhow::Result<OutDir> {
 /// exists there is refused by [`check_out`].
 pub fn run(args: Args) -> anyhow::Result<()> {
     let force = args.force;
-    let out = args.run.join("router");
+    let out = out_dir(&args);
+    if args.relabel_rounds > routerlt_learn::router::MAX_RELABEL_ROUNDS {
+        crate::usage_bail!(
+            "--relabel-rounds {}: must be at most {}",
+            args.relabel_rounds,
+            routerlt_learn::router::MAX_RELABEL_ROUNDS
+        );
+    }
+    if args.relabel_rounds == 0
+        && (args.relabel_episodes.is_some() || !args.task.is_empty() || args.image_size.is_some())
+    {
+        crate::usage_bail!(
+            "--relabel-episodes, --task and --image-size configure relabel rounds: pass --relabel-rounds N"
+        );
+    }
+    if let Some(n) = args.relabel_episodes
+        && !(2..=100_000).contains(&n)
+    {
+        crate::usage_bail!(
+            "--relabel-episodes {n}: must be in 2..=100000 (one training and one validation rollout)"
+        );
+    }
     check_out(&out, force)?;
     let dataset = args.dataset.clone().unwrap_or_else(|| args.run.join("routing"));
     if !dataset.join("meta.json").exists() {
@@ -181,17 +240,59 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     );
     bar.set_prefix("router");
     let start = Instant::now();
-    let trained = train_router(&rows, meta.d_z, meta.controllers, &opts, &mut |e| {
-        bar.set_position(e.epoch as u64);
-        bar.set_message(format!("loss {:.4} val AUPRC {:.4}", e.train_loss, e.val_auprc));
-    })
-    // Context, not a new message: `reproduce` tells "nothing to learn" apart by the error's type.
-    .with_context(|| dataset.display().to_string())?;
+    let (trained, union) = if args.relabel_rounds == 0 {
+        let trained = train_router(&rows, meta.d_z, meta.controllers, &opts, &mut |e| {
+            bar.set_position(e.epoch as u64);
+            bar.set_message(format!("loss {:.4} val AUPRC {:.4}", e.train_loss, e.val_auprc));
+        })
+        // Context, not a new message: `reproduce` tells "nothing to learn" apart by the error's type.
+        .with_context(|| dataset.display().to_string())?;
+        (trained, None)
+    } else {
+        let r = relabel_rounds(&args, &dataset, &meta, rows, &opts, &bar)?;
+        (r.router, Some((r.meta, r.rows)))
+    };
     let fit_seconds = start.elapsed().as_secs_f64();
     bar.finish_and_clear();
     // Again: something may have appeared at RUN/router while the router trained.
     check_out(&out, force)?;
     trained.save(&out).map_err(|e| anyhow::anyhow!(e))?;
+    if let Some((meta, rows)) = &union {
+        // After the router: a folder holding the union without a router would not be a router folder.
+        write_routing_dataset(&out.join("routing"), meta, rows).map_err(|e| anyhow::anyhow!(e))?;
+        for r in &meta.rounds {
+            let e = r.eta;
+            println!(
+                "round {}: val AUPRC {:.4} | eta ({}, {}, {}, {}, {}) | val false entries/ep {:.3} entry recall {:.3} | \
+                 privileged val: false entries/ep {:.3} entry recall {:.3}",
+                r.round,
+                r.val_auprc,
+                e.tau_enter,
+                e.tau_exit,
+                e.d_enter,
+                e.d_exit,
+                e.d_occ,
+                r.val.false_entries_per_episode,
+                r.val.entry_recall,
+                r.privileged_val.false_entries_per_episode,
+                r.privileged_val.entry_recall
+            );
+        }
+        for r in &meta.relabel {
+            let s = &r.deployed.strict;
+            println!(
+                "relabel round {}: {} rollouts (seeds {}…), {} successes; the deployed router: strict false entries \
+                 {} ({:.3}/ep), strict entry recall {}",
+                r.round,
+                r.seeds.len(),
+                r.seeds.first().copied().unwrap_or_default(),
+                r.successes,
+                s.false_entries,
+                s.false_entries_per_episode,
+                s.entry_recall.map_or("–".into(), |x| format!("{x:.3}"))
+            );
+        }
+    }
     let g = &trained.grid;
     println!(
         "router: val AUPRC {:.4} at epoch {} of {}{}",
@@ -227,6 +328,81 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// The relabel rounds of `train router --relabel-rounds N` on the run's deployed components.
+fn relabel_rounds(
+    args: &Args,
+    dataset: &Path,
+    meta: &RoutingMeta,
+    rows: Vec<RoutingRow>,
+    opts: &RouterTrainOptions,
+    bar: &ProgressBar,
+) -> anyhow::Result<Relabelled> {
+    use crate::pipeline::components::{Protocol, runtime_config, trained_bank};
+    if let (Some(a), Some(m)) = (args.image_size, meta.image_size)
+        && a != m
+    {
+        crate::usage_bail!(
+            "--image-size {a}: {} records image_size {m}; the relabel rollouts must see the routing set's camera",
+            dataset.join("meta.json").display()
+        );
+    }
+    let image_size = args.image_size.or(meta.image_size).unwrap_or(64);
+    let sim = routerlt_sim::SimConfig { image_size, ..Default::default() };
+    let mut env = match routerlt_sim::make_env(&meta.env, &sim) {
+        Ok(e) => e,
+        Err(e) => crate::usage_bail!("{}: env {:?}: {e}", dataset.join("meta.json").display(), meta.env),
+    };
+    let spec = env.spec().clone();
+    let (vla_dir, enc_dir) = (args.run.join("vla"), args.run.join("encoder"));
+    for d in [&vla_dir, &enc_dir] {
+        if !d.join("config.json").exists() {
+            crate::usage_bail!("{} is missing: relabel rounds deploy the run's generalist", d.display());
+        }
+    }
+    let mut generalist = routerlt_learn::vla::EmbeddedGeneralist::load(&vla_dir, &enc_dir)
+        .with_context(|| format!("loading the generalist from {} + {}", vla_dir.display(), enc_dir.display()))?;
+    // The deployment of `eval --method routerlt`: the task's protocol, the router's η, W, Δ and Δ_r.
+    let proto = Protocol::for_task(&meta.env, spec.control_hz);
+    let runtime = runtime_config(&proto, &spec, meta.d_z);
+    let mut owned = trained_bank(&args.run, &spec.critical_phases, proto.c_spec)?;
+    let mut specialists: Vec<&mut dyn routerlt_core::Specialist> =
+        owned.iter_mut().map(|b| b.as_mut() as &mut dyn routerlt_core::Specialist).collect();
+    let episodes = args.relabel_episodes.unwrap_or(meta.train_episodes + meta.val_episodes);
+    let ropts = RelabelOptions {
+        rounds: args.relabel_rounds,
+        episodes,
+        val_fraction: meta.val_fraction(),
+        reset: routerlt_core::ResetOptions::default(),
+        tasks: if args.task.is_empty() { meta.tasks.clone() } else { args.task.clone() },
+    };
+    eprintln!(
+        "relabel: {} round(s) of {episodes} deployed-RouteRLT rollouts (C_VLA = {}, C = {}, {image_size} px)",
+        ropts.rounds, proto.c_vla, proto.c_spec
+    );
+    let out = relabel(
+        env.as_mut(),
+        &runtime,
+        &mut generalist,
+        &mut specialists,
+        meta,
+        rows,
+        opts,
+        &ropts,
+        &mut |round, e| {
+            bar.set_position(e.epoch as u64);
+            bar.set_message(format!("round {round}: loss {:.4} val AUPRC {:.4}", e.train_loss, e.val_auprc));
+        },
+        &mut |round, i, o| {
+            bar.set_message(format!("relabel round {round}: rollout {}/{episodes} ({} steps)", i + 1, o.steps));
+        },
+    )
+    // Context, not a new message: `reproduce` tells "nothing to learn" apart by the error's type.
+    .with_context(|| dataset.display().to_string())?;
+    let mut out = out;
+    out.meta.image_size = Some(image_size);
+    Ok(out)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -249,6 +425,10 @@ mod tests {
             recall_floor: 1.0,
             false_entry_ceiling: 0.1,
             tolerance: 2,
+            relabel_rounds: 0,
+            relabel_episodes: None,
+            task: Vec::new(),
+            image_size: None,
         }
     }
 
@@ -269,6 +449,24 @@ mod tests {
         let env = serde_json::json!({"kind": "router", "format_version": 1, "config": cfg});
         std::fs::write(dir.join("config.json"), env.to_string()).unwrap();
         std::fs::write(dir.join("model.safetensors"), b"weights").unwrap();
+    }
+
+    #[test]
+    fn relabel_options_without_rounds_or_beyond_the_limit_are_refused_before_anything_is_written() {
+        let d = tempfile::tempdir().unwrap();
+        let run = d.path().join("run");
+        std::fs::create_dir_all(&run).unwrap();
+        let e = usage_error(super::run(Args { relabel_episodes: Some(4), ..args(&run) }));
+        assert!(e.contains("--relabel-rounds"), "{e}");
+        let e = usage_error(super::run(Args { relabel_rounds: 11, ..args(&run) }));
+        assert!(e.contains("--relabel-rounds 11") && e.contains("at most 10"), "{e}");
+        let e = usage_error(super::run(Args { relabel_rounds: 1, relabel_episodes: Some(1), ..args(&run) }));
+        assert!(e.contains("--relabel-episodes 1"), "{e}");
+        // With rounds the output is RUN/router-relabel, and RUN/router is never touched.
+        let e = usage_error(super::run(Args { relabel_rounds: 1, ..args(&run) }));
+        assert!(e.starts_with("no routing dataset at"), "{e}");
+        assert_eq!(out_dir(&Args { relabel_rounds: 1, ..args(&run) }), run.join("router-relabel"));
+        assert_eq!(std::fs::read_dir(&run).unwrap().count(), 0, "nothing was written");
     }
 
     #[test]

@@ -2,7 +2,8 @@
 //! one runtime: the selector (constant, privileged, height rule, learned) and the specialist bank.
 //!
 //! Run-directory layout: `vla/`, `encoder/`, `encoder-image-only/`, `specialist-<phase>/`,
-//! `specialist-full-trajectory/`, `routing/`, `router/`; the image-only ablation is the sibling run `image-only/`
+//! `specialist-full-trajectory/`, `routing/`, `router/`, `router-relabel/` (with its union routing set in
+//! `router-relabel/routing/`); the image-only ablation is the sibling run `image-only/`
 //! (its own `encoder` → `../encoder-image-only`, specialists, routing labels and router).
 
 use super::evaluate::Components;
@@ -96,6 +97,35 @@ pub fn load_specialist(dir: &Path) -> anyhow::Result<Box<dyn Specialist>> {
     Ok(Box::new(s))
 }
 
+/// The run's trained specialists of the critical `phases`, in specialist order, each checked to emit C = `c_spec`.
+pub fn trained_bank(run: &Path, phases: &[String], c_spec: usize) -> anyhow::Result<Vec<Box<dyn Specialist>>> {
+    phases
+        .iter()
+        .map(|p| {
+            let dir = specialist_dir(run, p);
+            load_specialist(&dir).and_then(|s| check_chunk(s, &dir, c_spec))
+        })
+        .collect()
+}
+
+/// The protocol's runtime configuration on `spec` for latents of `d_z`, with privileged routing's η (every
+/// learned-router method replaces η, W, Δ and Δ_r with its router's).
+pub fn runtime_config(proto: &Protocol, spec: &EnvSpec, d_z: usize) -> RuntimeConfig {
+    RuntimeConfig {
+        delta_r: proto.delta_r,
+        c_vla: proto.c_vla,
+        c_spec: proto.c_spec,
+        window: proto.window,
+        stride: proto.stride,
+        latent_dim: d_z,
+        eta: StabilizerParams { tau_enter: 0.5, tau_exit: 0.5, d_enter: 1, d_exit: 1, d_occ: 0 },
+        num_specialists: spec.critical_phases.len().max(1),
+        action_low: spec.action_low.clone(),
+        action_high: spec.action_high.clone(),
+        hold_action: None,
+    }
+}
+
 fn oracle_selector(task: &str, spec: &EnvSpec) -> Box<dyn PhaseSelector> {
     let m = spec.critical_phases.len() + 1;
     if task.starts_with("cable") {
@@ -134,32 +164,11 @@ pub fn build(
     }
     let phases = &spec.critical_phases;
     let m = phases.len().max(1);
-    let oracle_eta = StabilizerParams { tau_enter: 0.5, tau_exit: 0.5, d_enter: 1, d_exit: 1, d_occ: 0 };
-    let mut cfg = RuntimeConfig {
-        delta_r: proto.delta_r,
-        c_vla: proto.c_vla,
-        c_spec: proto.c_spec,
-        window: proto.window,
-        stride: proto.stride,
-        latent_dim: d_z,
-        eta: oracle_eta,
-        num_specialists: m,
-        action_low: spec.action_low.clone(),
-        action_high: spec.action_high.clone(),
-        hold_action: None,
-    };
+    let mut cfg = runtime_config(proto, spec, d_z);
     let reference_bank = || {
         (0..m).map(|_| Box::new(ReferenceSpecialist { chunk_len: proto.c_spec }) as Box<dyn Specialist>).collect()
     };
-    let trained_bank = || -> anyhow::Result<Vec<Box<dyn Specialist>>> {
-        phases
-            .iter()
-            .map(|p| {
-                let dir = specialist_dir(run, p);
-                load_specialist(&dir).and_then(|s| check_chunk(s, &dir, proto.c_spec))
-            })
-            .collect()
-    };
+    let trained_bank = || trained_bank(run, phases, proto.c_spec);
     let (specialists, selector): (Vec<Box<dyn Specialist>>, Box<dyn PhaseSelector>) = match method {
         Method::Vla(k) => {
             cfg.c_vla = k;
@@ -170,8 +179,8 @@ pub fn build(
         }
         Method::OracleSelfRoute => (reference_bank(), oracle_selector(task, spec)),
         Method::OracleRlt => (trained_bank()?, oracle_selector(task, spec)),
-        Method::RouterLt | Method::RouterLtImageOnly => {
-            let dir = run.join("router");
+        Method::RouterLt | Method::RouterLtImageOnly | Method::RouterLtRelabel => {
+            let dir = run.join(if method == Method::RouterLtRelabel { "router-relabel" } else { "router" });
             let (rcfg, selector) = routerlt_learn::router::load_router(&dir)
                 .map_err(|e| anyhow::anyhow!("{e}"))
                 .with_context(|| format!("loading the router from {}", dir.display()))?;

@@ -1,5 +1,6 @@
 //! Method names (DESIGN §5): `vla@K`, `oracle-self-route`, `oracle-rlt`, `routerlt`, `routerlt-image-only`,
-//! `full-trajectory-rl`. The same names are used by `--method`, reports and plots.
+//! `full-trajectory-rl`, and ours beyond the paper, `routerlt-relabel`. The same names are used by `--method`,
+//! reports and plots.
 
 use std::fmt;
 use std::str::FromStr;
@@ -15,6 +16,9 @@ pub enum Method {
     OracleRlt,
     /// The learned router on z_t (image + language).
     RouterLt,
+    /// The learned router refitted on labels from its own deployed rollouts (`train router --relabel-rounds N`,
+    /// `RUN/router-relabel`; beyond the paper).
+    RouterLtRelabel,
     /// The learned router with an image-only RL-token encoder (ablation).
     RouterLtImageOnly,
     /// One specialist over the whole trajectory, trained on the task reward, no router (ablation).
@@ -30,6 +34,7 @@ impl Method {
             Method::OracleSelfRoute,
             Method::OracleRlt,
             Method::RouterLt,
+            Method::RouterLtRelabel,
             Method::RouterLtImageOnly,
             Method::FullTrajectoryRl,
         ]
@@ -42,6 +47,7 @@ impl Method {
             Method::OracleSelfRoute => "Oracle self-route".into(),
             Method::OracleRlt => "Oracle-routed RLT".into(),
             Method::RouterLt => "RouteRLT (image + language)".into(),
+            Method::RouterLtRelabel => "RouteRLT, relabelled routing labels (ours)".into(),
             Method::RouterLtImageOnly => "RouteRLT (image only)".into(),
             Method::FullTrajectoryRl => "Full-trajectory RL specialist".into(),
         }
@@ -55,6 +61,7 @@ impl fmt::Display for Method {
             Method::OracleSelfRoute => f.write_str("oracle-self-route"),
             Method::OracleRlt => f.write_str("oracle-rlt"),
             Method::RouterLt => f.write_str("routerlt"),
+            Method::RouterLtRelabel => f.write_str("routerlt-relabel"),
             Method::RouterLtImageOnly => f.write_str("routerlt-image-only"),
             Method::FullTrajectoryRl => f.write_str("full-trajectory-rl"),
         }
@@ -75,11 +82,12 @@ impl FromStr for Method {
             "oracle-self-route" => Ok(Method::OracleSelfRoute),
             "oracle-rlt" => Ok(Method::OracleRlt),
             "routerlt" => Ok(Method::RouterLt),
+            "routerlt-relabel" => Ok(Method::RouterLtRelabel),
             "routerlt-image-only" => Ok(Method::RouterLtImageOnly),
             "full-trajectory-rl" => Ok(Method::FullTrajectoryRl),
             _ => Err(format!(
-                "unknown method {s:?}; known: vla@K, oracle-self-route, oracle-rlt, routerlt, routerlt-image-only, \
-                 full-trajectory-rl"
+                "unknown method {s:?}; known: vla@K, oracle-self-route, oracle-rlt, routerlt, routerlt-relabel, \
+                 routerlt-image-only, full-trajectory-rl"
             )),
         }
     }
