@@ -7,6 +7,9 @@
 //! privileged posterior at every decision: the data are the states the privileged-routed system actually
 //! visits, with its real handoffs.
 //!
+//! [`label_rollouts`] is the labelling loop itself, shared with the relabel rounds (`super::relabel`), which run
+//! it under the deployed RouteRLT instead of privileged routing.
+//!
 //! z_t is recorded at the steps where the runtime encoded the current observation (every decision, and refills);
 //! at other steps the row's `z` is empty, because the runtime's latest encoding there belongs to an earlier
 //! observation and recording it would mislabel it.

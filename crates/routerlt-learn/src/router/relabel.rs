@@ -215,7 +215,12 @@ pub fn relabel(
     let mut trained = train_router(&rows, meta.d_z, meta.controllers, train, &mut |e| on_epoch(0, e))?;
     let mut rounds = vec![RoundMetrics::of(0, &trained, &privileged, train)?];
     let mut out_meta = meta.clone();
-    let mut next_episode = privileged.last().map_or(0, |e| e + 1);
+    let last = privileged.last().copied().unwrap_or(0);
+    let Some(mut next_episode) =
+        last.checked_add(1).filter(|n| n.checked_add(u64::from(opts.rounds) * opts.episodes as u64).is_some())
+    else {
+        router_bail!("steps.jsonl: episode index {last} leaves no room to number the relabel episodes after it");
+    };
     for round in 1..=opts.rounds {
         let mut cfg = runtime.clone();
         cfg.eta = trained.config.eta;
