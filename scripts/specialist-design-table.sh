@@ -45,6 +45,14 @@ cell() { # NAME SEED FLAGS...
     $B train router --run "$d" --window 2 --stride-seconds 0.5 --delta-r 1 --epochs 100 --batch-size 256 --lr 1e-3 \
       --patience 15 --seed 87109 --recall-floor 1 --false-entry-ceiling 0.1 --tolerance 2 --force > "$d/router.log" 2>&1
     $B eval --run "$d" --method routerlt --workers 1 > "$d/routerlt.log" 2>&1
+    # One relabel round (routerlt-relabel, BENCHMARKS.md "Router labels from the deployed policy").
+    $B train router --run "$d" --window 2 --stride-seconds 0.5 --delta-r 1 --epochs 100 --batch-size 256 --lr 1e-3 \
+      --patience 15 --seed 87109 --recall-floor 1 --false-entry-ceiling 0.1 --tolerance 2 --force \
+      --relabel-rounds 1 --task "$ITEMS" --image-size 64 > "$d/router-relabel.log" 2>&1
+    $B eval --run "$d" --method routerlt-relabel --workers 1 > "$d/routerlt-relabel.log" 2>&1
+    for m in routerlt routerlt-relabel; do
+      $B analyze --traces "$d/traces/$m-seed0.jsonl" --out "$d/analysis-$m.json" > "$d/analyze-$m.txt" 2>&1
+    done
   fi
   echo "$name s$seed done"
 }
