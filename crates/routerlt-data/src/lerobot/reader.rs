@@ -81,9 +81,25 @@ pub struct LeRobotDataset {
 
 fn open_parquet(path: &Path) -> Result<Vec<RecordBatch>> {
     let f = File::open(path).map_err(|e| DataError::io(path, e))?;
-    let reader = ParquetRecordBatchReaderBuilder::try_new(f)
-        .and_then(|b| b.with_batch_size(8192).build())
-        .map_err(|e| DataError::parquet(path, e))?;
+    let file_len = f.metadata().map_err(|e| DataError::io(path, e))?.len();
+    let builder = ParquetRecordBatchReaderBuilder::try_new(f).map_err(|e| DataError::parquet(path, e))?;
+    // The parquet crate asserts (panics) on a column chunk with a negative offset or size when it reads it: check
+    // the footer's chunk ranges against the file first, so a damaged file is an error naming it.
+    for (g, rg) in builder.metadata().row_groups().iter().enumerate() {
+        for (c, col) in rg.columns().iter().enumerate() {
+            let start = col.dictionary_page_offset().unwrap_or_else(|| col.data_page_offset());
+            let len = col.compressed_size();
+            let fits =
+                start >= 0 && len >= 0 && (start as u64).checked_add(len as u64).is_some_and(|e| e <= file_len);
+            if !fits {
+                return Err(DataError::invalid(
+                    path,
+                    format!("row group {g} column {c}: chunk at {start} of {len} bytes lies outside the file"),
+                ));
+            }
+        }
+    }
+    let reader = builder.with_batch_size(8192).build().map_err(|e| DataError::parquet(path, e))?;
     reader.collect::<std::result::Result<Vec<_>, _>>().map_err(|e| DataError::parquet(path, e.into()))
 }
 

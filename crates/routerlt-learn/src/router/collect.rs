@@ -98,6 +98,9 @@ pub fn collect_routing_with(
             specialists.len()
         );
     }
+    if opts.seed.checked_add(opts.episodes as u64).is_none() {
+        router_bail!("seed {}: the last routing episode's seed would overflow u64", opts.seed);
+    }
     if opts.episodes < 2 {
         router_bail!("routing collection needs at least 2 episodes (one per split), got {}", opts.episodes);
     }

@@ -70,7 +70,8 @@ pub fn held_out_episodes(task: &str, n: usize, base_seed: u64, protocol: Option<
                 o.task = Some(PICK_PLACE_EVAL_ITEMS[i % PICK_PLACE_EVAL_ITEMS.len()].to_string());
             }
             o.protocol = protocol.map(String::from);
-            (base_seed + i as u64, o)
+            // Callers refuse a base whose last seed overflows (`eval --episode-seed`); never a panic here.
+            (base_seed.wrapping_add(i as u64), o)
         })
         .collect()
 }
