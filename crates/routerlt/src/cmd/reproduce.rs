@@ -889,14 +889,16 @@ fn write_figures(md: &mut String, per: &Report, run: &Path, tag: &str, protocol:
         "Stage survival (Wilson 95 % whiskers)".into(),
         figures::survival(per, &fig.join(format!("survival{tag}")), &format!("{} stage survival{tag}", per.task)),
     )];
-    if per.methods.iter().any(|m| m.method == "routerlt") {
+    // The lowest seed with results (a `--only-seed 2` run has no seed 0).
+    let first = per.methods.iter().map(|m| m.seed).min().unwrap_or(0);
+    if let Some(seed) = per.methods.iter().filter(|m| m.method == "routerlt").map(|m| m.seed).min() {
         items.push((
-            "Controller ownership of a representative RouteRLT episode (frames at each switch in the PNG)".into(),
+            format!("Controller ownership of a representative RouteRLT episode, seed {seed} (frames at each switch in the PNG)"),
             figures::timeline(
                 per,
-                &run.join("seed0"),
+                &run.join(format!("seed{seed}")),
                 Method::RouterLt,
-                0,
+                seed,
                 protocol,
                 &fig.join(format!("timeline{tag}")),
             ),
@@ -904,8 +906,8 @@ fn write_figures(md: &mut String, per: &Report, run: &Path, tag: &str, protocol:
     }
     if tag.is_empty() || tag == "-operator-aligned" {
         items.push((
-            "Learning curves (seed 0)".into(),
-            figures::learning_curves(&run.join("seed0"), &fig.join("curves")),
+            format!("Learning curves (seed {first})"),
+            figures::learning_curves(&run.join(format!("seed{first}")), &fig.join("curves")),
         ));
     }
     for (caption, res) in items {
