@@ -253,7 +253,7 @@ pub fn evaluate_method_on(args: &Args, remote: &RemoteArgs) -> anyhow::Result<Ev
                 Ok(m) => m,
                 Err(m) => usage_bail!("{}: `source`: {m}", path.display()),
             };
-            match episodes_of_replay(e, path, args.episodes) {
+            match e.replay_episodes(path, args.episodes) {
                 Ok(eps) => Some((eps, source)),
                 Err(m) => usage_bail!("{m}"),
             }
@@ -350,15 +350,6 @@ pub fn evaluate_method_on(args: &Args, remote: &RemoteArgs) -> anyhow::Result<Ev
     Ok(Evaluated { entry, trace: trace_file })
 }
 
-/// The replayed isolated episodes, or the reason there are none (a usage error: the file or `--episodes`).
-fn episodes_of_replay(
-    e: &EntryStates,
-    path: &Path,
-    n: usize,
-) -> Result<Vec<(u64, routerlt_core::ResetOptions)>, String> {
-    e.replay_episodes(path, n).map_err(|m| m.to_string())
-}
-
 fn lock_report(path: &Path) -> anyhow::Result<routerlt_data::FileLock> {
     routerlt_data::FileLock::acquire(path).with_context(|| format!("locking {}", path.display()))
 }
@@ -446,7 +437,7 @@ mod tests {
             method: "vla@10".into(),
             task: "pick-place".into(),
             episodes: 1,
-            episode_seed: 1_000_000_000_000,
+            episode_seed: HELD_OUT_SEED_BASE,
             seed: 0,
             protocol: None,
             entry_state: None,

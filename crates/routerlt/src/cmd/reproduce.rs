@@ -1241,24 +1241,11 @@ mod tests {
         let router = train_router::Args {
             // The stage runner hands each stage a fresh folder of its own.
             force: true,
-            run: root.to_path_buf(),
             dataset: Some(root.join("routing")),
-            window: 2,
-            stride_seconds: 0.5,
             delta_r: Some(1),
             epochs: 3,
-            batch_size: 256,
-            lr: 1e-3,
-            patience: 15,
             seed: 1,
-            grid: None,
-            recall_floor: 1.0,
-            false_entry_ceiling: 0.1,
-            tolerance: 2,
-            relabel_rounds: 0,
-            relabel_episodes: None,
-            task: Vec::new(),
-            image_size: None,
+            ..train_router::tests::args(root)
         };
         // Unused relabel options stay out of the key, so routers fitted before they existed stay cached.
         let key = stage_config(&router).unwrap();

@@ -404,11 +404,12 @@ fn relabel_rounds(
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use crate::cmd::train_vla::tests::{snapshot, usage_error};
 
-    fn args(run: &Path) -> Args {
+    /// `train router --run RUN --epochs 1` with every other flag at its default.
+    pub(crate) fn args(run: &Path) -> Args {
         Args {
             force: false,
             run: run.to_path_buf(),

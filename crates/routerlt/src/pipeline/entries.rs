@@ -32,8 +32,7 @@ use super::evaluate::Components;
 use super::method::Method;
 use anyhow::Context;
 use routerlt_core::{
-    Controllers, Env, EnvError, EnvSpec, Observation, ResetOptions, RolloutError, Runtime, RuntimeConfig,
-    Specialist, StepInfo, run_episode,
+    Env, EnvError, EnvSpec, Observation, ResetOptions, RolloutError, Runtime, RuntimeConfig, StepInfo,
 };
 use routerlt_sim::pick_place::{MAX_STEPS, TIME_LIMIT};
 use serde::{Deserialize, Serialize};
@@ -264,15 +263,9 @@ pub fn record(
         image_size: None,
     };
     for (seed, opts) in episodes {
-        let mut specs: Vec<&mut dyn Specialist> = comps.specialists.iter_mut().map(|b| b.as_mut() as _).collect();
-        let mut ctl = Controllers {
-            generalist: comps.generalist.as_mut(),
-            specialists: &mut specs,
-            selector: comps.selector.as_mut(),
-        };
         let mut t = 0u32;
         let mut entry = None;
-        run_episode(env, &mut rt, &mut ctl, *seed, opts, &mut |ctx| {
+        comps.run_episode(env, &mut rt, *seed, opts, &mut |ctx| {
             // ctx.info is o_t's: t env steps ran before it.
             if ctx.info.privileged_phase == Some(k)
                 && let Some(o) = ctx.info.state.as_deref().and_then(item_frame_offset)
@@ -377,31 +370,27 @@ impl Env for ReplayEnv {
         if steps == 0 {
             handover = Some(self.inner.reset(seed, &opts)?);
         } else {
-            let mut specs: Vec<&mut dyn Specialist> =
-                self.source.specialists.iter_mut().map(|b| b.as_mut() as _).collect();
-            let mut ctl = Controllers {
-                generalist: self.source.generalist.as_mut(),
-                specialists: &mut specs,
-                selector: self.source.selector.as_mut(),
-            };
-            run_episode(self.inner.as_mut(), &mut self.rt, &mut ctl, seed, &opts, &mut |ctx| {
-                if ctx.info.privileged_phase == Some(phase) {
-                    early = Some(t);
-                    return false;
-                }
-                t += 1;
-                if t == steps {
-                    if !(ctx.step.terminated || ctx.step.truncated) {
-                        handover = Some((ctx.step.observation.clone(), ctx.step.info.clone()));
+            self.source
+                .run_episode(self.inner.as_mut(), &mut self.rt, seed, &opts, &mut |ctx| {
+                    if ctx.info.privileged_phase == Some(phase) {
+                        early = Some(t);
+                        return false;
                     }
-                    return false;
-                }
-                true
-            })
-            .map_err(|e| match e {
-                RolloutError::Env(e) => e,
-                RolloutError::Runtime(e) => EnvError::Backend(format!("replaying entry seed {seed}: runtime: {e}")),
-            })?;
+                    t += 1;
+                    if t == steps {
+                        if !(ctx.step.terminated || ctx.step.truncated) {
+                            handover = Some((ctx.step.observation.clone(), ctx.step.info.clone()));
+                        }
+                        return false;
+                    }
+                    true
+                })
+                .map_err(|e| match e {
+                    RolloutError::Env(e) => e,
+                    RolloutError::Runtime(e) => {
+                        EnvError::Backend(format!("replaying entry seed {seed}: runtime: {e}"))
+                    }
+                })?;
         }
         if let Some(at) = early {
             return Err(self.diverged(
@@ -594,21 +583,16 @@ mod tests {
         let (mut comps, cfg) = source();
         let mut env = PickupAt::new(u64::from(t));
         let mut rt = Runtime::new(cfg).unwrap();
-        let mut specs: Vec<&mut dyn Specialist> = comps.specialists.iter_mut().map(|b| b.as_mut() as _).collect();
-        let mut ctl = Controllers {
-            generalist: comps.generalist.as_mut(),
-            specialists: &mut specs,
-            selector: comps.selector.as_mut(),
-        };
         let opts = ResetOptions { task: Some("butter".into()), ..ResetOptions::default() };
         let mut last = None;
         let mut n = 0;
-        run_episode(&mut env, &mut rt, &mut ctl, seed, &opts, &mut |ctx| {
-            n += 1;
-            last = Some((ctx.step.observation.clone(), ctx.step.info.clone()));
-            n < t
-        })
-        .unwrap();
+        comps
+            .run_episode(&mut env, &mut rt, seed, &opts, &mut |ctx| {
+                n += 1;
+                last = Some((ctx.step.observation.clone(), ctx.step.info.clone()));
+                n < t
+            })
+            .unwrap();
         let (o, i) = last.unwrap();
         (env, o, i)
     }

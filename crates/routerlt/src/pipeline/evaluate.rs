@@ -4,8 +4,9 @@
 use indicatif::ProgressBar;
 use routerlt_core::metrics::{self, RoutingSummary};
 use routerlt_core::{
-    ControllerId, Controllers, Env, EnvSpec, EpisodeTrace, Generalist, PhaseSelector, ProvenanceReport,
-    ResetOptions, Runtime, RuntimeConfig, Specialist, StageFlags, TraceRecord, run_episode,
+    ControllerId, Controllers, Env, EnvSpec, EpisodeSummary, EpisodeTrace, Generalist, PhaseSelector,
+    ProvenanceReport, ResetOptions, RolloutError, Runtime, RuntimeConfig, Specialist, StageFlags, StepContext,
+    TraceRecord, run_episode,
 };
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
@@ -20,6 +21,26 @@ pub struct Components {
     pub specialists: Vec<Box<dyn Specialist>>,
     /// f_φ (learned, privileged or constant).
     pub selector: Box<dyn PhaseSelector>,
+}
+
+impl Components {
+    /// One episode of `env` through `rt` with these controllers (core's [`run_episode`] on a borrowed bank).
+    pub fn run_episode(
+        &mut self,
+        env: &mut dyn Env,
+        rt: &mut Runtime,
+        seed: u64,
+        opts: &ResetOptions,
+        on_step: &mut dyn FnMut(&StepContext<'_>) -> bool,
+    ) -> Result<EpisodeSummary, RolloutError> {
+        let mut specs: Vec<&mut dyn Specialist> = self.specialists.iter_mut().map(|b| b.as_mut() as _).collect();
+        let mut ctl = Controllers {
+            generalist: self.generalist.as_mut(),
+            specialists: &mut specs,
+            selector: self.selector.as_mut(),
+        };
+        run_episode(env, rt, &mut ctl, seed, opts, on_step)
+    }
 }
 
 /// One evaluated episode.
@@ -170,16 +191,10 @@ fn run_one(
     seed: u64,
     opts: &ResetOptions,
 ) -> anyhow::Result<(EpisodeRecord, EpisodeTrace)> {
-    let mut specs: Vec<&mut dyn Specialist> = comps.specialists.iter_mut().map(|b| b.as_mut() as _).collect();
-    let mut ctl = Controllers {
-        generalist: comps.generalist.as_mut(),
-        specialists: &mut specs,
-        selector: comps.selector.as_mut(),
-    };
     let mut rec = EpisodeRecord { seed, ..Default::default() };
     let mut furthest: Option<u32> = None;
     let mut ep_trace = EpisodeTrace::default();
-    let summary = run_episode(env, rt, &mut ctl, seed, opts, &mut |ctx| {
+    let summary = comps.run_episode(env, rt, seed, opts, &mut |ctx| {
         let phase = ctx.info.privileged_phase;
         rec.controllers.push(ctx.output.controller);
         rec.labels.push(phase.map_or(ControllerId::GENERALIST, |p| spec.controller_of_phase(p)));

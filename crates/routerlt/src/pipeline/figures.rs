@@ -7,7 +7,7 @@ use super::evaluate::stage_names;
 use super::method::Method;
 use super::plots::{self, SurvivalSeries, SwitchFrame};
 use super::report::Report;
-use routerlt_core::{ControllerId, Controllers, Runtime, Specialist, run_episode};
+use routerlt_core::{ControllerId, Runtime};
 use std::path::{Path, PathBuf};
 
 /// Stage survival over all seeds of each method (counts summed over seeds).
@@ -81,15 +81,9 @@ pub fn timeline(
     let (seed_ep, opts) = episodes[pick.min(episodes.len() - 1)].clone();
     let (mut comps, cfg) = build(method, run_seed_dir, &report.task, &spec, &proto)?;
     let mut rt = Runtime::new(cfg)?;
-    let mut specs: Vec<&mut dyn Specialist> = comps.specialists.iter_mut().map(|b| b.as_mut() as _).collect();
-    let mut ctl = Controllers {
-        generalist: comps.generalist.as_mut(),
-        specialists: &mut specs,
-        selector: comps.selector.as_mut(),
-    };
     let (mut controllers, mut labels, mut frames) = (Vec::new(), Vec::new(), Vec::new());
     let mut prev = ControllerId::GENERALIST;
-    run_episode(env.as_mut(), &mut rt, &mut ctl, seed_ep, &opts, &mut |ctx| {
+    comps.run_episode(env.as_mut(), &mut rt, seed_ep, &opts, &mut |ctx| {
         let c = ctx.output.controller;
         if c != prev
             && let Some(img) = ctx.observation.images.first()
