@@ -108,7 +108,7 @@ impl EncoderConfig {
         if self.lang_start + self.lang_len > self.prefix_len {
             return Err("`lang_start + lang_len` exceeds `prefix_len`".into());
         }
-        for (v, max, n) in [
+        limits::check_at_most(&[
             (self.d_z, limits::MAX_WIDTH, "d_z"),
             (self.d_prefix, limits::MAX_WIDTH, "d_prefix"),
             (self.prefix_len, limits::MAX_WIDTH, "prefix_len"),
@@ -116,11 +116,7 @@ impl EncoderConfig {
             (self.n_heads, limits::MAX_WIDTH, "n_heads"),
             (self.layers, limits::MAX_LAYERS, "layers"),
             (self.decoder_layers, limits::MAX_LAYERS, "decoder_layers"),
-        ] {
-            if v > max {
-                return Err(format!("`{n}` {v} exceeds the supported maximum {max}"));
-            }
-        }
+        ])?;
         limits::check_param_budget(RlTokenEncoder::skeleton(self, &Device::flex()).num_params())?;
         Ok(())
     }

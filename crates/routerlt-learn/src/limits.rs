@@ -25,3 +25,11 @@ pub fn check_param_budget(params: usize) -> Result<(), String> {
     }
     Ok(())
 }
+
+/// The first of `(value, maximum, field)` whose value exceeds its maximum, as the error naming the field.
+pub fn check_at_most(sizes: &[(usize, usize, &str)]) -> Result<(), String> {
+    match sizes.iter().find(|(v, max, _)| v > max) {
+        Some((v, max, n)) => Err(format!("`{n}` {v} exceeds the supported maximum {max}")),
+        None => Ok(()),
+    }
+}

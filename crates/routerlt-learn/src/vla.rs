@@ -253,7 +253,7 @@ impl VlaConfig {
         if let ActionHead::Flow { steps: 0 } = self.head {
             return Err("`head.steps` must be ≥ 1".into());
         }
-        for (v, max, n) in [
+        limits::check_at_most(&[
             (self.image_size, MAX_IMAGE_SIZE, "image_size"),
             (self.keypoints, limits::MAX_WIDTH, "keypoints"),
             (self.keypoint_hidden, limits::MAX_WIDTH, "keypoint_hidden"),
@@ -268,11 +268,7 @@ impl VlaConfig {
             (self.proprio_dim, limits::MAX_WIDTH, "proprio_dim"),
             (self.action_dim, limits::MAX_WIDTH, "action_dim"),
             (self.cameras.len(), 16, "cameras"),
-        ] {
-            if v > max {
-                return Err(format!("`{n}` {v} exceeds the supported maximum {max}"));
-            }
-        }
+        ])?;
         limits::check_param_budget(VlaModel::skeleton(self, &Device::flex()).num_params())?;
         let n = &self.normalization;
         if n.state_mean.len() != self.proprio_dim || n.state_std.len() != self.proprio_dim {
@@ -526,13 +522,13 @@ impl VlaModel {
         let lang = words + self.lang_pos_emb.val().unsqueeze::<3>();
         let st = self.state_embed.forward(state).unsqueeze_dim::<3>(1);
         let x = Tensor::cat(vec![img, kp, lang, st], 1);
-        let mut input = TransformerEncoderInput::new(x.clone());
+        let ([b, l, _], device) = (x.dims(), x.device());
+        let mut input = TransformerEncoderInput::new(x);
         if self.state_attention == StateAttention::Isolated {
-            let [b, l, _] = x.dims();
             // Row i, column j true = token i does not attend to token j: every token but the state token itself
             // is blind to the state token (the last); a masked score is −∞ in effect, its softmax weight exactly 0.
             let mask: Vec<bool> = (0..l * l).map(|k| k % l == l - 1 && k / l != l - 1).collect();
-            let mask = Tensor::<2, Bool>::from_data(TensorData::new(mask, [l, l]), &x.device());
+            let mask = Tensor::<2, Bool>::from_data(TensorData::new(mask, [l, l]), &device);
             input = input.mask_attn(mask.unsqueeze::<3>().expand([b, l, l]));
         }
         self.prefix_norm.forward(self.prefix_tf.forward(input))
