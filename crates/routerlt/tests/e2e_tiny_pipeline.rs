@@ -177,14 +177,21 @@ fn only_seed_trains_and_reports_that_seed_alone() {
         "{}",
         String::from_utf8_lossy(&bad.stderr)
     );
-    let out = tiny(&["--only-seed", "1"]);
+    // Without the ablations (the full tiny reproduction test covers them): their stages never run.
+    let out = tiny(&["--only-seed", "1", "--no-ablations"]);
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     assert!(run.join("seed1").join("vla").exists() && !run.join("seed0").exists());
+    let seed1 = run.join("seed1");
+    assert!(!seed1.join("image-only").exists() && !seed1.join("specialist-full-trajectory").exists());
     let report: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(run.join("report.json")).unwrap()).unwrap();
     let methods = report["methods"].as_array().unwrap();
     assert!(!methods.is_empty());
     assert!(methods.iter().all(|m| m["seed"] == 1), "only seed 1 was run: {methods:?}");
+    assert!(
+        methods.iter().all(|m| m["method"] != "routerlt-image-only" && m["method"] != "full-trajectory-rl"),
+        "{methods:?}"
+    );
     // Another task over this run is refused before anything is touched.
     let before = std::fs::read(run.join("report.json")).unwrap();
     let other = routerlt()

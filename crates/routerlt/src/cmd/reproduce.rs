@@ -227,7 +227,7 @@ pub struct Args {
     #[arg(long)]
     pub grad_shards: Option<usize>,
     /// Skip Table II's ablation rows (the image-only encoder, specialist and router; the full-trajectory
-    /// specialist): the main rows in about half the time. Their rows are then reported as not evaluated.
+    /// specialist): their stages are not run and their rows are not evaluated.
     #[arg(long)]
     pub no_ablations: bool,
 }
