@@ -83,6 +83,12 @@ pub struct Profile {
     pub relabel_rounds: u32,
     /// Deployed-RouteRLT rollouts per relabel round (0: as many as the routing episodes).
     pub relabel_episodes: usize,
+    /// Near-boundary tolerance k (steps) of the relabelled router's η constraints. The privileged router keeps
+    /// the paper's k (the protocol's, 2): its labels put the boundary where the oracle does, so an entry a step
+    /// early is label noise. The relabel labels come from the states the deployed policy actually reached, and
+    /// what relabelling is for is to remove the false entries that policy makes — which are counted strictly, so
+    /// its grid counts them strictly too (0).
+    pub relabel_tolerance: usize,
     /// Held-out evaluation episodes.
     pub eval_episodes: usize,
     /// Whether to run the image-only ablation (a second encoder, specialist and router).
@@ -135,6 +141,7 @@ impl Profile {
             router_epochs: 100,
             relabel_rounds: 1,
             relabel_episodes: 0,
+            relabel_tolerance: 0,
             eval_episodes: 60,
             image_only: true,
             full_trajectory: true,
@@ -336,7 +343,8 @@ pub fn reproduce(args: &Args) -> anyhow::Result<Outcome> {
                     Method::RouterLtImageOnly => prof.image_only && !cable,
                     Method::RouterLtRelabel => prof.relabel_rounds > 0,
                     Method::FullTrajectoryRl => prof.full_trajectory && !cable,
-                    Method::Vla(5) | Method::OracleSelfRoute => !cable,
+                    // Cable compares one cadence: VLA@10 is the routed methods' generalist (C_VLA = 10).
+                    Method::Vla(5) => !cable,
                     _ => true,
                 })
                 .collect();
@@ -747,6 +755,7 @@ pub(crate) fn routing_and_router(
         relabel_episodes: (prof.relabel_episodes > 0).then_some(prof.relabel_episodes),
         task: training_items(task, prof),
         image_size: Some(prof.image_size),
+        tolerance: prof.relabel_tolerance,
         ..r.clone()
     });
     router_stage(st, &format!("{tag}router"), r)?;

@@ -34,14 +34,24 @@ pub struct Protocol {
 }
 
 impl Protocol {
-    /// Pick-place: C_VLA = 10, C = 5, Δ_r = 1, W = 2, Δ = 0.5 s; cable-insertion: C_VLA = 35, C = 10, Δ_r = 5.
+    /// Pick-place (paper §V-A, simulation at 20 Hz): C_VLA = 10, C = 5, Δ_r = 1, W = 2, Δ = 0.5 s.
+    ///
+    /// Cable insertion: the paper's real-robot values (C_VLA = 35, C = 10, Δ_r = 5) are counted in steps of the
+    /// Trossen arm's control rate, and C_VLA = 35 was chosen to keep "the default simulation replanning period in
+    /// wall-clock time" — 10 steps at 20 Hz = 0.5 s — so that rate is 35 / 0.5 s = 70 Hz. The embedded cable scene
+    /// runs at 20 Hz, so every period is translated to the same wall-clock time and rounded to the nearest step:
+    /// C_VLA = 0.5 s · 20 Hz = 10, C = 10 / 70 Hz = 0.143 s → 2.86 → 3, Δ_r = 5 / 70 Hz = 0.071 s → 1.43 → 1.
+    /// Every method, the VLA baseline included, then replans the generalist every 10 steps: the routed methods
+    /// no longer run the generalist open-loop for 1.75 s while the baseline replans every 0.5 s.
     pub fn for_task(task: &str, control_hz: f32) -> Self {
         let stride = (0.5 * control_hz).round().max(1.0) as usize;
         if task.starts_with("cable") {
-            let delta_r = 5;
+            // Periods in seconds of the paper's 70 Hz hardware loop (see above), translated to this scene's rate.
+            let steps = |seconds: f32| (seconds * control_hz).round().max(1.0) as usize;
+            let delta_r = steps(5.0 / 70.0);
             Self {
-                c_vla: 35,
-                c_spec: 10,
+                c_vla: steps(35.0 / 70.0),
+                c_spec: steps(10.0 / 70.0),
                 delta_r,
                 window: 2,
                 stride: stride.div_ceil(delta_r) * delta_r,
@@ -270,6 +280,18 @@ mod tests {
             let e = fits(bad).unwrap_err();
             assert!(e.downcast_ref::<crate::cmd::UsageError>().is_some() && e.to_string().contains("config.json"));
         }
+    }
+
+    #[test]
+    fn cable_periods_are_the_papers_wall_clock_periods_at_the_scenes_rate() {
+        // 70 Hz hardware: 35, 10 and 5 steps are 0.5 s, 0.143 s and 0.071 s.
+        let p = Protocol::for_task("cable-insertion", 20.0);
+        assert_eq!((p.c_vla, p.c_spec, p.delta_r, p.stride), (10, 3, 1, 10));
+        // At the hardware rate itself the paper's integers come back.
+        let hw = Protocol::for_task("cable-insertion", 70.0);
+        assert_eq!((hw.c_vla, hw.c_spec, hw.delta_r), (35, 10, 5));
+        // The VLA baseline's cadence (vla@10) is the routed methods' cadence on the embedded scene.
+        assert_eq!(p.c_vla, Protocol::for_task("pick-place", 20.0).c_vla);
     }
 
     #[test]
