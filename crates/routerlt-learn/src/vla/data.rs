@@ -4,6 +4,9 @@
 //! Frames are stored already resized to the model resolution (`image_size²` per camera, u8 HWC): a 100-episode
 //! pick-place set is then tens of MB instead of the GB the full-resolution frames would take.
 
+use super::config::VlaConfig;
+use crate::tokenizer::Tokenizer;
+use burn::tensor::{Device, Tensor, TensorData};
 use routerlt_core::Image;
 use std::fmt;
 
@@ -265,6 +268,98 @@ impl DemoSet {
             ..DemoSet::new(self.cameras.clone(), self.image_size, self.proprio_dim, self.action_dim)
         }
     }
+}
+
+/// Host-side inputs for a batch, already normalized / patchified / one-hot.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct PrefixInput {
+    /// Batch size B.
+    pub batch: usize,
+    /// [B, n_img, p²·3].
+    pub patches: Vec<f32>,
+    /// [B, L_ℓ, V].
+    pub lang: Vec<f32>,
+    /// [B, q].
+    pub state: Vec<f32>,
+}
+
+impl PrefixInput {
+    /// Append one sample. `frames`: one S×S×3 u8 frame per camera; `tokens`: L_ℓ ids; `state`: raw q_t.
+    pub fn push(&mut self, cfg: &VlaConfig, frames: &[Vec<u8>], tokens: &[u32], state: &[f32]) {
+        let (s, p) = (cfg.image_size, cfg.patch);
+        let g = s / p;
+        for f in frames {
+            for py in 0..g {
+                for px in 0..g {
+                    for y in 0..p {
+                        for x in 0..p {
+                            let i = ((py * p + y) * s + px * p + x) * 3;
+                            for c in 0..3 {
+                                // Pixels to ~zero mean, unit-ish scale.
+                                self.patches.push((f32::from(f[i + c]) / 255.0 - 0.5) * 4.0);
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        let v = cfg.vocab_size;
+        for &t in tokens {
+            let start = self.lang.len();
+            self.lang.resize(start + v, 0.0);
+            self.lang[start + (t as usize).min(v - 1)] = 1.0;
+        }
+        let n = &cfg.normalization;
+        self.state.extend(state.iter().zip(&n.state_mean).zip(&n.state_std).map(|((q, m), s)| (q - m) / s));
+        self.batch += 1;
+    }
+
+    /// Move to tensors on `device`.
+    pub fn tensors(&self, cfg: &VlaConfig, device: &Device) -> (Tensor<3>, Tensor<3>, Tensor<2>) {
+        let b = self.batch;
+        (
+            Tensor::from_data(
+                TensorData::new(self.patches.clone(), [b, cfg.patch_tokens(), cfg.patch_dim()]),
+                device,
+            ),
+            Tensor::from_data(TensorData::new(self.lang.clone(), [b, cfg.max_lang_tokens, cfg.vocab_size]), device),
+            Tensor::from_data(TensorData::new(self.state.clone(), [b, cfg.proprio_dim]), device),
+        )
+    }
+}
+
+/// Weight of horizon step k in the behaviour-cloning loss, 1 / (1 + k/10): the first C_VLA actions are the ones a
+/// chunked policy executes open-loop, the tail is replanned before it runs.
+pub fn horizon_weight(k: usize) -> f32 {
+    1.0 / (1.0 + k as f32 / 10.0)
+}
+
+/// Build the prefix input and the target chunk for the given (episode, frame) samples.
+pub(super) fn make_batch(
+    cfg: &VlaConfig,
+    tok: &Tokenizer,
+    demos: &DemoSet,
+    samples: &[(usize, usize)],
+) -> (PrefixInput, Vec<f32>, Vec<f32>) {
+    let (h, da) = (cfg.horizon, cfg.action_dim);
+    let n = &cfg.normalization;
+    let mut input = PrefixInput::default();
+    let mut actions = Vec::with_capacity(samples.len() * h * da);
+    let mut mask = Vec::with_capacity(samples.len() * h);
+    for &(e, t) in samples {
+        let ep = &demos.episodes[e];
+        let f = &ep.frames[t];
+        input.push(cfg, &f.images, &tok.encode(&ep.task), &f.state);
+        for k in 0..h {
+            // Past the episode end the chunk repeats the last action with mask 0 (LeRobot's action_is_pad).
+            let (j, m) =
+                if t + k < ep.frames.len() { (t + k, horizon_weight(k)) } else { (ep.frames.len() - 1, 0.0) };
+            let a = &ep.frames[j].action;
+            actions.extend(a.iter().zip(&n.action_mean).zip(&n.action_std).map(|((a, m), s)| (a - m) / s));
+            mask.push(m);
+        }
+    }
+    (input, actions, mask)
 }
 
 #[cfg(test)]

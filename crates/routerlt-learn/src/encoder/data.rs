@@ -1,0 +1,63 @@
+//! The encoder's training data: the frozen VLA's prefix tokens, cached once ([`PrefixCache`]).
+
+use super::config::EncoderConfig;
+use crate::vla::{DemoSet, Vla};
+use burn::tensor::{Device, Int, Tensor, TensorData};
+
+/// Prefix tokens of every frame of a demo set, computed once with the frozen VLA: [N, L_in, d] row-major.
+pub struct PrefixCache {
+    /// N frames.
+    pub n: usize,
+    /// Tokens per frame (L_in).
+    pub len: usize,
+    /// Width d.
+    pub dim: usize,
+    /// Values.
+    pub data: Vec<f32>,
+}
+
+/// Run the frozen VLA's prefix over up to `max_frames` evenly spaced frames of `demos` and keep the encoder's
+/// input tokens.
+pub fn prefix_cache(vla: &Vla, cfg: &EncoderConfig, demos: &DemoSet, max_frames: usize) -> PrefixCache {
+    let total = demos.num_frames();
+    let n = total.min(max_frames.max(1));
+    let stride = (total / n.max(1)).max(1);
+    let keep = cfg.input_indices();
+    let device = Device::flex();
+    let idx_t = Tensor::<1, Int>::from_data(
+        TensorData::new(keep.iter().map(|&i| i as i64).collect(), [keep.len()]),
+        &device,
+    );
+    let mut data = Vec::with_capacity(n * keep.len() * cfg.d_prefix);
+    let frames: Vec<(usize, usize)> = (0..n).filter_map(|i| demos.locate(i * stride)).collect();
+    for chunk in frames.chunks(64) {
+        let mut input = crate::vla::PrefixInput::default();
+        for &(e, t) in chunk {
+            let ep = &demos.episodes[e];
+            let f = &ep.frames[t];
+            input.push(&vla.cfg, &f.images, &vla.tokenizer.encode(&ep.task), &f.state);
+        }
+        let p = vla.prefix_tokens(&input).select(1, idx_t.clone());
+        data.extend(p.into_data().convert::<f32>().try_into_vec::<f32>().unwrap_or_default());
+    }
+    PrefixCache { n: frames.len(), len: keep.len(), dim: cfg.d_prefix, data }
+}
+
+/// MSE of the trivial mean-token predictor (per-position mean of `train`) on `eval`.
+pub fn mean_token_mse(train: &PrefixCache, eval: &PrefixCache) -> f32 {
+    let w = train.len * train.dim;
+    let mut mean = vec![0f64; w];
+    for i in 0..train.n {
+        for (m, v) in mean.iter_mut().zip(&train.data[i * w..(i + 1) * w]) {
+            *m += f64::from(*v);
+        }
+    }
+    mean.iter_mut().for_each(|m| *m /= train.n.max(1) as f64);
+    let mut se = 0f64;
+    for i in 0..eval.n {
+        for (m, v) in mean.iter().zip(&eval.data[i * w..(i + 1) * w]) {
+            se += (f64::from(*v) - m).powi(2);
+        }
+    }
+    (se / (eval.n * w).max(1) as f64) as f32
+}
