@@ -7,6 +7,7 @@
 
 pub mod checkpoint;
 pub mod encoder;
+mod error;
 pub mod limits;
 pub mod replay;
 pub mod router;
@@ -14,3 +15,5 @@ pub mod shard;
 pub mod specialist;
 pub mod tokenizer;
 pub mod vla;
+
+pub use error::Error;

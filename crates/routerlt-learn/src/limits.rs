@@ -5,6 +5,8 @@
 //! OOM kill. The bounds are far above anything the benchmark uses (its largest width is 256) and are documented in
 //! `docs/bad-input.md`.
 
+use crate::Error;
+
 /// Largest width (d_model, d_ff, hidden units, tokens, keypoints, …) any model config may name. Configs come from
 /// files users move between machines: a typo must be an error naming the field, not an allocation abort.
 pub const MAX_WIDTH: usize = 8192;
@@ -19,17 +21,17 @@ pub const MAX_PARAMS: usize = 1 << 28;
 pub const MAX_BATCH: usize = 1 << 16;
 
 /// Refuse a model of more than [`MAX_PARAMS`] parameters (counted on its lazy skeleton, so nothing is allocated).
-pub fn check_param_budget(params: usize) -> Result<(), String> {
+pub fn check_param_budget(params: usize) -> Result<(), Error> {
     if params > MAX_PARAMS {
-        return Err(format!("the model would have {params} parameters, more than the supported {MAX_PARAMS}"));
+        return Err(Error::TooManyParams { params, max: MAX_PARAMS });
     }
     Ok(())
 }
 
 /// The first of `(value, maximum, field)` whose value exceeds its maximum, as the error naming the field.
-pub fn check_at_most(sizes: &[(usize, usize, &str)]) -> Result<(), String> {
+pub fn check_at_most(sizes: &[(usize, usize, &str)]) -> Result<(), Error> {
     match sizes.iter().find(|(v, max, _)| v > max) {
-        Some((v, max, n)) => Err(format!("`{n}` {v} exceeds the supported maximum {max}")),
+        Some(&(value, max, field)) => Err(Error::TooLarge { field: field.to_string(), value, max }),
         None => Ok(()),
     }
 }

@@ -5,6 +5,7 @@
 //! so whole passes are the unit of parallelism here. The trained weights depend on the shard count (float sums
 //! group differently), never on how many cores run the shards.
 
+use crate::Error;
 use burn::module::Module;
 use burn::optim::{GradientsAccumulator, GradientsParams};
 use burn::tensor::Tensor;
@@ -15,13 +16,13 @@ use burn::tensor::Tensor;
 /// batch's normalizer, not the part's). Each thread differentiates its own copy of the parameters (`valid()` then
 /// `train()`: the same parameter ids, fresh autodiff leaves), because burn's autodiff merges graphs that share leaf
 /// nodes into one mutex-guarded graph and would run the shards one after the other.
-pub fn sharded_backward<M, P, F>(model: &M, parts: Vec<P>, loss_of: F) -> Result<(f32, GradientsParams), String>
+pub fn sharded_backward<M, P, F>(model: &M, parts: Vec<P>, loss_of: F) -> Result<(f32, GradientsParams), Error>
 where
     M: Module + Send,
     P: Send,
     F: Fn(&M, P) -> Tensor<1> + Sync,
 {
-    let results: Vec<Result<(f32, GradientsParams), String>> = std::thread::scope(|s| {
+    let results: Vec<Result<(f32, GradientsParams), Error>> = std::thread::scope(|s| {
         let handles: Vec<_> = parts
             .into_iter()
             .map(|part| {
@@ -34,7 +35,7 @@ where
                 })
             })
             .collect();
-        handles.into_iter().map(|h| h.join().map_err(|_| "a gradient shard panicked".to_string())).collect()
+        handles.into_iter().map(|h| h.join().map_err(|_| Error::ShardPanicked)).collect()
     });
     let mut acc = GradientsAccumulator::<M>::new();
     let mut total = 0.0f32;

@@ -14,8 +14,8 @@ pub mod online;
 pub mod policy;
 pub mod training;
 
-pub use config::{ConfigError, Schedule, SpecialistConfig};
-pub use learner::{Learner, LearnerCounters, StateError, UpdateStats};
+pub use config::{Schedule, SpecialistConfig};
+pub use learner::{Learner, LearnerCounters, UpdateStats};
 pub use policy::RlSpecialist;
 pub use training::{Budget, TrainError, TrainerConfig};
 

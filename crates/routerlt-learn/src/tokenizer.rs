@@ -60,16 +60,20 @@ impl Tokenizer {
     }
 
     /// Validate a deserialized tokenizer (reserved tokens in place, words sorted and unique, `max_len ≥ 1`).
-    pub fn validate(&self) -> Result<(), String> {
+    pub fn validate(&self) -> Result<(), crate::Error> {
+        use crate::Error;
         if self.vocab.len() < 2 || self.vocab[0] != "<pad>" || self.vocab[1] != "<unk>" {
-            return Err("vocab must start with \"<pad>\", \"<unk>\"".into());
+            return Err(Error::config("vocab", "vocab must start with \"<pad>\", \"<unk>\""));
         }
         // Encoding binary-searches the words, so they must be strictly sorted (which also rules out duplicates).
         if let Some(w) = self.vocab[2..].windows(2).find(|w| w[0] >= w[1]) {
-            return Err(format!("vocab words must be strictly sorted and unique (`{}` before `{}`)", w[0], w[1]));
+            return Err(Error::config(
+                "vocab",
+                format!("vocab words must be strictly sorted and unique (`{}` before `{}`)", w[0], w[1]),
+            ));
         }
         if self.max_len == 0 {
-            return Err("max_len must be ≥ 1".into());
+            return Err(Error::config("max_len", "max_len must be ≥ 1"));
         }
         Ok(())
     }
@@ -127,7 +131,7 @@ mod tests {
     #[test]
     fn validate_rejects_broken_vocab() {
         let bad: Tokenizer = serde_json::from_str(r#"{"vocab":["<pad>","<unk>","a","a"],"max_len":2}"#).unwrap();
-        assert!(bad.validate().unwrap_err().contains("unique"));
+        assert!(bad.validate().unwrap_err().to_string().contains("unique"));
         let bad: Tokenizer = serde_json::from_str(r#"{"vocab":["a"],"max_len":2}"#).unwrap();
         assert!(bad.validate().is_err());
     }

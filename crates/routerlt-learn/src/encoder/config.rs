@@ -1,8 +1,8 @@
 //! The configuration of E_φ ([`EncoderConfig`], stored as `config.json`) and its check against a VLA.
 
 use super::model::RlTokenEncoder;
-use crate::limits;
 use crate::vla::Vla;
+use crate::{Error, limits};
 use burn::module::Module;
 use burn::tensor::Device;
 use serde::{Deserialize, Serialize};
@@ -66,9 +66,12 @@ impl EncoderConfig {
     }
 
     /// Check internal consistency; the message names the offending field.
-    pub fn validate(&self) -> Result<(), String> {
+    pub fn validate(&self) -> Result<(), Error> {
         if self.d_z == 0 || self.n_heads == 0 || !self.d_z.is_multiple_of(self.n_heads) {
-            return Err(format!("`d_z` {} must be a positive multiple of `n_heads` {}", self.d_z, self.n_heads));
+            return Err(Error::config(
+                "d_z",
+                format!("`d_z` {} must be a positive multiple of `n_heads` {}", self.d_z, self.n_heads),
+            ));
         }
         if self.d_prefix == 0
             || self.prefix_len == 0
@@ -76,10 +79,13 @@ impl EncoderConfig {
             || self.decoder_layers == 0
             || self.d_ff == 0
         {
-            return Err("`d_prefix`, `prefix_len`, `layers`, `decoder_layers`, `d_ff` must be ≥ 1".into());
+            return Err(Error::config(
+                "d_prefix",
+                "`d_prefix`, `prefix_len`, `layers`, `decoder_layers`, `d_ff` must be ≥ 1",
+            ));
         }
         if self.lang_start + self.lang_len > self.prefix_len {
-            return Err("`lang_start + lang_len` exceeds `prefix_len`".into());
+            return Err(Error::config("lang_start", "`lang_start + lang_len` exceeds `prefix_len`"));
         }
         limits::check_at_most(&[
             (self.d_z, limits::MAX_WIDTH, "d_z"),
@@ -95,14 +101,14 @@ impl EncoderConfig {
     }
 
     /// Check that a VLA produces the prefix this encoder was trained on.
-    pub fn check_vla(&self, vla: &Vla) -> Result<(), String> {
+    pub fn check_vla(&self, vla: &Vla) -> Result<(), Error> {
         let r = vla.cfg.lang_range();
         if vla.cfg.d_model != self.d_prefix
             || vla.cfg.prefix_len() != self.prefix_len
             || r.start != self.lang_start
             || r.len() != self.lang_len
         {
-            return Err(format!(
+            return Err(Error::Mismatch(format!(
                 "encoder expects prefix {}×{} (language at {}..{}), the VLA produces {}×{} (language at {:?})",
                 self.prefix_len,
                 self.d_prefix,
@@ -111,16 +117,16 @@ impl EncoderConfig {
                 vla.cfg.prefix_len(),
                 vla.cfg.d_model,
                 r
-            ));
+            )));
         }
         // An encoder that reads an isolated state token would hand q_t to the router again; one that skips a
         // token the VLA does not isolate would read a different prefix than it was trained on.
         let state = vla.isolates_state().then(|| vla.cfg.state_index());
         if self.state_token != state {
-            return Err(format!(
+            return Err(Error::Mismatch(format!(
                 "encoder `state_token` is {:?}, the VLA's state attention ({:?}) needs {state:?}",
                 self.state_token, vla.cfg.state_attention
-            ));
+            )));
         }
         Ok(())
     }

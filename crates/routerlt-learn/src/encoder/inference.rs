@@ -42,9 +42,10 @@ impl FrozenEncoder {
     /// Load and validate a checkpoint folder.
     pub fn load(dir: &Path) -> Result<Self, CheckpointError> {
         let ck = checkpoint::load::<EncoderConfig>(dir, KIND)?;
-        ck.config
-            .validate()
-            .map_err(|message| CheckpointError::Config { path: dir.join(checkpoint::CONFIG_FILE), message })?;
+        ck.config.validate().map_err(|e| CheckpointError::Config {
+            path: dir.join(checkpoint::CONFIG_FILE),
+            message: e.to_string(),
+        })?;
         let fresh = RlTokenEncoder::skeleton(&ck.config, &Device::flex());
         let model = checkpoint::load_module(fresh, &ck.tensors, &ck.weights_path)?;
         Ok(Self::new(ck.config, model))

@@ -3,6 +3,7 @@
 use super::config::EncoderConfig;
 use super::data::{PrefixCache, mean_token_mse};
 use super::model::{AutoEncoder, RlTokenDecoder, RlTokenEncoder};
+use crate::Error;
 use burn::module::Module;
 use burn::optim::{AdamConfig, GradientsParams};
 use burn::tensor::{Device, Tensor, TensorData};
@@ -66,17 +67,17 @@ pub fn train_encoder(
     val: Option<&PrefixCache>,
     tc: &EncoderTrainConfig,
     mut progress: impl FnMut(usize, f32),
-) -> Result<TrainedEncoder, String> {
+) -> Result<TrainedEncoder, Error> {
     cfg.validate()?;
     let l_in = cfg.input_indices().len();
     if train.n == 0 || train.len != l_in || train.dim != cfg.d_prefix {
-        return Err(format!(
+        return Err(Error::Mismatch(format!(
             "prefix cache is {}×{}×{}, the encoder expects N≥1 × {l_in} × {}",
             train.n, train.len, train.dim, cfg.d_prefix
-        ));
+        )));
     }
     if tc.steps == 0 || tc.batch_size == 0 {
-        return Err("steps and batch_size must be ≥ 1".into());
+        return Err(Error::config("steps", "steps and batch_size must be ≥ 1"));
     }
     let device = Device::flex().autodiff();
     let mut ae = AutoEncoder {
@@ -115,7 +116,7 @@ pub fn train_encoder(
             })?
         };
         if !lv.is_finite() {
-            return Err(format!("encoder training diverged at step {step}"));
+            return Err(Error::Diverged { what: "encoder training", step, loss: lv });
         }
         let p = step as f64 / tc.steps.max(1) as f64;
         let lr = tc.lr * (0.1 + 0.9 * 0.5 * (1.0 + (std::f64::consts::PI * p).cos()));

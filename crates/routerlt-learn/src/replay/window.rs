@@ -67,11 +67,12 @@ pub struct ChunkWindower {
 
 impl ChunkWindower {
     /// A windower for one source of data. `chunk_len` and `anchor_stride` must be ≥ 1.
-    pub fn new(cfg: WindowConfig, source: Source) -> Result<Self, String> {
+    pub fn new(cfg: WindowConfig, source: Source) -> Result<Self, crate::Error> {
         if cfg.chunk_len == 0 || cfg.anchor_stride == 0 {
-            return Err(format!(
-                "window config: C ({}) and Δ_b ({}) must be ≥ 1",
-                cfg.chunk_len, cfg.anchor_stride
+            let field = if cfg.chunk_len == 0 { "chunk_len" } else { "anchor_stride" };
+            return Err(crate::Error::config(
+                field,
+                format!("window config: C ({}) and Δ_b ({}) must be ≥ 1", cfg.chunk_len, cfg.anchor_stride),
             ));
         }
         Ok(Self { cfg, source, open: Vec::new(), segment_pos: None })

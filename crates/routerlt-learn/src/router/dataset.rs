@@ -79,15 +79,18 @@ impl From<RowSource> for String {
 }
 
 impl TryFrom<String> for RowSource {
-    type Error = String;
+    type Error = crate::Error;
 
-    fn try_from(s: String) -> Result<Self, String> {
+    fn try_from(s: String) -> Result<Self, crate::Error> {
         if s == "privileged" {
             return Ok(Self::Privileged);
         }
         match s.strip_prefix("relabel-").map(str::parse::<u32>) {
             Some(Ok(r)) if r >= 1 => Ok(Self::Relabel(r)),
-            _ => Err(format!("source {s:?}: expected \"privileged\" or \"relabel-R\" with a round R ≥ 1")),
+            _ => Err(crate::Error::config(
+                "source",
+                format!("source {s:?}: expected \"privileged\" or \"relabel-R\" with a round R ≥ 1"),
+            )),
         }
     }
 }

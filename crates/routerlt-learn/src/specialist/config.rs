@@ -1,7 +1,7 @@
 //! Hyper-parameters of one RL specialist π_k and the coefficient schedules λ_Q(n), λ_ref(n).
 
+use crate::Error;
 use serde::{Deserialize, Serialize};
-use std::fmt;
 
 /// A coefficient scheduled over training: over the actor update step n ([`Schedule::Linear`]) or over the
 /// fraction of the online budget spent ([`Schedule::Progress`]).
@@ -85,39 +85,32 @@ impl Schedule {
         }
     }
 
-    fn validate(&self, name: &str) -> Result<(), ConfigError> {
+    fn validate(&self, name: &str) -> Result<(), Error> {
         match *self {
             Self::Constant { value } if !value.is_finite() => {
-                Err(ConfigError(format!("{name}: value {value} is not finite")))
+                Err(invalid(name, format!("value {value} is not finite")))
             }
             Self::Linear { from, to, .. } if !from.is_finite() || !to.is_finite() => {
-                Err(ConfigError(format!("{name}: from/to must be finite")))
+                Err(invalid(name, "from/to must be finite".into()))
             }
             Self::Linear { start, end, .. } if end < start => {
-                Err(ConfigError(format!("{name}: end {end} is before start {start}")))
+                Err(invalid(name, format!("end {end} is before start {start}")))
             }
             Self::Progress { from, to, .. } if !from.is_finite() || !to.is_finite() => {
-                Err(ConfigError(format!("{name}: from/to must be finite")))
+                Err(invalid(name, "from/to must be finite".into()))
             }
             Self::Progress { start, end, .. } if !(0.0..=1.0).contains(&start) || !(start..=1.0).contains(&end) => {
-                Err(ConfigError(format!("{name}: need 0 ≤ start {start} ≤ end {end} ≤ 1")))
+                Err(invalid(name, format!("need 0 ≤ start {start} ≤ end {end} ≤ 1")))
             }
             _ => Ok(()),
         }
     }
 }
 
-/// An invalid specialist configuration; the message names the field.
-#[derive(Clone, Debug, PartialEq, Eq)]
-pub struct ConfigError(pub String);
-
-impl fmt::Display for ConfigError {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        write!(f, "invalid specialist config: {}", self.0)
-    }
+/// [`Error::InvalidSpecialistConfig`] naming `field`.
+fn invalid(field: &str, reason: String) -> Error {
+    Error::InvalidSpecialistConfig { field: field.to_string(), reason }
 }
-
-impl std::error::Error for ConfigError {}
 
 /// Everything that defines a specialist's networks and its learner (stored as `config.json` beside the weights).
 ///
@@ -233,8 +226,8 @@ impl SpecialistConfig {
     }
 
     /// Check every field; the error names the first bad one.
-    pub fn validate(&self) -> Result<(), ConfigError> {
-        let bad = |f: &str, why: String| Err(ConfigError(format!("{f}: {why}")));
+    pub fn validate(&self) -> Result<(), Error> {
+        let bad = |f: &str, why: String| Err(invalid(f, why));
         if self.action_dim == 0 {
             return bad("action_dim", "must be ≥ 1".into());
         }
@@ -337,6 +330,14 @@ impl SpecialistConfig {
 mod tests {
     use super::*;
 
+    /// The field a specialist-config error names.
+    fn field(e: Error) -> String {
+        match e {
+            Error::InvalidSpecialistConfig { field, .. } => field,
+            other => panic!("not a specialist-config error: {other}"),
+        }
+    }
+
     #[test]
     fn linear_schedule_holds_then_ramps_then_holds() {
         let s = Schedule::Linear { from: 7.0, to: 2.5, start: 10, end: 20 };
@@ -380,7 +381,7 @@ mod tests {
         assert_eq!(back, c);
         let mut bad = c;
         bad.lambda_delta_dims = Some(vec![2]);
-        assert!(bad.validate().unwrap_err().0.starts_with("lambda_delta_dims"));
+        assert!(field(bad.validate().unwrap_err()).starts_with("lambda_delta_dims"));
     }
 
     #[test]
@@ -389,12 +390,12 @@ mod tests {
         c.validate().unwrap();
         let mut bad = c.clone();
         bad.tau = 0.0;
-        assert!(bad.validate().unwrap_err().0.starts_with("tau"));
+        assert!(field(bad.validate().unwrap_err()).starts_with("tau"));
         let mut bad = c.clone();
         bad.action_high = vec![1.0];
-        assert!(bad.validate().unwrap_err().0.contains("action_low/action_high"));
+        assert_eq!(field(bad.validate().unwrap_err()), "action_low/action_high");
         let mut bad = c;
         bad.lambda_ref = Schedule::Linear { from: 1.0, to: 0.0, start: 5, end: 4 };
-        assert!(bad.validate().unwrap_err().0.starts_with("lambda_ref"));
+        assert!(field(bad.validate().unwrap_err()).starts_with("lambda_ref"));
     }
 }

@@ -98,10 +98,10 @@ pub fn train_pendulum(
     env: &mut dyn Env,
     opts: &PendulumOptions,
     progress: &mut dyn FnMut(u64, f64),
-) -> Result<PendulumReport, String> {
+) -> Result<PendulumReport, crate::Error> {
     let spec = env.spec().clone();
     let cfg = pendulum_config(opts, spec.proprio_dim, spec.action_low.clone(), spec.action_high.clone());
-    let mut learner = Learner::new(cfg.clone()).map_err(|e| e.to_string())?;
+    let mut learner = Learner::new(cfg.clone())?;
     let wcfg = WindowConfig { chunk_len: opts.chunk_len, anchor_stride: opts.anchor_stride };
     let mut windower = ChunkWindower::new(wcfg, Source::Online)?;
     let mut replay = ReplayBuffer::new(cfg.state_dim(), cfg.chunk_len, cfg.action_dim, opts.steps as usize + 1);
@@ -113,8 +113,9 @@ pub fn train_pendulum(
     let mut episode = 0u64;
     let mut out = Vec::new();
     while done_steps < opts.steps {
-        let (mut obs, _) =
-            env.reset(opts.seed * 1_000_003 + episode, &ResetOptions::default()).map_err(|e| e.to_string())?;
+        let (mut obs, _) = env
+            .reset(opts.seed * 1_000_003 + episode, &ResetOptions::default())
+            .map_err(|e| crate::Error::Rollout(e.to_string()))?;
         episode += 1;
         windower.reset();
         let mut ret = 0.0f64;
@@ -133,7 +134,7 @@ pub fn train_pendulum(
             }
             let action = plan[k * d_a..(k + 1) * d_a].to_vec();
             k += 1;
-            let step = env.step(&action).map_err(|e| e.to_string())?;
+            let step = env.step(&action).map_err(|e| crate::Error::Rollout(e.to_string()))?;
             ret += step.reward as f64;
             done_steps += 1;
             out.clear();
@@ -154,7 +155,7 @@ pub fn train_pendulum(
                 &mut out,
             );
             for tr in out.drain(..) {
-                replay.push(tr).map_err(|e| e.to_string())?;
+                replay.push(tr).map_err(|e| crate::Error::Rollout(e.to_string()))?;
             }
             if done_steps >= opts.learning_starts && !replay.is_empty() {
                 for _ in 0..opts.utd {
@@ -179,11 +180,18 @@ pub fn train_pendulum(
 }
 
 /// Mean-action episodes on fixed evaluation seeds (disjoint from the training seeds).
-fn evaluate(env: &mut dyn Env, learner: &mut Learner, episodes: u32, zero_ref: &[f32]) -> Result<Vec<f64>, String> {
+fn evaluate(
+    env: &mut dyn Env,
+    learner: &mut Learner,
+    episodes: u32,
+    zero_ref: &[f32],
+) -> Result<Vec<f64>, crate::Error> {
     let (d_a, c) = (learner.config().action_dim, learner.config().chunk_len);
     let mut returns = Vec::new();
     for e in 0..episodes {
-        let (mut obs, _) = env.reset(u64::MAX - e as u64, &ResetOptions::default()).map_err(|e| e.to_string())?;
+        let (mut obs, _) = env
+            .reset(u64::MAX - e as u64, &ResetOptions::default())
+            .map_err(|e| crate::Error::Rollout(e.to_string()))?;
         let mut ret = 0.0f64;
         let mut plan = Vec::new();
         let mut k = c;
@@ -192,7 +200,7 @@ fn evaluate(env: &mut dyn Env, learner: &mut Learner, episodes: u32, zero_ref: &
                 plan = learner.act_mean(&obs.proprio, zero_ref);
                 k = 0;
             }
-            let step = env.step(&plan[k * d_a..(k + 1) * d_a]).map_err(|e| e.to_string())?;
+            let step = env.step(&plan[k * d_a..(k + 1) * d_a]).map_err(|e| crate::Error::Rollout(e.to_string()))?;
             k += 1;
             ret += step.reward as f64;
             obs = step.observation;

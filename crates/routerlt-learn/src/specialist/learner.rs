@@ -9,6 +9,7 @@
 
 use super::config::SpecialistConfig;
 use super::nets::{Actor, TwinCritic, polyak_update};
+use crate::Error;
 use crate::replay::Batch;
 use burn::module::Module;
 use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
@@ -50,18 +51,6 @@ pub struct LearnerCounters {
     pub actor_updates: u64,
 }
 
-/// A training-state or checkpoint error naming the file.
-#[derive(Debug)]
-pub struct StateError(pub String);
-
-impl std::fmt::Display for StateError {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(&self.0)
-    }
-}
-
-impl std::error::Error for StateError {}
-
 /// The actor, the twin critics, their targets and optimisers, and the learner's RNG.
 pub struct Learner {
     cfg: SpecialistConfig,
@@ -96,7 +85,7 @@ fn to_vec(t: Tensor<2>) -> Vec<f32> {
 
 impl Learner {
     /// A freshly initialised learner (weights from `cfg.seed`).
-    pub fn new(cfg: SpecialistConfig) -> Result<Self, super::config::ConfigError> {
+    pub fn new(cfg: SpecialistConfig) -> Result<Self, Error> {
         cfg.validate()?;
         let (device, plain) = cpu_devices();
         let mut init = ChaCha8Rng::seed_from_u64(cfg.seed);
@@ -261,8 +250,8 @@ impl Learner {
 
     /// Write the full training state (networks, targets, optimisers, counters, RNG) into `dir`, each file
     /// atomically.
-    pub fn save_state(&self, dir: &Path) -> Result<(), StateError> {
-        let err = |p: &Path, e: String| StateError(format!("{}: {e}", p.display()));
+    pub fn save_state(&self, dir: &Path) -> Result<(), Error> {
+        let err = |p: &Path, e: String| Error::file(p, e);
         std::fs::create_dir_all(dir).map_err(|e| err(dir, e.to_string()))?;
         let write = |name: &str, bytes: &[u8]| {
             let p = dir.join(name);
@@ -286,8 +275,8 @@ impl Learner {
     }
 
     /// Restore a state written by [`Self::save_state`]. The stored config must equal `cfg`.
-    pub fn load_state(cfg: SpecialistConfig, dir: &Path) -> Result<Self, StateError> {
-        let err = |p: &Path, e: String| StateError(format!("{}: {e}", p.display()));
+    pub fn load_state(cfg: SpecialistConfig, dir: &Path) -> Result<Self, Error> {
+        let err = |p: &Path, e: String| Error::file(p, e);
         let mut me = Self::new(cfg).map_err(|e| err(dir, e.to_string()))?;
         let read = |name: &str| {
             let p = dir.join(name);

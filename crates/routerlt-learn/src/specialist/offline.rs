@@ -14,7 +14,8 @@
 //! the critic's ranking of nearby actions from it, and online data dominates the batches later (see the trainer's
 //! `offline_fraction`).
 
-use super::online::{OnlineError, features};
+use super::online::features;
+use crate::Error;
 use crate::replay::{ChunkWindower, Source, StepRecord, Transition, WindowConfig};
 use routerlt_core::{ControllerId, Generalist, Image, Observation};
 use routerlt_data::lerobot::LeRobotDataset;
@@ -39,8 +40,8 @@ pub fn demo_transitions(
     chunk_len: usize,
     anchor_stride: usize,
     max_episodes: usize,
-) -> Result<Vec<Transition>, OnlineError> {
-    let err = |e: &dyn std::fmt::Display| OnlineError(format!("{}: {e}", ds.root().display()));
+) -> Result<Vec<Transition>, Error> {
+    let err = |e: &dyn std::fmt::Display| Error::file(ds.root(), e);
     let mut windower =
         ChunkWindower::new(WindowConfig { chunk_len, anchor_stride }, Source::Offline).map_err(|e| err(&e))?;
     let names: Vec<String> = ds
@@ -72,14 +73,14 @@ pub fn demo_transitions(
         }
         windower.reset();
         generalist.reset(meta.episode_index);
-        let obs_at = |t: usize| -> Result<Observation, OnlineError> {
+        let obs_at = |t: usize| -> Result<Observation, Error> {
             let images = (0..names.len())
                 .map(|c| {
                     let rgb = ep.decode_image(ds, c, t).map_err(|e| err(&e))?;
                     let (h, w) = ds.image_shapes()[c];
                     Ok(Image { name: names[c].clone(), width: w as u32, height: h as u32, rgb })
                 })
-                .collect::<Result<Vec<_>, OnlineError>>()?;
+                .collect::<Result<Vec<_>, Error>>()?;
             let task = ep.task_index[t];
             let instruction = ds.tasks().get(task as usize).cloned().unwrap_or_default();
             Ok(Observation { t: t as u64, images, proprio: ep.state[t * d_s..(t + 1) * d_s].to_vec(), instruction })

@@ -13,6 +13,7 @@
 //! every owned step, so windows anchored between replans see their own z_t and ã_t).
 
 use super::learner::{Learner, UpdateStats};
+use crate::Error;
 use crate::replay::{ChunkWindower, ReplayBuffer, Source, StepRecord, Transition, WindowConfig, sample_mixed};
 use rand_chacha::ChaCha8Rng;
 use routerlt_core::{
@@ -116,18 +117,6 @@ impl StatsSum {
     }
 }
 
-/// An error of the online loop (env, runtime or generalist), as text naming the part that failed.
-#[derive(Debug, Clone, PartialEq, Eq)]
-pub struct OnlineError(pub String);
-
-impl std::fmt::Display for OnlineError {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(&self.0)
-    }
-}
-
-impl std::error::Error for OnlineError {}
-
 /// The specialist slot lent to the runtime for one step.
 struct Acting<'a> {
     learner: &'a mut Learner,
@@ -185,15 +174,17 @@ pub(super) fn features(
     generalist: &mut dyn Generalist,
     obs: &Observation,
     c: usize,
-) -> Result<(Vec<f32>, Vec<f32>), OnlineError> {
+) -> Result<(Vec<f32>, Vec<f32>), Error> {
     let mut enc = Encoding::default();
-    generalist.encode(obs, &mut enc).map_err(|e| OnlineError(format!("generalist encode at t={}: {e}", obs.t)))?;
+    generalist
+        .encode(obs, &mut enc)
+        .map_err(|e| Error::Rollout(format!("generalist encode at t={}: {e}", obs.t)))?;
     let mut prop = ActionChunk::empty(generalist.spec().action_dim);
     generalist
         .propose(obs, &enc, &mut prop)
-        .map_err(|e| OnlineError(format!("generalist propose at t={}: {e}", obs.t)))?;
+        .map_err(|e| Error::Rollout(format!("generalist propose at t={}: {e}", obs.t)))?;
     if prop.len() < c {
-        return Err(OnlineError(format!(
+        return Err(Error::Rollout(format!(
             "generalist proposal has {} rows, the specialist needs C = {c}",
             prop.len()
         )));
@@ -267,23 +258,22 @@ pub fn run_phase_episode(
     plan: UpdatePlan,
     store: Store,
     sink: &mut Vec<Transition>,
-) -> Result<EpisodeOutcome, OnlineError> {
+) -> Result<EpisodeOutcome, Error> {
     let EpisodeParts { env, rt, generalist, selector, learner, rng, offline, online, credit } = parts;
     let cfg = learner.config().clone();
     let c = cfg.chunk_len;
     let k = task
         .controller
         .specialist_index()
-        .ok_or_else(|| OnlineError("task controller must be a specialist".into()))?;
+        .ok_or_else(|| Error::Rollout("task controller must be a specialist".into()))?;
     let m = rt.config().num_specialists;
     if k >= m {
-        return Err(OnlineError(format!("specialist π{} is outside a bank of {m}", k + 1)));
+        return Err(Error::Rollout(format!("specialist π{} is outside a bank of {m}", k + 1)));
     }
     let source = if store == Store::Offline { Source::Offline } else { Source::Online };
-    let mut windower =
-        ChunkWindower::new(WindowConfig { chunk_len: c, anchor_stride }, source).map_err(OnlineError)?;
+    let mut windower = ChunkWindower::new(WindowConfig { chunk_len: c, anchor_stride }, source)?;
     let (mut obs, mut info): (Observation, StepInfo) =
-        env.reset(seed, &task.reset).map_err(|e| OnlineError(format!("env reset (seed {seed}): {e}")))?;
+        env.reset(seed, &task.reset).map_err(|e| Error::Rollout(format!("env reset (seed {seed}): {e}")))?;
     rt.reset();
     generalist.reset(seed);
     selector.reset();
@@ -308,10 +298,11 @@ pub fn run_phase_episode(
                 }
             }
             let mut ctl = Controllers { generalist, specialists: &mut bank, selector };
-            rt.step(&mut ctl, &obs, Some(&info)).map_err(|e| OnlineError(format!("runtime at t={}: {e}", obs.t)))?
+            rt.step(&mut ctl, &obs, Some(&info))
+                .map_err(|e| Error::Rollout(format!("runtime at t={}: {e}", obs.t)))?
         };
         let action = rt.action().to_vec();
-        let step = env.step(&action).map_err(|e| OnlineError(format!("env step at t={}: {e}", obs.t)))?;
+        let step = env.step(&action).map_err(|e| Error::Rollout(format!("env step at t={}: {e}", obs.t)))?;
         out.steps += 1;
         let owned = step_out.controller == task.controller;
         let was_in_phase = info.privileged_phase == Some(task.phase);
@@ -357,7 +348,7 @@ pub fn run_phase_episode(
             for tr in produced.drain(..) {
                 // Online transitions go to the buffer only (no copy into `sink`, which nobody reads then).
                 if store == Store::Online {
-                    online.push(tr).map_err(|e| OnlineError(e.to_string()))?;
+                    online.push(tr).map_err(|e| Error::Rollout(e.to_string()))?;
                 } else {
                     sink.push(tr);
                 }

@@ -20,9 +20,9 @@
 //! resumable: the full state (networks, optimisers, buffers, RNG, counters, curve, validation points) is
 //! swapped in as one folder every `checkpoint_every` updates, and a resumed run continues bit for bit.
 
-use super::config::{ConfigError, SpecialistConfig};
-use super::learner::{Learner, RngState, StateError};
-use super::online::{EpisodeParts, Mode, OnlineError, PhaseTask, StatsSum, Store, UpdatePlan, run_phase_episode};
+use super::config::SpecialistConfig;
+use super::learner::{Learner, RngState};
+use super::online::{EpisodeParts, Mode, PhaseTask, StatsSum, Store, UpdatePlan, run_phase_episode};
 use super::policy::RlSpecialist;
 use crate::checkpoint::CheckpointError;
 use crate::replay::{ReplayBuffer, ReplayError, Transition, sample_mixed};
@@ -138,15 +138,11 @@ pub enum TrainError {
     /// A bad trainer configuration (the field is named).
     #[error("invalid trainer config: {0}")]
     Config(String),
-    /// A bad specialist configuration.
+    /// A bad specialist configuration ([`crate::Error::InvalidSpecialistConfig`]), a failed episode (env, runtime
+    /// or generalist: [`crate::Error::Rollout`]), or a learner state that could not be saved or restored
+    /// ([`crate::Error::File`]).
     #[error(transparent)]
-    Specialist(#[from] ConfigError),
-    /// The env, the runtime or the generalist failed during an episode.
-    #[error(transparent)]
-    Online(#[from] OnlineError),
-    /// The learner's state could not be saved or restored.
-    #[error(transparent)]
-    State(#[from] StateError),
+    Learn(#[from] crate::Error),
     /// A replay buffer could not be saved, restored or filled.
     #[error(transparent)]
     Replay(#[from] ReplayError),

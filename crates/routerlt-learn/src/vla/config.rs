@@ -2,8 +2,8 @@
 
 use super::data::DemoSet;
 use super::model::{KEYPOINT_HIDDEN, VlaModel};
-use crate::limits;
 use crate::tokenizer::Tokenizer;
+use crate::{Error, limits};
 use burn::module::Module;
 use burn::tensor::Device;
 use serde::{Deserialize, Serialize};
@@ -163,8 +163,9 @@ impl VlaConfig {
     }
 
     /// Check internal consistency; the message names the offending field.
-    pub fn validate(&self) -> Result<(), String> {
-        let pos = |v: usize, n: &str| if v == 0 { Err(format!("`{n}` must be ≥ 1")) } else { Ok(()) };
+    pub fn validate(&self) -> Result<(), Error> {
+        let pos =
+            |v: usize, n: &str| if v == 0 { Err(Error::config(n, format!("`{n}` must be ≥ 1"))) } else { Ok(()) };
         pos(self.image_size, "image_size")?;
         pos(self.patch, "patch")?;
         pos(self.proprio_dim, "proprio_dim")?;
@@ -172,9 +173,12 @@ impl VlaConfig {
         pos(self.horizon, "horizon")?;
         pos(self.actions_per_query, "actions_per_query")?;
         if !self.horizon.is_multiple_of(self.actions_per_query) {
-            return Err(format!(
-                "`actions_per_query` {} does not divide `horizon` {}",
-                self.actions_per_query, self.horizon
+            return Err(Error::config(
+                "actions_per_query",
+                format!(
+                    "`actions_per_query` {} does not divide `horizon` {}",
+                    self.actions_per_query, self.horizon
+                ),
             ));
         }
         pos(self.n_heads, "n_heads")?;
@@ -185,19 +189,22 @@ impl VlaConfig {
         pos(self.keypoints, "keypoints")?;
         pos(self.keypoint_hidden, "keypoint_hidden")?;
         if self.cameras.is_empty() {
-            return Err("`cameras` must name at least one camera".into());
+            return Err(Error::config("cameras", "`cameras` must name at least one camera"));
         }
         if !self.image_size.is_multiple_of(self.patch) {
-            return Err(format!("`image_size` {} is not a multiple of `patch` {}", self.image_size, self.patch));
+            return Err(Error::config(
+                "image_size",
+                format!("`image_size` {} is not a multiple of `patch` {}", self.image_size, self.patch),
+            ));
         }
         if self.d_model == 0 || !self.d_model.is_multiple_of(self.n_heads) {
-            return Err(format!(
-                "`d_model` {} must be a positive multiple of `n_heads` {}",
-                self.d_model, self.n_heads
+            return Err(Error::config(
+                "d_model",
+                format!("`d_model` {} must be a positive multiple of `n_heads` {}", self.d_model, self.n_heads),
             ));
         }
         if let ActionHead::Flow { steps: 0 } = self.head {
-            return Err("`head.steps` must be ≥ 1".into());
+            return Err(Error::config("head.steps", "`head.steps` must be ≥ 1"));
         }
         limits::check_at_most(&[
             (self.image_size, MAX_IMAGE_SIZE, "image_size"),
@@ -218,13 +225,19 @@ impl VlaConfig {
         limits::check_param_budget(VlaModel::skeleton(self, &Device::flex()).num_params())?;
         let n = &self.normalization;
         if n.state_mean.len() != self.proprio_dim || n.state_std.len() != self.proprio_dim {
-            return Err("`normalization.state_*` must have `proprio_dim` values".into());
+            return Err(Error::config(
+                "normalization.state_*",
+                "`normalization.state_*` must have `proprio_dim` values",
+            ));
         }
         if n.action_mean.len() != self.action_dim || n.action_std.len() != self.action_dim {
-            return Err("`normalization.action_*` must have `action_dim` values".into());
+            return Err(Error::config(
+                "normalization.action_*",
+                "`normalization.action_*` must have `action_dim` values",
+            ));
         }
         if n.state_std.iter().chain(&n.action_std).any(|s| !(s.is_finite() && *s > 0.0)) {
-            return Err("`normalization.*_std` must be finite and > 0".into());
+            return Err(Error::config("normalization.*_std", "`normalization.*_std` must be finite and > 0"));
         }
         Ok(())
     }
@@ -303,16 +316,16 @@ mod tests {
         let (t, _) = tiny_vla(ActionHead::Regression, 1, 3);
         let mut c = t.vla.cfg.clone();
         c.patch = 5;
-        assert!(c.validate().unwrap_err().contains("patch"));
+        assert!(c.validate().unwrap_err().to_string().contains("patch"));
         let mut c = t.vla.cfg.clone();
         c.normalization.action_std[0] = 0.0;
-        assert!(c.validate().unwrap_err().contains("std"));
+        assert!(c.validate().unwrap_err().to_string().contains("std"));
         let mut c = t.vla.cfg.clone();
         c.actions_per_query = 3; // H = 4
-        assert!(c.validate().unwrap_err().contains("actions_per_query"));
+        assert!(c.validate().unwrap_err().to_string().contains("actions_per_query"));
         let mut c = t.vla.cfg.clone();
         c.keypoint_hidden = 0;
-        assert!(c.validate().unwrap_err().contains("keypoint_hidden"));
+        assert!(c.validate().unwrap_err().to_string().contains("keypoint_hidden"));
     }
 
     #[test]

@@ -26,16 +26,18 @@ pub fn dagger_rollout<E: Env + ?Sized>(
     seed: u64,
     max_steps: usize,
     c_vla: usize,
-) -> Result<DaggerRollout, String> {
+) -> Result<DaggerRollout, crate::Error> {
+    use crate::Error;
     let (h, da) = (vla.cfg.horizon, vla.cfg.action_dim);
     let k = c_vla.clamp(1, h);
-    let (mut obs, info) = env.reset(seed, &ResetOptions::default()).map_err(|e| format!("reset: {e}"))?;
+    let (mut obs, info) =
+        env.reset(seed, &ResetOptions::default()).map_err(|e| Error::Rollout(format!("reset: {e}")))?;
     let mut stages = info.stages;
     let mut frames = Vec::new();
     let mut queue: Vec<f32> = Vec::new();
     let mut next = 0;
     for _ in 0..max_steps {
-        let images = frames_of(&obs.images, &vla.cfg.cameras, vla.cfg.image_size).map_err(|e| e.to_string())?;
+        let images = frames_of(&obs.images, &vla.cfg.cameras, vla.cfg.image_size)?;
         if next * da >= queue.len() {
             let prefix = vla.prefix_tokens(&vla.prefix_input(&images, &obs.instruction, &obs.proprio));
             queue = vla.decode(prefix, seed ^ obs.t);
@@ -44,12 +46,15 @@ pub fn dagger_rollout<E: Env + ?Sized>(
         }
         let label = expert(env);
         if label.len() != da {
-            return Err(format!("the expert gave {} action values, the generalist acts in {da}", label.len()));
+            return Err(Error::Mismatch(format!(
+                "the expert gave {} action values, the generalist acts in {da}",
+                label.len()
+            )));
         }
         frames.push(DemoFrame { images, state: obs.proprio.clone(), action: label });
         let action = queue[next * da..(next + 1) * da].to_vec();
         next += 1;
-        let st = env.step(&action).map_err(|e| format!("step: {e}"))?;
+        let st = env.step(&action).map_err(|e| Error::Rollout(format!("step: {e}")))?;
         stages = stages.union(st.info.stages);
         obs = st.observation;
         if st.terminated || st.truncated {

@@ -5,10 +5,10 @@
 //! pick-place set is then tens of MB instead of the GB the full-resolution frames would take.
 
 use super::config::VlaConfig;
+use crate::Error;
 use crate::tokenizer::Tokenizer;
 use burn::tensor::{Device, Tensor, TensorData};
 use routerlt_core::Image;
-use std::fmt;
 
 /// One demonstration step: the observation the expert saw and the action it took.
 #[derive(Clone, Debug, PartialEq)]
@@ -45,23 +45,11 @@ pub struct DemoSet {
     pub episodes: Vec<DemoEpisode>,
 }
 
-/// A malformed demonstration.
-#[derive(Clone, Debug, PartialEq, Eq)]
-pub struct DemoError(pub String);
-
-impl fmt::Display for DemoError {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str(&self.0)
-    }
-}
-
-impl std::error::Error for DemoError {}
-
 /// Area-average resize of an RGB frame to `size × size` (u8 HWC). Box filtering keeps thin objects visible at
 /// low resolution, which nearest-neighbour sampling would alias away.
-pub fn resize_rgb(rgb: &[u8], width: usize, height: usize, size: usize) -> Result<Vec<u8>, DemoError> {
+pub fn resize_rgb(rgb: &[u8], width: usize, height: usize, size: usize) -> Result<Vec<u8>, Error> {
     if width == 0 || height == 0 || rgb.len() != width * height * 3 {
-        return Err(DemoError(format!("image buffer has {} bytes, expected {width}×{height}×3", rgb.len())));
+        return Err(Error::Demo(format!("image buffer has {} bytes, expected {width}×{height}×3", rgb.len())));
     }
     let mut out = vec![0u8; size * size * 3];
     for oy in 0..size {
@@ -91,9 +79,9 @@ pub fn resize_rgb(rgb: &[u8], width: usize, height: usize, size: usize) -> Resul
 /// Resize one observation's camera frames to the model resolution. Cameras are matched by position (LeRobot's
 /// `observation.images.image`, `image2`, … are the env's cameras in [`routerlt_core::EnvSpec::cameras`] order);
 /// `cameras` gives the count and the names used in error messages.
-pub fn frames_of(images: &[Image], cameras: &[String], size: usize) -> Result<Vec<Vec<u8>>, DemoError> {
+pub fn frames_of(images: &[Image], cameras: &[String], size: usize) -> Result<Vec<Vec<u8>>, Error> {
     if images.len() != cameras.len() {
-        return Err(DemoError(format!(
+        return Err(Error::Demo(format!(
             "observation has {} cameras, the model expects {}",
             images.len(),
             cameras.len()
@@ -104,7 +92,7 @@ pub fn frames_of(images: &[Image], cameras: &[String], size: usize) -> Result<Ve
         .zip(cameras)
         .map(|(im, name)| {
             resize_rgb(&im.rgb, im.width as usize, im.height as usize, size)
-                .map_err(|e| DemoError(format!("camera `{}` (model camera `{name}`): {e}", im.name)))
+                .map_err(|e| Error::Demo(format!("camera `{}` (model camera `{name}`): {e}", im.name)))
         })
         .collect()
 }
@@ -116,18 +104,18 @@ impl DemoSet {
     }
 
     /// Append an episode after checking every frame against the layout.
-    pub fn push(&mut self, episode: DemoEpisode) -> Result<(), DemoError> {
+    pub fn push(&mut self, episode: DemoEpisode) -> Result<(), Error> {
         let e = self.episodes.len();
         if episode.frames.is_empty() {
-            return Err(DemoError(format!("episode {e} has no frames")));
+            return Err(Error::Demo(format!("episode {e} has no frames")));
         }
         let img = self.image_size * self.image_size * 3;
         for (t, f) in episode.frames.iter().enumerate() {
             if f.images.len() != self.cameras.len() || f.images.iter().any(|i| i.len() != img) {
-                return Err(DemoError(format!("episode {e} frame {t}: images do not match the camera layout")));
+                return Err(Error::Demo(format!("episode {e} frame {t}: images do not match the camera layout")));
             }
             if f.state.len() != self.proprio_dim || f.action.len() != self.action_dim {
-                return Err(DemoError(format!(
+                return Err(Error::Demo(format!(
                     "episode {e} frame {t}: state/action have {}/{} values, expected {}/{}",
                     f.state.len(),
                     f.action.len(),
@@ -136,7 +124,7 @@ impl DemoSet {
                 )));
             }
             if f.state.iter().chain(&f.action).any(|v| !v.is_finite()) {
-                return Err(DemoError(format!("episode {e} frame {t}: non-finite state or action")));
+                return Err(Error::Demo(format!("episode {e} frame {t}: non-finite state or action")));
             }
         }
         self.episodes.push(episode);
@@ -198,8 +186,8 @@ impl DemoSet {
         image_size: usize,
         max_episodes: Option<usize>,
         mut progress: impl FnMut(usize, usize),
-    ) -> Result<Self, DemoError> {
-        let err = |e: routerlt_data::DataError| DemoError(e.to_string());
+    ) -> Result<Self, Error> {
+        let err = Error::Data;
         let ds = routerlt_data::lerobot::LeRobotDataset::open(root).map_err(err)?;
         let mut set = DemoSet::new(ds.image_keys().to_vec(), image_size, ds.state_dim(), ds.action_dim());
         // Each data file once: a recorder packs hundreds of episodes into one parquet file, and re-reading it per
@@ -209,14 +197,14 @@ impl DemoSet {
         episodes.truncate(n);
         // PNG decoding dominates what is left; episodes are decoded in parallel and pushed in order.
         let workers = std::thread::available_parallelism().map_or(1, |w| w.get()).clamp(1, 8);
-        let decode = |ep: &routerlt_data::lerobot::EpisodeFrames| -> Result<DemoEpisode, DemoError> {
+        let decode = |ep: &routerlt_data::lerobot::EpisodeFrames| -> Result<DemoEpisode, Error> {
             let e = ep.episode_index;
             let task = ep
                 .task_index
                 .first()
                 .and_then(|&t| ds.tasks().get(t as usize))
                 .cloned()
-                .ok_or_else(|| DemoError(format!("{}: episode {e} has no task", root.display())))?;
+                .ok_or_else(|| Error::Demo(format!("{}: episode {e} has no task", root.display())))?;
             let (sd, ad) = (ds.state_dim(), ds.action_dim());
             let mut frames = Vec::with_capacity(ep.len);
             for t in 0..ep.len {
@@ -237,7 +225,7 @@ impl DemoSet {
         for batch in episodes.chunks(workers * 4) {
             // Each worker decodes a contiguous part; joining the parts in order keeps the episode order.
             let part = batch.len().div_ceil(workers);
-            let decoded: Vec<Result<DemoEpisode, DemoError>> = std::thread::scope(|sc| {
+            let decoded: Vec<Result<DemoEpisode, Error>> = std::thread::scope(|sc| {
                 let handles: Vec<_> = batch
                     .chunks(part)
                     .map(|eps| {
@@ -251,7 +239,7 @@ impl DemoSet {
                     .collect()
             });
             for ep in decoded {
-                set.push(ep?).map_err(|e| DemoError(format!("{}: {e}", root.display())))?;
+                set.push(ep?).map_err(|e| Error::Demo(format!("{}: {e}", root.display())))?;
                 done += 1;
                 progress(done, n);
             }

@@ -12,33 +12,23 @@ use burn::tensor::{Device, Tensor, TensorData};
 use routerlt_core::{
     ActionChunk, ControllerError, Encoding, Generalist, GeneralistSpec, Observation, PrefixTokens,
 };
-use std::fmt;
 use std::path::Path;
 
 /// Why an embedded generalist could not be assembled.
-#[derive(Debug)]
+#[derive(Debug, thiserror::Error)]
 pub enum GeneralistError {
     /// A checkpoint failed to load.
-    Checkpoint(CheckpointError),
-    /// The encoder was trained on another VLA's prefix.
-    Mismatch(String),
-}
-
-impl fmt::Display for GeneralistError {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        match self {
-            Self::Checkpoint(e) => e.fmt(f),
-            Self::Mismatch(s) => f.write_str(s),
-        }
-    }
-}
-
-impl std::error::Error for GeneralistError {}
-
-impl From<CheckpointError> for GeneralistError {
-    fn from(e: CheckpointError) -> Self {
-        Self::Checkpoint(e)
-    }
+    #[error(transparent)]
+    Checkpoint(#[from] CheckpointError),
+    /// The encoder was trained on another VLA's prefix ([`crate::Error::Mismatch`]); `encoder` is its folder when
+    /// it was loaded from one.
+    #[error("{}{source}", encoder.as_ref().map(|p| format!("{}: ", p.display())).unwrap_or_default())]
+    Mismatch {
+        /// The encoder's checkpoint folder, when loaded from disk.
+        encoder: Option<std::path::PathBuf>,
+        /// What differs.
+        source: crate::Error,
+    },
 }
 
 /// π_VLA + E_φ, both frozen, on the CPU inference backend.
@@ -53,7 +43,7 @@ pub struct EmbeddedGeneralist {
 impl EmbeddedGeneralist {
     /// Assemble from loaded parts (checks that the encoder matches the VLA's prefix).
     pub fn new(vla: Vla, encoder: FrozenEncoder) -> Result<Self, GeneralistError> {
-        encoder.cfg.check_vla(&vla).map_err(GeneralistError::Mismatch)?;
+        encoder.cfg.check_vla(&vla).map_err(|source| GeneralistError::Mismatch { encoder: None, source })?;
         Ok(Self { vla, encoder, noise_seed: 0x0f10_5eed, prefix_passes: 0 })
     }
 
@@ -62,7 +52,9 @@ impl EmbeddedGeneralist {
         let vla = Vla::load(vla_dir)?;
         let enc = FrozenEncoder::load(encoder_dir)?;
         Self::new(vla, enc).map_err(|e| match e {
-            GeneralistError::Mismatch(s) => GeneralistError::Mismatch(format!("{}: {s}", encoder_dir.display())),
+            GeneralistError::Mismatch { source, .. } => {
+                GeneralistError::Mismatch { encoder: Some(encoder_dir.to_path_buf()), source }
+            }
             other => other,
         })
     }
@@ -262,7 +254,8 @@ mod tests {
         let (g, _) = generalist();
         let mut cfg = g.encoder().cfg.clone();
         cfg.state_token = None;
-        assert!(cfg.check_vla(g.vla()).unwrap_err().contains("state_token"));
+        let err = cfg.check_vla(g.vla()).unwrap_err();
+        assert!(matches!(&err, crate::Error::Mismatch(m) if m.contains("state_token")), "{err}");
     }
 
     #[test]

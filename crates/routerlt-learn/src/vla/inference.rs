@@ -42,11 +42,15 @@ impl Vla {
     pub fn load(dir: &Path) -> Result<Self, CheckpointError> {
         let ck = checkpoint::load::<VlaConfig>(dir, KIND)?;
         let cfg_path = dir.join(checkpoint::CONFIG_FILE);
-        ck.config.validate().map_err(|message| CheckpointError::Config { path: cfg_path.clone(), message })?;
+        ck.config
+            .validate()
+            .map_err(|e| CheckpointError::Config { path: cfg_path.clone(), message: e.to_string() })?;
         let tok_path = dir.join(TOKENIZER_FILE);
         let tokenizer: Tokenizer = serde_json::from_slice(&ck.read_extra(TOKENIZER_FILE)?)
             .map_err(|e| CheckpointError::Config { path: tok_path.clone(), message: e.to_string() })?;
-        tokenizer.validate().map_err(|message| CheckpointError::Config { path: tok_path.clone(), message })?;
+        tokenizer
+            .validate()
+            .map_err(|e| CheckpointError::Config { path: tok_path.clone(), message: e.to_string() })?;
         if tokenizer.vocab_size() != ck.config.vocab_size || tokenizer.max_len() != ck.config.max_lang_tokens {
             return Err(CheckpointError::Config {
                 path: tok_path,
@@ -176,7 +180,7 @@ mod tests {
         // the lazy skeleton (an eager build would need tens of GB and abort this test).
         let mut c = t.vla.cfg.clone();
         (c.d_model, c.d_ff, c.n_heads, c.prefix_layers, c.expert_layers) = (8192, 8192, 8, 16, 16);
-        assert!(c.validate().unwrap_err().contains("parameters"));
+        assert!(c.validate().unwrap_err().to_string().contains("parameters"));
     }
 
     #[test]

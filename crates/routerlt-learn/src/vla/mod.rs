@@ -44,7 +44,7 @@ pub use config::{
     profile_keypoints, profile_sizes,
 };
 pub use dagger::{DaggerRollout, dagger_rollout};
-pub use data::{DemoEpisode, DemoError, DemoFrame, DemoSet, PrefixInput, frames_of, horizon_weight, resize_rgb};
+pub use data::{DemoEpisode, DemoFrame, DemoSet, PrefixInput, frames_of, horizon_weight, resize_rgb};
 pub use generalist::{EmbeddedGeneralist, GeneralistError};
 pub use inference::Vla;
 pub use init::seeded_init;

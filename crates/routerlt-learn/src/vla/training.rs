@@ -4,6 +4,7 @@ use super::config::{ActionHead, VlaConfig};
 use super::data::{DemoSet, PrefixInput, make_batch};
 use super::inference::Vla;
 use super::model::{VlaModel, time_features};
+use crate::Error;
 use crate::tokenizer::Tokenizer;
 use burn::module::Module;
 use burn::optim::{AdamConfig, GradientsParams};
@@ -136,7 +137,7 @@ pub fn train_vla(
     val: Option<&DemoSet>,
     tc: &VlaTrainConfig,
     progress: impl FnMut(usize, f32),
-) -> Result<TrainedVla, String> {
+) -> Result<TrainedVla, Error> {
     train_vla_from(arch, tokenizer, None, demos, val, tc, progress)
 }
 
@@ -150,18 +151,21 @@ pub fn train_vla_from(
     val: Option<&DemoSet>,
     tc: &VlaTrainConfig,
     mut progress: impl FnMut(usize, f32),
-) -> Result<TrainedVla, String> {
+) -> Result<TrainedVla, Error> {
     arch.validate()?;
     tokenizer.validate()?;
     if tokenizer.vocab_size() != arch.vocab_size || tokenizer.max_len() != arch.max_lang_tokens {
-        return Err("tokenizer does not match `vocab_size` / `max_lang_tokens`".into());
+        return Err(Error::Mismatch("tokenizer does not match `vocab_size` / `max_lang_tokens`".into()));
     }
     let total = demos.num_frames();
     if total == 0 || tc.batch_size == 0 || tc.steps == 0 {
-        return Err("need at least one demonstration frame, batch_size ≥ 1 and steps ≥ 1".into());
+        return Err(Error::config(
+            "batch_size",
+            "need at least one demonstration frame, batch_size ≥ 1 and steps ≥ 1",
+        ));
     }
     if demos.cameras != arch.cameras || demos.image_size != arch.image_size {
-        return Err("demonstrations were prepared for another camera layout or image size".into());
+        return Err(Error::Mismatch("demonstrations were prepared for another camera layout or image size".into()));
     }
     let device = Device::flex().autodiff();
     let mut model = VlaModel::new(&arch, tc.seed, &device);
@@ -187,7 +191,7 @@ pub fn train_vla_from(
             sharded_gradients(&model, &arch, &tokenizer, demos, &samples, tc.grad_shards, &mut rng)?
         };
         if !lv.is_finite() {
-            return Err(format!("training diverged at step {step} (loss {lv})"));
+            return Err(Error::Diverged { what: "training", step, loss: lv });
         }
         model = optim.step(lr_at(step, tc.steps, tc.lr), model, grads);
         acc.0 += f64::from(lv);
@@ -217,7 +221,7 @@ fn sharded_gradients(
     samples: &[(usize, usize)],
     shards: usize,
     rng: &mut ChaCha8Rng,
-) -> Result<(f32, GradientsParams), String> {
+) -> Result<(f32, GradientsParams), Error> {
     let parts: Vec<_> = crate::shard::split(samples, shards)
         .map(|part| (make_batch(cfg, tok, demos, part), ChaCha8Rng::seed_from_u64(rng.random())))
         .collect();
