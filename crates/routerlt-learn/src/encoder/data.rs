@@ -2,7 +2,7 @@
 
 use super::config::EncoderConfig;
 use crate::vla::{DemoSet, Vla};
-use burn::tensor::{Device, Int, Tensor, TensorData};
+use burn::tensor::{Int, Tensor, TensorData};
 
 /// Prefix tokens of every frame of a demo set, computed once with the frozen VLA: [N, L_in, d] row-major.
 pub struct PrefixCache {
@@ -23,7 +23,7 @@ pub fn prefix_cache(vla: &Vla, cfg: &EncoderConfig, demos: &DemoSet, max_frames:
     let n = total.min(max_frames.max(1));
     let stride = (total / n.max(1)).max(1);
     let keep = cfg.input_indices();
-    let device = Device::flex();
+    let device = vla.model.device();
     let idx_t = Tensor::<1, Int>::from_data(
         TensorData::new(keep.iter().map(|&i| i as i64).collect(), [keep.len()]),
         &device,

@@ -24,7 +24,7 @@ impl FrozenEncoder {
         let keep = cfg.input_indices();
         let keep = Tensor::from_data(
             TensorData::new(keep.iter().map(|&i| i as i64).collect(), [keep.len()]),
-            &Device::flex(),
+            &model.device(),
         );
         Self { cfg, model, keep }
     }

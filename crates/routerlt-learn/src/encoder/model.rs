@@ -36,6 +36,11 @@ pub struct RlTokenDecoder {
 }
 
 impl RlTokenEncoder {
+    /// The device the parameters live on (see `VlaModel::device`).
+    pub fn device(&self) -> Device {
+        self.in_proj.weight.lazy_device()
+    }
+
     /// Fresh, seeded parameters.
     pub fn new(cfg: &EncoderConfig, seed: u64, device: &Device) -> Self {
         seeded_init(Self::skeleton(cfg, device), seed)

@@ -44,7 +44,7 @@ pub struct TrainedEncoder {
 }
 
 fn recon_mse(enc: &RlTokenEncoder, dec: &RlTokenDecoder, c: &PrefixCache) -> f32 {
-    let device = Device::flex();
+    let device = enc.device();
     let w = c.len * c.dim;
     let mut se = 0f64;
     for start in (0..c.n).step_by(128) {

@@ -90,6 +90,12 @@ pub struct Actor {
 }
 
 impl Actor {
+    /// The device the parameters live on (lazy parameters included, without initializing them).
+    pub fn device(&self) -> Device {
+        // An MLP has at least its output layer.
+        self.mlp.layers[0].weight.lazy_device()
+    }
+
     /// An actor for `cfg`.
     pub fn new(cfg: &SpecialistConfig, rng: &mut ChaCha8Rng, device: &Device) -> Self {
         let input = cfg.state_dim() + cfg.chunk_dim();

@@ -24,8 +24,9 @@ pub struct RlSpecialist {
 impl RlSpecialist {
     /// Wrap an (inference) actor with its config.
     pub fn new(cfg: SpecialistConfig, actor: Actor) -> Self {
-        let device = Device::flex();
-        Self { actor: actor.valid(), cfg, device, input: Vec::new() }
+        let actor = actor.valid();
+        let device = actor.device();
+        Self { actor, cfg, device, input: Vec::new() }
     }
 
     /// The configuration.

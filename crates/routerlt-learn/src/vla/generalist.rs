@@ -8,7 +8,7 @@
 use super::{Vla, frames_of};
 use crate::checkpoint::CheckpointError;
 use crate::encoder::FrozenEncoder;
-use burn::tensor::{Device, Tensor, TensorData};
+use burn::tensor::{Tensor, TensorData};
 use routerlt_core::{
     ActionChunk, ControllerError, Encoding, Generalist, GeneralistSpec, Observation, PrefixTokens,
 };
@@ -144,7 +144,7 @@ impl Generalist for EmbeddedGeneralist {
         let p = &encoding.prefix;
         let reusable = encoding.t == obs.t && p.len == l && p.dim == d && p.data.len() == l * d;
         let prefix = if reusable {
-            Tensor::<3>::from_data(TensorData::new(p.data.clone(), [1, p.len, p.dim]), &Device::flex())
+            Tensor::<3>::from_data(TensorData::new(p.data.clone(), [1, p.len, p.dim]), &self.vla.model.device())
         } else {
             self.prefix_of(obs)?
         };
@@ -163,6 +163,7 @@ mod tests {
     use super::*;
     use crate::encoder::{EncoderConfig, EncoderTrainConfig, FrozenEncoder, prefix_cache, train_encoder};
     use crate::vla::ActionHead;
+    use burn::tensor::Device;
     use routerlt_core::Image;
 
     fn generalist() -> (EmbeddedGeneralist, Observation) {

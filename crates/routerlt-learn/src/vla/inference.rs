@@ -83,14 +83,14 @@ impl Vla {
 
     /// Prefix tokens [B, L, d] of a batch.
     pub fn prefix_tokens(&self, input: &PrefixInput) -> Tensor<3> {
-        let (p, l, s) = input.tensors(&self.cfg, &Device::flex());
+        let (p, l, s) = input.tensors(&self.cfg, &self.model.device());
         self.model.prefix(p, l, s)
     }
 
     /// Decode the H-step chunk(s) (un-normalized, row-major [B, H, d_a]) from prefix tokens. `noise_seed` seeds
     /// the flow head's initial noise (ignored by regression).
     pub fn decode(&self, prefix: Tensor<3>, noise_seed: u64) -> Vec<f32> {
-        let device = Device::flex();
+        let device = prefix.device();
         let [b, _, _] = prefix.dims();
         let (h, da, d) = (self.cfg.horizon, self.cfg.action_dim, self.cfg.d_model);
         let out = match self.cfg.head {

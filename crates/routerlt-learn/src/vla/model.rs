@@ -148,6 +148,12 @@ fn image_position_code(cfg: &VlaConfig, seed: u64) -> Vec<f32> {
 }
 
 impl VlaModel {
+    /// The device the parameters live on (a lazy parameter reports its device without being initialized):
+    /// inference builds its input tensors there, so the device is chosen once, where the model is built or loaded.
+    pub fn device(&self) -> Device {
+        self.patch_embed.weight.lazy_device()
+    }
+
     /// Fresh parameters for `cfg`, seeded.
     pub fn new(cfg: &VlaConfig, seed: u64, device: &Device) -> Self {
         let mut m = seeded_init(Self::skeleton(cfg, device), seed);

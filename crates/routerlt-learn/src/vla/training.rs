@@ -188,7 +188,7 @@ pub fn train_vla_from(
             let lv: f32 = loss.clone().into_scalar::<f32>();
             (lv, GradientsParams::from_grads(loss.backward(), &model))
         } else {
-            sharded_gradients(&model, &arch, &tokenizer, demos, &samples, tc.grad_shards, &mut rng)?
+            sharded_gradients(&model, &arch, &tokenizer, demos, &samples, tc.grad_shards, &mut rng, &device)?
         };
         if !lv.is_finite() {
             return Err(Error::Diverged { what: "training", step, loss: lv });
@@ -213,6 +213,7 @@ pub fn train_vla_from(
 
 /// Loss and gradients of one mini-batch split into `shards` parts, one thread each ([`crate::shard`]); every
 /// part divides by the whole batch's normalizer, so the summed gradient is the batch gradient up to rounding.
+#[allow(clippy::too_many_arguments)]
 fn sharded_gradients(
     model: &VlaModel,
     cfg: &VlaConfig,
@@ -221,21 +222,21 @@ fn sharded_gradients(
     samples: &[(usize, usize)],
     shards: usize,
     rng: &mut ChaCha8Rng,
+    device: &Device,
 ) -> Result<(f32, GradientsParams), Error> {
     let parts: Vec<_> = crate::shard::split(samples, shards)
         .map(|part| (make_batch(cfg, tok, demos, part), ChaCha8Rng::seed_from_u64(rng.random())))
         .collect();
     let weight: f32 = parts.iter().map(|((_, _, m), _)| m.iter().sum::<f32>()).sum();
     let denom = loss_denominator(weight, cfg.action_dim);
-    let device = Device::flex().autodiff();
     crate::shard::sharded_backward(model, parts, |copy, ((input, actions, mask), mut part_rng)| {
-        batch_loss_over(copy, cfg, &input, actions, mask, &mut part_rng, &device, denom)
+        batch_loss_over(copy, cfg, &input, actions, mask, &mut part_rng, device, denom)
     })
 }
 
 /// Mean loss over (up to 512 seeded) frames of `demos` (inference backend, flow noise seeded).
 pub fn eval_loss(model: &VlaModel, cfg: &VlaConfig, tok: &Tokenizer, demos: &DemoSet, seed: u64) -> f32 {
-    let device = Device::flex();
+    let device = model.device();
     let total = demos.num_frames();
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0xe7a1);
     let n = total.min(512);
@@ -279,7 +280,8 @@ mod tests {
         let loss = batch_loss(&model, &cfg, &input, actions, mask, &mut rng, &device);
         let whole_loss = loss.clone().into_scalar::<f32>();
         let whole = GradientsParams::from_grads(loss.backward(), &model);
-        let (shard_loss, sharded) = sharded_gradients(&model, &cfg, &tok, &demos, &samples, 3, &mut rng).unwrap();
+        let (shard_loss, sharded) =
+            sharded_gradients(&model, &cfg, &tok, &demos, &samples, 3, &mut rng, &device).unwrap();
         assert!((whole_loss - shard_loss).abs() < 1e-5 * whole_loss.abs().max(1.0), "{whole_loss} vs {shard_loss}");
         assert_eq!(sharded.len(), whole.len(), "every parameter the single pass trains gets a sharded gradient");
         assert_eq!(whole.len(), burn::module::list_param_ids(&model).len());
