@@ -13,6 +13,7 @@
 mod chunk;
 mod controller;
 mod env;
+mod error;
 pub mod metrics;
 mod policy;
 mod queue;
@@ -28,13 +29,14 @@ pub use controller::ControllerId;
 pub use env::{
     CameraSpec, Env, EnvError, EnvSpec, Image, Observation, ResetOptions, StageFlags, Step, StepInfo, check_action,
 };
+pub use error::ConfigError;
 pub use policy::{
     ControllerError, Encoding, Generalist, GeneralistSpec, PhaseSelector, PrefixTokens, SelectorInput, Specialist,
 };
 pub use queue::{ActionQueue, Provenance, ProvenanceViolation};
 pub use rollout::{EpisodeSummary, RolloutError, StepContext, run_episode};
-pub use runtime::{ConfigError, Controllers, Faults, Runtime, RuntimeConfig, RuntimeError, StepOutput};
+pub use runtime::{Controllers, Faults, Runtime, RuntimeConfig, RuntimeError, StepOutput};
 pub use selectors::{ConstantSelector, PrivilegedSelector, ReferenceSpecialist, RuleSelector};
-pub use stabilizer::{InvalidParams, Phase, Stabilizer, StabilizerParams};
-pub use trace::{EpisodeTrace, PosteriorRecord, ProvenanceReport, TraceRecord};
-pub use window::{LatentWindow, MAX_WINDOW, WindowError, validate_window, window_source_steps};
+pub use stabilizer::{Phase, Stabilizer, StabilizerParams};
+pub use trace::{EpisodeTrace, PosteriorRecord, ProvenanceReport, TraceError, TraceRecord};
+pub use window::{LatentWindow, MAX_WINDOW, validate_window, window_source_steps};

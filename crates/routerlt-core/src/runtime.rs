@@ -10,8 +10,9 @@
 //! plan); every action is clamped to the bounds. Each such event is reported in [`Faults`].
 
 use crate::{
-    ActionChunk, ActionQueue, ControllerId, Encoding, Generalist, Observation, Phase, PhaseSelector, Provenance,
-    ProvenanceViolation, SelectorInput, Specialist, Stabilizer, StabilizerParams, StepInfo, window::LatentWindow,
+    ActionChunk, ActionQueue, ConfigError, ControllerId, Encoding, Generalist, Observation, Phase, PhaseSelector,
+    Provenance, ProvenanceViolation, SelectorInput, Specialist, Stabilizer, StabilizerParams, StepInfo,
+    window::LatentWindow,
 };
 use serde::{Deserialize, Serialize};
 use std::fmt;
@@ -43,53 +44,44 @@ pub struct RuntimeConfig {
     pub hold_action: Option<Vec<f32>>,
 }
 
-/// A configuration error, naming the field.
-#[derive(Clone, Debug, PartialEq, Eq)]
-pub struct ConfigError(pub String);
-
-impl fmt::Display for ConfigError {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        write!(f, "invalid runtime config: {}", self.0)
-    }
-}
-
-impl std::error::Error for ConfigError {}
-
 impl RuntimeConfig {
     /// Check every field.
     pub fn validate(&self) -> Result<(), ConfigError> {
-        let err = |s: String| Err(ConfigError(s));
+        let err = |field: &'static str, message: String| Err(ConfigError::Runtime { field, message });
         if self.c_vla == 0 {
-            return err("c_vla must be at least 1".into());
+            return err("c_vla", "c_vla must be at least 1".into());
         }
         if self.c_spec == 0 {
-            return err("c_spec must be at least 1".into());
+            return err("c_spec", "c_spec must be at least 1".into());
         }
         if self.num_specialists == 0 {
-            return err("num_specialists must be at least 1".into());
+            return err("num_specialists", "num_specialists must be at least 1".into());
         }
-        crate::window::validate_window(self.window, self.stride, self.delta_r).map_err(|e| ConfigError(e.0))?;
-        self.eta.validate().map_err(|e| ConfigError(e.0))?;
+        crate::window::validate_window(self.window, self.stride, self.delta_r).map_err(ConfigError::in_runtime)?;
+        self.eta.validate().map_err(ConfigError::in_runtime)?;
         if self.latent_dim == 0 {
-            return err("latent_dim must be at least 1".into());
+            return err("latent_dim", "latent_dim must be at least 1".into());
         }
         if self.action_low.is_empty() || self.action_low.len() != self.action_high.len() {
-            return err(format!(
-                "action_low ({}) and action_high ({}) must be non-empty and of equal length",
-                self.action_low.len(),
-                self.action_high.len()
-            ));
+            return err(
+                "action_low",
+                format!(
+                    "action_low ({}) and action_high ({}) must be non-empty and of equal length",
+                    self.action_low.len(),
+                    self.action_high.len()
+                ),
+            );
         }
         if let Some(i) = (0..self.action_low.len()).find(|&i| {
             !(self.action_low[i].is_finite() && self.action_high[i].is_finite())
                 || self.action_low[i] > self.action_high[i]
         }) {
-            return err(format!("action bound {i} is not a finite interval"));
+            return err("action_low", format!("action bound {i} is not a finite interval"));
         }
         if let Some(h) = &self.hold_action
             && (h.len() != self.action_low.len() || h.iter().any(|v| !v.is_finite()))
         {
-            return err("hold_action must be finite with one value per action dimension".into());
+            return err("hold_action", "hold_action must be finite with one value per action dimension".into());
         }
         Ok(())
     }
@@ -214,9 +206,9 @@ impl Runtime {
     pub fn new(cfg: RuntimeConfig) -> Result<Self, ConfigError> {
         cfg.validate()?;
         let d_a = cfg.action_dim();
-        let stabilizer = Stabilizer::new(cfg.eta, cfg.num_specialists).map_err(|e| ConfigError(e.0))?;
-        let window =
-            LatentWindow::new(cfg.window, cfg.stride, cfg.delta_r, cfg.latent_dim).map_err(|e| ConfigError(e.0))?;
+        let stabilizer = Stabilizer::new(cfg.eta, cfg.num_specialists).map_err(ConfigError::in_runtime)?;
+        let window = LatentWindow::new(cfg.window, cfg.stride, cfg.delta_r, cfg.latent_dim)
+            .map_err(ConfigError::in_runtime)?;
         let mut hold = cfg.hold_action.clone().unwrap_or_else(|| vec![0.0; d_a]);
         for ((h, lo), hi) in hold.iter_mut().zip(&cfg.action_low).zip(&cfg.action_high) {
             *h = h.clamp(*lo, *hi);

@@ -5,7 +5,7 @@
 //! p_k ≥ τ_enter, n⁻_k those with p_k < τ_exit; neither is reset by a transition. m counts decisions since the most
 //! recent entry (the entry decision has m = 0). The binary stabilizer is the multi-specialist one with M = 1.
 
-use crate::ControllerId;
+use crate::{ConfigError, ControllerId};
 use serde::{Deserialize, Serialize};
 use std::fmt;
 
@@ -32,37 +32,30 @@ impl Default for StabilizerParams {
     }
 }
 
-/// Why an η is invalid.
-#[derive(Clone, Debug, PartialEq)]
-pub struct InvalidParams(pub String);
-
-impl fmt::Display for InvalidParams {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        write!(f, "invalid stabilizer parameters: {}", self.0)
-    }
+/// [`ConfigError::Stabilizer`] naming `field`.
+fn invalid(field: &'static str, message: String) -> ConfigError {
+    ConfigError::Stabilizer { field, message }
 }
-
-impl std::error::Error for InvalidParams {}
 
 impl StabilizerParams {
     /// Check ranges: thresholds finite in [0, 1], τ_exit ≤ τ_enter, d_enter ≥ 1, d_exit ≥ 1.
-    pub fn validate(&self) -> Result<(), InvalidParams> {
+    pub fn validate(&self) -> Result<(), ConfigError> {
         for (name, v) in [("tau_enter", self.tau_enter), ("tau_exit", self.tau_exit)] {
             if !v.is_finite() || !(0.0..=1.0).contains(&v) {
-                return Err(InvalidParams(format!("{name} = {v} must be a finite probability in [0, 1]")));
+                return Err(invalid(name, format!("{name} = {v} must be a finite probability in [0, 1]")));
             }
         }
         if self.tau_exit > self.tau_enter {
-            return Err(InvalidParams(format!(
-                "tau_exit = {} must not exceed tau_enter = {}",
-                self.tau_exit, self.tau_enter
-            )));
+            return Err(invalid(
+                "tau_exit",
+                format!("tau_exit = {} must not exceed tau_enter = {}", self.tau_exit, self.tau_enter),
+            ));
         }
         if self.d_enter == 0 {
-            return Err(InvalidParams("d_enter must be at least 1".into()));
+            return Err(invalid("d_enter", "d_enter must be at least 1".into()));
         }
         if self.d_exit == 0 {
-            return Err(InvalidParams("d_exit must be at least 1".into()));
+            return Err(invalid("d_exit", "d_exit must be at least 1".into()));
         }
         Ok(())
     }
@@ -120,16 +113,17 @@ pub struct Stabilizer {
 
 impl Stabilizer {
     /// A stabilizer in PRE for `num_specialists` specialists (M ≥ 1).
-    pub fn new(params: StabilizerParams, num_specialists: usize) -> Result<Self, InvalidParams> {
+    pub fn new(params: StabilizerParams, num_specialists: usize) -> Result<Self, ConfigError> {
         params.validate()?;
         if num_specialists == 0 {
-            return Err(InvalidParams("the controller bank needs at least one specialist".into()));
+            return Err(invalid("num_specialists", "the controller bank needs at least one specialist".into()));
         }
         // ControllerId is a u8 with 0 = π_VLA: a larger bank could not name its specialists.
         if num_specialists > usize::from(u8::MAX) {
-            return Err(InvalidParams(format!(
-                "{num_specialists} specialists: the controller bank holds at most 255"
-            )));
+            return Err(invalid(
+                "num_specialists",
+                format!("{num_specialists} specialists: the controller bank holds at most 255"),
+            ));
         }
         Ok(Self {
             params,
@@ -214,18 +208,22 @@ impl Stabilizer {
     }
 
     /// Validate an external posterior: length M + 1, every value finite and in [0, 1].
-    pub fn check_posterior(&self, posterior: &[f32]) -> Result<(), String> {
+    pub fn check_posterior(&self, posterior: &[f32]) -> Result<(), ConfigError> {
         if posterior.len() != self.n_plus.len() + 1 {
-            return Err(format!(
-                "posterior has {} values, the controller bank has {} controllers",
-                posterior.len(),
-                self.n_plus.len() + 1
-            ));
+            return Err(ConfigError::Posterior {
+                message: format!(
+                    "posterior has {} values, the controller bank has {} controllers",
+                    posterior.len(),
+                    self.n_plus.len() + 1
+                ),
+            });
         }
         if let Some((i, p)) =
             posterior.iter().enumerate().find(|(_, p)| !p.is_finite() || !(0.0..=1.0).contains(*p))
         {
-            return Err(format!("posterior value {i} = {p} is not a probability in [0, 1]"));
+            return Err(ConfigError::Posterior {
+                message: format!("posterior value {i} = {p} is not a probability in [0, 1]"),
+            });
         }
         Ok(())
     }
@@ -305,10 +303,10 @@ mod tests {
 
     #[test]
     fn validation_names_the_field() {
-        assert!(eta(0.3, 0.5, 1, 1, 0).validate().unwrap_err().0.contains("tau_exit"));
-        assert!(eta(1.5, 0.5, 1, 1, 0).validate().unwrap_err().0.contains("tau_enter"));
-        assert!(eta(0.5, 0.5, 0, 1, 0).validate().unwrap_err().0.contains("d_enter"));
-        assert!(eta(0.5, 0.5, 1, 0, 0).validate().unwrap_err().0.contains("d_exit"));
+        assert!(eta(0.3, 0.5, 1, 1, 0).validate().unwrap_err().field() == "tau_exit");
+        assert!(eta(1.5, 0.5, 1, 1, 0).validate().unwrap_err().field() == "tau_enter");
+        assert!(eta(0.5, 0.5, 0, 1, 0).validate().unwrap_err().field() == "d_enter");
+        assert!(eta(0.5, 0.5, 1, 0, 0).validate().unwrap_err().field() == "d_exit");
         assert!(eta(f32::NAN, 0.5, 1, 1, 0).validate().is_err());
     }
 }

@@ -4,6 +4,23 @@ use crate::{ControllerId, Phase, StepOutput};
 use serde::{Deserialize, Serialize};
 use std::io::{self, BufRead, Write};
 
+/// A line of a trace file that could not be read or is not a trace record.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct TraceError {
+    /// The line (1-based).
+    pub line: usize,
+    /// What was wrong (the I/O or serde error).
+    pub message: String,
+}
+
+impl std::fmt::Display for TraceError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "line {}: {}", self.line, self.message)
+    }
+}
+
+impl std::error::Error for TraceError {}
+
 /// p_t as recorded: the specialist probability (binary) or the full posterior (multi).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(untagged)]
@@ -139,14 +156,15 @@ impl EpisodeTrace {
     }
 
     /// Read JSON lines; the error names the line.
-    pub fn read_jsonl(r: &mut dyn BufRead) -> Result<Self, String> {
+    pub fn read_jsonl(r: &mut dyn BufRead) -> Result<Self, TraceError> {
         let mut records = Vec::new();
         for (i, line) in r.lines().enumerate() {
-            let line = line.map_err(|e| format!("line {}: {e}", i + 1))?;
+            let err = |e: &dyn std::fmt::Display| TraceError { line: i + 1, message: e.to_string() };
+            let line = line.map_err(|e| err(&e))?;
             if line.trim().is_empty() {
                 continue;
             }
-            records.push(serde_json::from_str(&line).map_err(|e| format!("line {}: {e}", i + 1))?);
+            records.push(serde_json::from_str(&line).map_err(|e| err(&e))?);
         }
         Ok(Self { records })
     }
@@ -298,6 +316,7 @@ mod tests {
         assert!(v.iter().any(|m| m.contains("t 4: plan 1 resumed out of order")), "{v:?}");
         assert!(v.iter().any(|m| m.contains("t 5: plan 0 executed after a newer plan")), "{v:?}");
         let err = EpisodeTrace::read_jsonl(&mut "\n{\"episode\": 0}\n".as_bytes()).unwrap_err();
-        assert!(err.starts_with("line 2:"), "{err}");
+        assert_eq!(err.line, 2, "{err}");
+        assert!(err.to_string().starts_with("line 2:"), "{err}");
     }
 }

@@ -3,37 +3,30 @@
 //! Latents arrive at router decisions (every Δ_r control steps), so Δ must be a multiple of Δ_r. Before enough
 //! history exists the oldest available latent (the episode's first) is repeated.
 
-use std::fmt;
+use crate::ConfigError;
 
-/// A window configuration error.
-#[derive(Clone, Debug, PartialEq, Eq)]
-pub struct WindowError(pub String);
-
-impl fmt::Display for WindowError {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        write!(f, "invalid latent window: {}", self.0)
-    }
+/// [`ConfigError::Window`] naming `field`.
+fn invalid(field: &'static str, message: String) -> ConfigError {
+    ConfigError::Window { field, message }
 }
-
-impl std::error::Error for WindowError {}
 
 /// Largest W: every routing sample holds W·d_z values, so a W of 10⁵ (a typo) would fill the memory of any
 /// machine before the first epoch (the paper uses 2).
 pub const MAX_WINDOW: usize = 256;
 
 /// Check (W, Δ, Δ_r): W ≥ 1, Δ_r ≥ 1, Δ a positive multiple of Δ_r.
-pub fn validate_window(w: usize, stride: usize, delta_r: usize) -> Result<(), WindowError> {
+pub fn validate_window(w: usize, stride: usize, delta_r: usize) -> Result<(), ConfigError> {
     if w == 0 {
-        return Err(WindowError("W must be at least 1".into()));
+        return Err(invalid("window", "W must be at least 1".into()));
     }
     if w > MAX_WINDOW {
-        return Err(WindowError(format!("W = {w} exceeds the supported maximum {MAX_WINDOW}")));
+        return Err(invalid("window", format!("W = {w} exceeds the supported maximum {MAX_WINDOW}")));
     }
     if delta_r == 0 {
-        return Err(WindowError("delta_r must be at least 1".into()));
+        return Err(invalid("delta_r", "delta_r must be at least 1".into()));
     }
     if stride == 0 || !stride.is_multiple_of(delta_r) {
-        return Err(WindowError(format!("stride {stride} must be a positive multiple of delta_r {delta_r}")));
+        return Err(invalid("stride", format!("stride {stride} must be a positive multiple of delta_r {delta_r}")));
     }
     Ok(())
 }
@@ -62,10 +55,10 @@ pub struct LatentWindow {
 
 impl LatentWindow {
     /// W latents of dimension d_z, stride Δ control steps, decisions every Δ_r steps.
-    pub fn new(w: usize, stride: usize, delta_r: usize, d_z: usize) -> Result<Self, WindowError> {
+    pub fn new(w: usize, stride: usize, delta_r: usize, d_z: usize) -> Result<Self, ConfigError> {
         validate_window(w, stride, delta_r)?;
         if d_z == 0 {
-            return Err(WindowError("d_z must be at least 1".into()));
+            return Err(invalid("d_z", "d_z must be at least 1".into()));
         }
         let stride_decisions = stride / delta_r;
         let cap = (w - 1) * stride_decisions + 1;
@@ -117,7 +110,7 @@ mod tests {
     #[test]
     fn stride_must_be_multiple_of_delta_r() {
         assert!(LatentWindow::new(2, 10, 5, 1).is_ok());
-        assert!(LatentWindow::new(2, 7, 5, 1).unwrap_err().0.contains("multiple"));
+        assert!(LatentWindow::new(2, 7, 5, 1).unwrap_err().message().contains("multiple"));
         assert!(LatentWindow::new(0, 10, 5, 1).is_err());
     }
 

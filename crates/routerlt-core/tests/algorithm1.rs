@@ -142,8 +142,10 @@ fn mismatched_bank_is_an_error_not_a_panic() {
 fn invalid_config_names_the_field() {
     let mut cfg = config(5, 5, 2, 1);
     cfg.stride = 7;
-    assert!(Runtime::new(cfg).err().unwrap().0.contains("multiple of delta_r"));
+    let err = Runtime::new(cfg).err().unwrap();
+    assert!(matches!(err, ConfigError::Runtime { field: "stride", .. }), "{err}");
+    assert!(err.message().contains("multiple of delta_r"));
     let mut cfg = config(1, 0, 2, 1);
     cfg.c_vla = 0;
-    assert!(Runtime::new(cfg).err().unwrap().0.contains("c_vla"));
+    assert_eq!(Runtime::new(cfg).err().unwrap().field(), "c_vla");
 }

@@ -55,7 +55,7 @@ fn edge_values() -> Vec<Value> {
     v
 }
 
-fn read(text: &[u8]) -> Result<EpisodeTrace, String> {
+fn read(text: &[u8]) -> Result<EpisodeTrace, routerlt_core::TraceError> {
     EpisodeTrace::read_jsonl(&mut &text[..])
 }
 
@@ -80,7 +80,7 @@ proptest! {
         }
         let text: String = lines.iter().map(|v| format!("{v}\n")).collect();
         if let Err(e) = read(text.as_bytes()) {
-            prop_assert!(e.starts_with("line "), "{e}");
+            prop_assert!(e.line >= 1 && e.to_string().starts_with("line "), "{e}");
         }
     }
 
@@ -92,7 +92,7 @@ proptest! {
         let mut bytes = valid_trace().into_bytes();
         mutate_bytes(&mut bytes, &edits, anywhere, &[]);
         if let Err(e) = read(&bytes) {
-            prop_assert!(e.starts_with("line "), "{e}");
+            prop_assert!(e.line >= 1 && e.to_string().starts_with("line "), "{e}");
         }
     }
 }

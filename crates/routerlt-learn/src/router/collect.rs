@@ -112,7 +112,8 @@ pub fn collect_routing_with(
     cfg.num_specialists = specialists.len();
     let d_z = generalist.spec().latent_dim;
     cfg.latent_dim = d_z;
-    let mut rt = Runtime::new(cfg.clone()).map_err(|e| RouterError::Invalid(format!("runtime config: {}", e.0)))?;
+    let mut rt =
+        Runtime::new(cfg.clone()).map_err(|e| RouterError::Invalid(format!("runtime config: {}", e.message())))?;
     if selector.num_controllers() != specialists.len() + 1 {
         router_bail!(
             "the routing selector has {} controllers, the bank {}",

@@ -230,7 +230,7 @@ pub fn relabel(
         cfg.latent_dim = meta.d_z;
         cfg.num_specialists = specialists.len();
         let mut rt = Runtime::new(cfg.clone())
-            .map_err(|e| RouterError::Invalid(format!("relabel round {round}: runtime config: {}", e.0)))?;
+            .map_err(|e| RouterError::Invalid(format!("relabel round {round}: runtime config: {}", e.message())))?;
         let mut selector = trained.selector.clone();
         let plan: Vec<LabelledEpisode> = (0..opts.episodes)
             .map(|i| LabelledEpisode {

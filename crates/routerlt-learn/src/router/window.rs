@@ -25,7 +25,7 @@ impl WindowSpec {
     /// rule so a spec the runtime would reject is rejected here too.
     pub fn validate(&self) -> Result<(), RouterError> {
         validate_window(self.w, self.stride, self.delta_r)
-            .map_err(|e| RouterError::Invalid(format!("window spec: {}", e.0)))
+            .map_err(|e| RouterError::Invalid(format!("window spec: {}", e.message())))
     }
 
     /// Δ / Δ_r: the stride counted in decisions.

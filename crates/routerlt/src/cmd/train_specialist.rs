@@ -193,7 +193,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         action_high: spec.action_high.clone(),
         hold_action: None,
     };
-    let mut rt = Runtime::new(rt_cfg).map_err(|e| anyhow::anyhow!("runtime config: {}", e.0))?;
+    let mut rt = Runtime::new(rt_cfg).map_err(|e| anyhow::anyhow!("runtime config: {}", e.message()))?;
     let mut selector: Box<dyn PhaseSelector> = if args.full_trajectory {
         Box::new(ConstantSelector { num_controllers: m + 1, controller })
     } else {
