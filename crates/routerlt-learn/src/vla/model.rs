@@ -67,8 +67,9 @@ pub struct VlaModel {
 /// training"); 8 would be faster still, but the generalist's measured task success is for 16.
 pub const KEYPOINT_HIDDEN: usize = 16;
 
-/// Image-plane coordinates in [−1, 1] of every pixel in the patch order of [`PrefixInput::push`] (patch row, patch
-/// column, row inside, column inside), `[g²·p², 2]` as (x, y).
+/// Image-plane coordinates in [−1, 1] of every pixel in the patch order of
+/// [`PrefixInput::push`](super::PrefixInput::push) (patch row, patch column, row inside, column inside),
+/// `[g²·p², 2]` as (x, y).
 fn pixel_coords(g: usize, p: usize) -> Vec<f32> {
     let s = (g * p) as f32;
     let mut out = Vec::with_capacity(g * g * p * p * 2);

@@ -57,7 +57,7 @@ pub struct TrainedVla {
 }
 
 /// Loss of one batch: masked, horizon-weighted MSE of the regression chunk or of the flow velocity (`mask`
-/// holds [`horizon_weight`] for real steps and 0 past the episode end).
+/// holds [`horizon_weight`](super::horizon_weight) for real steps and 0 past the episode end).
 fn batch_loss(
     model: &VlaModel,
     cfg: &VlaConfig,
