@@ -4,8 +4,11 @@
 //! Frames are stored already resized to the model resolution (`image_size²` per camera, u8 HWC): a 100-episode
 //! pick-place set is then tens of MB instead of the GB the full-resolution frames would take.
 
+use super::config::VlaConfig;
+use crate::Error;
+use crate::tokenizer::Tokenizer;
+use burn::tensor::{Device, Tensor, TensorData};
 use routerlt_core::Image;
-use std::fmt;
 
 /// One demonstration step: the observation the expert saw and the action it took.
 #[derive(Clone, Debug, PartialEq)]
@@ -42,23 +45,11 @@ pub struct DemoSet {
     pub episodes: Vec<DemoEpisode>,
 }
 
-/// A malformed demonstration.
-#[derive(Clone, Debug, PartialEq, Eq)]
-pub struct DemoError(pub String);
-
-impl fmt::Display for DemoError {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str(&self.0)
-    }
-}
-
-impl std::error::Error for DemoError {}
-
 /// Area-average resize of an RGB frame to `size × size` (u8 HWC). Box filtering keeps thin objects visible at
 /// low resolution, which nearest-neighbour sampling would alias away.
-pub fn resize_rgb(rgb: &[u8], width: usize, height: usize, size: usize) -> Result<Vec<u8>, DemoError> {
+pub fn resize_rgb(rgb: &[u8], width: usize, height: usize, size: usize) -> Result<Vec<u8>, Error> {
     if width == 0 || height == 0 || rgb.len() != width * height * 3 {
-        return Err(DemoError(format!("image buffer has {} bytes, expected {width}×{height}×3", rgb.len())));
+        return Err(Error::Demo(format!("image buffer has {} bytes, expected {width}×{height}×3", rgb.len())));
     }
     let mut out = vec![0u8; size * size * 3];
     for oy in 0..size {
@@ -88,9 +79,9 @@ pub fn resize_rgb(rgb: &[u8], width: usize, height: usize, size: usize) -> Resul
 /// Resize one observation's camera frames to the model resolution. Cameras are matched by position (LeRobot's
 /// `observation.images.image`, `image2`, … are the env's cameras in [`routerlt_core::EnvSpec::cameras`] order);
 /// `cameras` gives the count and the names used in error messages.
-pub fn frames_of(images: &[Image], cameras: &[String], size: usize) -> Result<Vec<Vec<u8>>, DemoError> {
+pub fn frames_of(images: &[Image], cameras: &[String], size: usize) -> Result<Vec<Vec<u8>>, Error> {
     if images.len() != cameras.len() {
-        return Err(DemoError(format!(
+        return Err(Error::Demo(format!(
             "observation has {} cameras, the model expects {}",
             images.len(),
             cameras.len()
@@ -101,7 +92,7 @@ pub fn frames_of(images: &[Image], cameras: &[String], size: usize) -> Result<Ve
         .zip(cameras)
         .map(|(im, name)| {
             resize_rgb(&im.rgb, im.width as usize, im.height as usize, size)
-                .map_err(|e| DemoError(format!("camera `{}` (model camera `{name}`): {e}", im.name)))
+                .map_err(|e| Error::Demo(format!("camera `{}` (model camera `{name}`): {e}", im.name)))
         })
         .collect()
 }
@@ -113,18 +104,18 @@ impl DemoSet {
     }
 
     /// Append an episode after checking every frame against the layout.
-    pub fn push(&mut self, episode: DemoEpisode) -> Result<(), DemoError> {
+    pub fn push(&mut self, episode: DemoEpisode) -> Result<(), Error> {
         let e = self.episodes.len();
         if episode.frames.is_empty() {
-            return Err(DemoError(format!("episode {e} has no frames")));
+            return Err(Error::Demo(format!("episode {e} has no frames")));
         }
         let img = self.image_size * self.image_size * 3;
         for (t, f) in episode.frames.iter().enumerate() {
             if f.images.len() != self.cameras.len() || f.images.iter().any(|i| i.len() != img) {
-                return Err(DemoError(format!("episode {e} frame {t}: images do not match the camera layout")));
+                return Err(Error::Demo(format!("episode {e} frame {t}: images do not match the camera layout")));
             }
             if f.state.len() != self.proprio_dim || f.action.len() != self.action_dim {
-                return Err(DemoError(format!(
+                return Err(Error::Demo(format!(
                     "episode {e} frame {t}: state/action have {}/{} values, expected {}/{}",
                     f.state.len(),
                     f.action.len(),
@@ -133,7 +124,7 @@ impl DemoSet {
                 )));
             }
             if f.state.iter().chain(&f.action).any(|v| !v.is_finite()) {
-                return Err(DemoError(format!("episode {e} frame {t}: non-finite state or action")));
+                return Err(Error::Demo(format!("episode {e} frame {t}: non-finite state or action")));
             }
         }
         self.episodes.push(episode);
@@ -195,8 +186,8 @@ impl DemoSet {
         image_size: usize,
         max_episodes: Option<usize>,
         mut progress: impl FnMut(usize, usize),
-    ) -> Result<Self, DemoError> {
-        let err = |e: routerlt_data::DataError| DemoError(e.to_string());
+    ) -> Result<Self, Error> {
+        let err = Error::Data;
         let ds = routerlt_data::lerobot::LeRobotDataset::open(root).map_err(err)?;
         let mut set = DemoSet::new(ds.image_keys().to_vec(), image_size, ds.state_dim(), ds.action_dim());
         // Each data file once: a recorder packs hundreds of episodes into one parquet file, and re-reading it per
@@ -206,14 +197,14 @@ impl DemoSet {
         episodes.truncate(n);
         // PNG decoding dominates what is left; episodes are decoded in parallel and pushed in order.
         let workers = std::thread::available_parallelism().map_or(1, |w| w.get()).clamp(1, 8);
-        let decode = |ep: &routerlt_data::lerobot::EpisodeFrames| -> Result<DemoEpisode, DemoError> {
+        let decode = |ep: &routerlt_data::lerobot::EpisodeFrames| -> Result<DemoEpisode, Error> {
             let e = ep.episode_index;
             let task = ep
                 .task_index
                 .first()
                 .and_then(|&t| ds.tasks().get(t as usize))
                 .cloned()
-                .ok_or_else(|| DemoError(format!("{}: episode {e} has no task", root.display())))?;
+                .ok_or_else(|| Error::Demo(format!("{}: episode {e} has no task", root.display())))?;
             let (sd, ad) = (ds.state_dim(), ds.action_dim());
             let mut frames = Vec::with_capacity(ep.len);
             for t in 0..ep.len {
@@ -234,7 +225,7 @@ impl DemoSet {
         for batch in episodes.chunks(workers * 4) {
             // Each worker decodes a contiguous part; joining the parts in order keeps the episode order.
             let part = batch.len().div_ceil(workers);
-            let decoded: Vec<Result<DemoEpisode, DemoError>> = std::thread::scope(|sc| {
+            let decoded: Vec<Result<DemoEpisode, Error>> = std::thread::scope(|sc| {
                 let handles: Vec<_> = batch
                     .chunks(part)
                     .map(|eps| {
@@ -248,7 +239,7 @@ impl DemoSet {
                     .collect()
             });
             for ep in decoded {
-                set.push(ep?).map_err(|e| DemoError(format!("{}: {e}", root.display())))?;
+                set.push(ep?).map_err(|e| Error::Demo(format!("{}: {e}", root.display())))?;
                 done += 1;
                 progress(done, n);
             }
@@ -265,6 +256,98 @@ impl DemoSet {
             ..DemoSet::new(self.cameras.clone(), self.image_size, self.proprio_dim, self.action_dim)
         }
     }
+}
+
+/// Host-side inputs for a batch, already normalized / patchified / one-hot.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct PrefixInput {
+    /// Batch size B.
+    pub batch: usize,
+    /// [B, n_img, p²·3].
+    pub patches: Vec<f32>,
+    /// [B, L_ℓ, V].
+    pub lang: Vec<f32>,
+    /// [B, q].
+    pub state: Vec<f32>,
+}
+
+impl PrefixInput {
+    /// Append one sample. `frames`: one S×S×3 u8 frame per camera; `tokens`: L_ℓ ids; `state`: raw q_t.
+    pub fn push(&mut self, cfg: &VlaConfig, frames: &[Vec<u8>], tokens: &[u32], state: &[f32]) {
+        let (s, p) = (cfg.image_size, cfg.patch);
+        let g = s / p;
+        for f in frames {
+            for py in 0..g {
+                for px in 0..g {
+                    for y in 0..p {
+                        for x in 0..p {
+                            let i = ((py * p + y) * s + px * p + x) * 3;
+                            for c in 0..3 {
+                                // Pixels to ~zero mean, unit-ish scale.
+                                self.patches.push((f32::from(f[i + c]) / 255.0 - 0.5) * 4.0);
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        let v = cfg.vocab_size;
+        for &t in tokens {
+            let start = self.lang.len();
+            self.lang.resize(start + v, 0.0);
+            self.lang[start + (t as usize).min(v - 1)] = 1.0;
+        }
+        let n = &cfg.normalization;
+        self.state.extend(state.iter().zip(&n.state_mean).zip(&n.state_std).map(|((q, m), s)| (q - m) / s));
+        self.batch += 1;
+    }
+
+    /// Move to tensors on `device`.
+    pub fn tensors(&self, cfg: &VlaConfig, device: &Device) -> (Tensor<3>, Tensor<3>, Tensor<2>) {
+        let b = self.batch;
+        (
+            Tensor::from_data(
+                TensorData::new(self.patches.clone(), [b, cfg.patch_tokens(), cfg.patch_dim()]),
+                device,
+            ),
+            Tensor::from_data(TensorData::new(self.lang.clone(), [b, cfg.max_lang_tokens, cfg.vocab_size]), device),
+            Tensor::from_data(TensorData::new(self.state.clone(), [b, cfg.proprio_dim]), device),
+        )
+    }
+}
+
+/// Weight of horizon step k in the behaviour-cloning loss, 1 / (1 + k/10): the first C_VLA actions are the ones a
+/// chunked policy executes open-loop, the tail is replanned before it runs.
+pub fn horizon_weight(k: usize) -> f32 {
+    1.0 / (1.0 + k as f32 / 10.0)
+}
+
+/// Build the prefix input and the target chunk for the given (episode, frame) samples.
+pub(super) fn make_batch(
+    cfg: &VlaConfig,
+    tok: &Tokenizer,
+    demos: &DemoSet,
+    samples: &[(usize, usize)],
+) -> (PrefixInput, Vec<f32>, Vec<f32>) {
+    let (h, da) = (cfg.horizon, cfg.action_dim);
+    let n = &cfg.normalization;
+    let mut input = PrefixInput::default();
+    let mut actions = Vec::with_capacity(samples.len() * h * da);
+    let mut mask = Vec::with_capacity(samples.len() * h);
+    for &(e, t) in samples {
+        let ep = &demos.episodes[e];
+        let f = &ep.frames[t];
+        input.push(cfg, &f.images, &tok.encode(&ep.task), &f.state);
+        for k in 0..h {
+            // Past the episode end the chunk repeats the last action with mask 0 (LeRobot's action_is_pad).
+            let (j, m) =
+                if t + k < ep.frames.len() { (t + k, horizon_weight(k)) } else { (ep.frames.len() - 1, 0.0) };
+            let a = &ep.frames[j].action;
+            actions.extend(a.iter().zip(&n.action_mean).zip(&n.action_std).map(|((a, m), s)| (a - m) / s));
+            mask.push(m);
+        }
+    }
+    (input, actions, mask)
 }
 
 #[cfg(test)]
