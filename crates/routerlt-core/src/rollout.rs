@@ -76,6 +76,7 @@ pub fn run_episode(
     opts: &ResetOptions,
     on_step: &mut dyn FnMut(&StepContext<'_>) -> bool,
 ) -> Result<EpisodeSummary, RolloutError> {
+    rt.check_controllers(ctl).map_err(RolloutError::Runtime)?;
     let (mut obs, mut info) = env.reset(seed, opts).map_err(RolloutError::Env)?;
     rt.reset();
     // Controllers reseed from the episode seed so an episode replays bitwise whatever ran before it.

@@ -302,14 +302,12 @@ impl Runtime {
         (false, 2)
     }
 
-    /// One control step of Algorithm 1 on observation o_t. `info` is handed to the selector as privileged input
-    /// (oracles read it; learned selectors ignore it).
-    pub fn step(
-        &mut self,
-        ctl: &mut Controllers<'_, '_>,
-        obs: &Observation,
-        info: Option<&StepInfo>,
-    ) -> Result<StepOutput, RuntimeError> {
+    /// Whether `ctl` fits this runtime: one specialist per configured slot, a selector over the whole bank, and
+    /// every specialist emitting chunks of the configured C. A specialist trained with another C would otherwise
+    /// run with chunks of its own length, so C (and with it the cadence the paper's protocol fixes) would silently
+    /// differ from the config. [`run_episode`](crate::run_episode) checks this before the env is reset, and every
+    /// step checks it again (the bank is lent per step).
+    pub fn check_controllers(&self, ctl: &Controllers<'_, '_>) -> Result<(), RuntimeError> {
         if ctl.specialists.len() != self.cfg.num_specialists {
             return Err(RuntimeError::Mismatch(format!(
                 "{} specialists lent, config has {}",
@@ -324,6 +322,28 @@ impl Runtime {
                 self.cfg.num_specialists + 1
             )));
         }
+        for (k, s) in ctl.specialists.iter().enumerate() {
+            if s.chunk_len() != self.cfg.c_spec {
+                return Err(RuntimeError::Mismatch(format!(
+                    "specialist {} emits chunks of C = {}, the config has C = {}",
+                    k + 1,
+                    s.chunk_len(),
+                    self.cfg.c_spec
+                )));
+            }
+        }
+        Ok(())
+    }
+
+    /// One control step of Algorithm 1 on observation o_t. `info` is handed to the selector as privileged input
+    /// (oracles read it; learned selectors ignore it).
+    pub fn step(
+        &mut self,
+        ctl: &mut Controllers<'_, '_>,
+        obs: &Observation,
+        info: Option<&StepInfo>,
+    ) -> Result<StepOutput, RuntimeError> {
+        self.check_controllers(ctl)?;
         let t = self.t;
         let mut faults = Faults::default();
         let mut forwards = 0;

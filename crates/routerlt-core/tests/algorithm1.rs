@@ -139,6 +139,27 @@ fn mismatched_bank_is_an_error_not_a_panic() {
 }
 
 #[test]
+fn a_specialist_of_another_chunk_length_is_refused_before_anything_runs() {
+    // The config deploys C = 3; the specialist was built for C = 5.
+    let mut rt = Runtime::new(config(1, 5, 3, 1)).unwrap();
+    let mut vla = ScriptedVla { horizon: 5, ..Default::default() };
+    let mut s1 = ScriptedSpecialist { k: 1, c: 5, nan: false };
+    let mut sel = ScheduleSelector { schedule: vec![], m: 1 };
+    let mut specs: [&mut dyn Specialist; 1] = [&mut s1];
+    let mut ctl = Controllers { generalist: &mut vla, specialists: &mut specs, selector: &mut sel };
+    let e = rt.check_controllers(&ctl).unwrap_err();
+    assert!(e.to_string().contains("specialist 1 emits chunks of C = 5, the config has C = 3"), "{e}");
+    // A step refuses it too, before the generalist is asked for anything.
+    assert!(matches!(rt.step(&mut ctl, &obs(0), None), Err(RuntimeError::Mismatch(_))));
+    assert_eq!(vla.encodes, 0);
+    // The matching length passes.
+    let mut ok = ScriptedSpecialist { k: 1, c: 3, nan: false };
+    let mut specs: [&mut dyn Specialist; 1] = [&mut ok];
+    let ctl = Controllers { generalist: &mut vla, specialists: &mut specs, selector: &mut sel };
+    rt.check_controllers(&ctl).unwrap();
+}
+
+#[test]
 fn invalid_config_names_the_field() {
     let mut cfg = config(5, 5, 2, 1);
     cfg.stride = 7;
