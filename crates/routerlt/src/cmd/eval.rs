@@ -11,7 +11,7 @@ use crate::pipeline::components::{HELD_OUT_SEED_BASE, Protocol, build, held_out_
 use crate::pipeline::entries::{EntryMode, EntryStates, ReplayEnv};
 use crate::pipeline::evaluate::{Components, evaluate, evaluate_parallel};
 use crate::pipeline::method::Method;
-use crate::pipeline::report::{MethodReport, Report, method_report};
+use crate::pipeline::report::{self, MethodReport, Report, embedded_env, method_report};
 use crate::usage_bail;
 use anyhow::Context;
 use indicatif::{ProgressBar, ProgressStyle};
@@ -158,8 +158,9 @@ pub struct Evaluated {
 
 impl Evaluated {
     /// Under the lock of `report` (`.report.json.lock`): move the trace into place and merge the entry (replacing an
-    /// earlier one of the same method and seed). Two overlapping evaluations of one method thus leave the trace
-    /// and the entry of the same (the later) run; of different methods, both entries.
+    /// earlier one of the same method, seed and env; an entry of another env is kept). Two overlapping evaluations
+    /// of one method thus leave the trace and the entry of the same (the later) run; of different methods or
+    /// envs, both entries. `task` is the report's task when this evaluation creates it.
     pub fn record(self, report: &Path, task: &str, isolated: bool) -> anyhow::Result<MethodReport> {
         let _lock = lock_report(report)?;
         let path = self.trace.target().to_path_buf();
@@ -167,7 +168,7 @@ impl Evaluated {
         let entry = self.entry.clone();
         update_report_locked(report, task, |r| {
             let list = if isolated { &mut r.isolated } else { &mut r.methods };
-            list.retain(|x| !(x.method == entry.method && x.seed == entry.seed));
+            list.retain(|x| !(x.method == entry.method && x.seed == entry.seed && x.env == entry.env));
             list.push(entry);
         })?;
         Ok(self.entry)
@@ -221,6 +222,7 @@ pub fn evaluate_method_on(args: &Args, remote: &RemoteArgs) -> anyhow::Result<Ev
     // LIBERO-Object is the pick-place analogue: same protocol, same held-out item cycle.
     let task = if remote.env.is_some() { "pick-place" } else { args.task.as_str() };
     let report_task = if remote.env.is_some() { spec.name.as_str() } else { args.task.as_str() };
+    let env_key = if remote.env.is_some() { report::remote_env(&spec.name) } else { embedded_env(&args.task) };
     let proto = Protocol::for_task(task, spec.control_hz);
     // The entries are checked before any stage is loaded: a bad file is a usage error naming it.
     let entries = match &args.entry_offsets {
@@ -304,7 +306,7 @@ pub fn evaluate_method_on(args: &Args, remote: &RemoteArgs) -> anyhow::Result<Ev
     let traces = args.run.join("traces");
     std::fs::create_dir_all(&traces)?;
     let suffix = args.entry_state.as_deref().map(|e| format!("-entry-{e}")).unwrap_or_default();
-    let trace_path = traces.join(format!("{method}{suffix}-seed{}.jsonl", args.seed));
+    let trace_path = traces.join(trace_name(&format!("{method}{suffix}"), args.seed, &env_key, task));
     let mut trace_file = routerlt_data::AtomicFile::create(&trace_path)
         .with_context(|| format!("creating a temporary for {}", trace_path.display()))?;
     let mut trace = std::io::BufWriter::new(trace_file.file());
@@ -347,7 +349,21 @@ pub fn evaluate_method_on(args: &Args, remote: &RemoteArgs) -> anyhow::Result<Ev
     let name = format!("{method}{suffix}");
     let mut entry = method_report(report_task, &name, args.seed, &spec.critical_phases, &eval, proto.tolerance);
     entry.entry_mode = entry_mode;
+    entry.env = env_key;
     Ok(Evaluated { entry, trace: trace_file })
+}
+
+/// The trace file of entry `name` at `seed` on `env` under `RUN/traces/`: `<name>-seed<S>.jsonl` on the embedded
+/// env of the run's `task` (what the figures read), `<name>-seed<S>.<env>.jsonl` on any other env (`:` written as
+/// `-`), so a remote evaluation never replaces the embedded trace of the same method.
+pub fn trace_name(name: &str, seed: u64, env: &str, task: &str) -> String {
+    if env == embedded_env(task) {
+        format!("{name}-seed{seed}.jsonl")
+    } else {
+        let slug: String =
+            env.chars().map(|c| if c.is_ascii_alphanumeric() || "_-@.".contains(c) { c } else { '-' }).collect();
+        format!("{name}-seed{seed}.{slug}.jsonl")
+    }
 }
 
 fn lock_report(path: &Path) -> anyhow::Result<routerlt_data::FileLock> {
@@ -371,7 +387,7 @@ fn update_report_locked(path: &Path, task: &str, f: impl FnOnce(&mut Report)) ->
 /// Read `report.json` if it exists.
 pub fn read_report(path: &Path) -> anyhow::Result<Option<Report>> {
     match std::fs::read_to_string(path) {
-        Ok(t) => Ok(Some(serde_json::from_str(&t).with_context(|| format!("parsing {}", path.display()))?)),
+        Ok(t) => Ok(Some(Report::parse(&t).with_context(|| format!("parsing {}", path.display()))?)),
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
         Err(e) => Err(e).with_context(|| format!("reading {}", path.display())),
     }
@@ -382,12 +398,14 @@ pub fn run_cli(cli: CliArgs) -> anyhow::Result<()> {
     let (args, remote) = (&cli.base, &cli.remote);
     let report = args.run.join("report.json");
     let evaluated = evaluate_method_on(args, remote)?;
-    // A remote scene's report is keyed by where it ran (the env endpoint), not by an embedded task name.
-    let task = remote.env.clone().unwrap_or_else(|| args.task.clone());
-    let r = evaluated.record(&report, &task, args.entry_state.is_some())?;
+    // The report's task is the run's (a remote scene runs the pick-place protocol on the run's pick-place
+    // stack); each entry says where it ran (`env`).
+    let task = if remote.env.is_some() { "pick-place" } else { args.task.as_str() };
+    let r = evaluated.record(&report, task, args.entry_state.is_some())?;
     println!(
-        "{}: success {}/{} ({:.1} %), stages {:?}, {:.2} successes / 1k steps, provenance {} episodes, {} violations",
+        "{} on {}: success {}/{} ({:.1} %), stages {:?}, {:.2} successes / 1k steps, provenance {} episodes, {} violations",
         r.method,
+        r.env,
         r.successes,
         r.episodes,
         100.0 * r.rates["success"],
@@ -599,11 +617,69 @@ mod tests {
         assert_eq!(report.methods.len(), 1);
         let m = &report.methods[0];
         assert_eq!((m.method.as_str(), m.episodes, m.provenance.violations), ("vla@10", 1, 0));
+        assert_eq!((report.task.as_str(), m.env.as_str()), ("pick-place", "remote:pick-place"));
         assert!(m.total_steps > 0);
-        let trace = std::fs::read_to_string(run.path().join("traces/vla@10-seed0.jsonl")).unwrap();
+        let trace = std::fs::read_to_string(run.path().join("traces/vla@10-seed0.remote-pick-place.jsonl")).unwrap();
         assert_eq!(trace.lines().count() as u64, m.total_steps);
         // Learned methods need components trained on the remote prefix: refused with a usage error.
         let e = evaluate_method_on(&Args { method: "routerlt".into(), ..args }, &remote).unwrap_err();
         assert!(e.downcast_ref::<crate::cmd::UsageError>().is_some(), "{e}");
+    }
+
+    #[test]
+    fn a_remote_evaluation_never_replaces_the_embedded_entry_or_trace_of_the_same_method() {
+        let sim = routerlt_sim::SimConfig { image_size: 16, ..Default::default() };
+        let env = serve_env(routerlt_sim::make_env("pick-place", &sim).unwrap(), &ServeOptions::default()).unwrap();
+        let (_g, still) = still_server();
+        let run = tempfile::tempdir().unwrap();
+        let report = run.path().join("report.json");
+        let a = Args { workers: 1, ..vla10_args(run.path()) };
+        // The embedded entry first (remote generalist, embedded env), then the same method and seed remotely.
+        evaluate_method_on(&a, &still).unwrap().record(&report, "pick-place", false).unwrap();
+        let embedded_trace = std::fs::read(run.path().join("traces/vla@10-seed0.jsonl")).unwrap();
+        let remote = RemoteArgs { env: Some(format!("libero:{}", env.addr())), ..still.clone() };
+        for _ in 0..2 {
+            run_cli(CliArgs { base: Args { episodes: 2, ..a.clone() }, remote: remote.clone() }).unwrap();
+        }
+        let r = read_report(&report).unwrap().unwrap();
+        let mut got: Vec<_> = r.methods.iter().map(|m| (m.env.as_str(), m.method.as_str(), m.episodes)).collect();
+        got.sort_unstable();
+        assert_eq!(got, [("embedded:pick-place", "vla@10", 1), ("remote:pick-place", "vla@10", 2)]);
+        assert_eq!(std::fs::read(run.path().join("traces/vla@10-seed0.jsonl")).unwrap(), embedded_trace);
+        // The restriction to one env is what the reproduction's tables read.
+        assert_eq!(r.of_env("embedded:pick-place").methods.len(), 1);
+        assert_eq!(r.other_envs("embedded:pick-place"), ["remote:pick-place"]);
+    }
+
+    #[test]
+    fn a_report_written_before_entries_had_an_env_reads_as_the_embedded_env_of_its_task() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("report.json");
+        let entry = MethodReport { method: "vla@10".into(), episodes: 3, ..Default::default() };
+        let mut old = serde_json::to_value(Report {
+            task: "cable-insertion".into(),
+            methods: vec![entry.clone()],
+            isolated: vec![entry],
+            ..Default::default()
+        })
+        .unwrap();
+        for list in ["methods", "isolated"] {
+            old[list][0].as_object_mut().unwrap().remove("env");
+        }
+        std::fs::write(&path, serde_json::to_string(&old).unwrap()).unwrap();
+        let r = read_report(&path).unwrap().unwrap();
+        for m in r.methods.iter().chain(&r.isolated) {
+            assert_eq!(m.env, "embedded:cable-insertion");
+        }
+    }
+
+    #[test]
+    fn trace_names_keep_the_embedded_name_and_tag_every_other_env() {
+        assert_eq!(trace_name("vla@10", 2, "embedded:pick-place", "pick-place"), "vla@10-seed2.jsonl");
+        assert_eq!(
+            trace_name("vla@10", 2, "libero:libero_object", "pick-place"),
+            "vla@10-seed2.libero-libero_object.jsonl"
+        );
+        assert_eq!(trace_name("x", 0, "remote:a/../b", "pick-place"), "x-seed0.remote-a-..-b.jsonl");
     }
 }

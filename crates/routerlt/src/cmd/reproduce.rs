@@ -402,8 +402,20 @@ pub fn reproduce(args: &Args) -> anyhow::Result<Outcome> {
                 per.skipped.extend(r.skipped);
             }
         }
-        write_markdown_section(&mut md, &per, protocol.as_deref(), cable);
-        write_figures(&mut md, &per, &run, &tag, protocol.as_deref());
+        // The tables and figures are the embedded benchmark's; entries evaluated elsewhere (`eval --env`) get a
+        // table of their own per env, and all of them stay in report.json with their `env`.
+        let embedded = report::embedded_env(&args.task);
+        write_markdown_section(&mut md, &per.of_env(&embedded), protocol.as_deref(), cable);
+        write_figures(&mut md, &per.of_env(&embedded), &run, &tag, protocol.as_deref());
+        for env in per.other_envs(&embedded) {
+            let _ = writeln!(md, "\n### Evaluated on {env}\n");
+            let other = per.of_env(&env);
+            md.push_str(&if cable {
+                report::cable_markdown(&other.methods)
+            } else {
+                report::table2_markdown(&other.methods).replace("embedded benchmark", &env)
+            });
+        }
         combined.methods.extend(per.methods.into_iter().map(|mut m| {
             if let Some(p) = protocol {
                 m.method = format!("{}@{p}", m.method);

@@ -13,6 +13,12 @@ use std::fmt::Write as _;
 pub struct MethodReport {
     /// DESIGN §5 method name.
     pub method: String,
+    /// Where the episodes ran: `embedded:<task>` (the embedded benchmark) or the remote env's name
+    /// (`libero:libero_object`; a remote env whose name has no `kind:` prefix is `remote:<name>`). An entry is
+    /// keyed by (method, seed, env): an evaluation replaces only the entry of its own env. Entries written before
+    /// the field existed read as the embedded env of their report's task ([`Report::parse`]).
+    #[serde(default)]
+    pub env: String,
     /// Training seed of the stack this method ran on.
     pub seed: u64,
     /// Evaluated episodes.
@@ -98,6 +104,48 @@ pub struct Report {
     /// Methods that could not be evaluated, with the reason (e.g. no router: no critical-phase labels).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub skipped: Vec<Skipped>,
+}
+
+/// The env key of the embedded benchmark's `task` ([`MethodReport::env`]).
+pub fn embedded_env(task: &str) -> String {
+    format!("embedded:{task}")
+}
+
+/// The env key of a remote env named `name` in its spec ([`MethodReport::env`]): LIBERO's server names its envs
+/// `libero:<suite>`; a name without a `kind:` prefix (the embedded benchmark served by `routerlt serve env`) gets
+/// `remote:`, so it never shares a key with the embedded env itself.
+pub fn remote_env(name: &str) -> String {
+    if name.contains(':') { name.to_string() } else { format!("remote:{name}") }
+}
+
+impl Report {
+    /// Parse `report.json` text; an entry without `env` (written before entries were keyed by env) is given the
+    /// embedded env of the report's task.
+    pub fn parse(text: &str) -> serde_json::Result<Self> {
+        let mut r: Self = serde_json::from_str(text)?;
+        let default = embedded_env(&r.task);
+        for m in r.methods.iter_mut().chain(&mut r.isolated).filter(|m| m.env.is_empty()) {
+            m.env.clone_from(&default);
+        }
+        Ok(r)
+    }
+
+    /// The report restricted to the entries of `env` (`methods` and `isolated`; `skipped` is kept).
+    pub fn of_env(&self, env: &str) -> Self {
+        let keep = |v: &[MethodReport]| v.iter().filter(|m| m.env == env).cloned().collect();
+        Self { methods: keep(&self.methods), isolated: keep(&self.isolated), ..self.clone() }
+    }
+
+    /// The envs of this report's entries other than `env`, in first-appearance order.
+    pub fn other_envs(&self, env: &str) -> Vec<String> {
+        let mut out: Vec<String> = Vec::new();
+        for m in self.methods.iter().chain(&self.isolated) {
+            if m.env != env && !out.contains(&m.env) {
+                out.push(m.env.clone());
+            }
+        }
+        out
+    }
 }
 
 /// A method that could not be evaluated at one seed.
