@@ -5,11 +5,12 @@
 //! header (the server may stop work it can no longer deliver) and as a local timer (a hung server or a black-holed
 //! connection cannot stall the control loop past it).
 
+use crate::auth::{ClientTls, TOKEN_HEADER, Token};
 use crate::{PROTOCOL_VERSION, pb};
 use std::fmt;
 use std::future::Future;
 use std::time::Duration;
-use tonic::transport::{Channel, Endpoint};
+use tonic::transport::{Certificate, Channel, ClientTlsConfig, Endpoint};
 
 /// Default address of an env server (loopback: the bridge is meant to run beside the simulator).
 pub const DEFAULT_ENV_ADDR: &str = "127.0.0.1:50061";
@@ -29,6 +30,10 @@ pub struct ClientConfig {
     pub call_timeout: Duration,
     /// Largest message either side may send or receive, in bytes.
     pub max_message_bytes: usize,
+    /// The shared secret sent with every call (a server off loopback requires one).
+    pub token: Option<Token>,
+    /// Dial with TLS, trusting this CA (the address's scheme becomes `https://`).
+    pub tls: Option<ClientTls>,
 }
 
 impl ClientConfig {
@@ -41,6 +46,8 @@ impl ClientConfig {
             reset_timeout: Duration::from_secs(120),
             call_timeout: Duration::from_secs(30),
             max_message_bytes: 16 << 20,
+            token: None,
+            tls: None,
         }
     }
 
@@ -54,9 +61,10 @@ impl ClientConfig {
         }
     }
 
-    /// The endpoint URI (`http://` added when no scheme is given).
+    /// The endpoint URI (`http://`, or `https://` with TLS, added when no scheme is given).
     pub fn uri(&self) -> String {
-        if self.addr.contains("://") { self.addr.clone() } else { format!("http://{}", self.addr) }
+        let scheme = if self.tls.is_some() { "https" } else { "http" };
+        if self.addr.contains("://") { self.addr.clone() } else { format!("{scheme}://{}", self.addr) }
     }
 }
 
@@ -85,6 +93,8 @@ pub enum BridgeError {
     Server(String),
     /// The server's answer does not match the agreed shapes (names the field).
     Wire(String),
+    /// The server refused the call's token (none given, or another one than the server's).
+    Auth(String),
 }
 
 impl fmt::Display for BridgeError {
@@ -95,6 +105,11 @@ impl fmt::Display for BridgeError {
             Self::Handshake(s) => write!(f, "bridge handshake: {s}"),
             Self::Server(s) => write!(f, "bridge server error: {s}"),
             Self::Wire(s) => write!(f, "bridge message: {s}"),
+            Self::Auth(s) => write!(
+                f,
+                "bridge authentication: {s} (give the server's token with a token file or ${})",
+                crate::auth::TOKEN_ENV
+            ),
         }
     }
 }
@@ -123,10 +138,23 @@ impl Conn {
             .enable_all()
             .build()
             .map_err(|e| BridgeError::Config(format!("cannot start the client runtime: {e}")))?;
-        let endpoint = Endpoint::from_shared(cfg.uri())
+        let mut endpoint = Endpoint::from_shared(cfg.uri())
             .map_err(|e| BridgeError::Config(format!("address {:?}: {e}", cfg.addr)))?
             .connect_timeout(cfg.connect_timeout)
             .tcp_nodelay(true);
+        if let Some(tls) = &cfg.tls {
+            let mut t = ClientTlsConfig::new().ca_certificate(Certificate::from_pem(&tls.ca_pem));
+            if let Some(d) = &tls.domain {
+                t = t.domain_name(d.clone());
+            }
+            endpoint =
+                endpoint.tls_config(t).map_err(|e| BridgeError::Config(format!("TLS for {:?}: {e}", cfg.addr)))?;
+        } else if cfg.uri().starts_with("https://") {
+            return Err(BridgeError::Config(format!(
+                "address {:?}: https needs a CA certificate to trust (ClientConfig::tls)",
+                cfg.addr
+            )));
+        }
         let channel = {
             let _guard = rt.enter();
             endpoint.connect_lazy()
@@ -147,10 +175,15 @@ impl Conn {
         }
     }
 
-    /// A request with the gRPC deadline header set.
-    pub(crate) fn request<M>(msg: M, deadline: Duration) -> tonic::Request<M> {
+    /// A request with the gRPC deadline header set, and the token if there is one.
+    pub(crate) fn request<M>(&self, msg: M, deadline: Duration) -> tonic::Request<M> {
         let mut r = tonic::Request::new(msg);
         r.set_timeout(deadline);
+        if let Some(t) = &self.cfg.token
+            && let Ok(v) = t.header_value().parse()
+        {
+            r.metadata_mut().insert(TOKEN_HEADER, v);
+        }
         r
     }
 }
@@ -171,6 +204,7 @@ fn status_error(what: &str, addr: &str, deadline: Duration, s: &tonic::Status) -
         Code::FailedPrecondition | Code::Unimplemented => {
             BridgeError::Handshake(format!("{what} at {addr}: {msg}"))
         }
+        Code::Unauthenticated => BridgeError::Auth(format!("{what} at {addr}: {msg}")),
         Code::ResourceExhausted => {
             BridgeError::Wire(format!("{what} at {addr}: message over the size bound ({msg})"))
         }

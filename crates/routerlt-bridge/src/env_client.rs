@@ -99,7 +99,7 @@ impl RemoteEnv {
     pub fn expert_action(&mut self) -> Result<Vec<f32>, EnvError> {
         let Some((id, t)) = self.episode else { return Err(EnvError::NotRunning) };
         let deadline = self.conn.cfg.call_timeout;
-        let req = Conn::request(pb::ExpertRequest { episode_id: id }, deadline);
+        let req = self.conn.request(pb::ExpertRequest { episode_id: id }, deadline);
         let r = match self.conn.call("env Expert", deadline, self.client.expert(req)) {
             Ok(r) => r,
             Err(e) if e.is_transport() => {
@@ -135,7 +135,7 @@ fn handshake(
     expect: &EnvExpectation,
 ) -> Result<(EnvSpec, String), BridgeError> {
     let deadline = conn.cfg.reset_timeout;
-    let r = conn.call("env Spec", deadline, client.spec(Conn::request(spec_request(), deadline)))?;
+    let r = conn.call("env Spec", deadline, client.spec(conn.request(spec_request(), deadline)))?;
     check_version("env", &conn.cfg.addr, r.protocol_version)?;
     let spec = r.spec.ok_or_else(|| BridgeError::Handshake("env Spec answer has no spec".into()))?;
     let spec = convert::env_spec_from_pb(&spec).map_err(|e| BridgeError::Handshake(e.0))?;
@@ -166,7 +166,7 @@ impl Env for RemoteEnv {
         }
         let req = pb::ResetRequest { seed, options: Some(convert::reset_options_to_pb(options)) };
         let deadline = self.conn.cfg.reset_timeout;
-        let r = self.conn.call("env Reset", deadline, self.client.reset(Conn::request(req, deadline)));
+        let r = self.conn.call("env Reset", deadline, self.client.reset(self.conn.request(req, deadline)));
         let r = match r {
             Ok(r) => r,
             Err(e) => {
@@ -192,7 +192,7 @@ impl Env for RemoteEnv {
         let Some((id, t)) = self.episode else { return Err(EnvError::NotRunning) };
         let req = pb::StepRequest { episode_id: id, action: action.to_vec() };
         let deadline = self.conn.cfg.call_timeout;
-        let r = self.conn.call("env Step", deadline, self.client.step(Conn::request(req, deadline)));
+        let r = self.conn.call("env Step", deadline, self.client.step(self.conn.request(req, deadline)));
         let r = match r {
             Ok(r) => r,
             Err(e) => {

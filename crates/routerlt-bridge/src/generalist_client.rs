@@ -130,7 +130,7 @@ impl RemoteGeneralist {
             .max_decoding_message_size(conn.cfg.max_message_bytes)
             .max_encoding_message_size(conn.cfg.max_message_bytes);
         let deadline = conn.cfg.reset_timeout;
-        let r = conn.call("generalist Spec", deadline, client.spec(Conn::request(spec_request(), deadline)))?;
+        let r = conn.call("generalist Spec", deadline, client.spec(conn.request(spec_request(), deadline)))?;
         check_version("generalist", &conn.cfg.addr, r.protocol_version)?;
         let spec = r.spec.ok_or_else(|| BridgeError::Handshake("generalist Spec answer has no spec".into()))?;
         if spec.horizon == 0 || spec.action_dim == 0 || spec.prefix_dim == 0 || spec.max_prefix_len == 0 {
@@ -190,7 +190,7 @@ impl Generalist for RemoteGeneralist {
     fn reset(&mut self, seed: u64) {
         self.last = None;
         let deadline = self.conn.cfg.reset_timeout;
-        let req = Conn::request(pb::GeneralistResetRequest { seed }, deadline);
+        let req = self.conn.request(pb::GeneralistResetRequest { seed }, deadline);
         if let Err(e) = self.conn.call("generalist Reset", deadline, self.client.reset(req)) {
             self.pending = Some(e.to_string());
         }
@@ -206,7 +206,7 @@ impl Generalist for RemoteGeneralist {
         let deadline = self.conn.cfg.call_timeout;
         let r = self
             .conn
-            .call("generalist Encode", deadline, self.client.encode(Conn::request(req, deadline)))
+            .call("generalist Encode", deadline, self.client.encode(self.conn.request(req, deadline)))
             .map_err(|e| self.fault("encode", e))?;
         let prefix =
             convert::prefix_from_pb(r.prefix, self.spec.prefix_dim as usize, self.spec.max_prefix_len as usize)
@@ -239,7 +239,7 @@ impl Generalist for RemoteGeneralist {
         let deadline = self.conn.cfg.call_timeout;
         let r = self
             .conn
-            .call("generalist Propose", deadline, self.client.propose(Conn::request(req, deadline)))
+            .call("generalist Propose", deadline, self.client.propose(self.conn.request(req, deadline)))
             .map_err(|e| self.fault("propose", e))?;
         let (h, d) = (self.spec.horizon as usize, self.spec.action_dim as usize);
         if r.horizon as usize != h || r.action_dim as usize != d || r.actions.len() != h * d {

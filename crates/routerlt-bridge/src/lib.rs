@@ -15,8 +15,10 @@
 //!
 //! A failed or late generalist call is a [`routerlt_core::ControllerError`], which the runtime records as a fault
 //! and never executes. [`server`] serves any core env or generalist over the same protocol (loopback tests,
-//! benchmarks, and the embedded benchmark for non-Rust clients).
+//! benchmarks, and `routerlt serve env`: the embedded benchmark for other clients). Servers bind loopback by
+//! default; off loopback they require a shared token on every call and can serve TLS ([`auth`]).
 
+pub mod auth;
 pub mod client;
 pub mod convert;
 pub mod env_client;
@@ -32,6 +34,7 @@ pub mod pb {
 /// The bridge protocol version this crate speaks; the handshake refuses any other.
 pub const PROTOCOL_VERSION: u32 = 1;
 
+pub use auth::{ClientTls, TOKEN_ENV, TlsIdentity, Token, check_bind, client_token, read_token_file};
 pub use client::{BridgeError, ClientConfig, DEFAULT_ENV_ADDR, DEFAULT_GENERALIST_ADDR, parse_endpoint};
 pub use convert::WireError;
 pub use env_client::{EnvExpectation, RemoteEnv};

@@ -3,7 +3,12 @@
 //! They are the loopback peers of the clients' tests and benchmarks (the embedded pick-place env served over
 //! gRPC exercises exactly the path a remote LIBERO takes), and they let a non-Rust client drive the embedded
 //! benchmark. One client at a time: the env is behind a mutex and holds one episode.
+//!
+//! A server binds loopback unless told otherwise, and refuses a non-loopback address without a token
+//! ([`crate::auth`]); with a token every call is checked before it reaches the env, with [`ServeOptions::tls`] the
+//! connection is TLS (rustls).
 
+use crate::auth::{TOKEN_HEADER, TlsIdentity, Token, check_bind};
 use crate::convert;
 use crate::pb;
 use crate::pb::env_service_server::{EnvService, EnvServiceServer};
@@ -12,6 +17,7 @@ use crate::{PROTOCOL_VERSION, WireError};
 use routerlt_core::{ActionChunk, CameraSpec, Encoding, Env, EnvError, Generalist, Observation};
 use std::net::SocketAddr;
 use std::sync::Mutex;
+use tonic::service::interceptor::InterceptedService;
 use tonic::{Request, Response, Status};
 
 /// Options shared by both servers.
@@ -25,6 +31,10 @@ pub struct ServeOptions {
     pub max_message_bytes: usize,
     /// Self-description sent at the handshake.
     pub description: String,
+    /// The shared secret every call must carry (required off loopback); `None`: calls are not checked.
+    pub token: Option<Token>,
+    /// Serve TLS with this certificate and key; `None`: plain HTTP/2.
+    pub tls: Option<TlsIdentity>,
 }
 
 impl Default for ServeOptions {
@@ -34,6 +44,8 @@ impl Default for ServeOptions {
             protocol_version: PROTOCOL_VERSION,
             max_message_bytes: 16 << 20,
             description: format!("routerlt-bridge {} (Rust)", env!("CARGO_PKG_VERSION")),
+            token: None,
+            tls: None,
         }
     }
 }
@@ -282,7 +294,34 @@ enum Svc {
     Generalist(GeneralistServer),
 }
 
+/// The interceptor of every call: with a token, a call that does not carry it is UNAUTHENTICATED.
+#[derive(Clone)]
+struct CheckToken(Option<Token>);
+
+impl tonic::service::Interceptor for CheckToken {
+    fn call(&mut self, req: Request<()>) -> Result<Request<()>, Status> {
+        let Some(t) = &self.0 else { return Ok(req) };
+        match req.metadata().get(TOKEN_HEADER) {
+            Some(v) if t.accepts(v.as_bytes()) => Ok(req),
+            Some(_) => Err(Status::unauthenticated("the call's token is not this server's")),
+            None => Err(Status::unauthenticated(format!(
+                "this server requires a token (metadata `{TOKEN_HEADER}: Bearer <token>`)"
+            ))),
+        }
+    }
+}
+
 fn spawn(svc: Svc, opts: &ServeOptions) -> std::io::Result<ServerHandle> {
+    check_bind(opts.addr, opts.token.as_ref())
+        .map_err(|m| std::io::Error::new(std::io::ErrorKind::PermissionDenied, m))?;
+    let mut b = tonic::transport::Server::builder();
+    if let Some(tls) = &opts.tls {
+        let identity = tonic::transport::Identity::from_pem(&tls.cert_pem, &tls.key_pem);
+        b = b.tls_config(tonic::transport::ServerTlsConfig::new().identity(identity)).map_err(|e| {
+            std::io::Error::new(std::io::ErrorKind::InvalidInput, format!("TLS certificate or key: {e}"))
+        })?;
+    }
+    let check = CheckToken(opts.token.clone());
     let listener = std::net::TcpListener::bind(opts.addr)?;
     listener.set_nonblocking(true)?;
     let addr = listener.local_addr()?;
@@ -293,19 +332,18 @@ fn spawn(svc: Svc, opts: &ServeOptions) -> std::io::Result<ServerHandle> {
         rt.block_on(async move {
             let Ok(listener) = tokio::net::TcpListener::from_std(listener) else { return };
             let incoming = tonic::transport::server::TcpIncoming::from(listener).with_nodelay(Some(true));
-            let b = tonic::transport::Server::builder();
             let serve = async move {
                 let r = match svc {
                     Svc::Env(s) => {
                         let s =
                             EnvServiceServer::new(s).max_decoding_message_size(max).max_encoding_message_size(max);
-                        b.serve_with_incoming(s, incoming).await
+                        b.serve_with_incoming(InterceptedService::new(s, check), incoming).await
                     }
                     Svc::Generalist(s) => {
                         let s = GeneralistServiceServer::new(s)
                             .max_decoding_message_size(max)
                             .max_encoding_message_size(max);
-                        b.serve_with_incoming(s, incoming).await
+                        b.serve_with_incoming(InterceptedService::new(s, check), incoming).await
                     }
                 };
                 if let Err(e) = r {
