@@ -4,11 +4,11 @@
 mod cmd;
 mod pipeline;
 
-use clap::{Parser, Subcommand};
+use clap::{CommandFactory, FromArgMatches, Subcommand};
 use std::process::ExitCode;
 
 /// RouteRLT: learn when and which RL specialist should control a VLA policy.
-#[derive(Parser)]
+#[derive(clap::Parser)]
 #[command(name = "routerlt", version, about)]
 struct Cli {
     #[command(subcommand)]
@@ -42,25 +42,44 @@ enum Command {
     Audit(cmd::audit::Args),
     /// Run the paper's experiment end to end (all stages, every baseline, report).
     Reproduce(cmd::reproduce::Args),
+    /// Serve an embedded env over the bridge protocol (what `--env libero:HOST:PORT` dials).
+    #[command(subcommand)]
+    Serve(cmd::serve::Cmd),
     /// Benchmarks with known answers or throughput figures.
     #[command(subcommand)]
     Bench(cmd::bench::Cmd),
 }
 
 fn main() -> ExitCode {
-    let cli = Cli::parse();
+    let matches = Cli::command().get_matches();
+    let cli = match Cli::from_arg_matches(&matches) {
+        Ok(c) => c,
+        Err(e) => e.exit(),
+    };
+    // Whether a subcommand's `--image-size` was typed (a remote env refuses a size it does not render).
+    let typed = |sub: &str| {
+        matches.subcommand_matches(sub).and_then(|m| m.value_source("image_size"))
+            == Some(clap::parser::ValueSource::CommandLine)
+    };
     let result = match cli.command {
+        Command::Demos(mut a) => {
+            a.remote.image_size_given = typed("demos");
+            cmd::demos::run_cli(a)
+        }
+        Command::Eval(mut a) => {
+            a.remote.image_size_given = typed("eval");
+            cmd::eval::run_cli(a)
+        }
         Command::Demo(a) => cmd::demo::run(a),
         Command::Stabilize(a) => cmd::stabilize::run(a),
         Command::Env(c) => cmd::env::run(c),
         Command::Replay(a) => cmd::replay::run(a),
-        Command::Demos(a) => cmd::demos::run_cli(a),
         Command::Train(c) => cmd::train::run(c),
         Command::Collect(c) => cmd::collect::run(c),
-        Command::Eval(a) => cmd::eval::run_cli(a),
         Command::Analyze(a) => cmd::analyze::run(a),
         Command::Audit(a) => cmd::audit::run(a),
         Command::Reproduce(a) => cmd::reproduce::run(a),
+        Command::Serve(c) => cmd::serve::run(c),
         Command::Bench(c) => cmd::bench::run(c),
     };
     match result {

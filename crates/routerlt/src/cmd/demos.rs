@@ -96,6 +96,13 @@ pub struct RemoteArgs {
     /// Stop an episode after this many steps (0 = the env's horizon).
     #[arg(long, default_value_t = 0)]
     pub max_steps: u64,
+    /// The token and TLS trust of the env servers.
+    #[command(flatten)]
+    pub auth: super::remote::BridgeAuthArgs,
+    /// Whether `--image-size` was given on the command line (a remote env renders at its server's size, so a
+    /// size it does not render is refused rather than ignored).
+    #[arg(skip)]
+    pub image_size_given: bool,
 }
 
 /// What a collection run produced.
@@ -168,14 +175,15 @@ impl Source {
 }
 
 /// Connect to `--env libero:ADDR`.
-pub fn connect_remote_env(endpoint: &str) -> anyhow::Result<routerlt_bridge::RemoteEnv> {
-    let addr = match routerlt_bridge::parse_endpoint(endpoint, "libero") {
-        Ok(a) => a,
-        Err(e) => crate::usage_bail!("--env: {e}"),
-    };
-    let cfg = routerlt_bridge::ClientConfig::env(&addr);
-    let what = cfg.addr.clone();
-    routerlt_bridge::RemoteEnv::connect(cfg).with_context(|| format!("connecting to the env server at {what}"))
+pub fn connect_remote_env(
+    endpoint: &str,
+    auth: &super::remote::BridgeAuthArgs,
+) -> anyhow::Result<routerlt_bridge::RemoteEnv> {
+    let list = super::remote::env_endpoints(endpoint)?;
+    if list.len() > 1 {
+        crate::usage_bail!("--env lists {} endpoints; this command drives one", list.len());
+    }
+    super::remote::connect_env(&list[0], auth)
 }
 
 /// Whether `demos` may write `out`, and how the dataset writer must treat what is there: absent, an empty folder,
@@ -198,13 +206,18 @@ pub fn collect(a: &Args) -> anyhow::Result<Collected> {
 pub fn collect_from(a: &Args, remote: &RemoteArgs) -> anyhow::Result<Collected> {
     let existing = check_out(&a.out, a.force)?;
     let mut source = match &remote.env {
-        Some(endpoint) => Source::Remote(Box::new(connect_remote_env(endpoint)?)),
+        Some(endpoint) => Source::Remote(Box::new(connect_remote_env(endpoint, &remote.auth)?)),
         None => {
             let sim = SimConfig { image_size: a.image_size, expert_noise: a.noise, ..Default::default() };
             Source::Sim(make_env(&a.task, &sim)?)
         }
     };
     let spec = source.env().spec().clone();
+    if let Some(endpoint) = &remote.env
+        && remote.image_size_given
+    {
+        super::remote::check_image_size(a.image_size, &spec, endpoint)?;
+    }
     let config = DatasetConfig::from_spec(&spec)?;
     let mut writer = DatasetWriter::create(&a.out, config, existing)
         .with_context(|| format!("creating dataset {}", a.out.display()))?;
@@ -361,7 +374,7 @@ pub(crate) mod tests {
     }
 
     fn cli(a: Args) -> anyhow::Result<()> {
-        run_cli(CliArgs { base: a, remote: RemoteArgs { env: None, max_steps: 20 } })
+        run_cli(CliArgs { base: a, remote: RemoteArgs { env: None, max_steps: 20, ..Default::default() } })
     }
 
     #[test]

@@ -9,11 +9,12 @@
 
 use crate::pipeline::components::{HELD_OUT_SEED_BASE, Protocol, build, held_out_episodes};
 use crate::pipeline::entries::{EntryMode, EntryStates, ReplayEnv};
-use crate::pipeline::evaluate::{Components, evaluate, evaluate_parallel};
+use crate::pipeline::evaluate::{Components, evaluate, evaluate_endpoints, evaluate_parallel};
 use crate::pipeline::method::Method;
 use crate::pipeline::report::{self, MethodReport, Report, embedded_env, method_report};
 use crate::usage_bail;
 use anyhow::Context;
+use routerlt_core::Env as _;
 use indicatif::{ProgressBar, ProgressStyle};
 use std::path::{Path, PathBuf};
 
@@ -84,6 +85,12 @@ pub struct RemoteArgs {
     /// Deadline of one remote generalist call in milliseconds (0 = 10 s); a later answer is a fault.
     #[arg(long, default_value_t = 10_000)]
     pub generalist_deadline_ms: u64,
+    /// The token and TLS trust of the bridge servers (env and generalist).
+    #[command(flatten)]
+    pub auth: super::remote::BridgeAuthArgs,
+    /// Whether `--image-size` was given on the command line (refused when the remote env renders another size).
+    #[arg(skip)]
+    pub image_size_given: bool,
 }
 
 /// Components of `method` around a remote generalist: the constant or privileged selector with a
@@ -92,7 +99,7 @@ fn remote_components(
     method: Method,
     spec: &routerlt_core::EnvSpec,
     proto: &Protocol,
-    generalist: routerlt_bridge::RemoteGeneralist,
+    generalist: Box<dyn routerlt_core::Generalist>,
 ) -> anyhow::Result<(Components, routerlt_core::RuntimeConfig)> {
     use routerlt_core::{ConstantSelector, ControllerId, PhaseSelector, PrivilegedSelector, ReferenceSpecialist};
     let m = spec.critical_phases.len().max(1);
@@ -112,7 +119,7 @@ fn remote_components(
         c_spec: proto.c_spec,
         window: proto.window,
         stride: proto.stride,
-        latent_dim: routerlt_core::Generalist::spec(&generalist).latent_dim,
+        latent_dim: generalist.spec().latent_dim,
         eta: routerlt_core::StabilizerParams { tau_enter: 0.5, tau_exit: 0.5, d_enter: 1, d_exit: 1, d_occ: 0 },
         num_specialists: m,
         action_low: spec.action_low.clone(),
@@ -122,13 +129,14 @@ fn remote_components(
     let specialists = (0..m)
         .map(|_| Box::new(ReferenceSpecialist { chunk_len: proto.c_spec }) as Box<dyn routerlt_core::Specialist>)
         .collect();
-    Ok((Components { generalist: Box::new(generalist), specialists, selector }, cfg))
+    Ok((Components { generalist, specialists, selector }, cfg))
 }
 
 /// Connect to `--generalist smolvla:ADDR` and check it fits the env.
 fn connect_generalist(
     endpoint: &str,
     deadline_ms: u64,
+    auth: &super::remote::BridgeAuthArgs,
     spec: &routerlt_core::EnvSpec,
 ) -> anyhow::Result<routerlt_bridge::RemoteGeneralist> {
     let addr = match routerlt_bridge::parse_endpoint(endpoint, "smolvla") {
@@ -137,6 +145,7 @@ fn connect_generalist(
     };
     let mut cfg = routerlt_bridge::ClientConfig::generalist(&addr);
     cfg.call_timeout = std::time::Duration::from_millis(if deadline_ms == 0 { 10_000 } else { deadline_ms });
+    auth.apply(&mut cfg)?;
     let what = cfg.addr.clone();
     // The prefix width is only known after the handshake: connect with a placeholder, then attach the encoder.
     let g = routerlt_bridge::RemoteGeneralist::connect(cfg, Box::new(routerlt_bridge::MeanPool { dim: 0 }))
@@ -210,15 +219,31 @@ pub fn evaluate_method_on(args: &Args, remote: &RemoteArgs) -> anyhow::Result<Ev
         Ok(e) => Ok(e),
         Err(e) => usage_bail!("--task: {e}"),
     };
-    // A remote scene is one connection: it is evaluated on this thread, with the components built here.
-    let remote_env: Option<Box<dyn routerlt_core::Env>> = match &remote.env {
-        Some(endpoint) => Some(Box::new(super::demos::connect_remote_env(endpoint)?)),
+    // Remote scenes: one connection per endpoint, each driven by its own worker (with a remote generalist, the
+    // one connection it has, on this thread).
+    let remote_envs = match &remote.env {
+        Some(endpoint) => {
+            let list = super::remote::env_endpoints(endpoint)?;
+            if list.len() > 1 && remote.generalist.is_some() {
+                usage_bail!(
+                    "--env lists {} endpoints, but --generalist is one connection serving one episode at a time; \
+                     give one --env endpoint with --generalist",
+                    list.len()
+                );
+            }
+            Some(super::remote::connect_envs(&list, &remote.auth)?)
+        }
         None => None,
     };
-    let spec = match &remote_env {
-        Some(e) => e.spec().clone(),
+    let spec = match &remote_envs {
+        Some(e) => e[0].spec().clone(),
         None => make_embedded()?.spec().clone(),
     };
+    if let Some(endpoint) = &remote.env
+        && remote.image_size_given
+    {
+        super::remote::check_image_size(args.image_size, &spec, endpoint)?;
+    }
     // LIBERO-Object is the pick-place analogue: same protocol, same held-out item cycle.
     let task = if remote.env.is_some() { "pick-place" } else { args.task.as_str() };
     let report_task = if remote.env.is_some() { spec.name.as_str() } else { args.task.as_str() };
@@ -265,8 +290,8 @@ pub fn evaluate_method_on(args: &Args, remote: &RemoteArgs) -> anyhow::Result<Ev
     // A remote generalist is one connection too, so its components are built here.
     let remote_comps = match &remote.generalist {
         Some(endpoint) => {
-            let g = connect_generalist(endpoint, remote.generalist_deadline_ms, &spec)?;
-            Some(remote_components(method, &spec, &proto, g)?)
+            let g = connect_generalist(endpoint, remote.generalist_deadline_ms, &remote.auth, &spec)?;
+            Some(remote_components(method, &spec, &proto, Box::new(g))?)
         }
         None => None,
     };
@@ -316,7 +341,7 @@ pub fn evaluate_method_on(args: &Args, remote: &RemoteArgs) -> anyhow::Result<Ev
             .progress_chars("=> "),
     );
     pb.set_prefix(format!("{method}{suffix}"));
-    let eval = match (remote_env, remote_comps) {
+    let eval = match (remote_envs, remote_comps) {
         (None, None) => {
             let make = || -> anyhow::Result<(Box<dyn routerlt_core::Env>, Components)> {
                 let env = make_embedded()?;
@@ -331,9 +356,18 @@ pub fn evaluate_method_on(args: &Args, remote: &RemoteArgs) -> anyhow::Result<Ev
             };
             evaluate_parallel(&make, &rt_cfg, &episodes, Some(&mut trace), &pb, args.workers)?
         }
-        (env, comps) => {
-            let mut env = match env {
-                Some(e) => e,
+        (Some(envs), None) => {
+            let n = envs.len();
+            let slots = std::sync::Mutex::new(envs.into_iter().map(Some).collect::<Vec<_>>());
+            let make = |i: usize| -> anyhow::Result<(Box<dyn routerlt_core::Env>, Components)> {
+                let env = slots.lock().unwrap()[i].take().context("an endpoint's connection was taken twice")?;
+                Ok((Box::new(env), local()?.0))
+            };
+            evaluate_endpoints(&make, n, &rt_cfg, &episodes, Some(&mut trace), &pb)?
+        }
+        (envs, comps) => {
+            let mut env: Box<dyn routerlt_core::Env> = match envs {
+                Some(e) => Box::new(e.into_iter().next().context("no env endpoint")?),
                 None => make_embedded()?,
             };
             let mut comps = match comps {
@@ -546,6 +580,8 @@ mod tests {
             env: None,
             generalist: Some(format!("smolvla:{}", g.addr())),
             generalist_deadline_ms: 5_000,
+            auth: Default::default(),
+            image_size_given: false,
         };
         (g, remote)
     }
@@ -619,7 +655,8 @@ mod tests {
         assert_eq!((m.method.as_str(), m.episodes, m.provenance.violations), ("vla@10", 1, 0));
         assert_eq!((report.task.as_str(), m.env.as_str()), ("pick-place", "remote:pick-place"));
         assert!(m.total_steps > 0);
-        let trace = std::fs::read_to_string(run.path().join("traces/vla@10-seed0.remote-pick-place.jsonl")).unwrap();
+        let trace =
+            std::fs::read_to_string(run.path().join("traces/vla@10-seed0.remote-pick-place.jsonl")).unwrap();
         assert_eq!(trace.lines().count() as u64, m.total_steps);
         // Learned methods need components trained on the remote prefix: refused with a usage error.
         let e = evaluate_method_on(&Args { method: "routerlt".into(), ..args }, &remote).unwrap_err();
@@ -681,5 +718,107 @@ mod tests {
             "vla@10-seed2.libero-libero_object.jsonl"
         );
         assert_eq!(trace_name("x", 0, "remote:a/../b", "pick-place"), "x-seed0.remote-a-..-b.jsonl");
+    }
+
+    /// The embedded pick-place env at 16 px that fails like a killed server once `die_at` steps (over all its
+    /// episodes) have run: the flag is raised and that step takes long enough for the test to stop the server
+    /// under it.
+    struct DiesAt {
+        env: Box<dyn routerlt_core::Env + Send>,
+        steps: usize,
+        die_at: usize,
+        dying: std::sync::Arc<std::sync::atomic::AtomicBool>,
+    }
+
+    impl routerlt_core::Env for DiesAt {
+        fn spec(&self) -> &routerlt_core::EnvSpec {
+            self.env.spec()
+        }
+        fn reset(
+            &mut self,
+            seed: u64,
+            o: &routerlt_core::ResetOptions,
+        ) -> Result<(Observation, routerlt_core::StepInfo), routerlt_core::EnvError> {
+            self.env.reset(seed, o)
+        }
+        fn step(&mut self, a: &[f32]) -> Result<routerlt_core::Step, routerlt_core::EnvError> {
+            self.steps += 1;
+            if self.steps == self.die_at {
+                self.dying.store(true, std::sync::atomic::Ordering::SeqCst);
+                std::thread::sleep(std::time::Duration::from_millis(300));
+            }
+            self.env.step(a)
+        }
+    }
+
+    fn pick_place16() -> Box<dyn routerlt_core::Env + Send> {
+        let sim = routerlt_sim::SimConfig { image_size: 16, ..Default::default() };
+        routerlt_sim::make_env("pick-place", &sim).unwrap()
+    }
+
+    /// VLA@10 with the "still" generalist over the env endpoints `addrs`: the evaluation and its trace bytes.
+    fn over_endpoints(
+        addrs: &[String],
+        episodes: usize,
+    ) -> anyhow::Result<(crate::pipeline::evaluate::MethodEval, Vec<u8>)> {
+        let envs = super::super::remote::connect_envs(addrs, &Default::default())?;
+        let spec = envs[0].spec().clone();
+        let proto = Protocol::for_task("pick-place", spec.control_hz);
+        let cfg = remote_components(Method::Vla(10), &spec, &proto, Box::new(Still))?.1;
+        let eps = held_out_episodes("pick-place", episodes, HELD_OUT_SEED_BASE, None);
+        let n = envs.len();
+        let slots = std::sync::Mutex::new(envs.into_iter().map(Some).collect::<Vec<_>>());
+        let make = |i: usize| -> anyhow::Result<(Box<dyn routerlt_core::Env>, Components)> {
+            let env = slots.lock().unwrap()[i].take().unwrap();
+            Ok((Box::new(env), remote_components(Method::Vla(10), &spec, &proto, Box::new(Still))?.0))
+        };
+        let mut trace = Vec::new();
+        let e = evaluate_endpoints(&make, n, &cfg, &eps, Some(&mut trace), &ProgressBar::hidden())?;
+        Ok((e, trace))
+    }
+
+    #[test]
+    fn episodes_spread_over_two_endpoints_are_bitwise_those_of_one_and_survive_a_killed_endpoint() {
+        let a = serve_env(pick_place16(), &ServeOptions::default()).unwrap();
+        let b = serve_env(pick_place16(), &ServeOptions::default()).unwrap();
+        let (one, one_trace) = over_endpoints(&[a.addr().to_string()], 4).unwrap();
+        let (two, two_trace) = over_endpoints(&[a.addr().to_string(), b.addr().to_string()], 4).unwrap();
+        assert_eq!(two.episodes, one.episodes);
+        assert_eq!(two_trace, one_trace, "traces differ");
+        assert_eq!((one.retries, two.retries), (0, 0));
+        // Endpoint c dies in the middle of its first episode (step 20 of ≥ 100): that episode restarts from its reset
+        // on d, the run completes on d alone, and the results are still bitwise those of one endpoint.
+        let dying = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+        let c_env = DiesAt { env: pick_place16(), steps: 0, die_at: 20, dying: dying.clone() };
+        let c = serve_env(Box::new(c_env), &ServeOptions::default()).unwrap();
+        let d = serve_env(pick_place16(), &ServeOptions::default()).unwrap();
+        let addrs = [c.addr().to_string(), d.addr().to_string()];
+        let killer = std::thread::spawn(move || {
+            while !dying.load(std::sync::atomic::Ordering::SeqCst) {
+                std::thread::sleep(std::time::Duration::from_millis(2));
+            }
+            c.stop();
+        });
+        let (survived, survived_trace) = over_endpoints(&addrs, 4).unwrap();
+        killer.join().unwrap();
+        assert_eq!(survived.episodes, one.episodes);
+        assert_eq!(survived_trace, one_trace);
+        assert_eq!(survived.retries, 1);
+        assert_eq!(survived.lost_endpoints.len(), 1);
+        assert!(survived.lost_endpoints[0].contains("endpoint 0") && survived.lost_endpoints[0].contains("lost"));
+        // With every endpoint dead the evaluation fails, naming them, instead of hanging or reporting fewer episodes.
+        drop(d);
+        let e = over_endpoints(&addrs, 2).unwrap_err().to_string();
+        assert!(e.contains("no env endpoint answered"), "{e}");
+    }
+
+    #[test]
+    fn several_env_endpoints_with_one_remote_generalist_are_refused() {
+        let (_g, still) = still_server();
+        let run = tempfile::tempdir().unwrap();
+        let remote = RemoteArgs { env: Some("libero:127.0.0.1:1,127.0.0.1:2".into()), ..still };
+        let e = evaluate_method_on(&vla10_args(run.path()), &remote).unwrap_err();
+        assert!(e.downcast_ref::<crate::cmd::UsageError>().is_some(), "{e}");
+        assert!(e.to_string().contains("--generalist"), "{e}");
     }
 }

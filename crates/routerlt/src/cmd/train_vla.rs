@@ -445,7 +445,7 @@ pub(crate) mod tests {
             let d = tempfile::tempdir().unwrap();
             let run = d.path().join("run");
             let demos = crate::cmd::demos::tests::args(run.join("demos"), 1);
-            let remote = crate::cmd::demos::RemoteArgs { env: None, max_steps: 20 };
+            let remote = crate::cmd::demos::RemoteArgs { env: None, max_steps: 20, ..Default::default() };
             crate::cmd::demos::collect_from(&demos, &remote).unwrap();
             super::run(vla_args(&run.join("demos"), &run.join("vla"), 0)).unwrap();
             crate::cmd::train_encoder::run(crate::cmd::train_encoder::tests::encoder_args(

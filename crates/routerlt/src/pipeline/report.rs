@@ -56,12 +56,23 @@ pub struct MethodReport {
     /// space; the others mean a component misbehaved).
     #[serde(default)]
     pub real_fault_steps: u64,
+    /// Episodes restarted from their reset on another env endpoint after theirs failed mid-episode (`eval --env
+    /// libero:H1:P1,H2:P2`); the episodes counted above are the complete reruns. Absent when none was.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub retries: u64,
+    /// The env endpoints lost during the evaluation, with their errors. Absent when none was.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub lost_endpoints: Vec<String>,
     /// Isolated evaluations: how the episodes started — `replay` (the generalist's own rollout replayed to its
     /// recorded phase entry, live state handed over), `offset` (arm at rest at a recorded TCP offset),
     /// `standardized` (the env's standardized entry state). Absent for full episodes and in entries evaluated
     /// before the field existed (those are offset-mode on pick-place).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub entry_mode: Option<String>,
+}
+
+fn is_zero(k: &u64) -> bool {
+    *k == 0
 }
 
 /// DESIGN §5 provenance block.
@@ -194,6 +205,8 @@ pub fn method_report(
             m
         }),
         real_fault_steps: eps.iter().map(|e| u64::from(e.real_fault_steps)).sum(),
+        retries: eval.retries,
+        lost_endpoints: eval.lost_endpoints.clone(),
         ..Default::default()
     };
     let mut put = |name: &str, k: u64| {
