@@ -80,3 +80,32 @@ def test_reset_steps_and_a_phase_transition_through_the_rust_client(libero_serve
     state = t["observation.state"]
     assert len(state[0]) == 8
     print(f"LIBERO demos through the bridge: 40 steps + reset in {time.time() - t0:.1f} s; pickup at t={phases.index(1)}")
+
+
+def test_frames_served_from_concurrent_calls_equal_a_direct_render(libero_server):
+    """Issue 23 item 1: MuJoCo's EGL context belongs to the thread that created it. The server runs every env call
+    on its env thread, so concurrent Resets (arriving on different gRPC workers) return exactly the frames a
+    direct render of the same initial state gives (here: this process's own LIBERO scene)."""
+    from concurrent.futures import ThreadPoolExecutor  # noqa: PLC0415
+
+    import grpc  # noqa: PLC0415
+    import numpy as np  # noqa: PLC0415
+
+    sys.path.insert(0, str(ROOT / "python" / "routerlt_bridge"))
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    from routerlt_bridge._proto import bridge_pb2 as pb  # noqa: PLC0415
+    from routerlt_bridge._proto import bridge_pb2_grpc as pbg  # noqa: PLC0415
+    from routerlt_bridge.libero_env import LiberoObject  # noqa: PLC0415
+    from routerlt_bridge.wire import ResetOptions  # noqa: PLC0415
+
+    opts = pb.ResetOptions(task="tomato sauce")
+    with grpc.insecure_channel(libero_server) as ch:
+        s = pbg.EnvServiceStub(ch)
+        with ThreadPoolExecutor(3) as pool:
+            served = list(pool.map(lambda _: s.Reset(pb.ResetRequest(seed=7, options=opts), timeout=600), range(3)))
+    direct = LiberoObject(image_size=128)
+    obs, _ = direct.reset(7, ResetOptions(task="tomato sauce"))
+    for r in served:
+        for img, (name, want) in zip(r.observation.images, obs.images):
+            got = np.frombuffer(img.data, np.uint8).reshape(img.height, img.width, img.channels)
+            np.testing.assert_array_equal(got, want, err_msg=name)

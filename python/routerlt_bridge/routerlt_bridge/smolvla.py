@@ -201,14 +201,15 @@ class GeneralistServicer(pbg.GeneralistServiceServicer):
 
 
 def serve_generalist(g: SmolVLAGeneralist, addr: str, protocol_version: int = PROTOCOL_VERSION,
-                     max_message_bytes: int = MAX_MESSAGE_BYTES):
+                     max_message_bytes: int = MAX_MESSAGE_BYTES, token=None, tls=None):
     server, port = make_server(pbg.add_GeneralistServiceServicer_to_server, GeneralistServicer(g, protocol_version),
-                               addr, max_message_bytes)
+                               addr, max_message_bytes, token=token, tls=tls)
     server.start()
     return server, port
 
 
-def serve_smolvla(checkpoint: str, addr: str, cameras: str, image_size: int, device: str = "cpu"):
+def serve_smolvla(checkpoint: str, addr: str, cameras: str, image_size: int, device: str = "cpu",
+                  token=None, tls=None):
     g = load_smolvla(checkpoint, cameras, image_size, device)
-    server, port = serve_generalist(g, addr)
+    server, port = serve_generalist(g, addr, token=token, tls=tls)
     return server, port, f"SmolVLA from {checkpoint} ({g.horizon}x{g.action_dim} chunks, prefix width {g.prefix_dim})"
