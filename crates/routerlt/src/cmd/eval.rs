@@ -14,8 +14,8 @@ use crate::pipeline::method::Method;
 use crate::pipeline::report::{self, MethodReport, Report, embedded_env, method_report};
 use crate::usage_bail;
 use anyhow::Context;
-use routerlt_core::Env as _;
 use indicatif::{ProgressBar, ProgressStyle};
+use routerlt_core::Env as _;
 use std::path::{Path, PathBuf};
 
 /// Arguments of `routerlt eval`.
