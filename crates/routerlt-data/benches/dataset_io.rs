@@ -30,6 +30,7 @@ fn config() -> DatasetConfig {
         action_names: None,
         cameras: vec![(SIZE, SIZE), (SIZE, SIZE)],
         phase_names: vec![],
+        phase_map: vec![],
         data_files_size_in_mb: 100.0,
         chunks_size: 1000,
     }

@@ -34,6 +34,7 @@ fn pristine() -> &'static Path {
             action_names: Some(vec!["x".into(), "y".into()]),
             cameras: vec![(4, 4), (4, 4)],
             phase_names: vec!["a".into(), "b".into()],
+            phase_map: vec![],
             data_files_size_in_mb: 100.0,
             chunks_size: 1000,
         };

@@ -188,6 +188,14 @@ impl Info {
         format_chunk_path(&self.data_path, chunk, file)
     }
 
+    /// The names the `privileged_phase` feature's values index (`names.phases`), if the dataset declares them.
+    /// Phases are compared by name across datasets: ours index one vocabulary shared by all tasks, and older
+    /// datasets their own task's list.
+    pub fn phase_names(&self) -> Option<Vec<String>> {
+        let names = self.features.get(super::columns::PRIVILEGED_PHASE)?.names.get("phases")?.as_array()?;
+        names.iter().map(|n| n.as_str().map(str::to_string)).collect()
+    }
+
     /// Names of the image features, sorted (so `observation.images.image` precedes `…image2`).
     pub fn image_keys(&self) -> Vec<String> {
         self.features.iter().filter(|(_, f)| f.dtype == "image").map(|(k, _)| k.clone()).collect()

@@ -20,8 +20,10 @@ pub mod writer;
 
 pub use info::{Feature, Info};
 pub use reader::{EpisodeFrames, EpisodeMeta, LeRobotDataset};
-pub use stats::FeatureStats;
+pub use stats::{FeatureStats, StatKind};
 pub use writer::{DatasetConfig, DatasetSummary, DatasetWriter, EpisodeRecord, FrameRecord};
 
+#[cfg(test)]
+mod reference_tests;
 #[cfg(test)]
 pub(crate) mod tests;

@@ -6,11 +6,43 @@
 //! (count-weighted mean, pooled variance, min of mins, count-weighted mean of quantiles), so memory does not grow
 //! with the dataset. Images: per-channel 256-bin histograms of `u8` values, reported in `[0, 1]` with shape
 //! `[3, 1, 1]`; the writer merges them over the dataset, so image statistics are exact in `stats.json` too.
+//!
+//! In `meta/episodes` every statistic has the arrow type LeRobot's own writer gives it (numpy's dtype of the
+//! reduction, through `tolist()` and `pa.Table.from_pydict`), see [`StatKind`]: `datasets` (which LeRobot loads
+//! the episodes table with) takes one schema from the first file, so an episode LeRobot appends in its own file
+//! must have exactly our types.
 
 use serde_json::{Value, json};
 
 /// Quantile levels LeRobot stores, with their key names.
 pub const QUANTILES: [(f64, &str); 5] = [(0.01, "q01"), (0.10, "q10"), (0.50, "q50"), (0.90, "q90"), (0.99, "q99")];
+
+/// What a feature's values are, which decides how its statistics are stored per episode. LeRobot's writer
+/// keeps numpy's dtype of each reduction: `min`/`max` have the feature's dtype, `mean`/`std`/quantiles are
+/// float64, `count` int64; image statistics are per channel, nested `[3, 1, 1]` (as in `stats.json`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum StatKind {
+    /// float32/float64 features: every statistic is `list<double>`.
+    Float,
+    /// int64 features: `min`/`max` are `list<int64>`.
+    Int,
+    /// bool features: `min`/`max` are `list<bool>`.
+    Bool,
+    /// Image (or video) features: `list<list<list<double>>>` of shape `[3, 1, 1]`, values in `[0, 1]`.
+    Image,
+}
+
+impl StatKind {
+    /// The kind of a feature of LeRobot dtype `dtype` (`"float32"`, `"int64"`, `"bool"`, `"image"`, …).
+    pub fn of_dtype(dtype: &str) -> Self {
+        match dtype {
+            "image" | "video" => Self::Image,
+            "bool" => Self::Bool,
+            d if d.starts_with("int") || d.starts_with("uint") => Self::Int,
+            _ => Self::Float,
+        }
+    }
+}
 
 /// Statistics of one feature: one value per component (per channel for images).
 #[derive(Clone, Debug, PartialEq)]
@@ -27,8 +59,8 @@ pub struct FeatureStats {
     pub count: u64,
     /// Component-wise quantiles, in the order of [`QUANTILES`].
     pub quantiles: [Vec<f64>; 5],
-    /// Whether this is an image feature (serialized with shape `[3, 1, 1]`).
-    pub image: bool,
+    /// What the feature's values are: decides the stored types and shapes ([`StatKind`]).
+    pub kind: StatKind,
 }
 
 fn quantile_sorted(sorted: &[f64], q: f64) -> f64 {
@@ -39,9 +71,9 @@ fn quantile_sorted(sorted: &[f64], q: f64) -> f64 {
 }
 
 impl FeatureStats {
-    /// Exact statistics of `rows` frames of `dim` components each (`values.len() == rows * dim`, row-major).
-    /// Returns `None` for zero rows.
-    pub fn of_rows(values: &[f64], dim: usize) -> Option<Self> {
+    /// Exact statistics of `rows` frames of `dim` components each (`values.len() == rows * dim`, row-major), of a
+    /// feature of `kind` [`StatKind::Float`], `Int` or `Bool` (0/1). Returns `None` for zero rows.
+    pub fn of_rows(values: &[f64], dim: usize, kind: StatKind) -> Option<Self> {
         if dim == 0 || values.is_empty() || !values.len().is_multiple_of(dim) {
             return None;
         }
@@ -53,7 +85,7 @@ impl FeatureStats {
             std: Vec::with_capacity(dim),
             count: rows as u64,
             quantiles: Default::default(),
-            image: false,
+            kind,
         };
         let mut col = Vec::with_capacity(rows);
         for d in 0..dim {
@@ -87,7 +119,7 @@ impl FeatureStats {
             std: vec![],
             count: frames,
             quantiles: Default::default(),
-            image: true,
+            kind: StatKind::Image,
         };
         for h in &hist.counts {
             let value_at = |rank: u64| -> f64 {
@@ -134,7 +166,7 @@ impl FeatureStats {
             std: vec![0.0; dim],
             count: total,
             quantiles: Default::default(),
-            image: first.image,
+            kind: first.kind,
         };
         for q in &mut s.quantiles {
             *q = vec![0.0; dim];
@@ -164,11 +196,23 @@ impl FeatureStats {
     /// The statistics as LeRobot writes them in `stats.json` (images nested as `[3, 1, 1]`).
     pub fn to_json(&self) -> Value {
         let shape = |v: &[f64]| -> Value {
-            if self.image { json!(v.iter().map(|x| json!([[x]])).collect::<Vec<_>>()) } else { json!(v) }
+            if self.kind == StatKind::Image {
+                json!(v.iter().map(|x| json!([[x]])).collect::<Vec<_>>())
+            } else {
+                json!(v)
+            }
+        };
+        // min/max keep the feature's dtype, as numpy's reductions (and so LeRobot's stats.json) do.
+        let extreme = |v: &[f64]| -> Value {
+            match self.kind {
+                StatKind::Int => json!(v.iter().map(|x| *x as i64).collect::<Vec<_>>()),
+                StatKind::Bool => json!(v.iter().map(|x| *x != 0.0).collect::<Vec<_>>()),
+                StatKind::Float | StatKind::Image => shape(v),
+            }
         };
         let mut m = serde_json::Map::new();
-        m.insert("min".into(), shape(&self.min));
-        m.insert("max".into(), shape(&self.max));
+        m.insert("min".into(), extreme(&self.min));
+        m.insert("max".into(), extreme(&self.max));
         m.insert("mean".into(), shape(&self.mean));
         m.insert("std".into(), shape(&self.std));
         m.insert("count".into(), json!([self.count]));
@@ -233,7 +277,7 @@ mod tests {
     #[test]
     fn rows_match_numpy() {
         // np.quantile([1,2,3,4], 0.1) == 1.3 ; std (ddof=0) of [1,2,3,4] == sqrt(1.25)
-        let s = FeatureStats::of_rows(&[1.0, 10.0, 2.0, 20.0, 3.0, 30.0, 4.0, 40.0], 2).unwrap();
+        let s = FeatureStats::of_rows(&[1.0, 10.0, 2.0, 20.0, 3.0, 30.0, 4.0, 40.0], 2, StatKind::Float).unwrap();
         assert_eq!(s.min, vec![1.0, 10.0]);
         assert_eq!(s.max, vec![4.0, 40.0]);
         assert_eq!(s.mean, vec![2.5, 25.0]);
@@ -245,8 +289,8 @@ mod tests {
 
     #[test]
     fn empty_rows_give_none() {
-        assert!(FeatureStats::of_rows(&[], 3).is_none());
-        assert!(FeatureStats::of_rows(&[1.0, 2.0], 3).is_none());
+        assert!(FeatureStats::of_rows(&[], 3, StatKind::Float).is_none());
+        assert!(FeatureStats::of_rows(&[1.0, 2.0], 3, StatKind::Float).is_none());
         assert!(FeatureStats::aggregate(&[]).is_none());
     }
 
@@ -257,7 +301,7 @@ mod tests {
         h.add_rgb(&rgb);
         let hs = FeatureStats::of_histogram(&h, 1).unwrap();
         let rows: Vec<f64> = rgb.iter().map(|v| *v as f64 / 255.0).collect();
-        let rs = FeatureStats::of_rows(&rows, 3).unwrap();
+        let rs = FeatureStats::of_rows(&rows, 3, StatKind::Float).unwrap();
         for c in 0..3 {
             assert!((hs.mean[c] - rs.mean[c]).abs() < 1e-12);
             assert!((hs.std[c] - rs.std[c]).abs() < 1e-12);
@@ -276,10 +320,10 @@ mod tests {
         #[test]
         fn aggregate_is_exact_for_moments(a in prop::collection::vec(-1e3f64..1e3, 1..40),
                                           b in prop::collection::vec(-1e3f64..1e3, 1..40)) {
-            let sa = FeatureStats::of_rows(&a, 1).unwrap();
-            let sb = FeatureStats::of_rows(&b, 1).unwrap();
+            let sa = FeatureStats::of_rows(&a, 1, StatKind::Float).unwrap();
+            let sb = FeatureStats::of_rows(&b, 1, StatKind::Float).unwrap();
             let all: Vec<f64> = a.iter().chain(&b).copied().collect();
-            let whole = FeatureStats::of_rows(&all, 1).unwrap();
+            let whole = FeatureStats::of_rows(&all, 1, StatKind::Float).unwrap();
             let agg = FeatureStats::aggregate(&[&sa, &sb]).unwrap();
             prop_assert_eq!(agg.count, whole.count);
             prop_assert_eq!(agg.min[0], whole.min[0]);

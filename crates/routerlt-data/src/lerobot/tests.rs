@@ -27,6 +27,7 @@ pub(crate) fn config(h: u32, w: u32) -> DatasetConfig {
         action_names: Some(vec!["x".into(), "y".into()]),
         cameras: vec![(h, w), (h, w)],
         phase_names: vec!["a".into(), "b".into()],
+        phase_map: vec![],
         data_files_size_in_mb: 100.0,
         chunks_size: 1000,
     }
@@ -449,4 +450,39 @@ fn foreign_v30_dataset_with_png_images_loads() {
     assert!(eps[0].controller.is_none() && eps[0].privileged_phase.is_none());
     assert_eq!(eps[0].episode_index, 0);
     let _ = col::DONE;
+}
+
+#[test]
+fn phases_are_stored_as_indices_into_the_vocabulary() {
+    let mut cfg = config(4, 4);
+    cfg.phase_names = vec!["approach".into(), "insertion".into()];
+    let e = cfg.clone().with_phase_vocabulary(&["approach", "pickup"]).unwrap_err().to_string();
+    assert!(e.contains("\"insertion\"") && e.contains("[approach, pickup]"), "{e}");
+    let cfg = cfg.with_phase_vocabulary(&["approach", "pickup", "insertion"]).unwrap();
+    assert_eq!(cfg.phase_map, [0, 2]);
+    let d = tempfile::tempdir().unwrap();
+    let root = d.path().join("ds");
+    write_synthetic(&root, cfg.clone(), &[5], 1);
+    let ds = LeRobotDataset::open(&root).unwrap();
+    assert_eq!(
+        ds.info().features[col::PRIVILEGED_PHASE].names["phases"],
+        serde_json::json!(["approach", "pickup", "insertion"])
+    );
+    // write_synthetic records env phases None, None, 0, 1, 0.
+    assert_eq!(ds.read_episode(0).unwrap().privileged_phase.unwrap(), [-1, -1, 0, 2, 0]);
+
+    let mut w = DatasetWriter::create(d.path().join("bad"), cfg, Existing::Fail).unwrap();
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    let o = obs(&mut rng, 0, 4, 4, "t");
+    let fr = FrameRecord {
+        observation: &o,
+        action: &[0.0, 0.0],
+        reward: 0.0,
+        done: false,
+        privileged_phase: Some(2),
+        controller: ControllerId::GENERALIST,
+    };
+    let e = w.add_frame(&fr).unwrap_err().to_string();
+    assert!(e.contains("privileged phase 2") && e.contains("2 phases"), "{e}");
+    assert_eq!(w.pending_frames(), 0, "a refused frame is not half-buffered");
 }

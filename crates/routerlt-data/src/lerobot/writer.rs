@@ -13,7 +13,7 @@ use super::info::{
     self, CODEBASE_VERSION, DEFAULT_CHUNK_SIZE, DEFAULT_DATA_FILE_SIZE_IN_MB, DEFAULT_DATA_PATH,
     DEFAULT_VIDEO_FILE_SIZE_IN_MB, EPISODES_DIR, Feature, INFO_PATH, Info, STATS_PATH, TASKS_PATH,
 };
-use super::stats::{ChannelHistogram, FeatureStats};
+use super::stats::{ChannelHistogram, FeatureStats, StatKind};
 use crate::atomic::{AtomicDir, Existing};
 use crate::error::{DataError, Result};
 use arrow_array::builder::{BinaryBuilder, ListBuilder, StringBuilder};
@@ -37,7 +37,9 @@ use std::sync::Arc;
 pub struct DatasetConfig {
     /// Frames per second (the env's control rate; LeRobot requires an integer).
     pub fps: u32,
-    /// Free-text robot type written to `info.json`.
+    /// `info.json`'s `robot_type`: the embodiment. LeRobot merges only datasets of one `robot_type`, so it names
+    /// the robot, not the task ([`DatasetConfig::from_spec`] starts with the env name; callers that know the
+    /// embodiment set it).
     pub robot_type: Option<String>,
     /// Dimension of q_t (`observation.state`).
     pub state_dim: usize,
@@ -49,8 +51,13 @@ pub struct DatasetConfig {
     pub action_names: Option<Vec<String>>,
     /// `(height, width)` of each camera, in observation order (`observation.images.image`, `…image2`, …).
     pub cameras: Vec<(u32, u32)>,
-    /// Names of the privileged phases, stored in the `privileged_phase` feature's `names`.
+    /// Names of the privileged phases, stored in the `privileged_phase` feature's `names`; a frame's phase is
+    /// stored as an index into this list.
     pub phase_names: Vec<String>,
+    /// How the recording env's phases map into `phase_names`: env phase `i` (a [`FrameRecord::privileged_phase`])
+    /// is stored as `phase_map[i]`. Empty: stored as is (the env's phases are `phase_names`). Set by
+    /// [`DatasetConfig::with_phase_vocabulary`].
+    pub phase_map: Vec<u32>,
     /// Data files roll over at this size (LeRobot default 100).
     pub data_files_size_in_mb: f64,
     /// Files per chunk directory (LeRobot default 1000).
@@ -76,9 +83,30 @@ impl DatasetConfig {
             action_names: None,
             cameras: spec.cameras.iter().map(|c| (c.height, c.width)).collect(),
             phase_names: spec.phase_names.clone(),
+            phase_map: Vec::new(),
             data_files_size_in_mb: DEFAULT_DATA_FILE_SIZE_IN_MB,
             chunks_size: DEFAULT_CHUNK_SIZE,
         })
+    }
+
+    /// Store phases as indices into `vocabulary` instead of the env's own list, so that datasets of tasks with
+    /// different phase lists share one `privileged_phase` schema (LeRobot merges only datasets with equal
+    /// features). Every phase of the env must be in `vocabulary`.
+    pub fn with_phase_vocabulary(mut self, vocabulary: &[&str]) -> Result<Self> {
+        let map = self
+            .phase_names
+            .iter()
+            .map(|p| match vocabulary.iter().position(|v| v == p) {
+                Some(i) => Ok(i as u32),
+                None => Err(DataError::BadInput(format!(
+                    "phase {p:?} is not in the phase vocabulary [{}]",
+                    vocabulary.join(", ")
+                ))),
+            })
+            .collect::<Result<Vec<u32>>>()?;
+        self.phase_names = vocabulary.iter().map(|v| v.to_string()).collect();
+        self.phase_map = map;
+        Ok(self)
     }
 
     fn check(&self) -> Result<()> {
@@ -97,6 +125,12 @@ impl DatasetConfig {
             {
                 return Err(DataError::BadInput(format!("{} {what} names for dimension {dim}", n.len())));
             }
+        }
+        if let Some(i) = self.phase_map.iter().find(|i| **i as usize >= self.phase_names.len()) {
+            return Err(DataError::BadInput(format!(
+                "phase_map stores a phase as {i}, but there are {} phase names",
+                self.phase_names.len()
+            )));
         }
         Ok(())
     }
@@ -345,6 +379,19 @@ impl DatasetWriter {
         if let Some(i) = f.action.iter().chain(&obs.proprio).position(|v| !v.is_finite()) {
             return Err(DataError::BadInput(format!("non-finite value at position {i} of action ++ proprio")));
         }
+        let phase = match f.privileged_phase {
+            None => -1,
+            Some(p) if c.phase_map.is_empty() => i64::from(p),
+            Some(p) => match c.phase_map.get(p as usize) {
+                Some(stored) => i64::from(*stored),
+                None => {
+                    return Err(DataError::BadInput(format!(
+                        "privileged phase {p}, but the recording env has {} phases",
+                        c.phase_map.len()
+                    )));
+                }
+            },
+        };
         if self.buf.images.is_empty() {
             self.buf.images = vec![vec![]; c.cameras.len()];
             self.buf.hist = vec![ChannelHistogram::default(); c.cameras.len()];
@@ -375,7 +422,7 @@ impl DatasetWriter {
         self.buf.task_index.push(local as i64);
         self.buf.state.extend_from_slice(&obs.proprio);
         self.buf.action.extend_from_slice(f.action);
-        self.buf.phase.push(f.privileged_phase.map_or(-1, i64::from));
+        self.buf.phase.push(phase);
         self.buf.controller.push(f.controller.index() as i64);
         self.buf.reward.push(f.reward);
         self.buf.done.push(f.done);
@@ -479,18 +526,19 @@ impl DatasetWriter {
             self.global_hist[i].merge(h);
             put(&camera_key(i), FeatureStats::of_histogram(h, n as u64));
         }
-        put(col::STATE, FeatureStats::of_rows(&as_f64(&buf.state), self.config.state_dim));
-        put(col::ACTION, FeatureStats::of_rows(&as_f64(&buf.action), self.config.action_dim));
-        put(col::PRIVILEGED_PHASE, FeatureStats::of_rows(&ints(&buf.phase), 1));
-        put(col::CONTROLLER, FeatureStats::of_rows(&ints(&buf.controller), 1));
-        put(col::REWARD, FeatureStats::of_rows(&as_f64(&buf.reward), 1));
+        use StatKind::{Bool, Float, Int};
+        put(col::STATE, FeatureStats::of_rows(&as_f64(&buf.state), self.config.state_dim, Float));
+        put(col::ACTION, FeatureStats::of_rows(&as_f64(&buf.action), self.config.action_dim, Float));
+        put(col::PRIVILEGED_PHASE, FeatureStats::of_rows(&ints(&buf.phase), 1, Int));
+        put(col::CONTROLLER, FeatureStats::of_rows(&ints(&buf.controller), 1, Int));
+        put(col::REWARD, FeatureStats::of_rows(&as_f64(&buf.reward), 1, Float));
         let done: Vec<f64> = buf.done.iter().map(|d| f64::from(u8::from(*d))).collect();
-        put(col::DONE, FeatureStats::of_rows(&done, 1));
-        put(col::TIMESTAMP, FeatureStats::of_rows(&as_f64(&timestamp), 1));
-        put(col::FRAME_INDEX, FeatureStats::of_rows(&ints(&frame_index), 1));
-        put(col::EPISODE_INDEX, FeatureStats::of_rows(&vec![ep as f64; n], 1));
-        put(col::INDEX, FeatureStats::of_rows(&ints(&index), 1));
-        put(col::TASK_INDEX, FeatureStats::of_rows(&ints(&buf.task_index), 1));
+        put(col::DONE, FeatureStats::of_rows(&done, 1, Bool));
+        put(col::TIMESTAMP, FeatureStats::of_rows(&as_f64(&timestamp), 1, Float));
+        put(col::FRAME_INDEX, FeatureStats::of_rows(&ints(&frame_index), 1, Int));
+        put(col::EPISODE_INDEX, FeatureStats::of_rows(&vec![ep as f64; n], 1, Int));
+        put(col::INDEX, FeatureStats::of_rows(&ints(&index), 1, Int));
+        put(col::TASK_INDEX, FeatureStats::of_rows(&ints(&buf.task_index), 1, Int));
 
         self.frames += n as u64;
         self.episodes.push(EpisodeRecord {
@@ -650,13 +698,61 @@ fn write_tasks(path: &Path, tasks: &[String]) -> Result<()> {
     write_batch(path, &batch)
 }
 
-fn f64_lists(rows: impl Iterator<Item = Vec<f64>>) -> ArrayRef {
-    let mut b = ListBuilder::new(arrow_array::builder::Float64Builder::new());
+/// The list item field of the episodes table: named `element`, as pyarrow reads back the lists that LeRobot's
+/// writer (`pq.ParquetWriter`, Parquet-compliant nested types) stores, so the two files' types compare equal.
+fn element(t: DataType) -> Arc<Field> {
+    Arc::new(Field::new("element", t, true))
+}
+
+/// A `list<element: T>` column with one list per row, from a builder of `T`.
+fn list_of<B: arrow_array::builder::ArrayBuilder>(
+    values: B,
+    item: DataType,
+    rows: &[Vec<f64>],
+    push: impl Fn(&mut B, f64),
+) -> ArrayRef {
+    let mut b = ListBuilder::new(values).with_field(element(item));
     for r in rows {
-        b.values().append_slice(&r);
+        for v in r {
+            push(b.values(), *v);
+        }
         b.append(true);
     }
     Arc::new(b.finish())
+}
+
+/// One statistic of one feature over all episodes, typed as LeRobot's writer types it ([`StatKind`]).
+pub(crate) fn stat_column(kind: StatKind, stat: &str, rows: &[Vec<f64>]) -> ArrayRef {
+    use arrow_array::builder::{BooleanBuilder, Float64Builder, Int64Builder};
+    let extreme = stat == "min" || stat == "max";
+    match kind {
+        StatKind::Int if extreme => {
+            list_of(Int64Builder::new(), DataType::Int64, rows, |b, v| b.append_value(v as i64))
+        }
+        StatKind::Bool if extreme => {
+            list_of(BooleanBuilder::new(), DataType::Boolean, rows, |b, v| b.append_value(v != 0.0))
+        }
+        StatKind::Image => {
+            // [c][0][0]: each channel's value is a (1, 1) array, as in stats.json.
+            let inner = DataType::List(element(DataType::Float64));
+            let mid = DataType::List(element(inner.clone()));
+            let mut b = ListBuilder::new(
+                ListBuilder::new(ListBuilder::new(Float64Builder::new()).with_field(element(DataType::Float64)))
+                    .with_field(element(inner)),
+            )
+            .with_field(element(mid));
+            for r in rows {
+                for v in r {
+                    b.values().values().values().append_value(*v);
+                    b.values().values().append(true);
+                    b.values().append(true);
+                }
+                b.append(true);
+            }
+            Arc::new(b.finish())
+        }
+        _ => list_of(Float64Builder::new(), DataType::Float64, rows, |b, v| b.append_value(v)),
+    }
 }
 
 fn write_episodes(path: &Path, eps: &[EpisodeRecord], features: &BTreeMap<String, Feature>) -> Result<()> {
@@ -674,7 +770,7 @@ fn write_episodes(path: &Path, eps: &[EpisodeRecord], features: &BTreeMap<String
     int_col(&mut fields, "length", &|e| e.length);
     int_col(&mut fields, "meta/episodes/chunk_index", &|_| 0);
     int_col(&mut fields, "meta/episodes/file_index", &|_| 0);
-    let mut tasks = ListBuilder::new(StringBuilder::new());
+    let mut tasks = ListBuilder::new(StringBuilder::new()).with_field(element(DataType::Utf8));
     for e in eps {
         for t in &e.tasks {
             tasks.values().append_value(t);
@@ -690,20 +786,20 @@ fn write_episodes(path: &Path, eps: &[EpisodeRecord], features: &BTreeMap<String
         if eps.iter().any(|e| !e.stats.contains_key(key)) {
             continue;
         }
+        let kind = eps[0].stats[key].kind;
         let names = eps[0].stats[key].named_columns();
         for (i, (stat, _)) in names.iter().enumerate() {
-            let a = f64_lists(eps.iter().map(|e| e.stats[key].named_columns().swap_remove(i).1));
+            let rows: Vec<Vec<f64>> = eps.iter().map(|e| e.stats[key].named_columns().swap_remove(i).1).collect();
+            let a = stat_column(kind, stat, &rows);
             fields.push(Field::new(format!("stats/{key}/{stat}"), a.data_type().clone(), true));
             cols.push(a);
         }
-        let mut b = ListBuilder::new(arrow_array::builder::Int64Builder::new());
-        for e in eps {
-            b.values().append_value(e.stats[key].count as i64);
-            b.append(true);
-        }
-        let a = b.finish();
+        let counts: Vec<Vec<f64>> = eps.iter().map(|e| vec![e.stats[key].count as f64]).collect();
+        let a = list_of(arrow_array::builder::Int64Builder::new(), DataType::Int64, &counts, |b, v| {
+            b.append_value(v as i64)
+        });
         fields.push(Field::new(format!("stats/{key}/count"), a.data_type().clone(), true));
-        cols.push(Arc::new(a));
+        cols.push(a);
     }
     let batch = RecordBatch::try_new(Arc::new(Schema::new(fields)), cols)
         .map_err(|e| DataError::BadInput(format!("episodes table: {e}")))?;

@@ -290,6 +290,7 @@ mod tests {
             action_names: None,
             cameras: vec![(16, 16), (16, 16)],
             phase_names: vec!["approach".into(), "pickup".into()],
+            phase_map: vec![],
             data_files_size_in_mb: 100.0,
             chunks_size: 1000,
         };
