@@ -48,6 +48,23 @@ pub const BENCHMARK_REVISION: u32 = 4;
 /// The env names [`make_env`] accepts.
 pub const TASKS: &[&str] = &["pick-place", "cable-insertion", "pendulum"];
 
+/// The embodiment pick-place and cable-insertion share: a free-floating parallel-jaw gripper with the 7-D action,
+/// 8-D proprio and two cameras of [`manip`], at 20 Hz. Datasets name it as their LeRobot `robot_type`, so that
+/// LeRobot's tools (which merge only datasets of one `robot_type`) can merge a pick-place and a cable dataset.
+/// (The fingers' opening is sized per task, as one robot would change fingertips; the interface is the same.)
+pub const EMBODIMENT: &str = "routerlt-gripper";
+
+/// The manipulation tasks of [`EMBODIMENT`].
+pub const EMBODIMENT_TASKS: [&str; 2] = ["pick-place", "cable-insertion"];
+
+/// The privileged phases of every task of [`EMBODIMENT`], in one order. A dataset stores a frame's phase as an
+/// index into this list (not into its own task's `EnvSpec::phase_names`), so the `privileged_phase` feature has
+/// one schema across tasks and datasets of different tasks merge. Each task uses a subset:
+/// pick-place `approach, pickup, transport, place` (0, 1, 2, 3); cable-insertion `approach, pickup, transport,
+/// insertion, retract` (0, 1, 2, 4, 5). New phases of a new task are appended, never inserted, so recorded
+/// indices keep their meaning.
+pub const PHASE_VOCABULARY: [&str; 6] = ["approach", "pickup", "transport", "place", "insertion", "retract"];
+
 /// Configuration shared by the embedded envs.
 #[derive(Clone, Debug, PartialEq)]
 pub struct SimConfig {
@@ -127,5 +144,39 @@ pub fn height_rule_controller(obs: &Observation, info: &StepInfo) -> ControllerI
         ControllerId::specialist(1)
     } else {
         ControllerId::GENERALIST
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// What a dataset's `robot_type` and `privileged_phase` schema promise: the tasks of the embodiment have one
+    /// interface, and every phase of each is in the shared vocabulary, in the task's own temporal order.
+    #[test]
+    fn embodiment_tasks_share_the_interface_and_the_phase_vocabulary() {
+        let cfg = SimConfig { image_size: 8, ..Default::default() };
+        let specs: Vec<_> = EMBODIMENT_TASKS.iter().map(|t| make_env(t, &cfg).unwrap().spec().clone()).collect();
+        for s in &specs {
+            let (a, b) = (&specs[0], s);
+            assert_eq!(
+                (a.action_dim, &a.action_low, &a.action_high, a.proprio_dim, &a.cameras, a.control_hz),
+                (b.action_dim, &b.action_low, &b.action_high, b.proprio_dim, &b.cameras, b.control_hz),
+                "{} differs from {}",
+                b.name,
+                a.name
+            );
+            let idx: Vec<usize> = s
+                .phase_names
+                .iter()
+                .map(|p| {
+                    PHASE_VOCABULARY.iter().position(|v| v == p).unwrap_or_else(|| panic!("{} phase {p}", s.name))
+                })
+                .collect();
+            assert!(idx.windows(2).all(|w| w[0] < w[1]), "{}: {idx:?}", s.name);
+        }
+        let used: std::collections::BTreeSet<&str> =
+            specs.iter().flat_map(|s| s.phase_names.iter().map(String::as_str)).collect();
+        assert_eq!(used.len(), PHASE_VOCABULARY.len(), "a vocabulary phase no task uses");
     }
 }

@@ -25,7 +25,8 @@ type Features = (Vec<f32>, Vec<f32>);
 /// Which frames a demonstration contributes.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Window {
-    /// π_k's phase window: frames whose privileged phase is this index.
+    /// π_k's phase window: frames whose stored `privileged_phase` is this value (an index into the dataset's
+    /// phase names, which may differ from the env's own order).
     Phase(u32),
     /// Every frame, with the episode's success as the terminal reward.
     FullTrajectory,

@@ -22,7 +22,7 @@ use anyhow::Context;
 use indicatif::{ProgressBar, ProgressStyle};
 use rand::{RngCore, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use routerlt_core::{ControllerId, Env, EnvError, ResetOptions};
+use routerlt_core::{ControllerId, Env, EnvError, EnvSpec, ResetOptions};
 use routerlt_data::lerobot::{DatasetConfig, DatasetSummary, DatasetWriter, FrameRecord};
 use routerlt_data::{Existing, Expected, Shape};
 use routerlt_sim::{SimConfig, SimEnv, make_env};
@@ -189,6 +189,27 @@ pub fn check_out(out: &Path, force: bool) -> anyhow::Result<Existing> {
     }
 }
 
+/// LeRobot's `robot_type` of datasets recorded from real LIBERO (`--env libero:…`): its robot, a Franka Panda,
+/// named as LeRobot's own LIBERO datasets name it.
+pub const LIBERO_ROBOT_TYPE: &str = "panda";
+
+/// How episodes of `spec` are stored. `robot_type` is the embodiment, not the task, and phases are indices into
+/// [`routerlt_sim::PHASE_VOCABULARY`] whenever the env's phases are all in it (the embedded tasks, LIBERO): a
+/// pick-place and a cable dataset then have the same `robot_type` and features, which LeRobot's merge requires.
+pub fn dataset_config(spec: &EnvSpec) -> anyhow::Result<DatasetConfig> {
+    let mut config = DatasetConfig::from_spec(spec)?;
+    if routerlt_sim::EMBODIMENT_TASKS.contains(&spec.name.as_str()) {
+        config.robot_type = Some(routerlt_sim::EMBODIMENT.into());
+    } else if spec.name.starts_with("libero:") {
+        config.robot_type = Some(LIBERO_ROBOT_TYPE.into());
+    }
+    let vocab = routerlt_sim::PHASE_VOCABULARY;
+    if spec.phase_names.iter().all(|p| vocab.contains(&p.as_str())) {
+        config = config.with_phase_vocabulary(&vocab)?;
+    }
+    Ok(config)
+}
+
 /// Collect the episodes of `a` into `a.out` (the body of the command, callable from tests and the pipeline).
 pub fn collect(a: &Args) -> anyhow::Result<Collected> {
     collect_from(a, &RemoteArgs::default())
@@ -205,7 +226,7 @@ pub fn collect_from(a: &Args, remote: &RemoteArgs) -> anyhow::Result<Collected> 
         }
     };
     let spec = source.env().spec().clone();
-    let config = DatasetConfig::from_spec(&spec)?;
+    let config = dataset_config(&spec)?;
     let mut writer = DatasetWriter::create(&a.out, config, existing)
         .with_context(|| format!("creating dataset {}", a.out.display()))?;
     let base = ResetOptions { protocol: a.protocol.clone(), ..Default::default() };
@@ -348,6 +369,31 @@ pub(crate) mod tests {
                 "pick up the milk and place it in the basket",
                 "pick up the butter and place it in the basket"
             ]
+        );
+    }
+
+    /// LeRobot merges datasets only when fps, robot_type and features are equal.
+    #[test]
+    fn pick_place_and_cable_datasets_have_one_schema_and_libero_its_own_robot() {
+        let sim = SimConfig { image_size: 16, ..Default::default() };
+        let spec = |t: &str| make_env(t, &sim).unwrap().spec().clone();
+        let (pp, cable) =
+            (dataset_config(&spec("pick-place")).unwrap(), dataset_config(&spec("cable-insertion")).unwrap());
+        assert_eq!(pp.robot_type.as_deref(), Some(routerlt_sim::EMBODIMENT));
+        assert_eq!((pp.fps, &pp.robot_type, pp.features()), (cable.fps, &cable.robot_type, cable.features()));
+        assert_eq!(pp.phase_map, [0, 1, 2, 3]);
+        assert_eq!(cable.phase_map, [0, 1, 2, 4, 5]);
+        let mut libero = spec("pick-place");
+        libero.name = "libero:libero_object".into();
+        let l = dataset_config(&libero).unwrap();
+        assert_eq!(l.robot_type.as_deref(), Some(LIBERO_ROBOT_TYPE));
+        assert_eq!(l.features()["privileged_phase"], pp.features()["privileged_phase"]);
+        // An env with phases outside the vocabulary keeps its own list rather than failing.
+        libero.phase_names = vec!["reach".into(), "grasp".into()];
+        let own = dataset_config(&libero).unwrap();
+        assert_eq!(
+            (own.phase_names.as_slice(), own.phase_map.as_slice()),
+            (&["reach".to_string(), "grasp".into()][..], &[][..])
         );
     }
 

@@ -138,6 +138,26 @@ pub struct Args {
     pub seed: u64,
 }
 
+/// The value `phase` (the env's phase `env_index`) has in the dataset at `dir`: its position in the dataset's
+/// declared phase names (`routerlt demos` stores indices into one vocabulary shared by all tasks), or
+/// `env_index` for a dataset that declares none. A dataset that names phases but not this one is a usage error.
+pub fn dataset_phase(
+    info: &routerlt_data::lerobot::Info,
+    dir: &std::path::Path,
+    phase: &str,
+    env_index: u32,
+) -> anyhow::Result<u32> {
+    let Some(names) = info.phase_names() else { return Ok(env_index) };
+    match names.iter().position(|n| n == phase) {
+        Some(i) => Ok(i as u32),
+        None => crate::usage_bail!(
+            "--offline-demos {}: its privileged_phase feature has no phase {phase:?} (it names {})",
+            dir.display(),
+            names.join(", ")
+        ),
+    }
+}
+
 /// Run the command.
 pub fn run(args: Args) -> anyhow::Result<()> {
     if !["pick-place", "cable-insertion"].contains(&args.task.as_str()) {
@@ -212,7 +232,11 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         Some(dir) => {
             let ds = routerlt_data::lerobot::LeRobotDataset::open(dir)
                 .with_context(|| format!("opening the offline demonstrations {}", dir.display()))?;
-            let window = if args.full_trajectory { Window::FullTrajectory } else { Window::Phase(phase) };
+            let window = if args.full_trajectory {
+                Window::FullTrajectory
+            } else {
+                Window::Phase(dataset_phase(ds.info(), dir, &args.phase, phase)?)
+            };
             let t0 = std::time::Instant::now();
             let tr =
                 demo_transitions(&ds, &mut generalist, window, c, args.anchor_stride, args.offline_demo_episodes)?;
@@ -347,5 +371,34 @@ pub fn trainer_config(args: &Args) -> TrainerConfig {
         buffer_capacity: 200_000,
         items: args.item.clone(),
         seed: args.seed,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::dataset_phase;
+    use routerlt_data::lerobot::LeRobotDataset;
+
+    /// A cable dataset stores insertion as the shared vocabulary's index 4, not the env's 3; the window of the
+    /// offline demonstrations must be looked up by name.
+    #[test]
+    fn offline_demo_phases_are_found_by_name() {
+        let d = tempfile::tempdir().unwrap();
+        let dir = d.path().join("demos");
+        let mut a = crate::cmd::demos::tests::args(dir.clone(), 1);
+        a.task = "cable-insertion".into();
+        crate::cmd::demos::collect(&a).unwrap();
+        let ds = LeRobotDataset::open(&dir).unwrap();
+        assert_eq!(dataset_phase(ds.info(), &dir, "insertion", 3).unwrap(), 4);
+        assert_eq!(dataset_phase(ds.info(), &dir, "pickup", 1).unwrap(), 1);
+        let stored = ds.read_episode(0).unwrap().privileged_phase.unwrap();
+        assert!(stored.contains(&4) && !stored.contains(&3), "cable never stores place (3): {stored:?}");
+        let e = dataset_phase(ds.info(), &dir, "lift", 0).unwrap_err();
+        assert!(e.downcast_ref::<crate::cmd::UsageError>().is_some());
+        assert!(e.to_string().contains("no phase \"lift\"") && e.to_string().contains("insertion"), "{e}");
+        // A dataset that declares no phase names keeps the env's indices.
+        let mut info = ds.info().clone();
+        info.features.get_mut("privileged_phase").unwrap().names = serde_json::Value::Null;
+        assert_eq!(dataset_phase(&info, &dir, "insertion", 3).unwrap(), 3);
     }
 }

@@ -133,14 +133,16 @@ pub struct Args {
 pub const MAX_ABS_ACTION: f32 = 1e4;
 
 /// Refuse demonstrations whose actions leave the bounds of the env they were recorded in (`info.json`'s
-/// `robot_type` when it names an embedded env, else `task`), or exceed [`MAX_ABS_ACTION`] when no env is known;
+/// `robot_type` when it names an embedded env or their embodiment, else `task`), or exceed [`MAX_ABS_ACTION`] when no env is known;
 /// with `allow` the count is warned about and training goes on. States and actions are finite already
 /// ([`DemoSet::push`]).
 pub fn check_action_range(demos: &DemoSet, data: &Path, task: Option<&str>, allow: bool) -> anyhow::Result<()> {
     let robot = routerlt_data::lerobot::Info::load(data).ok().and_then(|i| i.robot_type);
     let sim = routerlt_sim::SimConfig { image_size: 8, ..Default::default() };
     let env = [robot.as_deref(), task].into_iter().flatten().find_map(|name| {
-        routerlt_sim::make_env(name, &sim)
+        // Our datasets name the embodiment, whose tasks all have one action space: check against the first's.
+        let env_name = if name == routerlt_sim::EMBODIMENT { routerlt_sim::EMBODIMENT_TASKS[0] } else { name };
+        routerlt_sim::make_env(env_name, &sim)
             .ok()
             .map(|e| (name.to_string(), routerlt_core::Env::spec(e.as_ref()).clone()))
     });
@@ -434,6 +436,18 @@ pub(crate) mod tests {
         check_action_range(&demos_with([inside.clone(), inside.clone()]), nowhere, None, false).unwrap();
         let e = check_action_range(&demos_with([inside, absurd]), nowhere, None, false).unwrap_err().to_string();
         assert!(e.contains("no env known") && e.contains("1000000000000000000000000000000"), "{e}");
+    }
+
+    #[test]
+    fn a_demos_dataset_is_checked_against_its_embodiments_bounds() {
+        let d = tempfile::tempdir().unwrap();
+        let data = d.path().join("demos");
+        crate::cmd::demos::collect(&crate::cmd::demos::tests::args(data.clone(), 1)).unwrap();
+        let mut outside = vec![0.0; 7];
+        outside[6] = 1.5;
+        let e = check_action_range(&demos_with([vec![0.0; 7], outside]), &data, None, false).unwrap_err();
+        let msg = e.to_string();
+        assert!(msg.contains(&format!("the action bounds of {}", routerlt_sim::EMBODIMENT)), "{msg}");
     }
 
     /// A tiny run directory shared by the `--out` tests of the training commands (read-only: a test that writes
