@@ -4,17 +4,27 @@ The checks mirror what lerobot's loader (lerobot/datasets/lerobot_dataset.py, ut
 fields and path templates, one parquet column per non-video feature with the HF `datasets` types, the episodes
 table's index ranges against the data files, timestamps in sync with fps, tasks.parquet, stats.json.
 
+Beyond reading: LeRobot must be able to *extend* our datasets. When it appends an episode it writes its own
+`meta/episodes` file, and `datasets.Dataset.from_parquet` (how LeRobot loads that table) casts every file to the
+first file's schema, so each of our per-episode statistics must have the arrow type and nesting LeRobot's writer
+gives it (crates/routerlt-data/tests/data/lerobot-episodes-reference.json, recorded from LeRobot itself by
+scripts/lerobot-episodes-reference.py). And LeRobot merges only datasets with equal fps, robot_type and features,
+so a pick-place and a cable dataset must agree on all three.
+
 Dataset under test: $ROUTERLT_DATASET if set, else one written now by `$ROUTERLT_BIN demos` (default
-target/debug/routerlt, build it first with `cargo build -p routerlt`).
+target/debug/routerlt, build it first with `cargo build -p routerlt`). The merge test always writes a cable
+dataset with the binary.
 """
 
 import glob
 import json
 import os
+import shutil
 import struct
 import subprocess
 from pathlib import Path
 
+import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
@@ -25,16 +35,28 @@ DEFAULT_FEATURES = {"timestamp": "float32", "frame_index": "int64", "episode_ind
 ARROW_OF_DTYPE = {"float32": pa.float32(), "float64": pa.float64(), "int64": pa.int64(), "bool": pa.bool_()}
 
 
+REFERENCE = REPO / "crates" / "routerlt-data" / "tests" / "data" / "lerobot-episodes-reference.json"
+
+
+def demos(tmp_path_factory, task: str, episodes: int) -> Path:
+    binary = Path(os.environ.get("ROUTERLT_BIN", REPO / "target" / "debug" / "routerlt"))
+    assert binary.exists(), f"{binary} not found: build it with `cargo build -p routerlt` or set ROUTERLT_BIN"
+    out = tmp_path_factory.mktemp("ds") / task
+    subprocess.run([str(binary), "demos", "--task", task, "--episodes", str(episodes), "--seed", "7",
+                    "--image-size", "32", "--quiet", "--out", str(out)], check=True)
+    return out
+
+
 @pytest.fixture(scope="session")
 def root(tmp_path_factory) -> Path:
     if os.environ.get("ROUTERLT_DATASET"):
         return Path(os.environ["ROUTERLT_DATASET"])
-    binary = Path(os.environ.get("ROUTERLT_BIN", REPO / "target" / "debug" / "routerlt"))
-    assert binary.exists(), f"{binary} not found: build it with `cargo build -p routerlt` or set ROUTERLT_BIN"
-    out = tmp_path_factory.mktemp("ds") / "demos"
-    subprocess.run([str(binary), "demos", "--task", "pick-place", "--episodes", "3", "--seed", "7",
-                    "--image-size", "32", "--quiet", "--out", str(out)], check=True)
-    return out
+    return demos(tmp_path_factory, "pick-place", 3)
+
+
+@pytest.fixture(scope="session")
+def cable_root(tmp_path_factory) -> Path:
+    return demos(tmp_path_factory, "cable-insertion", 2)
 
 
 @pytest.fixture(scope="session")
@@ -190,3 +212,157 @@ def test_hf_datasets_loads_images_as_pil(root, info):
     img = row["observation.images.image"]
     assert img.size == (w, h) and img.mode == "RGB"
     assert len(row["observation.state"]) == info["features"]["observation.state"]["shape"][0]
+
+
+def episodes_files(root):
+    return sorted(glob.glob(str(root / "meta" / "episodes" / "*" / "*.parquet")))
+
+
+def nesting(value):
+    shape = []
+    while isinstance(value, list):
+        shape.append(len(value))
+        value = value[0] if value else None
+    return shape
+
+
+def test_episode_stats_have_lerobots_types_and_shapes(root, info, episodes):
+    """Every column of LeRobot's own episodes table for these features, field by field: same arrow type, same
+    nesting of a row's value (image statistics (3, 1, 1), min/max of int64 features int64, of bool ones bool)."""
+    ref = json.loads(REFERENCE.read_text())
+    assert {k: (v["dtype"], v["shape"]) for k, v in info["features"].items()} == \
+        {k: (v["dtype"], v["shape"]) for k, v in ref["features"].items()}, "the reference was made for other features"
+    row = episodes.slice(0, 1).to_pylist()[0]
+    bad = []
+    for name, want in ref["columns"].items():
+        if name not in episodes.column_names:
+            bad.append(f"{name}: missing")
+            continue
+        got = str(episodes.schema.field(name).type)
+        if got != want["type"]:
+            bad.append(f"{name}: {got}, LeRobot writes {want['type']}")
+        if want["shape"] is not None and nesting(row[name]) != want["shape"]:
+            bad.append(f"{name}: shape {nesting(row[name])}, LeRobot writes {want['shape']}")
+    assert not bad, "\n".join(bad)
+    assert set(episodes.column_names) - set(ref["columns"]) == {"success"}
+
+
+def lerobot_episode_stats(info, n, rng):
+    """An episode's statistics computed as LeRobot's compute_episode_stats computes them: numpy reductions over
+    the frames, which keep the feature's dtype for min/max; images per channel with keepdims, scaled to [0, 1],
+    shape (3, 1, 1); count an int64 array of one."""
+    stats = {}
+    for name, ft in info["features"].items():
+        shape = ft["shape"]
+        if ft["dtype"] in ("image", "video"):
+            h, w, c = shape
+            frames = rng.integers(0, 256, size=(n, c, h, w), dtype=np.uint8)
+            s = {"min": np.min(frames, axis=(0, 2, 3), keepdims=True),
+                 "max": np.max(frames, axis=(0, 2, 3), keepdims=True),
+                 "mean": np.mean(frames, axis=(0, 2, 3), keepdims=True),
+                 "std": np.std(frames, axis=(0, 2, 3), keepdims=True)}
+            for q in ("q01", "q10", "q50", "q90", "q99"):
+                s[q] = np.quantile(frames, int(q[1:]) / 100, axis=(0, 2, 3), keepdims=True)
+            s = {k: np.squeeze(v / 255.0, axis=0) for k, v in s.items()}
+        else:
+            if ft["dtype"] == "bool":
+                frames = rng.integers(0, 2, size=(n, *shape)).astype(bool)
+            elif ft["dtype"] == "int64":
+                frames = rng.integers(0, 5, size=(n, *shape)).astype(np.int64)
+            else:
+                frames = rng.standard_normal((n, *shape)).astype(ft["dtype"])
+            s = {"min": np.min(frames, axis=0), "max": np.max(frames, axis=0),
+                 "mean": np.mean(frames, axis=0, dtype=np.float64), "std": np.std(frames, axis=0, dtype=np.float64)}
+            for q in ("q01", "q10", "q50", "q90", "q99"):
+                s[q] = np.quantile(frames.astype(np.float64), int(q[1:]) / 100, axis=0)
+        s["count"] = np.array([n])
+        stats[name] = s
+    return stats
+
+
+def append_lerobot_episode(root, info, ep):
+    """Append one episode's row as LeRobot's writer does when it resumes recording into an existing dataset: a
+    new file meta/episodes/chunk-000/file-001.parquet, written from a dict of `.tolist()`-ed numpy values with
+    `pa.Table.from_pydict` and a snappy `pq.ParquetWriter` (lerobot 0.4.4, LeRobotDatasetMetadata)."""
+    last = ep.slice(len(ep) - 1).to_pylist()[0]
+    n = 5
+    row = {"episode_index": last["episode_index"] + 1, "tasks": ["a task LeRobot recorded"], "length": n,
+           "data/chunk_index": 0, "data/file_index": 1,
+           "dataset_from_index": last["dataset_to_index"], "dataset_to_index": last["dataset_to_index"] + n}
+    for feature, s in lerobot_episode_stats(info, n, np.random.default_rng(0)).items():
+        for stat, v in s.items():
+            row[f"stats/{feature}/{stat}"] = v
+    row["meta/episodes/chunk_index"] = 0
+    row["meta/episodes/file_index"] = 1
+    table = pa.Table.from_pydict({k: [v.tolist() if isinstance(v, np.ndarray) else v] for k, v in row.items()})
+    path = root / "meta" / "episodes" / "chunk-000" / "file-001.parquet"
+    with pq.ParquetWriter(path, schema=table.schema, compression="snappy", use_dictionary=True) as w:
+        w.write_table(table)
+    return row
+
+
+def test_an_episode_lerobot_appends_loads_with_ours(root, info, episodes, tmp_path):
+    datasets = pytest.importorskip("datasets")
+    ds_root = tmp_path / "extended"
+    shutil.copytree(root / "meta", ds_root / "meta")
+    row = append_lerobot_episode(ds_root, info, episodes)
+    # As LeRobot's load_nested_dataset reads meta/episodes: every file, one schema (the first file's).
+    loaded = datasets.Dataset.from_parquet(episodes_files(ds_root))
+    assert len(loaded) == info["total_episodes"] + 1
+    new = loaded[len(loaded) - 1]
+    assert new["episode_index"] == row["episode_index"] and new["success"] is None
+    assert np.allclose(new["stats/observation.images.image/mean"], row["stats/observation.images.image/mean"])
+    assert nesting(new["stats/observation.images.image/mean"]) == [3, 1, 1]
+    assert new["stats/index/min"] == row["stats/index/min"].tolist()
+    # What LeRobot itself selects after loading (lerobot.datasets.utils.load_episodes).
+    loaded.select_columns([k for k in loaded.features if not k.startswith("stats/")])
+
+
+def test_the_append_check_catches_flat_image_stats(root, info, episodes, tmp_path):
+    """The check above fails on the layout issue #25 found (flat per-channel image statistics), so it can fail."""
+    datasets = pytest.importorskip("datasets")
+    ds_root = tmp_path / "flat"
+    shutil.copytree(root / "meta", ds_root / "meta")
+    flat = episodes
+    for i, name in enumerate(episodes.column_names):
+        if name.startswith("stats/observation.images.") and not name.endswith("/count"):
+            values = [[c[0][0] for c in v] for v in episodes[name].to_pylist()]
+            flat = flat.set_column(i, name, pa.array(values, pa.list_(pa.float64())))
+    pq.write_table(flat, episodes_files(ds_root)[0])
+    append_lerobot_episode(ds_root, info, episodes)
+    with pytest.raises(Exception) as caught:
+        datasets.Dataset.from_parquet(episodes_files(ds_root))
+    # `datasets` wraps the cast error ("An error occurred while generating the dataset"); the cause names it.
+    chain, e = [], caught.value
+    while e is not None:
+        chain.append(str(e))
+        e = e.__cause__ or e.__context__
+    assert any("Couldn't cast" in m for m in chain), chain
+
+
+def test_pick_place_and_cable_metadata_merge(root, cable_root):
+    """What LeRobot's aggregate_datasets checks and does with the metadata of the datasets it merges
+    (validate_all_metadata: equal fps, robot_type, features; then one episodes table and pooled stats)."""
+    datasets = pytest.importorskip("datasets")
+    a, b = (json.loads((r / "meta" / "info.json").read_text()) for r in (root, cable_root))
+    assert a["robot_type"] == b["robot_type"] == "routerlt-gripper"
+    assert a["fps"] == b["fps"]
+    assert a["features"] == b["features"]
+    phases = a["features"]["privileged_phase"]["names"]["phases"]
+    assert phases == ["approach", "pickup", "transport", "place", "insertion", "retract"]
+    # Each task stores only its own phases: pick-place never insertion/retract, cable never place.
+    for r, absent in ((root, {"insertion", "retract"}), (cable_root, {"place"})):
+        used = set()
+        for p in sorted(glob.glob(str(r / "data" / "*" / "*.parquet"))):
+            used |= set(pq.read_table(p, columns=["privileged_phase"])["privileged_phase"].to_pylist())
+        assert not {phases[i] for i in used if i >= 0} & absent, (r, used)
+    merged = datasets.Dataset.from_parquet(episodes_files(root) + episodes_files(cable_root))
+    assert len(merged) == a["total_episodes"] + b["total_episodes"]
+    sa, sb = (json.loads((r / "meta" / "stats.json").read_text()) for r in (root, cable_root))
+    assert sa.keys() == sb.keys()
+    for feature in sa:
+        for stat in sa[feature]:
+            assert np.shape(sa[feature][stat]) == np.shape(sb[feature][stat]), (feature, stat)
+            assert np.asarray(sa[feature][stat]).dtype == np.asarray(sb[feature][stat]).dtype, (feature, stat)
+    tasks = [pq.read_table(r / "meta" / "tasks.parquet").to_pydict()["task"] for r in (root, cable_root)]
+    assert not set(tasks[0]) & set(tasks[1]), "the two tasks' instructions stay distinct after the merge"
