@@ -198,6 +198,12 @@ fn status_error(what: &str, addr: &str, deadline: Duration, s: &tonic::Status) -
         Code::Unknown if is_transport_message(msg) => {
             BridgeError::Transport(format!("{what} at {addr}: connection dropped ({msg})"))
         }
+        // tonic reports a connection whose HTTP/2 framing broke (e.g. plain HTTP/2 sent to a TLS port, which
+        // answers with TLS records) as Internal "h2 protocol error"; which of Unknown and Internal it is depends
+        // on when the bytes arrive, so both are the transport failure they are.
+        Code::Internal if msg.to_ascii_lowercase().contains("h2 protocol") => {
+            BridgeError::Transport(format!("{what} at {addr}: connection dropped ({msg})"))
+        }
         Code::DeadlineExceeded => {
             BridgeError::Transport(format!("{what} at {addr}: deadline of {deadline:?} exceeded"))
         }
