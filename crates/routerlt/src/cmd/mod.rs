@@ -4,6 +4,7 @@ pub mod analyze;
 pub mod audit;
 pub mod bench;
 pub mod bench_pendulum;
+pub mod bench_torch;
 pub mod collect;
 pub mod demo;
 pub mod demos;
