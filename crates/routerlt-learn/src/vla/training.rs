@@ -91,13 +91,13 @@ fn batch_loss_over(
     let (b, h, da) = (input.batch, cfg.horizon, cfg.action_dim);
     let (p, l, s) = input.tensors(cfg, device);
     let prefix = model.prefix(p, l, s);
-    let target_a = Tensor::<3>::from_data(TensorData::new(actions.clone(), [b, h, da]), device);
-    let mask_t = Tensor::<3>::from_data(TensorData::new(mask.clone(), [b, h, 1]), device);
+    // `actions` and `mask` are moved into their tensors (one batch of B·H·d_a floats is not copied per step).
+    let mask_t = Tensor::<3>::from_data(TensorData::new(mask, [b, h, 1]), device);
     let (pred, target) = match cfg.head {
         ActionHead::Regression => {
             let x = Tensor::<3>::zeros([b, h, da], device);
             let time = Tensor::<2>::zeros([b, cfg.d_model], device);
-            (model.expert(prefix, x, time), target_a)
+            (model.expert(prefix, x, time), Tensor::<3>::from_data(TensorData::new(actions, [b, h, da]), device))
         }
         ActionHead::Flow { .. } => {
             // SmolVLA: τ ~ Beta-like skew towards noise; a uniform τ is what we can seed cheaply and works here.

@@ -218,8 +218,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     });
     std::fs::write(&config_path, serde_json::to_vec(&config)?)
         .with_context(|| format!("writing {}", config_path.display()))?;
-    let (mut torch, hello) = Torch::start(&args.python, &config_path)?;
+    // The reference reads its config at start; the folder goes whether or not it started.
+    let started = Torch::start(&args.python, &config_path);
     let _ = std::fs::remove_dir_all(&dir);
+    let (mut torch, hello) = started?;
 
     let mut learner = Learner::new(spec_cfg.clone())?;
     let ours_spec = |learner: &mut Learner, n: usize| {
@@ -328,4 +330,34 @@ fn tempfile_dir() -> anyhow::Result<std::path::PathBuf> {
     let dir = std::env::temp_dir().join(format!("routerlt-bench-torch-{}", std::process::id()));
     std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
     Ok(dir)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn args(python: &str, only: Option<&str>) -> Args {
+        Args {
+            python: python.into(),
+            rounds: 1,
+            specialist_steps: 1,
+            vla_steps: 2,
+            only: only.map(String::from),
+            json: false,
+        }
+    }
+
+    #[test]
+    fn a_bad_workload_is_a_usage_error() {
+        let e = run(args("python3", Some("both"))).unwrap_err();
+        assert!(e.downcast_ref::<crate::cmd::UsageError>().is_some() && e.to_string().contains("--only both"));
+    }
+
+    #[test]
+    fn a_missing_interpreter_says_what_is_needed_and_leaves_no_temporary_folder() {
+        let e = run(args("/nonexistent/python-for-routerlt", Some("specialist"))).unwrap_err();
+        assert!(format!("{e:#}").contains("needs torch"), "{e:#}");
+        let dir = std::env::temp_dir().join(format!("routerlt-bench-torch-{}", std::process::id()));
+        assert!(!dir.exists(), "{} was left behind", dir.display());
+    }
 }
