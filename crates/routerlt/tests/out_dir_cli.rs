@@ -147,7 +147,13 @@ fn stabilize_refuses_posteriors_that_are_not_probabilities_echoing_what_was_writ
             .spawn()
             .unwrap();
         use std::io::Write;
-        child.stdin.take().unwrap().write_all(input.as_bytes()).unwrap();
+        // A refusal of the parameters can come before stdin is read, so the
+        // child may already be gone: a broken pipe here is that refusal, and
+        // the assertions below read it from the child's status and stderr.
+        match child.stdin.take().unwrap().write_all(input.as_bytes()) {
+            Err(e) if e.kind() == std::io::ErrorKind::BrokenPipe => {}
+            r => r.unwrap(),
+        }
         child.wait_with_output().unwrap()
     };
     let ok = r#"{"tau_enter":0.7,"tau_exit":0.3,"d_enter":2,"d_exit":1,"d_occ":0}"#;
