@@ -2,7 +2,6 @@
 //! on real LIBERO / SmolVLA).
 
 mod cmd;
-mod pipeline;
 
 use clap::{CommandFactory, FromArgMatches, Subcommand};
 use std::process::ExitCode;

@@ -44,11 +44,11 @@ fn check_out(out: &Path, force: bool) -> anyhow::Result<()> {
 pub(crate) fn read_trace(path: &Path) -> anyhow::Result<EpisodeTrace> {
     let f = match std::fs::File::open(path) {
         Ok(f) => f,
-        Err(e) => crate::usage_bail!("cannot open trace {}: {e}", path.display()),
+        Err(e) => routerlt::usage_bail!("cannot open trace {}: {e}", path.display()),
     };
     match EpisodeTrace::read_jsonl(&mut BufReader::new(f)) {
         Ok(t) => Ok(t),
-        Err(e) => crate::usage_bail!("{}: {e}", path.display()),
+        Err(e) => routerlt::usage_bail!("{}: {e}", path.display()),
     }
 }
 
@@ -68,17 +68,17 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         let trace = read_trace(path)?;
         match episodes_from_trace(&trace.records, &path.display().to_string()) {
             Ok(eps) => episodes.extend(eps),
-            Err(e) => crate::usage_bail!("{e}"),
+            Err(e) => routerlt::usage_bail!("{e}"),
         }
     }
     if episodes.is_empty() {
-        crate::usage_bail!("the traces hold no executed step");
+        routerlt::usage_bail!("the traces hold no executed step");
     }
     let critical: Vec<String> =
         args.critical.iter().map(|s| s.trim().to_string()).filter(|s| !s.is_empty()).collect();
     let analysis = match analyze_routing(&episodes, &critical, args.tolerance) {
         Ok(a) => a,
-        Err(e) => crate::usage_bail!("{e}"),
+        Err(e) => routerlt::usage_bail!("{e}"),
     };
     if analysis.episodes_without_phase_labels == analysis.episodes {
         eprintln!("warning: no trace step carries a privileged_phase: there are no target intervals to score");

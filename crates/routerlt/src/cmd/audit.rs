@@ -35,7 +35,7 @@ pub fn audit(paths: &[PathBuf]) -> anyhow::Result<Vec<FileAudit>> {
         let trace = super::analyze::read_trace(path)?;
         if trace.records.is_empty() {
             // A wrong path to an empty file must not pass as a clean audit.
-            crate::usage_bail!("{}: the trace holds no executed step", path.display());
+            routerlt::usage_bail!("{}: the trace holds no executed step", path.display());
         }
         out.push(FileAudit { path: path.clone(), report: trace.verify_provenance() });
     }

@@ -40,10 +40,10 @@ pub struct Args {
 /// Run the command.
 pub fn run(args: Args) -> anyhow::Result<()> {
     if args.chunk == 0 || args.anchor_stride == 0 {
-        crate::usage_bail!("--chunk and --anchor-stride must be ≥ 1");
+        routerlt::usage_bail!("--chunk and --anchor-stride must be ≥ 1");
     }
     if args.eval_episodes == 0 || args.steps == 0 {
-        crate::usage_bail!("--steps and --eval-episodes must be ≥ 1");
+        routerlt::usage_bail!("--steps and --eval-episodes must be ≥ 1");
     }
     let cfg = routerlt_sim::SimConfig { render: false, ..Default::default() };
     let mut env = routerlt_sim::make_env("pendulum", &cfg).context("building the pendulum env")?;

@@ -189,13 +189,13 @@ fn median(v: &[f64]) -> f64 {
 /// Run the command.
 pub fn run(args: Args) -> anyhow::Result<()> {
     if args.rounds == 0 || args.specialist_steps == 0 || args.vla_steps < 2 {
-        crate::usage_bail!("--rounds and --specialist-steps must be ≥ 1 and --vla-steps ≥ 2");
+        routerlt::usage_bail!("--rounds and --specialist-steps must be ≥ 1 and --vla-steps ≥ 2");
     }
     let (do_spec, do_vla) = match args.only.as_deref() {
         None => (true, true),
         Some("specialist") => (true, false),
         Some("vla") => (false, true),
-        Some(o) => crate::usage_bail!("--only {o}: expected `specialist` or `vla`"),
+        Some(o) => routerlt::usage_bail!("--only {o}: expected `specialist` or `vla`"),
     };
     let spec_cfg = specialist_config();
     let batch = specialist_batch(&spec_cfg);

@@ -125,18 +125,18 @@ pub fn run(cmd: Cmd) -> anyhow::Result<()> {
 /// Whether `collect entries` may write `path` (see [`super::check_file_out`]): an entries file it wrote before.
 fn check_entries_out(path: &Path, force: bool) -> anyhow::Result<()> {
     super::check_file_out(path, force, "recorded entries", |b| {
-        serde_json::from_slice::<crate::pipeline::entries::EntryStates>(b).is_ok()
+        serde_json::from_slice::<routerlt::pipeline::entries::EntryStates>(b).is_ok()
     })
 }
 
 /// `collect entries`: record and write `RUN/entries-<phase>.json`.
 pub fn entries(a: &EntriesArgs) -> anyhow::Result<()> {
     if a.episodes == 0 || a.episodes > 100_000 {
-        crate::usage_bail!("--episodes {}: must be in 1..=100000", a.episodes);
+        routerlt::usage_bail!("--episodes {}: must be in 1..=100000", a.episodes);
     }
     let path = a.out.clone().unwrap_or_else(|| a.run.join(format!("entries-{}.json", a.phase)));
     check_entries_out(&path, a.force)?;
-    let e = crate::pipeline::entries::collect(&a.run, &a.task, &a.phase, a.episodes, a.image_size)?;
+    let e = routerlt::pipeline::entries::collect(&a.run, &a.task, &a.phase, a.episodes, a.image_size)?;
     // Again just before the write: a file that appeared while the rollouts ran is not replaced either.
     check_entries_out(&path, a.force)?;
     routerlt_data::atomic::write_atomic(&path, serde_json::to_string_pretty(&e)?.as_bytes())?;
@@ -161,24 +161,26 @@ fn load_specialists(args: &RoutingArgs, critical: &[String]) -> anyhow::Result<V
         }
         let dir = args.run.join(format!("specialist-{phase}"));
         if !dir.exists() {
-            crate::usage_bail!(
+            routerlt::usage_bail!(
                 "no specialist for critical phase {phase:?} at {} (train it with `routerlt train specialist`, or pass \
                  --self-route to collect with the generalist's own reference)",
                 dir.display()
             );
         }
         // The frozen-specialist loader the evaluation uses, so collection and deployment run the same weights.
-        out.push(crate::pipeline::components::load_specialist(&dir)?);
+        out.push(routerlt::pipeline::components::load_specialist(&dir)?);
     }
     Ok(out)
 }
 
 fn routing(args: RoutingArgs) -> anyhow::Result<()> {
     if args.entry_state.is_some() && args.entry_every == 0 {
-        crate::usage_bail!("--entry-every 0 with --entry-state: no episode would start from the entry (use K ≥ 1)");
+        routerlt::usage_bail!(
+            "--entry-every 0 with --entry-state: no episode would start from the entry (use K ≥ 1)"
+        );
     }
     if args.episodes < 2 {
-        crate::usage_bail!(
+        routerlt::usage_bail!(
             "--episodes must be at least 2 (one training and one validation episode), got {}",
             args.episodes
         );
@@ -186,16 +188,16 @@ fn routing(args: RoutingArgs) -> anyhow::Result<()> {
     let sim_cfg = SimConfig { image_size: args.image_size, ..SimConfig::default() };
     let mut env = match make_env(&args.env, &sim_cfg) {
         Ok(e) => e,
-        Err(e) => crate::usage_bail!("{e}"),
+        Err(e) => routerlt::usage_bail!("{e}"),
     };
     let spec = env.spec().clone();
     if spec.critical_phases.is_empty() {
-        crate::usage_bail!("env {} has no critical phase to route", spec.name);
+        routerlt::usage_bail!("env {} has no critical phase to route", spec.name);
     }
     let (vla_dir, enc_dir) = (args.run.join("vla"), args.run.join("encoder"));
     for d in [&vla_dir, &enc_dir] {
         if !d.join("config.json").exists() {
-            crate::usage_bail!("{} is missing (train stages 1 and 2 first)", d.display());
+            routerlt::usage_bail!("{} is missing (train stages 1 and 2 first)", d.display());
         }
     }
     let mut generalist = EmbeddedGeneralist::load(&vla_dir, &enc_dir)
@@ -288,11 +290,11 @@ mod tests {
         };
         let fresh = d.path().join("entries.json");
         check_entries_out(&fresh, false).unwrap();
-        let e = crate::pipeline::entries::EntryStates {
+        let e = routerlt::pipeline::entries::EntryStates {
             source: "vla@10".into(),
             task: "pick-place".into(),
             phase: "pickup".into(),
-            first_seed: crate::pipeline::entries::ENTRY_SEED_BASE,
+            first_seed: routerlt::pipeline::entries::ENTRY_SEED_BASE,
             episodes: 1,
             offsets: vec![[0.0, 0.0, 0.05, 0.0]],
             items: vec!["butter".into()],

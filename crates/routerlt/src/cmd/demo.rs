@@ -8,10 +8,10 @@
 //! the small `demo` profile end to end (its specialists are too short-trained to help), and `--toy` runs
 //! Algorithm 1 with scripted controllers on a toy reach and prints the ownership timeline.
 
-use crate::pipeline::components::Protocol;
-use crate::pipeline::method::Method;
-use crate::pipeline::stages::StageRunner;
 use anyhow::Context;
+use routerlt::pipeline::components::Protocol;
+use routerlt::pipeline::method::Method;
+use routerlt::pipeline::stages::StageRunner;
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 use std::collections::BTreeMap;
@@ -135,10 +135,10 @@ fn deploy(args: &Args) -> anyhow::Result<()> {
     )
     .with_context(|| format!("parsing {}", mpath.display()))?;
     if args.episodes == 0 || args.episodes > 10_000 {
-        crate::usage_bail!("--episodes {}: must be in 1..=10000", args.episodes);
+        routerlt::usage_bail!("--episodes {}: must be in 1..=10000", args.episodes);
     }
     if args.routing_episodes < 2 || args.routing_episodes > 10_000 {
-        crate::usage_bail!("--routing-episodes {}: must be in 2..=10000", args.routing_episodes);
+        routerlt::usage_bail!("--routing-episodes {}: must be in 2..=10000", args.routing_episodes);
     }
     println!(
         "routerlt demo — deploying the shipped pick-place stack ({}, training seed {}) into {}",
@@ -195,7 +195,7 @@ fn deploy(args: &Args) -> anyhow::Result<()> {
 }
 
 /// A rate with its Wilson 95 % interval, in percent.
-fn with_ci(r: &crate::pipeline::report::MethodReport, key: &str) -> String {
+fn with_ci(r: &routerlt::pipeline::report::MethodReport, key: &str) -> String {
     let rate = 100.0 * r.rates.get(key).copied().unwrap_or(0.0);
     match r.wilson95.get(key) {
         Some([lo, hi]) => format!("{rate:5.1} [{:4.1}, {:5.1}]", 100.0 * lo, 100.0 * hi),
@@ -203,7 +203,7 @@ fn with_ci(r: &crate::pipeline::report::MethodReport, key: &str) -> String {
     }
 }
 
-fn print_table(report: &crate::pipeline::report::Report) {
+fn print_table(report: &routerlt::pipeline::report::Report) {
     println!(
         "\n{:<26} {:>9} {:>22} {:>22} {:>8} {:>12}",
         "method", "episodes", "full task % [95 % CI]", "pickup % [95 % CI]", "recall", "false entr."
@@ -391,7 +391,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             .and_then(|n| n.strip_prefix("seed"))
             .and_then(|n| n.parse().ok())
         else {
-            crate::usage_bail!("--pack {}: expected a reproduction's seed folder (…/seed<S>)", from.display());
+            routerlt::usage_bail!("--pack {}: expected a reproduction's seed folder (…/seed<S>)", from.display());
         };
         return pack(from, &to, seed);
     }

@@ -120,16 +120,16 @@ pub struct Collected {
 pub fn run_cli(cli: CliArgs) -> anyhow::Result<()> {
     let (a, remote) = (&cli.base, &cli.remote);
     if remote.env.is_none() && !DEMO_TASKS.contains(&a.task.as_str()) {
-        crate::usage_bail!("--task {:?}: expected one of {}", a.task, DEMO_TASKS.join(", "));
+        routerlt::usage_bail!("--task {:?}: expected one of {}", a.task, DEMO_TASKS.join(", "));
     }
     if a.episodes == 0 {
-        crate::usage_bail!("--episodes must be ≥ 1");
+        routerlt::usage_bail!("--episodes must be ≥ 1");
     }
     if !a.noise.is_finite() || a.noise < 0.0 {
-        crate::usage_bail!("--noise {}: must be finite and ≥ 0", a.noise);
+        routerlt::usage_bail!("--noise {}: must be finite and ≥ 0", a.noise);
     }
     if a.image_size == 0 || a.image_size > 1024 {
-        crate::usage_bail!("--image-size {}: must be in 1..=1024", a.image_size);
+        routerlt::usage_bail!("--image-size {}: must be in 1..=1024", a.image_size);
     }
     check_out(&a.out, a.force)?;
     let c = collect_from(a, remote)?;
@@ -181,7 +181,7 @@ pub fn connect_remote_env(
 ) -> anyhow::Result<routerlt_bridge::RemoteEnv> {
     let list = super::remote::env_endpoints(endpoint)?;
     if list.len() > 1 {
-        crate::usage_bail!("--env lists {} endpoints; this command drives one", list.len());
+        routerlt::usage_bail!("--env lists {} endpoints; this command drives one", list.len());
     }
     super::remote::connect_env(&list[0], auth)
 }
@@ -193,7 +193,7 @@ pub fn check_out(out: &Path, force: bool) -> anyhow::Result<Existing> {
     let expected = Expected { what: "a dataset (meta/info.json)", shape: Shape::Dataset, flag: "--force" };
     match routerlt_data::check_out_dir(out, &expected, force) {
         Ok(o) => Ok(o.existing()),
-        Err(e) => crate::usage_bail!("--out {e}"),
+        Err(e) => routerlt::usage_bail!("--out {e}"),
     }
 }
 

@@ -47,22 +47,22 @@ pub fn run(cmd: Cmd) -> anyhow::Result<()> {
 
 fn render(a: RenderArgs) -> anyhow::Result<()> {
     if !TASKS.contains(&a.task.as_str()) {
-        crate::usage_bail!("--task {:?}: unknown env; known: {}", a.task, TASKS.join(", "));
+        routerlt::usage_bail!("--task {:?}: unknown env; known: {}", a.task, TASKS.join(", "));
     }
     if a.size == 0 || a.size > 1024 {
-        crate::usage_bail!("--size {}: must be in 1..=1024", a.size);
+        routerlt::usage_bail!("--size {}: must be in 1..=1024", a.size);
     }
     let is_png = |b: &[u8]| b.starts_with(b"\x89PNG\r\n\x1a\n");
     super::check_file_out(&a.out, a.force, "a PNG image", is_png)?;
     let cfg = SimConfig { image_size: a.size, ..Default::default() };
     let mut env = make_env(&a.task, &cfg)?;
     if env.spec().cameras.is_empty() {
-        crate::usage_bail!("--task {}: this env has no cameras", a.task);
+        routerlt::usage_bail!("--task {}: this env has no cameras", a.task);
     }
     let opts = a.reset.options();
     let (mut obs, _) = match env.reset(a.seed, &opts) {
         Ok(x) => x,
-        Err(e) => crate::usage_bail!("reset of {} failed: {e}", a.task),
+        Err(e) => routerlt::usage_bail!("reset of {} failed: {e}", a.task),
     };
     for _ in 0..a.expert_steps {
         let act = env.expert_action();

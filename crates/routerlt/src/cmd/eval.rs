@@ -7,14 +7,14 @@
 //! need neither are available (`vla@K`, `oracle-self-route`; z_t is then the mean prefix token, which nothing
 //! reads). Its late or failed calls are runtime faults, recorded in the trace.
 
-use crate::pipeline::components::{HELD_OUT_SEED_BASE, Protocol, build, held_out_episodes};
-use crate::pipeline::entries::{EntryMode, EntryStates, ReplayEnv};
-use crate::pipeline::evaluate::{Components, evaluate, evaluate_endpoints, evaluate_parallel};
-use crate::pipeline::method::Method;
-use crate::pipeline::report::{self, MethodReport, Report, embedded_env, method_report};
-use crate::usage_bail;
 use anyhow::Context;
 use indicatif::{ProgressBar, ProgressStyle};
+use routerlt::pipeline::components::{HELD_OUT_SEED_BASE, Protocol, build, held_out_episodes};
+use routerlt::pipeline::entries::{EntryMode, EntryStates, ReplayEnv};
+use routerlt::pipeline::evaluate::{Components, evaluate, evaluate_endpoints, evaluate_parallel};
+use routerlt::pipeline::method::Method;
+use routerlt::pipeline::report::{self, MethodReport, Report, embedded_env, method_report};
+use routerlt::usage_bail;
 use routerlt_core::Env as _;
 use std::path::{Path, PathBuf};
 
@@ -526,11 +526,11 @@ mod tests {
             source: "vla@10".into(),
             task: "pick-place".into(),
             phase: "pickup".into(),
-            first_seed: crate::pipeline::entries::ENTRY_SEED_BASE,
+            first_seed: routerlt::pipeline::entries::ENTRY_SEED_BASE,
             episodes: 1,
             offsets: vec![[0.002, -0.007, 0.057, 0.107]],
             items: vec!["butter".into()],
-            seeds: vec![crate::pipeline::entries::ENTRY_SEED_BASE],
+            seeds: vec![routerlt::pipeline::entries::ENTRY_SEED_BASE],
             steps: vec![13],
             reset_options: vec![routerlt_core::ResetOptions { task: Some("butter".into()), ..Default::default() }],
             image_size: Some(64),
@@ -760,7 +760,7 @@ mod tests {
     fn over_endpoints(
         addrs: &[String],
         episodes: usize,
-    ) -> anyhow::Result<(crate::pipeline::evaluate::MethodEval, Vec<u8>)> {
+    ) -> anyhow::Result<(routerlt::pipeline::evaluate::MethodEval, Vec<u8>)> {
         let envs = super::super::remote::connect_envs(addrs, &Default::default())?;
         let spec = envs[0].spec().clone();
         let proto = Protocol::for_task("pick-place", spec.control_hz);

@@ -24,12 +24,12 @@ impl BridgeAuthArgs {
     pub fn apply(&self, cfg: &mut ClientConfig) -> anyhow::Result<()> {
         cfg.token = match routerlt_bridge::client_token(self.token_file.as_deref()) {
             Ok(t) => t,
-            Err(e) => crate::usage_bail!("--token-file: {e}"),
+            Err(e) => routerlt::usage_bail!("--token-file: {e}"),
         };
         cfg.tls = match &self.tls_ca {
             Some(p) => match ClientTls::read(p) {
                 Ok(t) => Some(t),
-                Err(e) => crate::usage_bail!("--tls-ca: {e}"),
+                Err(e) => routerlt::usage_bail!("--tls-ca: {e}"),
             },
             None => None,
         };
@@ -49,7 +49,7 @@ pub const MAX_ENDPOINTS: usize = 1024;
 pub fn env_endpoints(endpoint: &str) -> anyhow::Result<Vec<String>> {
     let rest = match routerlt_bridge::parse_endpoint(endpoint, "libero") {
         Ok(a) => a,
-        Err(e) => crate::usage_bail!("--env: {e} (several: libero:H1:P1,H2:P2 or libero:@endpoints.txt)"),
+        Err(e) => routerlt::usage_bail!("--env: {e} (several: libero:H1:P1,H2:P2 or libero:@endpoints.txt)"),
     };
     let (list, from): (Vec<String>, String) = match rest.strip_prefix('@') {
         Some(file) => (read_endpoints_file(Path::new(file))?, file.to_string()),
@@ -58,17 +58,17 @@ pub fn env_endpoints(endpoint: &str) -> anyhow::Result<Vec<String>> {
     };
     let what = if from.is_empty() { "--env".to_string() } else { format!("--env: {from}") };
     if list.is_empty() {
-        crate::usage_bail!("{what}: no endpoint listed");
+        routerlt::usage_bail!("{what}: no endpoint listed");
     }
     if list.len() > MAX_ENDPOINTS {
-        crate::usage_bail!("{what}: {} endpoints, at most {MAX_ENDPOINTS}", list.len());
+        routerlt::usage_bail!("{what}: {} endpoints, at most {MAX_ENDPOINTS}", list.len());
     }
     for (i, a) in list.iter().enumerate() {
         if a.is_empty() && list.len() > 1 {
-            crate::usage_bail!("{what}: endpoint {} is empty", i + 1);
+            routerlt::usage_bail!("{what}: endpoint {} is empty", i + 1);
         }
         if list[..i].contains(a) {
-            crate::usage_bail!("{what}: endpoint {a} is listed twice (each server holds one episode at a time)");
+            routerlt::usage_bail!("{what}: endpoint {a} is listed twice (each server holds one episode at a time)");
         }
     }
     Ok(list)
@@ -77,10 +77,10 @@ pub fn env_endpoints(endpoint: &str) -> anyhow::Result<Vec<String>> {
 fn read_endpoints_file(path: &Path) -> anyhow::Result<Vec<String>> {
     let meta = match std::fs::metadata(path) {
         Ok(m) => m,
-        Err(e) => crate::usage_bail!("--env: endpoints file {}: {e}", path.display()),
+        Err(e) => routerlt::usage_bail!("--env: endpoints file {}: {e}", path.display()),
     };
     if !meta.is_file() || meta.len() > MAX_ENDPOINTS_FILE {
-        crate::usage_bail!("--env: endpoints file {}: not a file of at most 1 MiB", path.display());
+        routerlt::usage_bail!("--env: endpoints file {}: not a file of at most 1 MiB", path.display());
     }
     let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
     let mut out = Vec::new();
@@ -90,7 +90,7 @@ fn read_endpoints_file(path: &Path) -> anyhow::Result<Vec<String>> {
             continue;
         }
         if l.contains(char::is_whitespace) || l.contains(',') {
-            crate::usage_bail!(
+            routerlt::usage_bail!(
                 "--env: endpoints file {} line {}: {l:?} is not one HOST:PORT",
                 path.display(),
                 n + 1
@@ -105,7 +105,7 @@ fn read_endpoints_file(path: &Path) -> anyhow::Result<Vec<String>> {
 /// is refused (the size is the server's `--image-size`).
 pub fn check_image_size(size: u32, spec: &routerlt_core::EnvSpec, endpoint: &str) -> anyhow::Result<()> {
     if let Some(c) = spec.cameras.iter().find(|c| c.width != size || c.height != size) {
-        crate::usage_bail!(
+        routerlt::usage_bail!(
             "--image-size {size}: the env server of --env {endpoint} renders {} at {}×{} px; start the server with \
              --image-size {size} (python -m routerlt_bridge libero, routerlt serve env), or drop the flag",
             c.name,

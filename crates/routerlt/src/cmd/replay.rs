@@ -39,10 +39,10 @@ fn parse_state(s: &str) -> anyhow::Result<Vec<f64>> {
     for (i, part) in s.split(',').enumerate() {
         let v: f64 = match part.trim().parse() {
             Ok(v) => v,
-            Err(_) => crate::usage_bail!("--init-state: value {} ({part:?}) is not a number", i + 1),
+            Err(_) => routerlt::usage_bail!("--init-state: value {} ({part:?}) is not a number", i + 1),
         };
         if !v.is_finite() {
-            crate::usage_bail!("--init-state: value {} ({part:?}) is not finite", i + 1);
+            routerlt::usage_bail!("--init-state: value {} ({part:?}) is not finite", i + 1);
         }
         out.push(v);
     }
@@ -69,14 +69,14 @@ fn parse_action(line: &str) -> Result<Vec<f32>, String> {
 /// Run the command.
 pub fn run(args: Args) -> anyhow::Result<()> {
     if !TASKS.contains(&args.env.as_str()) {
-        crate::usage_bail!("--env {:?}: unknown env; known: {}", args.env, TASKS.join(", "));
+        routerlt::usage_bail!("--env {:?}: unknown env; known: {}", args.env, TASKS.join(", "));
     }
     let init_state = args.init_state.as_deref().map(parse_state).transpose()?;
     let cfg = SimConfig { render: args.render, ..Default::default() };
     let mut env = make_env(&args.env, &cfg)?;
     let opts = ResetOptions { init_state, ..args.reset.options() };
     if let Err(e) = env.reset(args.seed, &opts) {
-        crate::usage_bail!("reset of {} failed: {e}", args.env);
+        routerlt::usage_bail!("reset of {} failed: {e}", args.env);
     }
     let (name, reader): (String, Box<dyn BufRead>) = if args.actions == "-" {
         ("<stdin>".into(), Box::new(BufReader::new(std::io::stdin())))
@@ -101,11 +101,11 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         }
         let action = match parse_action(&line) {
             Ok(a) => a,
-            Err(e) => crate::usage_bail!("{name}:{}: {e}", i + 1),
+            Err(e) => routerlt::usage_bail!("{name}:{}: {e}", i + 1),
         };
         let step = match env.step(&action) {
             Ok(s) => s,
-            Err(e) => crate::usage_bail!("{name}:{}: {e}", i + 1),
+            Err(e) => routerlt::usage_bail!("{name}:{}: {e}", i + 1),
         };
         let phase = step.info.privileged_phase.and_then(|p| phases.get(p as usize).cloned());
         let mut rec = serde_json::json!({

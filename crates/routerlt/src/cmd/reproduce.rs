@@ -7,12 +7,12 @@
 //! by a hash of its configuration, so a re-run skips what is complete and a killed run resumes.
 
 use super::{collect, eval, train_encoder, train_router, train_specialist, train_vla};
-use crate::pipeline::components::{PICK_PLACE_EVAL_ITEMS, Protocol};
-use crate::pipeline::method::Method;
-use crate::pipeline::report::{self, Report};
-use crate::pipeline::stages::StageRunner;
-use crate::usage_bail;
 use anyhow::Context;
+use routerlt::pipeline::components::{PICK_PLACE_EVAL_ITEMS, Protocol};
+use routerlt::pipeline::method::Method;
+use routerlt::pipeline::report::{self, Report};
+use routerlt::pipeline::stages::StageRunner;
+use routerlt::usage_bail;
 use serde::Serialize;
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
@@ -519,7 +519,7 @@ pub(crate) fn isolated_pickup(
     // The entries' format: item-frame x, y, z and yaw, with the item, reset seed and options and entry step of each.
     let key = (stage_config(&ecfg)?, "offsets: item-frame x, y, z, yaw; items; seeds, steps, reset options");
     st.run("entries-pickup", &key, |_| collect::entries(&ecfg))?;
-    let recorded: crate::pipeline::entries::EntryStates = serde_json::from_str(
+    let recorded: routerlt::pipeline::entries::EntryStates = serde_json::from_str(
         &std::fs::read_to_string(&entries).with_context(|| format!("reading {}", entries.display()))?,
     )
     .with_context(|| format!("parsing {}", entries.display()))?;
@@ -546,7 +546,7 @@ pub(crate) fn isolated_pickup(
         st.run(&format!("isolated-pickup-{method}"), &cfg, |_| {
             let mut a = eval_args(sd, method, task, n, seed, None, Some("pickup".into()), prof.image_size);
             a.entry_offsets = Some(entries.clone());
-            a.entry_mode = crate::pipeline::entries::EntryMode::Replay;
+            a.entry_mode = routerlt::pipeline::entries::EntryMode::Replay;
             eval::evaluate_method(&a)?.record(report_path, task, true).map(drop)
         })?;
     }
@@ -574,7 +574,7 @@ fn eval_args(
         protocol,
         entry_state,
         entry_offsets: None,
-        entry_mode: crate::pipeline::entries::EntryMode::Replay,
+        entry_mode: routerlt::pipeline::entries::EntryMode::Replay,
         image_size,
         workers: 0,
     }
@@ -900,7 +900,7 @@ fn collect_demos(a: &super::demos::Args) -> anyhow::Result<()> {
 
 /// Figures of one protocol; a figure that cannot be drawn is reported in the markdown, not fatal.
 fn write_figures(md: &mut String, per: &Report, run: &Path, tag: &str, protocol: Option<&str>) {
-    use crate::pipeline::figures;
+    use routerlt::pipeline::figures;
     let fig = run.join("figures");
     if let Err(e) = std::fs::create_dir_all(&fig) {
         let _ = writeln!(md, "\n(figures not written: {e})\n");
@@ -1210,7 +1210,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::pipeline::stages::StageRunner;
+    use routerlt::pipeline::stages::StageRunner;
 
     #[test]
     fn the_report_says_per_seed_whether_eta_was_feasible_and_how_far_a_relaxed_constraint_was_missed() {
@@ -1272,9 +1272,9 @@ mod tests {
         let key = stage_config(&router).unwrap();
         assert!(key.get("relabel_rounds").is_none() && key.get("image_size").is_none(), "{key}");
         vec![
-            crate::pipeline::stages::config_hash(&stage_config(&demos).unwrap()).unwrap(),
-            crate::pipeline::stages::config_hash(&stage_config(&spec).unwrap()).unwrap(),
-            crate::pipeline::stages::config_hash(&stage_config(&router).unwrap()).unwrap(),
+            routerlt::pipeline::stages::config_hash(&stage_config(&demos).unwrap()).unwrap(),
+            routerlt::pipeline::stages::config_hash(&stage_config(&spec).unwrap()).unwrap(),
+            routerlt::pipeline::stages::config_hash(&stage_config(&router).unwrap()).unwrap(),
         ]
     }
 

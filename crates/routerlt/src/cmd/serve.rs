@@ -51,21 +51,21 @@ pub fn run(cmd: Cmd) -> anyhow::Result<()> {
 /// The options `serve env` serves with; every refusal names its flag.
 pub fn env_options(a: &EnvArgs) -> anyhow::Result<ServeOptions> {
     if !["pick-place", "cable-insertion"].contains(&a.task.as_str()) {
-        crate::usage_bail!("--task {:?}: expected pick-place or cable-insertion", a.task);
+        routerlt::usage_bail!("--task {:?}: expected pick-place or cable-insertion", a.task);
     }
     let addr: SocketAddr = match a.addr.parse() {
         Ok(x) => x,
-        Err(_) => crate::usage_bail!("--addr {:?}: expected IP:PORT (127.0.0.1:50061, [::1]:50061)", a.addr),
+        Err(_) => routerlt::usage_bail!("--addr {:?}: expected IP:PORT (127.0.0.1:50061, [::1]:50061)", a.addr),
     };
     let token = match &a.token_file {
         Some(p) => match routerlt_bridge::read_token_file(p) {
             Ok(t) => Some(t),
-            Err(e) => crate::usage_bail!("--token-file: {e}"),
+            Err(e) => routerlt::usage_bail!("--token-file: {e}"),
         },
         None => None,
     };
     if routerlt_bridge::check_bind(addr, token.as_ref()).is_err() {
-        crate::usage_bail!(
+        routerlt::usage_bail!(
             "--addr {addr} is not a loopback address: anyone who reaches it could drive the simulator; give \
              --token-file (a shared secret every call must carry; add --tls-cert/--tls-key off a trusted network), \
              or bind 127.0.0.1 / ::1"
@@ -74,7 +74,7 @@ pub fn env_options(a: &EnvArgs) -> anyhow::Result<ServeOptions> {
     let tls = match (&a.tls_cert, &a.tls_key) {
         (Some(c), Some(k)) => match TlsIdentity::read(c, k) {
             Ok(t) => Some(t),
-            Err(e) => crate::usage_bail!("--tls-cert/--tls-key: {e}"),
+            Err(e) => routerlt::usage_bail!("--tls-cert/--tls-key: {e}"),
         },
         _ => None,
     };
@@ -98,7 +98,9 @@ fn env(a: &EnvArgs) -> anyhow::Result<()> {
     let env = routerlt_sim::make_env(&a.task, &sim)?;
     let server = match routerlt_bridge::serve_env(env, &opts) {
         Ok(s) => s,
-        Err(e) if e.kind() == std::io::ErrorKind::InvalidInput => crate::usage_bail!("--tls-cert/--tls-key: {e}"),
+        Err(e) if e.kind() == std::io::ErrorKind::InvalidInput => {
+            routerlt::usage_bail!("--tls-cert/--tls-key: {e}")
+        }
         Err(e) => anyhow::bail!("binding {}: {e}", opts.addr),
     };
     let tls = if opts.tls.is_some() { ", TLS" } else { "" };

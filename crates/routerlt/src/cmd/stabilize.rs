@@ -6,8 +6,8 @@
 //! multi posterior must sum to 1 ± [`SUM_TOLERANCE`]; ETA.json holds exactly the five fields of η. Bad input exits
 //! with code 2, names the file or the line and echoes the value as it was written (`1e39`, not `-inf`).
 
-use crate::usage_bail;
 use anyhow::Context;
+use routerlt::usage_bail;
 use routerlt_core::{Stabilizer, StabilizerParams};
 use serde::Deserialize;
 use std::io::{BufRead, BufWriter, Write};
@@ -404,7 +404,7 @@ mod tests {
             structural in prop::collection::vec((any::<usize>(), 0u8..4, any::<usize>()), 0..5),
             edits in prop::collection::vec((any::<usize>(), any::<u8>(), any::<u8>()), 0..4),
         ) {
-            use crate::pipeline::report::{MethodReport, Report, Skipped};
+            use routerlt::pipeline::report::{MethodReport, Report, Skipped};
             let entry = MethodReport {
                 method: "routerlt".into(),
                 episodes: 2,

@@ -84,10 +84,14 @@ pub fn check_out(out: &Path, force: bool) -> anyhow::Result<OutDir> {
 pub fn run(args: Args) -> anyhow::Result<()> {
     let force = args.force;
     if args.d_z == 0 || args.steps == 0 || args.batch_size == 0 {
-        crate::usage_bail!("--d-z, --steps and --batch-size must be ≥ 1");
+        routerlt::usage_bail!("--d-z, --steps and --batch-size must be ≥ 1");
     }
     if args.grad_shards == 0 || args.grad_shards > args.batch_size {
-        crate::usage_bail!("--grad-shards {}: must be in 1..=--batch-size ({})", args.grad_shards, args.batch_size);
+        routerlt::usage_bail!(
+            "--grad-shards {}: must be in 1..=--batch-size ({})",
+            args.grad_shards,
+            args.batch_size
+        );
     }
     check_out(&args.out, force)?;
     let vla =
@@ -102,10 +106,13 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         bar.set_position(k as u64);
     }) {
         Ok(d) => d,
-        Err(e) => crate::usage_bail!("reading demonstrations: {e}"),
+        Err(e) => routerlt::usage_bail!("reading demonstrations: {e}"),
     };
     if demos.cameras.len() != vla.cfg.cameras.len() || demos.proprio_dim != vla.cfg.proprio_dim {
-        crate::usage_bail!("{}: camera count / state dimension differ from the generalist's", args.data.display());
+        routerlt::usage_bail!(
+            "{}: camera count / state dimension differ from the generalist's",
+            args.data.display()
+        );
     }
     let val_n = args.val_episodes.min(demos.episodes.len().saturating_sub(1));
     let val = (val_n > 0).then(|| demos.split_tail(val_n));

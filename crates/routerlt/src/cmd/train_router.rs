@@ -139,7 +139,7 @@ pub fn check_out(out: &Path, force: bool) -> anyhow::Result<OutDir> {
     };
     match routerlt_data::check_out_dir(out, &expected, force) {
         Ok(o) => Ok(o),
-        Err(e) => crate::usage_bail!("{e}"),
+        Err(e) => routerlt::usage_bail!("{e}"),
     }
 }
 
@@ -149,7 +149,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let force = args.force;
     let out = out_dir(&args);
     if args.relabel_rounds > routerlt_learn::router::MAX_RELABEL_ROUNDS {
-        crate::usage_bail!(
+        routerlt::usage_bail!(
             "--relabel-rounds {}: must be at most {}",
             args.relabel_rounds,
             routerlt_learn::router::MAX_RELABEL_ROUNDS
@@ -158,21 +158,21 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     if args.relabel_rounds == 0
         && (args.relabel_episodes.is_some() || !args.task.is_empty() || args.image_size.is_some())
     {
-        crate::usage_bail!(
+        routerlt::usage_bail!(
             "--relabel-episodes, --task and --image-size configure relabel rounds: pass --relabel-rounds N"
         );
     }
     if let Some(n) = args.relabel_episodes
         && !(2..=100_000).contains(&n)
     {
-        crate::usage_bail!(
+        routerlt::usage_bail!(
             "--relabel-episodes {n}: must be in 2..=100000 (one training and one validation rollout)"
         );
     }
     check_out(&out, force)?;
     let dataset = args.dataset.clone().unwrap_or_else(|| args.run.join("routing"));
     if !dataset.join("meta.json").exists() {
-        crate::usage_bail!(
+        routerlt::usage_bail!(
             "no routing dataset at {} (run `routerlt collect routing --run {}` first)",
             dataset.display(),
             args.run.display()
@@ -181,12 +181,12 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let (meta, rows) = read_routing_dataset(&dataset).map_err(|e| anyhow::anyhow!(e))?;
     let delta_r = args.delta_r.unwrap_or(meta.delta_r);
     if !(args.stride_seconds.is_finite() && args.stride_seconds > 0.0) {
-        crate::usage_bail!("--stride-seconds must be positive, got {}", args.stride_seconds);
+        routerlt::usage_bail!("--stride-seconds must be positive, got {}", args.stride_seconds);
     }
     let stride = (args.stride_seconds * f64::from(meta.control_hz)).round() as usize;
     let window = WindowSpec { w: args.window, stride, delta_r };
     if let Err(e) = window.validate() {
-        crate::usage_bail!(
+        routerlt::usage_bail!(
             "--window {} --stride-seconds {} (= {stride} steps at {} Hz) --delta-r {delta_r}: {e}",
             args.window,
             args.stride_seconds,
@@ -199,7 +199,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             let bytes = std::fs::read(p).with_context(|| format!("reading {}", p.display()))?;
             match serde_json::from_slice(&bytes) {
                 Ok(g) => g,
-                Err(e) => crate::usage_bail!("{}: not a stabilizer grid: {e}", p.display()),
+                Err(e) => routerlt::usage_bail!("{}: not a stabilizer grid: {e}", p.display()),
             }
         }
     };
@@ -337,11 +337,11 @@ fn relabel_rounds(
     opts: &RouterTrainOptions,
     bar: &ProgressBar,
 ) -> anyhow::Result<Relabelled> {
-    use crate::pipeline::components::{Protocol, runtime_config, trained_bank};
+    use routerlt::pipeline::components::{Protocol, runtime_config, trained_bank};
     if let (Some(a), Some(m)) = (args.image_size, meta.image_size)
         && a != m
     {
-        crate::usage_bail!(
+        routerlt::usage_bail!(
             "--image-size {a}: {} records image_size {m}; the relabel rollouts must see the routing set's camera",
             dataset.join("meta.json").display()
         );
@@ -350,13 +350,13 @@ fn relabel_rounds(
     let sim = routerlt_sim::SimConfig { image_size, ..Default::default() };
     let mut env = match routerlt_sim::make_env(&meta.env, &sim) {
         Ok(e) => e,
-        Err(e) => crate::usage_bail!("{}: env {:?}: {e}", dataset.join("meta.json").display(), meta.env),
+        Err(e) => routerlt::usage_bail!("{}: env {:?}: {e}", dataset.join("meta.json").display(), meta.env),
     };
     let spec = env.spec().clone();
     let (vla_dir, enc_dir) = (args.run.join("vla"), args.run.join("encoder"));
     for d in [&vla_dir, &enc_dir] {
         if !d.join("config.json").exists() {
-            crate::usage_bail!("{} is missing: relabel rounds deploy the run's generalist", d.display());
+            routerlt::usage_bail!("{} is missing: relabel rounds deploy the run's generalist", d.display());
         }
     }
     let mut generalist = routerlt_learn::vla::EmbeddedGeneralist::load(&vla_dir, &enc_dir)

@@ -150,7 +150,7 @@ pub fn dataset_phase(
     let Some(names) = info.phase_names() else { return Ok(env_index) };
     match names.iter().position(|n| n == phase) {
         Some(i) => Ok(i as u32),
-        None => crate::usage_bail!(
+        None => routerlt::usage_bail!(
             "--offline-demos {}: its privileged_phase feature has no phase {phase:?} (it names {})",
             dir.display(),
             names.join(", ")
@@ -161,30 +161,35 @@ pub fn dataset_phase(
 /// Run the command.
 pub fn run(args: Args) -> anyhow::Result<()> {
     if !["pick-place", "cable-insertion"].contains(&args.task.as_str()) {
-        crate::usage_bail!("--task must be pick-place or cable-insertion, got {:?}", args.task);
+        routerlt::usage_bail!("--task must be pick-place or cable-insertion, got {:?}", args.task);
     }
     if !(0.0..=1.0).contains(&args.offline_fraction) {
-        crate::usage_bail!("--offline-fraction must be in [0, 1]");
+        routerlt::usage_bail!("--offline-fraction must be in [0, 1]");
     }
     let mut env = routerlt_sim::make_env(&args.task, &routerlt_sim::SimConfig::default())
         .with_context(|| format!("building env {}", args.task))?;
     let spec = env.spec().clone();
     // One protocol per task is the source of C, C_VLA and Δ_r; a flag overrides it explicitly.
-    let proto = crate::pipeline::components::Protocol::for_task(&args.task, spec.control_hz);
+    let proto = routerlt::pipeline::components::Protocol::for_task(&args.task, spec.control_hz);
     let (c, c_vla, delta_r) = (
         args.chunk.unwrap_or(proto.c_spec),
         args.c_vla.unwrap_or(proto.c_vla),
         args.delta_r.unwrap_or(proto.delta_r),
     );
     if c == 0 || args.anchor_stride == 0 || c_vla == 0 || delta_r == 0 || args.hidden == 0 {
-        crate::usage_bail!("--chunk, --anchor-stride, --c-vla, --delta-r and --hidden must be ≥ 1");
+        routerlt::usage_bail!("--chunk, --anchor-stride, --c-vla, --delta-r and --hidden must be ≥ 1");
     }
     let Some(phase) = spec.phase_index(&args.phase) else {
-        crate::usage_bail!("{} has no phase {:?}; phases: {}", args.task, args.phase, spec.phase_names.join(", "));
+        routerlt::usage_bail!(
+            "{} has no phase {:?}; phases: {}",
+            args.task,
+            args.phase,
+            spec.phase_names.join(", ")
+        );
     };
     let controller = spec.controller_of_phase(phase);
     if controller.is_generalist() && !args.full_trajectory {
-        crate::usage_bail!(
+        routerlt::usage_bail!(
             "phase {:?} is not precision-critical on {} (critical: {})",
             args.phase,
             args.task,

@@ -151,7 +151,7 @@ pub fn check_action_range(demos: &DemoSet, data: &Path, task: Option<&str>, allo
         Some((name, spec)) if spec.action_dim == d => {
             (spec.action_low.clone(), spec.action_high.clone(), format!("the action bounds of {name}"))
         }
-        Some((name, spec)) => crate::usage_bail!(
+        Some((name, spec)) => routerlt::usage_bail!(
             "{}: actions have {d} components, the env {name} takes {}",
             data.display(),
             spec.action_dim
@@ -181,7 +181,7 @@ pub fn check_action_range(demos: &DemoSet, data: &Path, task: Option<&str>, allo
         high[i]
     );
     if !allow {
-        crate::usage_bail!("{msg}; pass --allow-out-of-range to train on them anyway");
+        routerlt::usage_bail!("{msg}; pass --allow-out-of-range to train on them anyway");
     }
     eprintln!("warning: {msg}; training on them (--allow-out-of-range)");
     Ok(())
@@ -204,16 +204,20 @@ pub fn check_out(out: &Path, force: bool) -> anyhow::Result<OutDir> {
 pub fn run(args: Args) -> anyhow::Result<()> {
     let force = args.force;
     if args.grad_shards == 0 || args.grad_shards > args.batch_size {
-        crate::usage_bail!("--grad-shards {}: must be in 1..=--batch-size ({})", args.grad_shards, args.batch_size);
+        routerlt::usage_bail!(
+            "--grad-shards {}: must be in 1..=--batch-size ({})",
+            args.grad_shards,
+            args.batch_size
+        );
     }
     if args.batch_size == 0 || args.horizon == 0 || args.lr.partial_cmp(&0.0) != Some(std::cmp::Ordering::Greater) {
-        crate::usage_bail!("--batch-size and --horizon must be ≥ 1 and --lr > 0");
+        routerlt::usage_bail!("--batch-size and --horizon must be ≥ 1 and --lr > 0");
     }
     if args.keypoint_hidden == 0 {
-        crate::usage_bail!("--keypoint-hidden must be ≥ 1");
+        routerlt::usage_bail!("--keypoint-hidden must be ≥ 1");
     }
     if args.actions_per_query == 0 || !args.horizon.is_multiple_of(args.actions_per_query) {
-        crate::usage_bail!(
+        routerlt::usage_bail!(
             "--actions-per-query {}: must be ≥ 1 and divide --horizon {}",
             args.actions_per_query,
             args.horizon
@@ -230,13 +234,13 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let steps = args.steps.unwrap_or(if profile == Profile::Tiny { 60 } else { 3000 });
     let dagger_steps = args.dagger_steps.unwrap_or(steps);
     if steps == 0 || dagger_steps == 0 {
-        crate::usage_bail!("--steps and --dagger-steps must be ≥ 1");
+        routerlt::usage_bail!("--steps and --dagger-steps must be ≥ 1");
     }
     let dagger = match (args.dagger_rounds, &args.task) {
         (0, _) => None,
-        (_, None) => crate::usage_bail!("--dagger-rounds needs --task (the embedded env the rollouts run on)"),
+        (_, None) => routerlt::usage_bail!("--dagger-rounds needs --task (the embedded env the rollouts run on)"),
         (_, Some(task)) if args.dagger_episodes == 0 || args.c_vla == 0 => {
-            crate::usage_bail!("--dagger-episodes and --c-vla must be ≥ 1 (task {task})")
+            routerlt::usage_bail!("--dagger-episodes and --c-vla must be ≥ 1 (task {task})")
         }
         (_, Some(task)) => Some(dagger::DaggerConfig {
             task: task.clone(),
@@ -260,11 +264,11 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         bar.set_position(k as u64);
     }) {
         Ok(d) => d,
-        Err(e) => crate::usage_bail!("reading demonstrations: {e}"),
+        Err(e) => routerlt::usage_bail!("reading demonstrations: {e}"),
     };
     check_action_range(&demos, &args.data, args.task.as_deref(), args.allow_out_of_range)?;
     if demos.episodes.len() <= args.val_episodes {
-        crate::usage_bail!(
+        routerlt::usage_bail!(
             "{} has {} episodes, need more than --val-episodes {}",
             args.data.display(),
             demos.episodes.len(),

@@ -278,7 +278,7 @@ mod tests {
             cfg(cams(&["agentview", "wrist"]), 6),
         ] {
             let e = fits(bad).unwrap_err();
-            assert!(e.downcast_ref::<crate::cmd::UsageError>().is_some() && e.to_string().contains("config.json"));
+            assert!(e.downcast_ref::<crate::UsageError>().is_some() && e.to_string().contains("config.json"));
         }
     }
 
