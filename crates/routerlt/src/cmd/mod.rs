@@ -34,4 +34,4 @@ where
     clap::builder::RangedU64ValueParser::<T>::new().range(lo..=hi)
 }
 
-pub use routerlt::{UsageError, check_checkpoint_out, check_file_out};
+pub use routerlt::{UsageError, check_file_out};

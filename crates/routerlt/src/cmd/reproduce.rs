@@ -6,12 +6,15 @@
 //! held-out episodes in the same order. Then `RUN/report.json`, `RUN/report.md` and plots. Every stage is cached
 //! by a hash of its configuration, so a re-run skips what is complete and a killed run resumes.
 
-use super::{collect, eval, train_encoder, train_router, train_specialist, train_vla};
+use super::{collect, eval, train_router};
 use anyhow::Context;
 use routerlt::pipeline::components::{PICK_PLACE_EVAL_ITEMS, Protocol};
 use routerlt::pipeline::method::Method;
 use routerlt::pipeline::report::{self, Report};
 use routerlt::pipeline::stages::StageRunner;
+use routerlt::pipeline::train::encoder::{self, EncoderStage};
+use routerlt::pipeline::train::specialist::{self, SpecialistStage};
+use routerlt::pipeline::train::vla::{self, VlaStage};
 use routerlt::usage_bail;
 use serde::Serialize;
 use std::fmt::Write as _;
@@ -598,25 +601,21 @@ fn train_seed(
     // The demonstrations' key is their typed configuration (DART and the items included) and the benchmark's
     // revision; every later stage's key chains it.
     st.run("demos", &(&demo_args, routerlt_sim::BENCHMARK_REVISION), |_| collect_demos(&demo_args))?;
-    let vla_args = train_vla::Args {
+    let vla_args = VlaStage {
         // The stage runner hands each stage a fresh folder of its own.
         force: true,
         allow_out_of_range: false,
         data: demos.clone(),
         out: sd.join("vla"),
-        profile: if prof.vla_profile == "tiny" {
-            train_vla::ProfileArg::Tiny
-        } else {
-            train_vla::ProfileArg::Default
-        },
-        head: train_vla::Head::Regression,
+        profile: if prof.vla_profile == "tiny" { vla::ProfileArg::Tiny } else { vla::ProfileArg::Default },
+        head: vla::Head::Regression,
         horizon: 50,
         actions_per_query: prof.vla_actions_per_query,
         keypoint_hidden: prof.vla_keypoint_hidden,
         keypoint_activation: if prof.vla_keypoint_relu {
-            train_vla::KeypointActivationArg::Relu
+            vla::KeypointActivationArg::Relu
         } else {
-            train_vla::KeypointActivationArg::Gelu
+            vla::KeypointActivationArg::Gelu
         },
         steps: prof.vla_steps,
         batch_size: 32,
@@ -632,13 +631,13 @@ fn train_seed(
         c_vla: 10,
     };
     let key = stage_config(&vla_args)?;
-    st.run("vla", &key, |_| train_vla::run(vla_args))?;
+    st.run("vla", &key, |_| vla::run(&vla_args))?;
     for image_only in [false, true] {
         if image_only && !with_image_only {
             continue;
         }
         let name = if image_only { "encoder-image-only" } else { "encoder" };
-        let a = train_encoder::Args {
+        let a = EncoderStage {
             // The stage runner hands each stage a fresh folder of its own.
             force: true,
             vla: sd.join("vla"),
@@ -655,7 +654,7 @@ fn train_seed(
             grad_shards: prof.grad_shards,
         };
         let key = stage_config(&a)?;
-        st.run(name, &key, |_| train_encoder::run(a))?;
+        st.run(name, &key, |_| encoder::run(&a))?;
     }
     // The image-only ablation is a sibling run: the same generalist, the image-only encoder, and its own
     // specialist, routing labels and router, so every downstream consumer of z_t sees the same representation.
@@ -687,7 +686,7 @@ fn train_seed(
                 a.entry_state = Some(phase.clone());
             }
             a.offline_demos = (prof.specialist_demo_episodes > 0).then(|| demos.clone());
-            st.run(&format!("{tag}specialist-{phase}"), &a, |_| train_specialist::run(a.clone()))?;
+            st.run(&format!("{tag}specialist-{phase}"), &a, |_| specialist::run(&a))?;
         }
         if tag.is_empty() && with_full {
             // The paper's "same interaction and update budgets": the same online episodes, and the online update
@@ -702,7 +701,7 @@ fn train_seed(
             let mut a = specialist_args(args, prof, proto, root, &critical[0], true, 0.0, stage_seed(seed, 9));
             a.update_budget = Some(total);
             a.offline_demos = (prof.specialist_demo_episodes > 0).then(|| demos.clone());
-            st.run("specialist-full-trajectory", &a, |_| train_specialist::run(a.clone()))?;
+            st.run("specialist-full-trajectory", &a, |_| specialist::run(&a))?;
         }
         routing_and_router(st, root, tag, &args.task, prof, proto, seed)?;
     }
@@ -823,8 +822,8 @@ fn specialist_args(
     full_trajectory: bool,
     lambda_delta: f32,
     seed: u64,
-) -> train_specialist::Args {
-    train_specialist::Args {
+) -> SpecialistStage {
+    SpecialistStage {
         task: args.task.clone(),
         phase: phase.to_string(),
         run: root.to_path_buf(),

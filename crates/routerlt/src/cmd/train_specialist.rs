@@ -1,28 +1,10 @@
-//! `routerlt train specialist`: stage 3, an RL specialist offline→online — a thin layer over
-//! [`routerlt_learn::specialist::training`], which owns the loop.
-//!
-//! Loads the frozen generalist from `RUN/vla` + `RUN/encoder`, builds the env, the runtime (C_VLA, C, Δ_r) and the
-//! selector (privileged, or constant with `--full-trajectory`), and trains. Writes `RUN/specialist-<phase>/`
-//! (the deployed actor — the best validation point — with `selection.json`), `RUN/specialist-<phase>.train/`
-//! (resumable state, swapped in atomically as one folder) and the learning curve `curve.csv` / `curve.svg`.
+//! `routerlt train specialist`: the flags of stage 3; the stage itself is [`routerlt::pipeline::train::specialist`].
 
-mod curve;
-
-use anyhow::{Context, bail};
-use indicatif::{ProgressBar, ProgressStyle};
-use routerlt_core::{
-    ConstantSelector, ControllerId, Env, PhaseSelector, PrivilegedSelector, ResetOptions, Runtime, RuntimeConfig,
-    StabilizerParams,
-};
-use routerlt_learn::specialist::SpecialistConfig;
-use routerlt_learn::specialist::offline::{Window, demo_transitions};
-use routerlt_learn::specialist::online::PhaseTask;
-use routerlt_learn::specialist::training::{self, Budget, CurveRow, Observer, Scene, TrainDirs, TrainerConfig};
-use serde::Serialize;
+use routerlt::pipeline::train::specialist::SpecialistStage;
 use std::path::PathBuf;
 
 /// Arguments of this command.
-#[derive(clap::Args, Debug, Clone, Serialize)]
+#[derive(clap::Args, Debug, Clone)]
 pub struct Args {
     /// Embedded task: pick-place or cable-insertion.
     #[arg(long)]
@@ -32,10 +14,9 @@ pub struct Args {
     pub phase: String,
     /// Run directory (holds vla/ and encoder/).
     #[arg(long)]
-    #[serde(skip)]
     pub run: PathBuf,
     /// Online episodes.
-    #[arg(long, value_parser = super::bounded::<u32>(1, 1_000_000), default_value_t = 200)]
+    #[arg(long, value_parser = crate::cmd::bounded::<u32>(1, 1_000_000), default_value_t = 200)]
     pub episodes: u32,
     /// Warm-up episodes executing the VLA reference (offline data).
     #[arg(long, default_value_t = 20)]
@@ -43,7 +24,6 @@ pub struct Args {
     /// Demonstrations (a LeRobot dataset written by `routerlt demos`) whose phase windows join the offline
     /// buffer, with z_t and the reference recomputed by the frozen generalist for every anchor.
     #[arg(long)]
-    #[serde(skip)]
     pub offline_demos: Option<PathBuf>,
     /// At most this many demonstrations from `--offline-demos`.
     #[arg(long, default_value_t = 300)]
@@ -59,7 +39,7 @@ pub struct Args {
     #[arg(long)]
     pub update_budget: Option<u64>,
     /// Online updates begin once the offline and online buffers hold this many transitions.
-    #[arg(long, value_parser = super::bounded::<usize>(1, 10_000_000), default_value_t = 256)]
+    #[arg(long, value_parser = crate::cmd::bounded::<usize>(1, 10_000_000), default_value_t = 256)]
     pub min_buffer: usize,
     /// Validate the deterministic actor every N online updates (and after the offline fit and at the end); the
     /// deployed actor is the best point. 0: only those two.
@@ -73,10 +53,10 @@ pub struct Args {
     #[arg(long, default_value_t = 0.5)]
     pub offline_fraction: f32,
     /// C, the specialist chunk length (default: the task protocol's, as evaluation deploys it).
-    #[arg(long, value_parser = super::bounded::<usize>(1, 1024))]
+    #[arg(long, value_parser = crate::cmd::bounded::<usize>(1, 1024))]
     pub chunk: Option<usize>,
     /// Δ_b, the transition anchor stride.
-    #[arg(long, value_parser = super::bounded::<usize>(1, 1024), default_value_t = 2)]
+    #[arg(long, value_parser = crate::cmd::bounded::<usize>(1, 1024), default_value_t = 2)]
     pub anchor_stride: usize,
     /// C_VLA, actions queued per generalist proposal (default: the task protocol's).
     #[arg(long)]
@@ -85,10 +65,10 @@ pub struct Args {
     #[arg(long)]
     pub delta_r: Option<usize>,
     /// Hidden width of the 2-layer actor and critics.
-    #[arg(long, value_parser = super::bounded::<usize>(1, routerlt_learn::limits::MAX_WIDTH as u64), default_value_t = 256)]
+    #[arg(long, value_parser = crate::cmd::bounded::<usize>(1, routerlt_learn::limits::MAX_WIDTH as u64), default_value_t = 256)]
     pub hidden: usize,
     /// Mini-batch size.
-    #[arg(long, value_parser = super::bounded::<usize>(1, routerlt_learn::limits::MAX_BATCH as u64), default_value_t = 256)]
+    #[arg(long, value_parser = crate::cmd::bounded::<usize>(1, routerlt_learn::limits::MAX_BATCH as u64), default_value_t = 256)]
     pub batch: usize,
     /// Checkpoint every N critic updates (checked at episode ends).
     #[arg(long, default_value_t = 1_000)]
@@ -127,261 +107,63 @@ pub struct Args {
     /// Continue from the last checkpoint in RUN/specialist-<phase>.train/ (refused when a training argument
     /// differs).
     #[arg(long)]
-    #[serde(skip)]
     pub resume: bool,
     /// Start over even though RUN/specialist-<phase>.train/ holds an earlier run's state (it is replaced).
     #[arg(long)]
-    #[serde(skip)]
     pub force: bool,
     /// Seed.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
 }
 
-/// The value `phase` (the env's phase `env_index`) has in the dataset at `dir`: its position in the dataset's
-/// declared phase names (`routerlt demos` stores indices into one vocabulary shared by all tasks), or
-/// `env_index` for a dataset that declares none. A dataset that names phases but not this one is a usage error.
-pub fn dataset_phase(
-    info: &routerlt_data::lerobot::Info,
-    dir: &std::path::Path,
-    phase: &str,
-    env_index: u32,
-) -> anyhow::Result<u32> {
-    let Some(names) = info.phase_names() else { return Ok(env_index) };
-    match names.iter().position(|n| n == phase) {
-        Some(i) => Ok(i as u32),
-        None => routerlt::usage_bail!(
-            "--offline-demos {}: its privileged_phase feature has no phase {phase:?} (it names {})",
-            dir.display(),
-            names.join(", ")
-        ),
+impl From<Args> for SpecialistStage {
+    fn from(a: Args) -> Self {
+        Self {
+            task: a.task,
+            phase: a.phase,
+            run: a.run,
+            episodes: a.episodes,
+            warmup_episodes: a.warmup_episodes,
+            offline_demos: a.offline_demos,
+            offline_demo_episodes: a.offline_demo_episodes,
+            offline_updates: a.offline_updates,
+            utd: a.utd,
+            update_budget: a.update_budget,
+            min_buffer: a.min_buffer,
+            eval_every: a.eval_every,
+            eval_episodes: a.eval_episodes,
+            offline_fraction: a.offline_fraction,
+            chunk: a.chunk,
+            anchor_stride: a.anchor_stride,
+            c_vla: a.c_vla,
+            delta_r: a.delta_r,
+            hidden: a.hidden,
+            batch: a.batch,
+            checkpoint_every: a.checkpoint_every,
+            full_trajectory: a.full_trajectory,
+            lambda_delta: a.lambda_delta,
+            lambda_q_scale: a.lambda_q_scale,
+            action_std: a.action_std,
+            residual_bound: a.residual_bound,
+            lambda_delta_dims: a.lambda_delta_dims,
+            q_normalize: a.q_normalize,
+            entry_state: a.entry_state,
+            item: a.item,
+            resume: a.resume,
+            force: a.force,
+            seed: a.seed,
+        }
     }
 }
 
 /// Run the command.
 pub fn run(args: Args) -> anyhow::Result<()> {
-    if !["pick-place", "cable-insertion"].contains(&args.task.as_str()) {
-        routerlt::usage_bail!("--task must be pick-place or cable-insertion, got {:?}", args.task);
-    }
-    if !(0.0..=1.0).contains(&args.offline_fraction) {
-        routerlt::usage_bail!("--offline-fraction must be in [0, 1]");
-    }
-    let mut env = routerlt_sim::make_env(&args.task, &routerlt_sim::SimConfig::default())
-        .with_context(|| format!("building env {}", args.task))?;
-    let spec = env.spec().clone();
-    // One protocol per task is the source of C, C_VLA and Δ_r; a flag overrides it explicitly.
-    let proto = routerlt::pipeline::components::Protocol::for_task(&args.task, spec.control_hz);
-    let (c, c_vla, delta_r) = (
-        args.chunk.unwrap_or(proto.c_spec),
-        args.c_vla.unwrap_or(proto.c_vla),
-        args.delta_r.unwrap_or(proto.delta_r),
-    );
-    if c == 0 || args.anchor_stride == 0 || c_vla == 0 || delta_r == 0 || args.hidden == 0 {
-        routerlt::usage_bail!("--chunk, --anchor-stride, --c-vla, --delta-r and --hidden must be ≥ 1");
-    }
-    let Some(phase) = spec.phase_index(&args.phase) else {
-        routerlt::usage_bail!(
-            "{} has no phase {:?}; phases: {}",
-            args.task,
-            args.phase,
-            spec.phase_names.join(", ")
-        );
-    };
-    let controller = spec.controller_of_phase(phase);
-    if controller.is_generalist() && !args.full_trajectory {
-        routerlt::usage_bail!(
-            "phase {:?} is not precision-critical on {} (critical: {})",
-            args.phase,
-            args.task,
-            spec.critical_phases.join(", ")
-        );
-    }
-    let controller = if controller.is_generalist() { ControllerId::specialist(0) } else { controller };
-    let mut generalist =
-        routerlt_learn::vla::EmbeddedGeneralist::load(&args.run.join("vla"), &args.run.join("encoder"))
-            .with_context(|| format!("loading the generalist from {}/vla + encoder", args.run.display()))?;
-    let gspec = routerlt_core::Generalist::spec(&generalist);
-    if gspec.horizon < c.max(c_vla) {
-        bail!("the generalist's horizon H = {} is shorter than C / C_VLA", gspec.horizon);
-    }
-    let m = spec.critical_phases.len().max(1);
-    let rt_cfg = RuntimeConfig {
-        delta_r,
-        c_vla,
-        c_spec: c,
-        window: 1,
-        stride: delta_r,
-        latent_dim: gspec.latent_dim,
-        eta: StabilizerParams { tau_enter: 0.5, tau_exit: 0.5, d_enter: 1, d_exit: 1, d_occ: 0 },
-        num_specialists: m,
-        action_low: spec.action_low.clone(),
-        action_high: spec.action_high.clone(),
-        hold_action: None,
-    };
-    let mut rt = Runtime::new(rt_cfg).map_err(|e| anyhow::anyhow!("runtime config: {}", e.message()))?;
-    let mut selector: Box<dyn PhaseSelector> = if args.full_trajectory {
-        Box::new(ConstantSelector { num_controllers: m + 1, controller })
-    } else {
-        Box::new(PrivilegedSelector::from_spec(&spec))
-    };
-    let cfg = specialist_config(&args, c, gspec.latent_dim, &spec)?;
-    let trainer = trainer_config(&args);
-    trainer.validate()?;
-    let name = if args.full_trajectory { "full-trajectory".to_string() } else { args.phase.clone() };
-    let dirs = TrainDirs {
-        out: args.run.join(format!("specialist-{name}")),
-        train: args.run.join(format!("specialist-{name}.train")),
-    };
-    let offline_extra = match &args.offline_demos {
-        None => Vec::new(),
-        Some(dir) => {
-            let ds = routerlt_data::lerobot::LeRobotDataset::open(dir)
-                .with_context(|| format!("opening the offline demonstrations {}", dir.display()))?;
-            let window = if args.full_trajectory {
-                Window::FullTrajectory
-            } else {
-                Window::Phase(dataset_phase(ds.info(), dir, &args.phase, phase)?)
-            };
-            let t0 = std::time::Instant::now();
-            let tr =
-                demo_transitions(&ds, &mut generalist, window, c, args.anchor_stride, args.offline_demo_episodes)?;
-            println!(
-                "offline: {} transitions from the {} window of {} demonstrations ({:.1} s)",
-                tr.len(),
-                name,
-                ds.episodes().len().min(args.offline_demo_episodes),
-                t0.elapsed().as_secs_f64()
-            );
-            tr
-        }
-    };
-    let task = PhaseTask {
-        controller,
-        phase,
-        full_trajectory: args.full_trajectory,
-        reset: ResetOptions { entry_state: args.entry_state.clone(), ..ResetOptions::default() },
-    };
-    let bar = ProgressBar::new(u64::from(args.warmup_episodes + args.episodes));
-    bar.set_style(
-        ProgressStyle::with_template("{elapsed_precise} [{bar:40}] {pos}/{len} episodes  {msg}")
-            .unwrap_or_else(|_| ProgressStyle::default_bar()),
-    );
-    let mut observer = Shown { bar: bar.clone(), title: format!("{} {name} specialist", args.task), failed: None };
-    let summary = training::train(
-        &trainer,
-        cfg,
-        &task,
-        Scene {
-            env: env.as_mut() as &mut dyn Env,
-            rt: &mut rt,
-            generalist: &mut generalist,
-            selector: selector.as_mut(),
-        },
-        offline_extra,
-        &dirs,
-        args.resume,
-        args.force,
-        &mut observer,
-    )?;
-    bar.finish_and_clear();
-    if let Some(e) = observer.failed {
-        eprintln!("warning: the learning-curve figure was not drawn: {e:#}");
-    }
-    let chosen = summary.chosen.as_ref().map_or("the final actor (no validation)".to_string(), |c| {
-        format!(
-            "the actor after {} online episodes / {} updates (validation {}/{})",
-            c.online_episodes, c.updates, c.successes, c.episodes
-        )
-    });
-    println!(
-        "specialist-{name}: {} online episodes ({} successes), {} updates ({} online, realized UTD {:.2}), {:.0} s; \
-         deployed {chosen}; wrote {} and {}",
-        summary.episodes,
-        summary.successes,
-        summary.updates,
-        summary.online_updates,
-        summary.realized_utd,
-        summary.wall_s,
-        dirs.out.display(),
-        dirs.train.join("curve.csv").display()
-    );
-    Ok(())
-}
-
-/// The progress bar and the curve figure.
-struct Shown {
-    bar: ProgressBar,
-    title: String,
-    failed: Option<anyhow::Error>,
-}
-
-impl Observer for Shown {
-    fn episode(&mut self, phase: &str, done: u64, _total: u64, message: &str) {
-        self.bar.set_position(done);
-        self.bar.set_message(format!("{phase}: {message}"));
-    }
-    fn curve(&mut self, dirs: &TrainDirs, rows: &[CurveRow]) {
-        if let Err(e) = curve::draw(&dirs.train.join("curve"), &self.title, rows) {
-            self.failed = Some(e);
-        }
-    }
-}
-
-/// The learner's configuration from the command line.
-fn specialist_config(
-    args: &Args,
-    chunk: usize,
-    latent_dim: usize,
-    spec: &routerlt_core::EnvSpec,
-) -> anyhow::Result<SpecialistConfig> {
-    let mut cfg = SpecialistConfig::new(
-        latent_dim,
-        spec.proprio_dim,
-        chunk,
-        spec.action_low.clone(),
-        spec.action_high.clone(),
-    );
-    cfg.actor_hidden = vec![args.hidden; 2];
-    cfg.critic_hidden = vec![args.hidden; 2];
-    cfg.batch_size = args.batch;
-    cfg.seed = args.seed;
-    cfg.lambda_delta = args.lambda_delta;
-    cfg.lambda_q = cfg.lambda_q.scaled(args.lambda_q_scale);
-    cfg.residual_bound = args.residual_bound;
-    cfg.lambda_delta_dims = (!args.lambda_delta_dims.is_empty()).then(|| args.lambda_delta_dims.clone());
-    cfg.q_normalize = args.q_normalize;
-    if let Some(s) = args.action_std {
-        cfg.action_std = s;
-    }
-    cfg.validate()?;
-    Ok(cfg)
-}
-
-/// The trainer's configuration from the command line.
-pub fn trainer_config(args: &Args) -> TrainerConfig {
-    TrainerConfig {
-        episodes: args.episodes,
-        warmup_episodes: args.warmup_episodes,
-        offline_updates: args.offline_updates,
-        budget: match args.update_budget {
-            Some(total) => Budget::Updates { total },
-            None => Budget::Utd { ratio: args.utd },
-        },
-        offline_fraction: args.offline_fraction,
-        min_buffer: args.min_buffer,
-        anchor_stride: args.anchor_stride,
-        checkpoint_every: args.checkpoint_every,
-        eval_every: args.eval_every,
-        eval_episodes: args.eval_episodes,
-        buffer_capacity: 200_000,
-        items: args.item.clone(),
-        seed: args.seed,
-    }
+    routerlt::pipeline::train::specialist::run(&args.into())
 }
 
 #[cfg(test)]
 mod tests {
-    use super::dataset_phase;
+    use routerlt::pipeline::train::specialist::dataset_phase;
     use routerlt_data::lerobot::LeRobotDataset;
 
     /// A cable dataset stores insertion as the shared vocabulary's index 4, not the env's 3; the window of the
@@ -399,7 +181,7 @@ mod tests {
         let stored = ds.read_episode(0).unwrap().privileged_phase.unwrap();
         assert!(stored.contains(&4) && !stored.contains(&3), "cable never stores place (3): {stored:?}");
         let e = dataset_phase(ds.info(), &dir, "lift", 0).unwrap_err();
-        assert!(e.downcast_ref::<crate::cmd::UsageError>().is_some());
+        assert!(e.downcast_ref::<routerlt::UsageError>().is_some());
         assert!(e.to_string().contains("no phase \"lift\"") && e.to_string().contains("insertion"), "{e}");
         // A dataset that declares no phase names keeps the env's indices.
         let mut info = ds.info().clone();

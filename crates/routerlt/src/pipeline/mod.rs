@@ -9,3 +9,4 @@ pub mod method;
 pub mod plots;
 pub mod report;
 pub mod stages;
+pub mod train;

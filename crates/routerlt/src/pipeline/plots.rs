@@ -9,7 +9,9 @@ use std::sync::Once;
 
 static FONT: &[u8] = include_bytes!("../../assets/DejaVuSans.ttf");
 
-fn register_font() {
+/// Register the bundled sans-serif font with plotters (once per process); every figure of the pipeline draws
+/// text with it.
+pub(crate) fn register_font() {
     static ONCE: Once = Once::new();
     ONCE.call_once(|| {
         // The font ships inside the binary, so registration cannot fail at run time.

@@ -6,9 +6,6 @@ use anyhow::Context;
 use plotters::prelude::*;
 use routerlt_learn::specialist::training::CurveRow;
 use std::path::Path;
-use std::sync::Once;
-
-static FONT: &[u8] = include_bytes!("../../../assets/DejaVuSans.ttf");
 
 type Series = Vec<(f64, f64)>;
 
@@ -69,10 +66,7 @@ fn panel(
 
 /// Draw `stem.svg` from the curve rows.
 pub fn draw(stem: &Path, title: &str, rows: &[CurveRow]) -> anyhow::Result<()> {
-    static ONCE: Once = Once::new();
-    ONCE.call_once(|| {
-        let _ = plotters::style::register_font("sans-serif", FontStyle::Normal, FONT);
-    });
+    crate::pipeline::plots::register_font();
     let series = |f: &dyn Fn(&CurveRow) -> f64| -> Series {
         rows.iter().map(|r| (f64::from(r.episode), f(r))).filter(|p| p.1.is_finite()).collect()
     };

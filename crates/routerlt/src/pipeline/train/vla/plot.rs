@@ -1,20 +1,10 @@
 //! Loss curves of the training stages: CSV (exact numbers) + SVG (a look).
 
+use crate::pipeline::plots::register_font;
 use anyhow::Context;
 use plotters::prelude::*;
 use std::fmt::Write as _;
 use std::path::Path;
-use std::sync::Once;
-
-static FONT: &[u8] = include_bytes!("../../../assets/DejaVuSans.ttf");
-
-fn register_font() {
-    static ONCE: Once = Once::new();
-    ONCE.call_once(|| {
-        // The font ships inside the binary, so registration cannot fail at run time.
-        let _ = plotters::style::register_font("sans-serif", FontStyle::Normal, FONT);
-    });
-}
 
 /// One named series of (step, value) points.
 pub struct Series<'a> {
