@@ -1,23 +1,8 @@
-//! `routerlt collect …`: data collected under privileged routing.
-//!
-//! `collect routing` runs the frozen generalist (`RUN/vla` + `RUN/encoder`) and the frozen specialists
-//! (`RUN/specialist-<phase>`, one per critical phase, in specialist order) through core's runtime with the
-//! privileged selector, and stores z_t, ȳ_t = g(y_t) and y_t per step, split into train/validation by episode,
-//! in `RUN/routing`. Privileged routing is the phase label through g, except on cable-insertion where it is the
-//! paper's scripted end-effector-height rule (the labels are g(y_t) either way). The collection loop itself is `routerlt_learn::router::collect_routing`, generic over core's
-//! traits.
+//! `routerlt collect …`: the flags of the collection stages; the stages themselves are
+//! [`routerlt::pipeline::collect`].
 
-use anyhow::Context;
-use indicatif::{ProgressBar, ProgressStyle};
-use routerlt_core::{
-    ControllerId, Generalist, PhaseSelector, PrivilegedSelector, ReferenceSpecialist, ResetOptions, RuleSelector,
-    RuntimeConfig, Specialist, StabilizerParams,
-};
-use routerlt_learn::router::{CollectOptions, collect_routing_with, write_routing_dataset};
-use routerlt_learn::vla::EmbeddedGeneralist;
-use routerlt_sim::{SimConfig, make_env};
-use serde::Serialize;
-use std::path::{Path, PathBuf};
+use routerlt::pipeline::collect::{self, EntriesStage, RoutingStage};
+use std::path::PathBuf;
 
 /// Collection commands.
 #[derive(clap::Subcommand, Debug)]
@@ -30,11 +15,10 @@ pub enum Cmd {
 }
 
 /// Arguments of `collect entries`.
-#[derive(clap::Args, Debug, Serialize)]
+#[derive(clap::Args, Debug)]
 pub struct EntriesArgs {
     /// Run directory (reads RUN/vla, RUN/encoder; writes RUN/entries-<phase>.json).
     #[arg(long)]
-    #[serde(skip)]
     pub run: PathBuf,
     /// Embedded task (pick-place).
     #[arg(long, default_value = "pick-place")]
@@ -50,20 +34,31 @@ pub struct EntriesArgs {
     pub image_size: u32,
     /// Output file (default RUN/entries-<phase>.json).
     #[arg(long)]
-    #[serde(skip)]
     pub out: Option<PathBuf>,
     /// Replace an existing entries file at the output path (anything else there is refused, with or without it).
     #[arg(long)]
-    #[serde(skip)]
     pub force: bool,
 }
 
+impl From<EntriesArgs> for EntriesStage {
+    fn from(a: EntriesArgs) -> Self {
+        Self {
+            run: a.run,
+            task: a.task,
+            phase: a.phase,
+            episodes: a.episodes,
+            image_size: a.image_size,
+            out: a.out,
+            force: a.force,
+        }
+    }
+}
+
 /// Arguments of `collect routing`.
-#[derive(clap::Args, Debug, Serialize)]
+#[derive(clap::Args, Debug)]
 pub struct RoutingArgs {
     /// Run directory (reads RUN/vla, RUN/encoder, RUN/specialist-*; writes RUN/routing).
     #[arg(long)]
-    #[serde(skip)]
     pub run: PathBuf,
     /// Episodes to collect (train + validation).
     #[arg(long, value_parser = super::bounded::<usize>(1, 100_000))]
@@ -101,215 +96,36 @@ pub struct RoutingArgs {
     /// `entry_state`) — for a generalist that never reaches the critical phase on its own, e.g. the tiny CI
     /// profile's, so the labels still hold decisions of its specialist.
     #[arg(long, requires = "entry_every")]
-    #[serde(skip_serializing_if = "Option::is_none")]
     pub entry_state: Option<String>,
     /// K of `--entry-state` (episode i starts from the entry when i mod K = K − 1; 1: every episode).
     #[arg(long, default_value_t = 0, requires = "entry_state")]
-    #[serde(skip_serializing_if = "is_zero")]
     pub entry_every: usize,
 }
 
-/// serde's `skip_serializing_if` for an unused count, so adding the option left existing stage keys as they were.
-fn is_zero(k: &usize) -> bool {
-    *k == 0
+impl From<RoutingArgs> for RoutingStage {
+    fn from(a: RoutingArgs) -> Self {
+        Self {
+            run: a.run,
+            episodes: a.episodes,
+            env: a.env,
+            task: a.task,
+            seed: a.seed,
+            val_fraction: a.val_fraction,
+            delta_r: a.delta_r,
+            c_vla: a.c_vla,
+            c_spec: a.c_spec,
+            self_route: a.self_route,
+            image_size: a.image_size,
+            entry_state: a.entry_state,
+            entry_every: a.entry_every,
+        }
+    }
 }
 
 /// Run the command.
 pub fn run(cmd: Cmd) -> anyhow::Result<()> {
     match cmd {
-        Cmd::Routing(a) => routing(a),
-        Cmd::Entries(a) => entries(&a),
-    }
-}
-
-/// Whether `collect entries` may write `path` (see [`super::check_file_out`]): an entries file it wrote before.
-fn check_entries_out(path: &Path, force: bool) -> anyhow::Result<()> {
-    super::check_file_out(path, force, "recorded entries", |b| {
-        serde_json::from_slice::<routerlt::pipeline::entries::EntryStates>(b).is_ok()
-    })
-}
-
-/// `collect entries`: record and write `RUN/entries-<phase>.json`.
-pub fn entries(a: &EntriesArgs) -> anyhow::Result<()> {
-    if a.episodes == 0 || a.episodes > 100_000 {
-        routerlt::usage_bail!("--episodes {}: must be in 1..=100000", a.episodes);
-    }
-    let path = a.out.clone().unwrap_or_else(|| a.run.join(format!("entries-{}.json", a.phase)));
-    check_entries_out(&path, a.force)?;
-    let e = routerlt::pipeline::entries::collect(&a.run, &a.task, &a.phase, a.episodes, a.image_size)?;
-    // Again just before the write: a file that appeared while the rollouts ran is not replaced either.
-    check_entries_out(&path, a.force)?;
-    routerlt_data::atomic::write_atomic(&path, serde_json::to_string_pretty(&e)?.as_bytes())?;
-    println!(
-        "{}: {} of {} {} rollouts entered {} (first seed {})",
-        path.display(),
-        e.offsets.len(),
-        e.episodes,
-        e.source,
-        e.phase,
-        e.first_seed
-    );
-    Ok(())
-}
-
-fn load_specialists(args: &RoutingArgs, critical: &[String]) -> anyhow::Result<Vec<Box<dyn Specialist>>> {
-    let mut out: Vec<Box<dyn Specialist>> = Vec::new();
-    for phase in critical {
-        if args.self_route {
-            out.push(Box::new(ReferenceSpecialist { chunk_len: args.c_spec }));
-            continue;
-        }
-        let dir = args.run.join(format!("specialist-{phase}"));
-        if !dir.exists() {
-            routerlt::usage_bail!(
-                "no specialist for critical phase {phase:?} at {} (train it with `routerlt train specialist`, or pass \
-                 --self-route to collect with the generalist's own reference)",
-                dir.display()
-            );
-        }
-        // The frozen-specialist loader the evaluation uses, so collection and deployment run the same weights.
-        out.push(routerlt::pipeline::components::load_specialist(&dir)?);
-    }
-    Ok(out)
-}
-
-fn routing(args: RoutingArgs) -> anyhow::Result<()> {
-    if args.entry_state.is_some() && args.entry_every == 0 {
-        routerlt::usage_bail!(
-            "--entry-every 0 with --entry-state: no episode would start from the entry (use K ≥ 1)"
-        );
-    }
-    if args.episodes < 2 {
-        routerlt::usage_bail!(
-            "--episodes must be at least 2 (one training and one validation episode), got {}",
-            args.episodes
-        );
-    }
-    let sim_cfg = SimConfig { image_size: args.image_size, ..SimConfig::default() };
-    let mut env = match make_env(&args.env, &sim_cfg) {
-        Ok(e) => e,
-        Err(e) => routerlt::usage_bail!("{e}"),
-    };
-    let spec = env.spec().clone();
-    if spec.critical_phases.is_empty() {
-        routerlt::usage_bail!("env {} has no critical phase to route", spec.name);
-    }
-    let (vla_dir, enc_dir) = (args.run.join("vla"), args.run.join("encoder"));
-    for d in [&vla_dir, &enc_dir] {
-        if !d.join("config.json").exists() {
-            routerlt::usage_bail!("{} is missing (train stages 1 and 2 first)", d.display());
-        }
-    }
-    let mut generalist = EmbeddedGeneralist::load(&vla_dir, &enc_dir)
-        .with_context(|| format!("loading the generalist from {} + {}", vla_dir.display(), enc_dir.display()))?;
-    let mut owned = load_specialists(&args, &spec.critical_phases)?;
-    let mut specialists: Vec<&mut dyn Specialist> =
-        owned.iter_mut().map(|b| b.as_mut() as &mut dyn Specialist).collect();
-    let stride = (0.5 * f64::from(spec.control_hz)).round() as usize;
-    let stride = stride.div_ceil(args.delta_r).max(1) * args.delta_r;
-    let runtime = RuntimeConfig {
-        delta_r: args.delta_r,
-        c_vla: args.c_vla,
-        c_spec: args.c_spec,
-        window: 2,
-        stride,
-        latent_dim: generalist.spec().latent_dim,
-        eta: StabilizerParams::default(),
-        num_specialists: spec.critical_phases.len(),
-        action_low: spec.action_low.clone(),
-        action_high: spec.action_high.clone(),
-        hold_action: None,
-    };
-    let opts = CollectOptions {
-        episodes: args.episodes,
-        val_fraction: args.val_fraction,
-        seed: args.seed,
-        reset: ResetOptions::default(),
-        tasks: args.task.clone(),
-        entry: args.entry_state.clone().map(|p| (p, args.entry_every)),
-    };
-    let bar = ProgressBar::new(args.episodes as u64);
-    bar.set_style(
-        ProgressStyle::with_template("{prefix} [{bar:30}] {pos}/{len} episodes {msg}")
-            .unwrap_or_else(|_| ProgressStyle::default_bar()),
-    );
-    bar.set_prefix("routing");
-    let (mut steps, mut successes) = (0u64, 0u64);
-    let mut selector: Box<dyn PhaseSelector> = if spec.name.starts_with("cable") {
-        // The paper's privileged routing on the cable task is the scripted end-effector-height rule.
-        Box::new(RuleSelector::new(spec.critical_phases.len() + 1, |input| match input.privileged {
-            Some(info) => routerlt_sim::height_rule_controller(input.observation, info),
-            None => ControllerId::GENERALIST,
-        }))
-    } else {
-        Box::new(PrivilegedSelector::from_spec(&spec))
-    };
-    let mut on_episode = |i: usize, n: u64, ok: bool| {
-        steps += n;
-        successes += u64::from(ok);
-        bar.set_position(i as u64 + 1);
-        bar.set_message(format!("{steps} steps, {successes} successes"));
-    };
-    let (mut meta, rows) = collect_routing_with(
-        env.as_mut(),
-        &runtime,
-        &mut generalist,
-        &mut specialists,
-        selector.as_mut(),
-        &opts,
-        &mut on_episode,
-    )
-    .map_err(|e| anyhow::anyhow!(e))?;
-    meta.image_size = Some(args.image_size);
-    bar.finish_and_clear();
-    let out = args.run.join("routing");
-    write_routing_dataset(&out, &meta, &rows).map_err(|e| anyhow::anyhow!(e))?;
-    println!(
-        "routing dataset: {} episodes ({} train / {} val), {} steps, {} successes under privileged routing; wrote {}",
-        args.episodes,
-        meta.train_episodes,
-        meta.val_episodes,
-        rows.len(),
-        successes,
-        out.display()
-    );
-    Ok(())
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn entries_replace_only_an_entries_file_and_only_with_force() {
-        let d = tempfile::tempdir().unwrap();
-        let usage = |p: &Path, force: bool| {
-            let e = check_entries_out(p, force).unwrap_err();
-            assert!(e.downcast_ref::<crate::cmd::UsageError>().is_some(), "{e}");
-            e.to_string()
-        };
-        let fresh = d.path().join("entries.json");
-        check_entries_out(&fresh, false).unwrap();
-        let e = routerlt::pipeline::entries::EntryStates {
-            source: "vla@10".into(),
-            task: "pick-place".into(),
-            phase: "pickup".into(),
-            first_seed: routerlt::pipeline::entries::ENTRY_SEED_BASE,
-            episodes: 1,
-            offsets: vec![[0.0, 0.0, 0.05, 0.0]],
-            items: vec!["butter".into()],
-            seeds: vec![],
-            steps: vec![],
-            reset_options: vec![],
-            image_size: None,
-        };
-        std::fs::write(&fresh, serde_json::to_string(&e).unwrap()).unwrap();
-        assert!(usage(&fresh, false).contains("--force"));
-        check_entries_out(&fresh, true).unwrap();
-        let notes = d.path().join("notes.json");
-        std::fs::write(&notes, b"{\"mine\": 1}").unwrap();
-        assert!(usage(&notes, true).contains("not recorded entries"));
-        assert!(usage(d.path(), true).contains("not recorded entries"));
-        assert_eq!(std::fs::read(&notes).unwrap(), b"{\"mine\": 1}");
+        Cmd::Routing(a) => collect::routing(&a.into()),
+        Cmd::Entries(a) => collect::entries(&a.into()),
     }
 }

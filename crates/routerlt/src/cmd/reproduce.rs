@@ -6,13 +6,15 @@
 //! held-out episodes in the same order. Then `RUN/report.json`, `RUN/report.md` and plots. Every stage is cached
 //! by a hash of its configuration, so a re-run skips what is complete and a killed run resumes.
 
-use super::{collect, eval, train_router};
+use super::eval;
 use anyhow::Context;
+use routerlt::pipeline::collect::{self, EntriesStage, RoutingStage};
 use routerlt::pipeline::components::{PICK_PLACE_EVAL_ITEMS, Protocol};
 use routerlt::pipeline::method::Method;
 use routerlt::pipeline::report::{self, Report};
 use routerlt::pipeline::stages::StageRunner;
 use routerlt::pipeline::train::encoder::{self, EncoderStage};
+use routerlt::pipeline::train::router::{self, RouterStage, UNAVAILABLE};
 use routerlt::pipeline::train::specialist::{self, SpecialistStage};
 use routerlt::pipeline::train::vla::{self, VlaStage};
 use routerlt::usage_bail;
@@ -249,9 +251,6 @@ pub struct Outcome {
     /// The final report.
     pub report: Report,
 }
-
-/// Written into a stage folder whose artefact could not be produced (with the reason).
-const UNAVAILABLE: &str = "unavailable.json";
 
 /// Why a method cannot be evaluated in `seed_dir`, if it cannot.
 fn unavailable(seed_dir: &Path, m: Method) -> Option<String> {
@@ -509,7 +508,7 @@ pub(crate) fn isolated_pickup(
     report_path: &Path,
 ) -> anyhow::Result<()> {
     let entries = sd.join("entries-pickup").join("entries.json");
-    let ecfg = collect::EntriesArgs {
+    let ecfg = EntriesStage {
         // A fresh stage folder; a re-run of the stage replaces its own file.
         force: true,
         run: sd.to_path_buf(),
@@ -720,7 +719,7 @@ pub(crate) fn routing_and_router(
     proto: &Protocol,
     seed: u64,
 ) -> anyhow::Result<()> {
-    let c = collect::RoutingArgs {
+    let c = RoutingStage {
         run: root.to_path_buf(),
         episodes: prof.routing_episodes,
         env: task.to_string(),
@@ -736,8 +735,8 @@ pub(crate) fn routing_and_router(
         entry_every: prof.routing_entry_every,
     };
     let key = stage_config(&c)?;
-    st.run(&format!("{tag}routing"), &key, |_| collect::run(collect::Cmd::Routing(c)))?;
-    let r = train_router::Args {
+    st.run(&format!("{tag}routing"), &key, |_| collect::routing(&c))?;
+    let r = RouterStage {
         // The stage runner hands each stage a fresh folder of its own.
         force: true,
         run: root.to_path_buf(),
@@ -761,7 +760,7 @@ pub(crate) fn routing_and_router(
     };
     // The relabelled router (ours, beyond the paper) for the main representation only: the same fit, then
     // `relabel_rounds` rounds of labels from its own deployed rollouts, into `router-relabel/`.
-    let relabel = (prof.relabel_rounds > 0 && tag.is_empty()).then(|| train_router::Args {
+    let relabel = (prof.relabel_rounds > 0 && tag.is_empty()).then(|| RouterStage {
         relabel_rounds: prof.relabel_rounds,
         relabel_episodes: (prof.relabel_episodes > 0).then_some(prof.relabel_episodes),
         task: training_items(task, prof),
@@ -778,9 +777,9 @@ pub(crate) fn routing_and_router(
 
 /// One router stage; when the routing labels hold no decision of the critical phase (the generalist never
 /// reached it under privileged routing) there is nothing to fit, and the folder records why.
-fn router_stage(st: &mut StageRunner, name: &str, r: train_router::Args) -> anyhow::Result<()> {
+fn router_stage(st: &mut StageRunner, name: &str, r: RouterStage) -> anyhow::Result<()> {
     let key = stage_config(&r)?;
-    st.run(name, &key, |dir| match train_router::run(r) {
+    st.run(name, &key, |dir| match router::run(&r) {
         Err(e)
             if matches!(
                 e.downcast_ref::<routerlt_learn::router::RouterError>(),
@@ -1258,15 +1257,15 @@ mod tests {
         let proto = Protocol::for_task("pick-place", 20.0);
         let demos = demo_args("pick-place", &prof, 0.1, 3, &root.join("demos"));
         let spec = specialist_args(&args, &prof, &proto, root, "pickup", false, 0.0, 4);
-        let router = train_router::Args {
+        let router = RouterStage::from(crate::cmd::train_router::Args {
             // The stage runner hands each stage a fresh folder of its own.
             force: true,
             dataset: Some(root.join("routing")),
             delta_r: Some(1),
             epochs: 3,
             seed: 1,
-            ..train_router::tests::args(root)
-        };
+            ..crate::cmd::train_router::tests::args(root)
+        });
         // Unused relabel options stay out of the key, so routers fitted before they existed stay cached.
         let key = stage_config(&router).unwrap();
         assert!(key.get("relabel_rounds").is_none() && key.get("image_size").is_none(), "{key}");

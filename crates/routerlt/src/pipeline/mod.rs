@@ -1,6 +1,7 @@
 //! The experiment pipeline: method names, evaluation of every method through the one runtime, reports, plots
 //! and the cached, resumable stage runner behind `reproduce` and `demo`.
 
+pub mod collect;
 pub mod components;
 pub mod entries;
 pub mod evaluate;

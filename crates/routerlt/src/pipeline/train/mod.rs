@@ -2,5 +2,6 @@
 //! convert into these configurations, and `reproduce` builds them from its profile.
 
 pub mod encoder;
+pub mod router;
 pub mod specialist;
 pub mod vla;
