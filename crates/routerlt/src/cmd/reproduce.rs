@@ -10,6 +10,7 @@ use super::eval;
 use anyhow::Context;
 use routerlt::pipeline::collect::{self, EntriesStage, RoutingStage};
 use routerlt::pipeline::components::{PICK_PLACE_EVAL_ITEMS, Protocol};
+use routerlt::pipeline::demos::{self, DemosStage};
 use routerlt::pipeline::method::Method;
 use routerlt::pipeline::report::{self, Report};
 use routerlt::pipeline::stages::StageRunner;
@@ -870,8 +871,8 @@ fn training_items(task: &str, prof: &Profile) -> Vec<String> {
 }
 
 /// The `routerlt demos` arguments of stage 0 for a profile.
-fn demo_args(task: &str, prof: &Profile, noise: f32, seed: u64, out: &Path) -> super::demos::Args {
-    super::demos::Args {
+fn demo_args(task: &str, prof: &Profile, noise: f32, seed: u64, out: &Path) -> DemosStage {
+    DemosStage {
         task: task.to_string(),
         episodes: prof.demo_episodes as u32,
         noise,
@@ -888,8 +889,8 @@ fn demo_args(task: &str, prof: &Profile, noise: f32, seed: u64, out: &Path) -> s
 }
 
 /// Scripted expert demonstrations into a LeRobotDataset v3.0 folder (stage 0).
-fn collect_demos(a: &super::demos::Args) -> anyhow::Result<()> {
-    let c = super::demos::collect(a)?;
+fn collect_demos(a: &DemosStage) -> anyhow::Result<()> {
+    let c = demos::collect(a)?;
     if c.successes == 0 {
         anyhow::bail!("no successful demonstration among {} episodes (noise {})", c.run, a.noise);
     }

@@ -174,7 +174,7 @@ mod tests {
         let dir = d.path().join("demos");
         let mut a = crate::cmd::demos::tests::args(dir.clone(), 1);
         a.task = "cable-insertion".into();
-        crate::cmd::demos::collect(&a).unwrap();
+        routerlt::pipeline::demos::collect(&a).unwrap();
         let ds = LeRobotDataset::open(&dir).unwrap();
         assert_eq!(dataset_phase(ds.info(), &dir, "insertion", 3).unwrap(), 4);
         assert_eq!(dataset_phase(ds.info(), &dir, "pickup", 1).unwrap(), 1);

@@ -160,7 +160,7 @@ pub(crate) mod tests {
     fn a_demos_dataset_is_checked_against_its_embodiments_bounds() {
         let d = tempfile::tempdir().unwrap();
         let data = d.path().join("demos");
-        crate::cmd::demos::collect(&crate::cmd::demos::tests::args(data.clone(), 1)).unwrap();
+        routerlt::pipeline::demos::collect(&crate::cmd::demos::tests::args(data.clone(), 1)).unwrap();
         let mut outside = vec![0.0; 7];
         outside[6] = 1.5;
         let e = check_action_range(&demos_with([vec![0.0; 7], outside]), &data, None, false).unwrap_err();
@@ -178,7 +178,7 @@ pub(crate) mod tests {
             let run = d.path().join("run");
             let demos = crate::cmd::demos::tests::args(run.join("demos"), 1);
             let remote = crate::cmd::demos::RemoteArgs { env: None, max_steps: 20, ..Default::default() };
-            crate::cmd::demos::collect_from(&demos, &remote).unwrap();
+            crate::cmd::demos::collect_with(&demos, &remote).unwrap();
             super::run(vla_args(&run.join("demos"), &run.join("vla"), 0)).unwrap();
             crate::cmd::train_encoder::run(crate::cmd::train_encoder::tests::encoder_args(
                 &run,

@@ -3,6 +3,7 @@
 
 pub mod collect;
 pub mod components;
+pub mod demos;
 pub mod entries;
 pub mod evaluate;
 pub mod figures;
