@@ -188,7 +188,7 @@ fn deploy(args: &Args) -> anyhow::Result<()> {
         &report_path,
     )?;
     super::reproduce::isolated_pickup(&mut st, &args.run, task, &prof, seed, &report_path)?;
-    let report = super::eval::read_report(&report_path)?.context("the evaluation wrote no report")?;
+    let report = routerlt::pipeline::eval::read_report(&report_path)?.context("the evaluation wrote no report")?;
     print_table(&report);
     println!("report: {} (traces in {})", report_path.display(), args.run.join("traces").display());
     Ok(())

@@ -1,5 +1,5 @@
-//! `routerlt eval --run RUN --method M`: evaluate a method on the held-out episodes of a task and append its
-//! entry to `RUN/report.json`, with the episode traces in `RUN/traces/<method>-seed<S>.jsonl`.
+//! `routerlt eval`: the flags of one evaluation and the bridge's, over [`routerlt::pipeline::eval`] (which
+//! documents what is evaluated and recorded).
 //!
 //! `--env libero:ADDR` evaluates on a remote scene (real LIBERO-Object through the bridge: the pick-place
 //! protocol and the same held-out item cycle) and `--generalist smolvla:ADDR` routes a remote SmolVLA. A remote
@@ -8,15 +8,11 @@
 //! reads). Its late or failed calls are runtime faults, recorded in the trace.
 
 use anyhow::Context;
-use indicatif::{ProgressBar, ProgressStyle};
-use routerlt::pipeline::components::{HELD_OUT_SEED_BASE, Protocol, build, held_out_episodes};
-use routerlt::pipeline::entries::{EntryMode, EntryStates, ReplayEnv};
-use routerlt::pipeline::evaluate::{Components, evaluate, evaluate_endpoints, evaluate_parallel};
-use routerlt::pipeline::method::Method;
-use routerlt::pipeline::report::{self, MethodReport, Report, embedded_env, method_report};
+use routerlt::pipeline::components::HELD_OUT_SEED_BASE;
+use routerlt::pipeline::entries::EntryMode;
+use routerlt::pipeline::eval::{self, EvalStage, Evaluated};
 use routerlt::usage_bail;
-use routerlt_core::Env as _;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 /// Arguments of `routerlt eval`.
 #[derive(clap::Args, Debug, Clone)]
@@ -64,6 +60,25 @@ pub struct Args {
     pub workers: usize,
 }
 
+impl From<Args> for EvalStage {
+    fn from(a: Args) -> Self {
+        Self {
+            run: a.run,
+            method: a.method,
+            task: a.task,
+            episodes: a.episodes,
+            episode_seed: a.episode_seed,
+            seed: a.seed,
+            protocol: a.protocol,
+            entry_state: a.entry_state,
+            entry_offsets: a.entry_offsets,
+            entry_mode: a.entry_mode,
+            image_size: a.image_size,
+            workers: a.workers,
+        }
+    }
+}
+
 /// The command line of `routerlt eval`: the embedded-benchmark arguments plus the bridge's.
 #[derive(clap::Args, Debug, Clone)]
 pub struct CliArgs {
@@ -93,45 +108,6 @@ pub struct RemoteArgs {
     pub image_size_given: bool,
 }
 
-/// Components of `method` around a remote generalist: the constant or privileged selector with a
-/// reference-replaying bank (the methods that need no trained component of the run).
-fn remote_components(
-    method: Method,
-    spec: &routerlt_core::EnvSpec,
-    proto: &Protocol,
-    generalist: Box<dyn routerlt_core::Generalist>,
-) -> anyhow::Result<(Components, routerlt_core::RuntimeConfig)> {
-    use routerlt_core::{ConstantSelector, ControllerId, PhaseSelector, PrivilegedSelector, ReferenceSpecialist};
-    let m = spec.critical_phases.len().max(1);
-    let (c_vla, selector): (usize, Box<dyn PhaseSelector>) = match method {
-        Method::Vla(k) => {
-            (k, Box::new(ConstantSelector { num_controllers: m + 1, controller: ControllerId::GENERALIST }))
-        }
-        Method::OracleSelfRoute => (proto.c_vla, Box::new(PrivilegedSelector::from_spec(spec))),
-        other => usage_bail!(
-            "--method {other} needs an RL-token encoder and specialists trained on the remote generalist's prefix; \
-             with --generalist only vla@K and oracle-self-route are available"
-        ),
-    };
-    let cfg = routerlt_core::RuntimeConfig {
-        delta_r: proto.delta_r,
-        c_vla,
-        c_spec: proto.c_spec,
-        window: proto.window,
-        stride: proto.stride,
-        latent_dim: generalist.spec().latent_dim,
-        eta: routerlt_core::StabilizerParams { tau_enter: 0.5, tau_exit: 0.5, d_enter: 1, d_exit: 1, d_occ: 0 },
-        num_specialists: m,
-        action_low: spec.action_low.clone(),
-        action_high: spec.action_high.clone(),
-        hold_action: None,
-    };
-    let specialists = (0..m)
-        .map(|_| Box::new(ReferenceSpecialist { chunk_len: proto.c_spec }) as Box<dyn routerlt_core::Specialist>)
-        .collect();
-    Ok((Components { generalist, specialists, selector }, cfg))
-}
-
 /// Connect to `--generalist smolvla:ADDR` and check it fits the env.
 fn connect_generalist(
     endpoint: &str,
@@ -155,73 +131,12 @@ fn connect_generalist(
     Ok(g.with_encoder(Box::new(routerlt_bridge::MeanPool { dim })))
 }
 
-/// A finished evaluation whose trace is still under a temporary name: [`Evaluated::record`] puts the trace and the
-/// report entry in place together, so a failed or killed evaluation leaves the previous trace and entry intact.
-#[derive(Debug)]
-#[must_use = "an evaluation is only kept once it is recorded"]
-pub struct Evaluated {
-    /// The report entry.
-    pub entry: MethodReport,
-    trace: routerlt_data::AtomicFile,
-}
-
-impl Evaluated {
-    /// Under the lock of `report` (`.report.json.lock`): move the trace into place and merge the entry (replacing an
-    /// earlier one of the same method, seed and env; an entry of another env is kept). Two overlapping evaluations
-    /// of one method thus leave the trace and the entry of the same (the later) run; of different methods or
-    /// envs, both entries. `task` is the report's task when this evaluation creates it.
-    pub fn record(self, report: &Path, task: &str, isolated: bool) -> anyhow::Result<MethodReport> {
-        let _lock = lock_report(report)?;
-        let path = self.trace.target().to_path_buf();
-        self.trace.commit().with_context(|| format!("writing {}", path.display()))?;
-        let entry = self.entry.clone();
-        update_report_locked(report, task, |r| {
-            let list = if isolated { &mut r.isolated } else { &mut r.methods };
-            list.retain(|x| !(x.method == entry.method && x.seed == entry.seed && x.env == entry.env));
-            list.push(entry);
-        })?;
-        Ok(self.entry)
-    }
-}
-
-/// Evaluate a method on the held-out episodes; the trace (for `RUN/traces/`) and entry are recorded by
-/// [`Evaluated::record`].
-pub fn evaluate_method(args: &Args) -> anyhow::Result<Evaluated> {
-    evaluate_method_on(args, &RemoteArgs::default())
-}
-
-/// [`evaluate_method`] on the embedded env or, per `remote`, on a remote env and/or with a remote generalist.
-pub fn evaluate_method_on(args: &Args, remote: &RemoteArgs) -> anyhow::Result<Evaluated> {
-    let method: Method = match args.method.parse() {
-        Ok(m) => m,
-        Err(e) => usage_bail!("--method: {e}"),
-    };
-    // Refuse nonsense before touching any file: a 0/0 entry or a wrapped seed would replace a good result.
-    if args.episodes == 0 || args.episodes > 100_000 {
-        usage_bail!("--episodes {}: must be in 1..=100000", args.episodes);
-    }
-    if args.episode_seed.checked_add(args.episodes as u64).is_none() {
-        usage_bail!("--episode-seed {}: the last episode's seed would overflow u64", args.episode_seed);
-    }
-    if remote.env.is_none()
-        && let Some(r) = read_report(&args.run.join("report.json")).ok().flatten()
-        && r.task != args.task
-    {
-        usage_bail!(
-            "--task {}: {} holds results of {}; evaluate that task, or use another run directory",
-            args.task,
-            args.run.join("report.json").display(),
-            r.task
-        );
-    }
-    let sim = routerlt_sim::SimConfig { image_size: args.image_size, ..Default::default() };
-    let make_embedded = || match routerlt_sim::make_env(&args.task, &sim) {
-        Ok(e) => Ok(e),
-        Err(e) => usage_bail!("--task: {e}"),
-    };
+/// [`eval::evaluate_method_on`] with the bridge connections `remote` names: one per `--env` endpoint (checked
+/// against `--image-size` when it was typed), and the `--generalist`.
+pub fn evaluate_method_on(args: &EvalStage, remote: &RemoteArgs) -> anyhow::Result<Evaluated> {
     // Remote scenes: one connection per endpoint, each driven by its own worker (with a remote generalist, the
     // one connection it has, on this thread).
-    let remote_envs = match &remote.env {
+    let envs = match &remote.env {
         Some(endpoint) => {
             let list = super::remote::env_endpoints(endpoint)?;
             if list.len() > 1 && remote.generalist.is_some() {
@@ -231,205 +146,29 @@ pub fn evaluate_method_on(args: &Args, remote: &RemoteArgs) -> anyhow::Result<Ev
                     list.len()
                 );
             }
-            Some(super::remote::connect_envs(&list, &remote.auth)?)
+            let envs = super::remote::connect_envs(&list, &remote.auth)?;
+            if remote.image_size_given {
+                super::remote::check_image_size(args.image_size, routerlt_core::Env::spec(&envs[0]), endpoint)?;
+            }
+            Some(envs)
         }
         None => None,
     };
-    let spec = match &remote_envs {
-        Some(e) => e[0].spec().clone(),
-        None => make_embedded()?.spec().clone(),
+    let connect = |spec: &routerlt_core::EnvSpec| -> anyhow::Result<Box<dyn routerlt_core::Generalist>> {
+        let endpoint = remote.generalist.as_deref().context("no --generalist")?;
+        Ok(Box::new(connect_generalist(endpoint, remote.generalist_deadline_ms, &remote.auth, spec)?))
     };
-    if let Some(endpoint) = &remote.env
-        && remote.image_size_given
-    {
-        super::remote::check_image_size(args.image_size, &spec, endpoint)?;
-    }
-    // LIBERO-Object is the pick-place analogue: same protocol, same held-out item cycle.
-    let task = if remote.env.is_some() { "pick-place" } else { args.task.as_str() };
-    let report_task = if remote.env.is_some() { spec.name.as_str() } else { args.task.as_str() };
-    let env_key = if remote.env.is_some() { report::remote_env(&spec.name) } else { embedded_env(&args.task) };
-    let proto = Protocol::for_task(task, spec.control_hz);
-    // The entries are checked before any stage is loaded: a bad file is a usage error naming it.
-    let entries = match &args.entry_offsets {
-        Some(p) if args.entry_state.is_none() => usage_bail!("--entry-offsets {} needs --entry-state", p.display()),
-        Some(p) => Some((EntryStates::read(p)?, p.clone())),
-        None => None,
-    };
-    if let (Some((e, _)), Some(s)) = (&entries, &args.entry_state)
-        && (e.phase != *s || e.task != task)
-    {
-        usage_bail!("--entry-offsets were recorded for {} / {}, not {task} / {s}", e.task, e.phase);
-    }
-    let replayed = match &entries {
-        Some((e, path)) if args.entry_mode == EntryMode::Replay => {
-            if remote.env.is_some() || remote.generalist.is_some() {
-                usage_bail!(
-                    "--entry-mode replay runs RUN's generalist on the embedded env; use --entry-mode offset"
-                );
-            }
-            if let Some(size) = e.image_size
-                && size != args.image_size
-            {
-                usage_bail!(
-                    "--image-size {}: {} was recorded at {size} px, and a replay must see the same images",
-                    args.image_size,
-                    path.display()
-                );
-            }
-            let source: Method = match e.source.parse() {
-                Ok(m) => m,
-                Err(m) => usage_bail!("{}: `source`: {m}", path.display()),
-            };
-            match e.replay_episodes(path, args.episodes) {
-                Ok(eps) => Some((eps, source)),
-                Err(m) => usage_bail!("{m}"),
-            }
-        }
-        _ => None,
-    };
-    // A remote generalist is one connection too, so its components are built here.
-    let remote_comps = match &remote.generalist {
-        Some(endpoint) => {
-            let g = connect_generalist(endpoint, remote.generalist_deadline_ms, &remote.auth, &spec)?;
-            Some(remote_components(method, &spec, &proto, Box::new(g))?)
-        }
-        None => None,
-    };
-    let local = || build(method, &args.run, task, &spec, &proto);
-    // The runtime configuration; building it here also fails early, on this thread, when a stage is missing.
-    let rt_cfg = match &remote_comps {
-        Some((_, cfg)) => cfg.clone(),
-        None => local()?.1,
-    };
-    let mut episodes = held_out_episodes(task, args.episodes, args.episode_seed, args.protocol.as_deref());
-    // The replay's source controller and its runtime, built from this run (checked here, on this thread).
-    let replay = match (&entries, replayed) {
-        (Some((e, path)), Some((eps, source))) => {
-            episodes = eps;
-            let cfg = build(source, &args.run, task, &spec, &proto)?.1;
-            Some((e, path, source, cfg))
-        }
-        (Some((e, _)), None) => {
-            for (j, (_, o)) in episodes.iter_mut().enumerate() {
-                o.entry_state.clone_from(&args.entry_state);
-                e.apply(j, o);
-            }
-            None
-        }
-        (None, _) => {
-            for (_, o) in &mut episodes {
-                o.entry_state.clone_from(&args.entry_state);
-            }
-            None
-        }
-    };
-    let entry_mode = match (&args.entry_state, &entries) {
-        (None, _) => None,
-        (Some(_), None) => Some("standardized".to_string()),
-        (Some(_), Some(_)) => Some(args.entry_mode.as_str().to_string()),
-    };
-    let traces = args.run.join("traces");
-    std::fs::create_dir_all(&traces)?;
-    let suffix = args.entry_state.as_deref().map(|e| format!("-entry-{e}")).unwrap_or_default();
-    let trace_path = traces.join(trace_name(&format!("{method}{suffix}"), args.seed, &env_key, task));
-    let mut trace_file = routerlt_data::AtomicFile::create(&trace_path)
-        .with_context(|| format!("creating a temporary for {}", trace_path.display()))?;
-    let mut trace = std::io::BufWriter::new(trace_file.file());
-    let pb = ProgressBar::new(episodes.len() as u64).with_style(
-        ProgressStyle::with_template("{prefix:>24} [{bar:30}] {pos}/{len} episodes {elapsed}")
-            .unwrap()
-            .progress_chars("=> "),
-    );
-    pb.set_prefix(format!("{method}{suffix}"));
-    let eval = match (remote_envs, remote_comps) {
-        (None, None) => {
-            let make = || -> anyhow::Result<(Box<dyn routerlt_core::Env>, Components)> {
-                let env = make_embedded()?;
-                let env: Box<dyn routerlt_core::Env> = match &replay {
-                    Some((e, path, source, cfg)) => {
-                        let comps = build(*source, &args.run, task, &spec, &proto)?.0;
-                        Box::new(ReplayEnv::new(env, comps, cfg.clone(), e, path)?)
-                    }
-                    None => env,
-                };
-                Ok((env, local()?.0))
-            };
-            evaluate_parallel(&make, &rt_cfg, &episodes, Some(&mut trace), &pb, args.workers)?
-        }
-        (Some(envs), None) => {
-            let n = envs.len();
-            let slots = std::sync::Mutex::new(envs.into_iter().map(Some).collect::<Vec<_>>());
-            let make = |i: usize| -> anyhow::Result<(Box<dyn routerlt_core::Env>, Components)> {
-                let env = slots.lock().unwrap()[i].take().context("an endpoint's connection was taken twice")?;
-                Ok((Box::new(env), local()?.0))
-            };
-            evaluate_endpoints(&make, n, &rt_cfg, &episodes, Some(&mut trace), &pb)?
-        }
-        (envs, comps) => {
-            let mut env: Box<dyn routerlt_core::Env> = match envs {
-                Some(e) => Box::new(e.into_iter().next().context("no env endpoint")?),
-                None => make_embedded()?,
-            };
-            let mut comps = match comps {
-                Some((c, _)) => c,
-                None => local()?.0,
-            };
-            evaluate(env.as_mut(), &mut comps, &rt_cfg, &episodes, Some(&mut trace), &pb)?
-        }
-    };
-    pb.finish();
-    std::io::Write::flush(&mut trace).with_context(|| format!("writing {}", trace_path.display()))?;
-    drop(trace);
-    let name = format!("{method}{suffix}");
-    let mut entry = method_report(report_task, &name, args.seed, &spec.critical_phases, &eval, proto.tolerance);
-    entry.entry_mode = entry_mode;
-    entry.env = env_key;
-    Ok(Evaluated { entry, trace: trace_file })
-}
-
-/// The trace file of entry `name` at `seed` on `env` under `RUN/traces/`: `<name>-seed<S>.jsonl` on the embedded
-/// env of the run's `task` (what the figures read), `<name>-seed<S>.<env>.jsonl` on any other env (`:` written as
-/// `-`), so a remote evaluation never replaces the embedded trace of the same method.
-pub fn trace_name(name: &str, seed: u64, env: &str, task: &str) -> String {
-    if env == embedded_env(task) {
-        format!("{name}-seed{seed}.jsonl")
-    } else {
-        let slug: String =
-            env.chars().map(|c| if c.is_ascii_alphanumeric() || "_-@.".contains(c) { c } else { '-' }).collect();
-        format!("{name}-seed{seed}.{slug}.jsonl")
-    }
-}
-
-fn lock_report(path: &Path) -> anyhow::Result<routerlt_data::FileLock> {
-    routerlt_data::FileLock::acquire(path).with_context(|| format!("locking {}", path.display()))
-}
-
-/// Read-modify-write `report.json` atomically under its lock (created for `task` if missing).
-pub fn update_report(path: &Path, task: &str, f: impl FnOnce(&mut Report)) -> anyhow::Result<()> {
-    let _lock = lock_report(path)?;
-    update_report_locked(path, task, f)
-}
-
-/// [`update_report`] for a caller that holds the lock (a second lock from this process would wait on itself).
-fn update_report_locked(path: &Path, task: &str, f: impl FnOnce(&mut Report)) -> anyhow::Result<()> {
-    let mut r = read_report(path)?.unwrap_or_else(|| Report { task: task.into(), ..Default::default() });
-    f(&mut r);
-    routerlt_data::atomic::write_atomic(path, serde_json::to_string_pretty(&r)?.as_bytes())
-        .with_context(|| format!("writing {}", path.display()))
-}
-
-/// Read `report.json` if it exists.
-pub fn read_report(path: &Path) -> anyhow::Result<Option<Report>> {
-    match std::fs::read_to_string(path) {
-        Ok(t) => Ok(Some(Report::parse(&t).with_context(|| format!("parsing {}", path.display()))?)),
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
-        Err(e) => Err(e).with_context(|| format!("reading {}", path.display())),
-    }
+    let generalist = remote.generalist.is_some().then_some(&connect as &dyn Fn(&routerlt_core::EnvSpec) -> _);
+    eval::evaluate_method_on(args, eval::Remote { envs, generalist })
 }
 
 /// Run the command (embedded or remote).
 pub fn run_cli(cli: CliArgs) -> anyhow::Result<()> {
-    let (args, remote) = (&cli.base, &cli.remote);
+    run_with(&cli.base.into(), &cli.remote)
+}
+
+/// [`run_cli`] on the converted configuration.
+fn run_with(args: &EvalStage, remote: &RemoteArgs) -> anyhow::Result<()> {
     let report = args.run.join("report.json");
     let evaluated = evaluate_method_on(args, remote)?;
     // The report's task is the run's (a remote scene runs the pick-place protocol on the run's pick-place
@@ -455,10 +194,20 @@ pub fn run_cli(cli: CliArgs) -> anyhow::Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use indicatif::ProgressBar;
+    use routerlt::pipeline::components::{Protocol, held_out_episodes};
+    use routerlt::pipeline::entries::EntryStates;
+    use routerlt::pipeline::eval::remote_components;
+    use routerlt::pipeline::eval::{evaluate_method, read_report, trace_name, update_report};
+    use routerlt::pipeline::evaluate::{Components, evaluate_endpoints};
+    use routerlt::pipeline::method::Method;
+    use routerlt::pipeline::report::{MethodReport, Report};
     use routerlt_bridge::{ServeOptions, pb, serve_env, serve_generalist};
+    use routerlt_core::Env as _;
     use routerlt_core::{
         ActionChunk, ControllerError, Encoding, Generalist, GeneralistSpec, Observation, PrefixTokens,
     };
+    use std::path::Path;
 
     /// A generalist that always proposes "close the gripper and hold still".
     struct Still;
@@ -483,8 +232,8 @@ mod tests {
     }
 
     /// One held-out pick-place episode of VLA@10 at 16 px into `run`, on every core.
-    fn vla10_args(run: &Path) -> Args {
-        Args {
+    fn vla10_args(run: &Path) -> EvalStage {
+        EvalStage {
             run: run.to_path_buf(),
             method: "vla@10".into(),
             task: "pick-place".into(),
@@ -503,17 +252,17 @@ mod tests {
     #[test]
     fn nonsense_evaluations_are_refused_before_any_file_is_touched() {
         let run = tempfile::tempdir().unwrap();
-        let base = Args { episodes: 0, workers: 1, ..vla10_args(run.path()) };
-        let usage = |a: &Args| {
+        let base = EvalStage { episodes: 0, workers: 1, ..vla10_args(run.path()) };
+        let usage = |a: &EvalStage| {
             let e = evaluate_method(a).unwrap_err();
             assert!(e.downcast_ref::<crate::cmd::UsageError>().is_some(), "{e}");
             e.to_string()
         };
         assert!(usage(&base).contains("--episodes 0"));
-        assert!(usage(&Args { episodes: 2, episode_seed: u64::MAX, ..base.clone() }).contains("overflow"));
+        assert!(usage(&EvalStage { episodes: 2, episode_seed: u64::MAX, ..base.clone() }).contains("overflow"));
         // A pick-place run's report refuses a cable evaluation instead of mixing the two.
         update_report(&run.path().join("report.json"), "pick-place", |_| {}).unwrap();
-        let e = usage(&Args { episodes: 2, task: "cable-insertion".into(), ..base.clone() });
+        let e = usage(&EvalStage { episodes: 2, task: "cable-insertion".into(), ..base.clone() });
         assert!(e.contains("holds results of pick-place"), "{e}");
         let names: Vec<_> = std::fs::read_dir(run.path()).unwrap().map(|e| e.unwrap().file_name()).collect();
         assert_eq!(names.len(), 2, "nothing but the report we wrote and its lock: {names:?}");
@@ -536,13 +285,13 @@ mod tests {
             image_size: Some(64),
         };
         let path = run.path().join("entries-pickup.json");
-        let base = Args {
+        let base = EvalStage {
             entry_state: Some("pickup".into()),
             entry_offsets: Some(path.clone()),
             workers: 1,
             ..vla10_args(run.path())
         };
-        let usage = |a: &Args, want: &str| {
+        let usage = |a: &EvalStage, want: &str| {
             let err = evaluate_method(a).unwrap_err();
             assert!(err.downcast_ref::<crate::cmd::UsageError>().is_some(), "{err}");
             let m = err.to_string();
@@ -551,13 +300,13 @@ mod tests {
         std::fs::write(&path, serde_json::to_string(&e).unwrap()).unwrap();
         // Recorded at 64 px, evaluated at 16 px; more episodes than entries.
         usage(&base, "recorded at 64 px");
-        usage(&Args { image_size: 64, episodes: 2, ..base.clone() }, "1 replayable entries, 2 episodes asked");
+        usage(&EvalStage { image_size: 64, episodes: 2, ..base.clone() }, "1 replayable entries, 2 episodes asked");
         // A file from before replayable entries: refused in replay mode, naming the missing field.
         let old = EntryStates { seeds: vec![], steps: vec![], reset_options: vec![], image_size: None, ..e };
         std::fs::write(&path, serde_json::to_string(&old).unwrap()).unwrap();
-        usage(&Args { image_size: 64, ..base.clone() }, "`seeds`");
+        usage(&EvalStage { image_size: 64, ..base.clone() }, "`seeds`");
         // Offset mode takes it (and then fails only for the missing generalist of this empty run).
-        let err = evaluate_method(&Args { entry_mode: EntryMode::Offset, ..base }).unwrap_err().to_string();
+        let err = evaluate_method(&EvalStage { entry_mode: EntryMode::Offset, ..base }).unwrap_err().to_string();
         assert!(err.contains("loading the generalist"), "{err}");
         assert!(!run.path().join("traces").exists(), "nothing written");
     }
@@ -595,14 +344,14 @@ mod tests {
         let (_g, remote) = still_server();
         let run = tempfile::tempdir().unwrap();
         let report = run.path().join("report.json");
-        let base = Args { workers: 1, ..vla10_args(run.path()) };
+        let base = EvalStage { workers: 1, ..vla10_args(run.path()) };
         // Different methods at once: both entries survive. The same method twice with different episode counts:
         // whichever records last owns both the trace and the entry, never a trace of one and an entry of the other.
         let jobs = [("vla@10", 1), ("vla@5", 1), ("vla@10", 2)];
         std::thread::scope(|s| {
             for (m, n) in jobs {
                 let (a, remote, report) =
-                    (Args { method: m.into(), episodes: n, ..base.clone() }, &remote, &report);
+                    (EvalStage { method: m.into(), episodes: n, ..base.clone() }, &remote, &report);
                 s.spawn(move || {
                     evaluate_method_on(&a, remote).unwrap().record(report, "pick-place", false).unwrap()
                 });
@@ -628,11 +377,11 @@ mod tests {
         let (_g, remote) = still_server();
         let run = tempfile::tempdir().unwrap();
         let report = run.path().join("report.json");
-        let a = Args { workers: 1, ..vla10_args(run.path()) };
+        let a = EvalStage { workers: 1, ..vla10_args(run.path()) };
         let first = evaluate_method_on(&a, &remote).unwrap().record(&report, "pick-place", false).unwrap();
         let (trace, entry) = (trace_lines(run.path(), "vla@10"), read_report(&report).unwrap());
         // A second run that fails (or is killed) after writing its whole trace: nothing it wrote is visible.
-        let second = evaluate_method_on(&Args { episodes: 2, ..a.clone() }, &remote).unwrap();
+        let second = evaluate_method_on(&EvalStage { episodes: 2, ..a.clone() }, &remote).unwrap();
         assert!(second.entry.total_steps > first.total_steps);
         drop(second);
         assert_eq!(trace_lines(run.path(), "vla@10"), trace);
@@ -646,9 +395,9 @@ mod tests {
         let env = serve_env(routerlt_sim::make_env("pick-place", &sim).unwrap(), &ServeOptions::default()).unwrap();
         let (_g, still) = still_server();
         let run = tempfile::tempdir().unwrap();
-        let args = Args { task: "ignored".into(), ..vla10_args(run.path()) };
+        let args = EvalStage { task: "ignored".into(), ..vla10_args(run.path()) };
         let remote = RemoteArgs { env: Some(format!("libero:{}", env.addr())), ..still };
-        run_cli(CliArgs { base: args.clone(), remote: remote.clone() }).unwrap();
+        run_with(&args.clone(), &remote.clone()).unwrap();
         let report = read_report(&run.path().join("report.json")).unwrap().unwrap();
         assert_eq!(report.methods.len(), 1);
         let m = &report.methods[0];
@@ -659,7 +408,7 @@ mod tests {
             std::fs::read_to_string(run.path().join("traces/vla@10-seed0.remote-pick-place.jsonl")).unwrap();
         assert_eq!(trace.lines().count() as u64, m.total_steps);
         // Learned methods need components trained on the remote prefix: refused with a usage error.
-        let e = evaluate_method_on(&Args { method: "routerlt".into(), ..args }, &remote).unwrap_err();
+        let e = evaluate_method_on(&EvalStage { method: "routerlt".into(), ..args }, &remote).unwrap_err();
         assert!(e.downcast_ref::<crate::cmd::UsageError>().is_some(), "{e}");
     }
 
@@ -670,13 +419,13 @@ mod tests {
         let (_g, still) = still_server();
         let run = tempfile::tempdir().unwrap();
         let report = run.path().join("report.json");
-        let a = Args { workers: 1, ..vla10_args(run.path()) };
+        let a = EvalStage { workers: 1, ..vla10_args(run.path()) };
         // The embedded entry first (remote generalist, embedded env), then the same method and seed remotely.
         evaluate_method_on(&a, &still).unwrap().record(&report, "pick-place", false).unwrap();
         let embedded_trace = std::fs::read(run.path().join("traces/vla@10-seed0.jsonl")).unwrap();
         let remote = RemoteArgs { env: Some(format!("libero:{}", env.addr())), ..still.clone() };
         for _ in 0..2 {
-            run_cli(CliArgs { base: Args { episodes: 2, ..a.clone() }, remote: remote.clone() }).unwrap();
+            run_with(&EvalStage { episodes: 2, ..a.clone() }, &remote.clone()).unwrap();
         }
         let r = read_report(&report).unwrap().unwrap();
         let mut got: Vec<_> = r.methods.iter().map(|m| (m.env.as_str(), m.method.as_str(), m.episodes)).collect();

@@ -6,11 +6,11 @@
 //! held-out episodes in the same order. Then `RUN/report.json`, `RUN/report.md` and plots. Every stage is cached
 //! by a hash of its configuration, so a re-run skips what is complete and a killed run resumes.
 
-use super::eval;
 use anyhow::Context;
 use routerlt::pipeline::collect::{self, EntriesStage, RoutingStage};
 use routerlt::pipeline::components::{PICK_PLACE_EVAL_ITEMS, Protocol};
 use routerlt::pipeline::demos::{self, DemosStage};
+use routerlt::pipeline::eval::{self, EvalStage};
 use routerlt::pipeline::method::Method;
 use routerlt::pipeline::report::{self, Report};
 use routerlt::pipeline::stages::StageRunner;
@@ -566,8 +566,8 @@ fn eval_args(
     protocol: Option<String>,
     entry_state: Option<String>,
     image_size: u32,
-) -> eval::Args {
-    eval::Args {
+) -> EvalStage {
+    EvalStage {
         run: run.to_path_buf(),
         method: method.to_string(),
         task: task.to_string(),

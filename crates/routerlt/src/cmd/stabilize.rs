@@ -437,7 +437,7 @@ mod tests {
             let d = tempfile::tempdir().unwrap();
             let path = d.path().join("report.json");
             std::fs::write(&path, &bytes).unwrap();
-            if let Err(e) = crate::cmd::eval::read_report(&path) {
+            if let Err(e) = routerlt::pipeline::eval::read_report(&path) {
                 prop_assert!(format!("{e:#}").contains("report.json"), "{e:#}");
             }
         }

@@ -1,7 +1,6 @@
 //! Stage 0: scripted expert demonstrations into a LeRobotDataset v3.0 directory (`routerlt demos`, and
 //! `reproduce`'s `demos` stage).
 //!
-//!
 //! Every episode is recorded by default, successful or not, with its outcome in the episodes table's `success`
 //! column: failures are data too (for the router's labels, for analysing the expert) and dropping them is a
 //! loader-side decision. `--successes-only` keeps only successful episodes, which is what behaviour cloning
@@ -12,7 +11,7 @@
 //! Episode `e` is reset with a seed drawn from `ChaCha8Rng(seed)`, so the same `--seed` reproduces the
 //! dataset bit for bit, and datasets with different seeds do not share episodes.
 //!
-//! From a remote scene (`--env libero:ADDR`, real LIBERO through the bridge) it records from a remote scene (real LIBERO through the bridge) instead, with the server's
+//! From a remote scene (`--env libero:ADDR`, real LIBERO through the bridge) it records with the server's
 //! privileged scripted expert (`EnvService.Expert`); `--max-steps` caps an episode (the last frame is then
 //! marked done), which keeps a CI check of a slow renderer short.
 //!

@@ -5,6 +5,7 @@ pub mod collect;
 pub mod components;
 pub mod demos;
 pub mod entries;
+pub mod eval;
 pub mod evaluate;
 pub mod figures;
 pub mod method;
