@@ -6,9 +6,8 @@
 //! completes — as a table on stdout and as JSON.
 
 use anyhow::Context;
-use routerlt_core::EpisodeTrace;
+use routerlt::pipeline::evaluate::read_trace;
 use routerlt_learn::router::{analyze_routing, episodes_from_trace};
-use std::io::BufReader;
 use std::path::{Path, PathBuf};
 
 /// Arguments of this command.
@@ -38,18 +37,6 @@ fn check_out(out: &Path, force: bool) -> anyhow::Result<()> {
         serde_json::from_slice::<serde_json::Value>(b)
             .is_ok_and(|v| v.get("episodes_without_phase_labels").is_some())
     })
-}
-
-/// Read one trace file; an unreadable file or line is a usage error naming it.
-pub(crate) fn read_trace(path: &Path) -> anyhow::Result<EpisodeTrace> {
-    let f = match std::fs::File::open(path) {
-        Ok(f) => f,
-        Err(e) => routerlt::usage_bail!("cannot open trace {}: {e}", path.display()),
-    };
-    match EpisodeTrace::read_jsonl(&mut BufReader::new(f)) {
-        Ok(t) => Ok(t),
-        Err(e) => routerlt::usage_bail!("{}: {e}", path.display()),
-    }
 }
 
 /// Run the command.

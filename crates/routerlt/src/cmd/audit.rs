@@ -32,7 +32,7 @@ pub struct FileAudit {
 pub fn audit(paths: &[PathBuf]) -> anyhow::Result<Vec<FileAudit>> {
     let mut out = Vec::new();
     for path in paths {
-        let trace = super::analyze::read_trace(path)?;
+        let trace = routerlt::pipeline::evaluate::read_trace(path)?;
         if trace.records.is_empty() {
             // A wrong path to an empty file must not pass as a clean audit.
             routerlt::usage_bail!("{}: the trace holds no executed step", path.display());

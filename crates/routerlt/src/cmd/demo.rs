@@ -162,7 +162,7 @@ fn deploy(args: &Args) -> anyhow::Result<()> {
         })?;
     }
     let task = "pick-place";
-    let mut prof = super::reproduce::Profile::named("default").expect("the default profile exists");
+    let mut prof = routerlt::pipeline::reproduce::Profile::named("default").expect("the default profile exists");
     prof.eval_episodes = args.episodes;
     prof.routing_episodes = args.routing_episodes;
     // The demo deploys the shipped stack as the README describes it: no relabel rounds.
@@ -172,11 +172,11 @@ fn deploy(args: &Args) -> anyhow::Result<()> {
     drop(env);
     let seed = manifest.seed;
     println!("== routing labels under privileged routing, f_φ and η (stage 4) ...");
-    super::reproduce::routing_and_router(&mut st, &args.run, "", task, &prof, &proto, seed)?;
+    routerlt::pipeline::reproduce::routing_and_router(&mut st, &args.run, "", task, &prof, &proto, seed)?;
     println!("== evaluation on {} held-out episodes ...", args.episodes);
     let report_path = args.run.join("report.json");
     let methods = [Method::Vla(10), Method::OracleRlt, Method::RouterLt];
-    super::reproduce::evaluate_methods(
+    routerlt::pipeline::reproduce::evaluate_methods(
         &mut st,
         &args.run,
         task,
@@ -187,7 +187,7 @@ fn deploy(args: &Args) -> anyhow::Result<()> {
         &proto,
         &report_path,
     )?;
-    super::reproduce::isolated_pickup(&mut st, &args.run, task, &prof, seed, &report_path)?;
+    routerlt::pipeline::reproduce::isolated_pickup(&mut st, &args.run, task, &prof, seed, &report_path)?;
     let report = routerlt::pipeline::eval::read_report(&report_path)?.context("the evaluation wrote no report")?;
     print_table(&report);
     println!("report: {} (traces in {})", report_path.display(), args.run.join("traces").display());
@@ -399,7 +399,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         return deploy(&args);
     }
     println!("routerlt demo — quick pick-place reproduction (1 seed, demo budgets) into {}", args.run.display());
-    let r = super::reproduce::Args {
+    let r = routerlt::pipeline::reproduce::ReproduceStage {
         task: "pick-place".into(),
         seeds: 1,
         profile: "demo".into(),
@@ -410,8 +410,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         grad_shards: None,
         no_ablations: false,
     };
-    let out = super::reproduce::reproduce(&r)?;
-    super::reproduce::print_summary(&out.report, &["vla@10", "oracle-rlt", "routerlt"]);
+    let out = routerlt::pipeline::reproduce::reproduce(&r)?;
+    routerlt::pipeline::reproduce::print_summary(&out.report, &["vla@10", "oracle-rlt", "routerlt"]);
     println!("report: {}", out.run.join("report.md").display());
     Ok(())
 }

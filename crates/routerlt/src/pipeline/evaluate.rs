@@ -441,6 +441,18 @@ fn phase_histogram(episodes: &[EpisodeRecord], f: fn(&EpisodeRecord) -> &Option<
     h
 }
 
+/// Read one trace file; an unreadable file or line is a usage error naming it.
+pub fn read_trace(path: &std::path::Path) -> anyhow::Result<EpisodeTrace> {
+    let f = match std::fs::File::open(path) {
+        Ok(f) => f,
+        Err(e) => crate::usage_bail!("cannot open trace {}: {e}", path.display()),
+    };
+    match EpisodeTrace::read_jsonl(&mut std::io::BufReader::new(f)) {
+        Ok(t) => Ok(t),
+        Err(e) => crate::usage_bail!("{}: {e}", path.display()),
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -11,5 +11,6 @@ pub mod figures;
 pub mod method;
 pub mod plots;
 pub mod report;
+pub mod reproduce;
 pub mod stages;
 pub mod train;
