@@ -7,6 +7,7 @@
 //! paper's scripted end-effector-height rule (the labels are g(y_t) either way). The collection loop itself is `routerlt_learn::router::collect_routing`, generic over core's
 //! traits.
 
+use crate::pipeline::run_dir::RunDir;
 use anyhow::Context;
 use indicatif::{ProgressBar, ProgressStyle};
 use routerlt_core::{
@@ -123,7 +124,7 @@ fn load_specialists(args: &RoutingStage, critical: &[String]) -> anyhow::Result<
             out.push(Box::new(ReferenceSpecialist { chunk_len: args.c_spec }));
             continue;
         }
-        let dir = args.run.join(format!("specialist-{phase}"));
+        let dir = RunDir::new(&args.run).specialist(phase);
         if !dir.exists() {
             crate::usage_bail!(
                 "no specialist for critical phase {phase:?} at {} (train it with `routerlt train specialist`, or pass \
@@ -156,7 +157,7 @@ pub fn routing(args: &RoutingStage) -> anyhow::Result<()> {
     if spec.critical_phases.is_empty() {
         crate::usage_bail!("env {} has no critical phase to route", spec.name);
     }
-    let (vla_dir, enc_dir) = (args.run.join("vla"), args.run.join("encoder"));
+    let (vla_dir, enc_dir) = (RunDir::new(&args.run).vla(), RunDir::new(&args.run).encoder());
     for d in [&vla_dir, &enc_dir] {
         if !d.join("config.json").exists() {
             crate::usage_bail!("{} is missing (train stages 1 and 2 first)", d.display());
@@ -224,7 +225,7 @@ pub fn routing(args: &RoutingStage) -> anyhow::Result<()> {
     .map_err(|e| anyhow::anyhow!(e))?;
     meta.image_size = Some(args.image_size);
     bar.finish_and_clear();
-    let out = args.run.join("routing");
+    let out = RunDir::new(&args.run).routing();
     write_routing_dataset(&out, &meta, &rows).map_err(|e| anyhow::anyhow!(e))?;
     println!(
         "routing dataset: {} episodes ({} train / {} val), {} steps, {} successes under privileged routing; wrote {}",

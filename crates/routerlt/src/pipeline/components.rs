@@ -8,6 +8,7 @@
 
 use super::evaluate::Components;
 use super::method::Method;
+use crate::pipeline::run_dir::RunDir;
 use anyhow::Context;
 use routerlt_core::{
     ConstantSelector, ControllerId, EnvSpec, PhaseSelector, PrivilegedSelector, ReferenceSpecialist, ResetOptions,
@@ -101,7 +102,7 @@ pub fn check_chunk(s: Box<dyn Specialist>, dir: &Path, c: usize) -> anyhow::Resu
 
 /// Folder of a trained specialist.
 pub fn specialist_dir(run: &Path, phase: &str) -> PathBuf {
-    run.join(format!("specialist-{phase}"))
+    RunDir::new(run).specialist(phase)
 }
 
 /// Load a trained specialist for deployment (deterministic mean action).
@@ -198,14 +199,18 @@ pub fn build(
     proto: &Protocol,
 ) -> anyhow::Result<(Components, RuntimeConfig)> {
     if method == Method::RouterLtImageOnly {
-        return build(Method::RouterLt, &run.join("image-only"), task, spec, proto);
+        return build(Method::RouterLt, RunDir::new(run).image_only().root(), task, spec, proto);
     }
-    let encoder = run.join("encoder");
-    let generalist =
-        routerlt_learn::vla::EmbeddedGeneralist::load(&run.join("vla"), &encoder).with_context(|| {
-            format!("loading the generalist from {} and {}", run.join("vla").display(), encoder.display())
+    let encoder = RunDir::new(run).encoder();
+    let generalist = routerlt_learn::vla::EmbeddedGeneralist::load(&RunDir::new(run).vla(), &encoder)
+        .with_context(|| {
+            format!("loading the generalist from {} and {}", RunDir::new(run).vla().display(), encoder.display())
         })?;
-    check_fits_env(&generalist.vla().cfg, spec, &run.join("vla").join(routerlt_learn::checkpoint::CONFIG_FILE))?;
+    check_fits_env(
+        &generalist.vla().cfg,
+        spec,
+        &RunDir::new(run).vla().join(routerlt_learn::checkpoint::CONFIG_FILE),
+    )?;
     let gspec = routerlt_core::Generalist::spec(&generalist);
     let d_z = gspec.latent_dim;
     if let Method::Vla(k) = method

@@ -12,6 +12,7 @@ use crate::pipeline::entries::{EntryMode, EntryStates, ReplayEnv};
 use crate::pipeline::evaluate::{Components, evaluate, evaluate_endpoints, evaluate_parallel};
 use crate::pipeline::method::Method;
 use crate::pipeline::report::{self, MethodReport, Report, embedded_env, method_report};
+use crate::pipeline::run_dir::RunDir;
 use crate::usage_bail;
 use anyhow::Context;
 use indicatif::{ProgressBar, ProgressStyle};
@@ -154,13 +155,13 @@ pub fn evaluate_method_on(args: &EvalStage, remote: Remote<'_>) -> anyhow::Resul
         usage_bail!("--episode-seed {}: the last episode's seed would overflow u64", args.episode_seed);
     }
     if !on_remote_env
-        && let Some(r) = read_report(&args.run.join("report.json")).ok().flatten()
+        && let Some(r) = read_report(&RunDir::new(&args.run).report()).ok().flatten()
         && r.task != args.task
     {
         usage_bail!(
             "--task {}: {} holds results of {}; evaluate that task, or use another run directory",
             args.task,
-            args.run.join("report.json").display(),
+            RunDir::new(&args.run).report().display(),
             r.task
         );
     }
@@ -254,7 +255,7 @@ pub fn evaluate_method_on(args: &EvalStage, remote: Remote<'_>) -> anyhow::Resul
         (Some(_), None) => Some("standardized".to_string()),
         (Some(_), Some(_)) => Some(args.entry_mode.as_str().to_string()),
     };
-    let traces = args.run.join("traces");
+    let traces = RunDir::new(&args.run).traces();
     std::fs::create_dir_all(&traces)?;
     let suffix = args.entry_state.as_deref().map(|e| format!("-entry-{e}")).unwrap_or_default();
     let trace_path = traces.join(trace_name(&format!("{method}{suffix}"), args.seed, &env_key, task));

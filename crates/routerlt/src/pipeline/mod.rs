@@ -12,5 +12,6 @@ pub mod method;
 pub mod plots;
 pub mod report;
 pub mod reproduce;
+pub mod run_dir;
 pub mod stages;
 pub mod train;

@@ -12,6 +12,7 @@ use crate::pipeline::demos::{self, DemosStage};
 use crate::pipeline::eval::{self, EvalStage};
 use crate::pipeline::method::Method;
 use crate::pipeline::report::{self, Report};
+use crate::pipeline::run_dir::RunDir;
 use crate::pipeline::stages::StageRunner;
 use crate::pipeline::train::encoder::{self, EncoderStage};
 use crate::pipeline::train::router::{self, RouterStage, UNAVAILABLE};
@@ -248,9 +249,9 @@ pub struct Outcome {
 /// Why a method cannot be evaluated in `seed_dir`, if it cannot.
 fn unavailable(seed_dir: &Path, m: Method) -> Option<String> {
     let dir = match m {
-        Method::RouterLt => seed_dir.join("router"),
-        Method::RouterLtImageOnly => seed_dir.join("image-only").join("router"),
-        Method::RouterLtRelabel => seed_dir.join("router-relabel"),
+        Method::RouterLt => RunDir::new(seed_dir).router(),
+        Method::RouterLtImageOnly => RunDir::new(seed_dir).image_only().router(),
+        Method::RouterLtRelabel => RunDir::new(seed_dir).router_relabel(),
         _ => return None,
     };
     let text = std::fs::read_to_string(dir.join(UNAVAILABLE)).ok()?;
@@ -587,7 +588,7 @@ fn train_seed(
     // The ablations belong to Table II (pick-place); the cable experiment compares VLA, oracle-RLT and RouteRLT.
     let pick_place = !args.task.starts_with("cable");
     let (with_image_only, with_full) = (prof.image_only && pick_place, prof.full_trajectory && pick_place);
-    let demos = sd.join("demos");
+    let demos = RunDir::new(&sd).demos();
     let noise = if args.task.starts_with("cable") { prof.cable_demo_noise } else { prof.demo_noise };
     let demo_args = demo_args(&args.task, prof, noise, stage_seed(seed, 1), &demos);
     // The demonstrations' key is their typed configuration (DART and the items included) and the benchmark's
@@ -598,7 +599,7 @@ fn train_seed(
         force: true,
         allow_out_of_range: false,
         data: demos.clone(),
-        out: sd.join("vla"),
+        out: RunDir::new(&sd).vla(),
         profile: if prof.vla_profile == "tiny" { vla::ProfileArg::Tiny } else { vla::ProfileArg::Default },
         head: vla::Head::Regression,
         horizon: 50,
@@ -632,7 +633,7 @@ fn train_seed(
         let a = EncoderStage {
             // The stage runner hands each stage a fresh folder of its own.
             force: true,
-            vla: sd.join("vla"),
+            vla: RunDir::new(&sd).vla(),
             data: demos.clone(),
             out: sd.join(name),
             image_only,
@@ -652,10 +653,10 @@ fn train_seed(
     // specialist, routing labels and router, so every downstream consumer of z_t sees the same representation.
     let mut roots = vec![(sd.clone(), String::new())];
     if with_image_only {
-        let io = sd.join("image-only");
+        let io = RunDir::new(&sd).image_only().root().to_path_buf();
         std::fs::create_dir_all(&io)?;
-        link(&io.join("vla"), Path::new("../vla"))?;
-        link(&io.join("encoder"), Path::new("../encoder-image-only"))?;
+        link(&RunDir::new(&io).vla(), Path::new("../vla"))?;
+        link(&RunDir::new(&io).encoder(), Path::new("../encoder-image-only"))?;
         roots.push((io, "image-only/".into()));
     }
     for (root, tag) in &roots {
@@ -684,7 +685,7 @@ fn train_seed(
             // The paper's "same interaction and update budgets": the same online episodes, and the online update
             // total the first phase specialist made (at UTD 5 per owned transition the ablation, owning every
             // step, would make ~15× more).
-            let phase_train = root.join(format!("specialist-{}.train", critical[0]));
+            let phase_train = RunDir::new(root).specialist_train(&critical[0]);
             let total = routerlt_learn::specialist::training::read_summary(&phase_train)
                 .with_context(|| {
                     format!("the update budget of the full-trajectory ablation ({})", phase_train.display())
@@ -987,7 +988,7 @@ fn specialists_markdown(run: &Path, seeds: u64) -> String {
     );
     let roots = (0..seeds).flat_map(|seed| {
         let sd = run.join(format!("seed{seed}"));
-        [(seed, sd.clone(), ""), (seed, sd.join("image-only"), "image-only/")]
+        [(seed, sd.clone(), ""), (seed, RunDir::new(&sd).image_only().root().to_path_buf(), "image-only/")]
     });
     for (seed, sd, tag) in roots {
         let Ok(entries) = std::fs::read_dir(&sd) else { continue };
@@ -1035,9 +1036,9 @@ fn stabilizer_markdown(run: &Path, seeds: u64) -> String {
     for seed in 0..seeds {
         let sd = run.join(format!("seed{seed}"));
         for (tag, dir) in [
-            ("routerlt", sd.join("router")),
-            ("routerlt-relabel", sd.join("router-relabel")),
-            ("routerlt-image-only", sd.join("image-only").join("router")),
+            ("routerlt", RunDir::new(&sd).router()),
+            ("routerlt-relabel", RunDir::new(&sd).router_relabel()),
+            ("routerlt-image-only", RunDir::new(&sd).image_only().router()),
         ] {
             let path = dir.join("metrics.json");
             let Ok(text) = std::fs::read_to_string(&path) else { continue };
@@ -1100,7 +1101,7 @@ fn relabel_markdown(run: &Path, seeds: u64) -> String {
     );
     let mut any = false;
     for seed in 0..seeds {
-        let dir = run.join(format!("seed{seed}")).join("router-relabel");
+        let dir = RunDir::new(run.join(format!("seed{seed}"))).router_relabel();
         let Ok(text) = std::fs::read_to_string(dir.join("metrics.json")) else { continue };
         let rounds: Option<Vec<RoundMetrics>> = serde_json::from_str::<serde_json::Value>(&text)
             .ok()

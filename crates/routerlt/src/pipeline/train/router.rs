@@ -17,6 +17,7 @@
 //! `RUN/router-relabel/routing/` and every round's numbers in `metrics.json` (`rounds`); `RUN/router` is left as
 //! it is.
 
+use crate::pipeline::run_dir::RunDir;
 use anyhow::Context;
 use indicatif::{ProgressBar, ProgressStyle};
 use routerlt_data::{Expected, OutDir, Shape};
@@ -153,7 +154,7 @@ pub fn run(args: &RouterStage) -> anyhow::Result<()> {
         );
     }
     check_out(&out, force)?;
-    let dataset = args.dataset.clone().unwrap_or_else(|| args.run.join("routing"));
+    let dataset = args.dataset.clone().unwrap_or_else(|| RunDir::new(&args.run).routing());
     if !dataset.join("meta.json").exists() {
         crate::usage_bail!(
             "no routing dataset at {} (run `routerlt collect routing --run {}` first)",
@@ -336,7 +337,7 @@ fn relabel_rounds(
         Err(e) => crate::usage_bail!("{}: env {:?}: {e}", dataset.join("meta.json").display(), meta.env),
     };
     let spec = env.spec().clone();
-    let (vla_dir, enc_dir) = (args.run.join("vla"), args.run.join("encoder"));
+    let (vla_dir, enc_dir) = (RunDir::new(&args.run).vla(), RunDir::new(&args.run).encoder());
     for d in [&vla_dir, &enc_dir] {
         if !d.join("config.json").exists() {
             crate::usage_bail!("{} is missing: relabel rounds deploy the run's generalist", d.display());

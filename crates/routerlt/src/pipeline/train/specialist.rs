@@ -8,6 +8,7 @@
 
 mod curve;
 
+use crate::pipeline::run_dir::RunDir;
 use anyhow::{Context, bail};
 use indicatif::{ProgressBar, ProgressStyle};
 use routerlt_core::{
@@ -160,9 +161,11 @@ pub fn run(args: &SpecialistStage) -> anyhow::Result<()> {
         );
     }
     let controller = if controller.is_generalist() { ControllerId::specialist(0) } else { controller };
-    let mut generalist =
-        routerlt_learn::vla::EmbeddedGeneralist::load(&args.run.join("vla"), &args.run.join("encoder"))
-            .with_context(|| format!("loading the generalist from {}/vla + encoder", args.run.display()))?;
+    let mut generalist = routerlt_learn::vla::EmbeddedGeneralist::load(
+        &RunDir::new(&args.run).vla(),
+        &RunDir::new(&args.run).encoder(),
+    )
+    .with_context(|| format!("loading the generalist from {}/vla + encoder", args.run.display()))?;
     let gspec = routerlt_core::Generalist::spec(&generalist);
     if gspec.horizon < c.max(c_vla) {
         bail!("the generalist's horizon H = {} is shorter than C / C_VLA", gspec.horizon);
@@ -192,8 +195,8 @@ pub fn run(args: &SpecialistStage) -> anyhow::Result<()> {
     trainer.validate()?;
     let name = if args.full_trajectory { "full-trajectory".to_string() } else { args.phase.clone() };
     let dirs = TrainDirs {
-        out: args.run.join(format!("specialist-{name}")),
-        train: args.run.join(format!("specialist-{name}.train")),
+        out: RunDir::new(&args.run).specialist(&name),
+        train: RunDir::new(&args.run).specialist_train(&name),
     };
     let offline_extra = match &args.offline_demos {
         None => Vec::new(),
