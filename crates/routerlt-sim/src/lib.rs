@@ -45,8 +45,65 @@ use routerlt_core::{ControllerId, Env, Observation, StepInfo};
 /// opens to 27.5 mm instead of 25 (pick-place's episodes are unchanged).
 pub const BENCHMARK_REVISION: u32 = 4;
 
-/// The env names [`make_env`] accepts.
+/// The env names [`make_env`] accepts: every [`Task`]'s name.
 pub const TASKS: &[&str] = &["pick-place", "cable-insertion", "pendulum"];
+
+/// An embedded task, named as DESIGN names it (`pick-place`, `cable-insertion`, `pendulum`) on the command line,
+/// in configurations and in reports.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Task {
+    /// The LIBERO-Object analogue (Table II).
+    PickPlace,
+    /// The Trossen cable-insertion analogue (Fig. 3).
+    CableInsertion,
+    /// Gymnasium's Pendulum-v1, the learner's known answer.
+    Pendulum,
+}
+
+impl Task {
+    /// Every task, in [`TASKS`] order.
+    pub const ALL: [Task; 3] = [Task::PickPlace, Task::CableInsertion, Task::Pendulum];
+
+    /// The task's name.
+    pub fn name(self) -> &'static str {
+        match self {
+            Task::PickPlace => "pick-place",
+            Task::CableInsertion => "cable-insertion",
+            Task::Pendulum => "pendulum",
+        }
+    }
+
+    /// Whether the task is one of the paper's two manipulation experiments (the gripper of [`EMBODIMENT`], phases,
+    /// a scripted expert worth demonstrating); the pendulum is not.
+    pub fn is_manipulation(self) -> bool {
+        self != Task::Pendulum
+    }
+
+    /// Build the task's env.
+    pub fn make_env(self, cfg: &SimConfig) -> Result<Box<dyn SimEnv>, SimError> {
+        cfg.check()?;
+        Ok(match self {
+            Task::Pendulum => Box::new(pendulum::Pendulum::new(cfg)),
+            Task::PickPlace => Box::new(pick_place::PickPlace::new(cfg)),
+            Task::CableInsertion => Box::new(cable::CableInsertion::new(cfg)),
+        })
+    }
+}
+
+impl std::fmt::Display for Task {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl std::str::FromStr for Task {
+    type Err = SimError;
+
+    fn from_str(s: &str) -> Result<Self, SimError> {
+        Task::ALL.into_iter().find(|t| t.name() == s).ok_or_else(|| SimError::UnknownEnv(s.to_string()))
+    }
+}
 
 /// The embodiment pick-place and cable-insertion share: a free-floating parallel-jaw gripper with the 7-D action,
 /// 8-D proprio and two cameras of [`manip`], at 20 Hz. Datasets name it as their LeRobot `robot_type`, so that
@@ -83,6 +140,22 @@ impl Default for SimConfig {
     }
 }
 
+impl SimConfig {
+    /// Refuse a size or noise no env can use (an image side beyond 1024 px would allocate without bound).
+    pub fn check(&self) -> Result<(), SimError> {
+        if self.image_size == 0 || self.image_size > 1024 {
+            return Err(SimError::BadConfig(format!("image_size must be in 1..=1024, got {}", self.image_size)));
+        }
+        if !self.expert_noise.is_finite() || self.expert_noise < 0.0 {
+            return Err(SimError::BadConfig(format!(
+                "expert_noise must be finite and ≥ 0, got {}",
+                self.expert_noise
+            )));
+        }
+        Ok(())
+    }
+}
+
 /// Why an env could not be built.
 #[derive(Debug, thiserror::Error, PartialEq, Eq)]
 pub enum SimError {
@@ -113,18 +186,9 @@ pub trait SimEnv: Env + Send {
 
 /// Build an embedded env by name (one of [`TASKS`]).
 pub fn make_env(name: &str, cfg: &SimConfig) -> Result<Box<dyn SimEnv>, SimError> {
-    if cfg.image_size == 0 || cfg.image_size > 1024 {
-        return Err(SimError::BadConfig(format!("image_size must be in 1..=1024, got {}", cfg.image_size)));
-    }
-    if !cfg.expert_noise.is_finite() || cfg.expert_noise < 0.0 {
-        return Err(SimError::BadConfig(format!("expert_noise must be finite and ≥ 0, got {}", cfg.expert_noise)));
-    }
-    match name {
-        "pendulum" => Ok(Box::new(pendulum::Pendulum::new(cfg))),
-        "pick-place" => Ok(Box::new(pick_place::PickPlace::new(cfg))),
-        "cable-insertion" => Ok(Box::new(cable::CableInsertion::new(cfg))),
-        _ => Err(SimError::UnknownEnv(name.to_string())),
-    }
+    // The configuration is checked before the name, as it always was: a bad size is reported whatever the env.
+    cfg.check()?;
+    name.parse::<Task>()?.make_env(cfg)
 }
 
 /// Cable-insertion oracle — the paper's scripted end-effector-height rule: which controller owns control now.
@@ -150,6 +214,23 @@ pub fn height_rule_controller(obs: &Observation, info: &StepInfo) -> ControllerI
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The names round-trip through `FromStr`/`Display` and serde, match [`TASKS`] and each env's own spec name;
+    /// an unknown name is an error naming the known ones.
+    #[test]
+    fn tasks_are_named_as_design_names_them() {
+        let cfg = SimConfig { image_size: 8, ..Default::default() };
+        for (t, name) in Task::ALL.into_iter().zip(TASKS) {
+            assert_eq!(t.to_string(), *name);
+            assert_eq!(name.parse::<Task>().unwrap(), t);
+            assert_eq!(serde_json::to_string(&t).unwrap(), format!("\"{name}\""));
+            assert_eq!(serde_json::from_str::<Task>(&format!("\"{name}\"")).unwrap(), t);
+            assert_eq!(t.make_env(&cfg).unwrap().spec().name, *name);
+        }
+        let e = "pick_place".parse::<Task>().unwrap_err().to_string();
+        assert!(e.contains("pick_place") && e.contains("cable-insertion"), "{e}");
+        assert!(Task::PickPlace.is_manipulation() && !Task::Pendulum.is_manipulation());
+    }
 
     /// What a dataset's `robot_type` and `privileged_phase` schema promise: the tasks of the embodiment have one
     /// interface, and every phase of each is in the shared vocabulary, in the task's own temporal order.

@@ -22,7 +22,7 @@ pub struct EntriesArgs {
     pub run: PathBuf,
     /// Embedded task (pick-place).
     #[arg(long, default_value = "pick-place")]
-    pub task: String,
+    pub task: routerlt_sim::Task,
     /// The phase whose entries are recorded.
     #[arg(long, default_value = "pickup")]
     pub phase: String,
@@ -65,7 +65,7 @@ pub struct RoutingArgs {
     pub episodes: usize,
     /// Embedded env.
     #[arg(long, default_value = "pick-place")]
-    pub env: String,
+    pub env: routerlt_sim::Task,
     /// Task variants taken in turn, episode by episode (e.g. pick-place objects, `--task "tomato sauce,butter"`);
     /// default: the env's own choice per seed.
     #[arg(long, value_delimiter = ',')]

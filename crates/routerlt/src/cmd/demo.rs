@@ -161,13 +161,13 @@ fn deploy(args: &Args) -> anyhow::Result<()> {
             Ok(())
         })?;
     }
-    let task = "pick-place";
+    let task = routerlt_sim::Task::PickPlace;
     let mut prof = routerlt::pipeline::reproduce::Profile::named("default").expect("the default profile exists");
     prof.eval_episodes = args.episodes;
     prof.routing_episodes = args.routing_episodes;
     // The demo deploys the shipped stack as the README describes it: no relabel rounds.
     prof.relabel_rounds = 0;
-    let env = routerlt_sim::make_env(task, &routerlt_sim::SimConfig::default())?;
+    let env = task.make_env(&routerlt_sim::SimConfig::default())?;
     let proto = Protocol::for_task(task, env.spec().control_hz);
     drop(env);
     let seed = manifest.seed;
@@ -400,7 +400,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     }
     println!("routerlt demo — quick pick-place reproduction (1 seed, demo budgets) into {}", args.run.display());
     let r = routerlt::pipeline::reproduce::ReproduceStage {
-        task: "pick-place".into(),
+        task: routerlt_sim::Task::PickPlace,
         seeds: 1,
         profile: "demo".into(),
         run: Some(args.run.clone()),

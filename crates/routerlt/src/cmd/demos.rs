@@ -1,7 +1,7 @@
 //! `routerlt demos`: the flags of stage 0 and the bridge's, over [`routerlt::pipeline::demos`] (which documents
 //! what is recorded and how).
 
-use routerlt::pipeline::demos::{self, Collected, DEMO_TASKS, DemosStage, Source, check_out};
+use routerlt::pipeline::demos::{self, Collected, DemosStage, Source, check_out};
 use std::path::PathBuf;
 
 /// Arguments of this command.
@@ -9,7 +9,7 @@ use std::path::PathBuf;
 pub struct Args {
     /// Env: pick-place or cable-insertion.
     #[arg(long, default_value = "pick-place")]
-    pub task: String,
+    pub task: routerlt_sim::Task,
     /// Number of episodes to run (with --successes-only, fewer may be kept).
     #[arg(long, value_parser = super::bounded::<u32>(1, 100_000), default_value_t = 50)]
     pub episodes: u32,
@@ -100,8 +100,11 @@ pub fn run_cli(cli: CliArgs) -> anyhow::Result<()> {
 
 /// [`run_cli`] on the converted configuration.
 fn run_checked(a: &DemosStage, remote: &RemoteArgs) -> anyhow::Result<()> {
-    if remote.env.is_none() && !DEMO_TASKS.contains(&a.task.as_str()) {
-        routerlt::usage_bail!("--task {:?}: expected one of {}", a.task, DEMO_TASKS.join(", "));
+    if remote.env.is_none() && !a.task.is_manipulation() {
+        routerlt::usage_bail!(
+            "--task {}: expected pick-place or cable-insertion (the tasks with a scripted expert worth demonstrating)",
+            a.task
+        );
     }
     if a.episodes == 0 {
         routerlt::usage_bail!("--episodes must be ≥ 1");
@@ -169,7 +172,7 @@ pub(crate) mod tests {
     /// their datasets with it too).
     pub(crate) fn args(out: PathBuf, episodes: u32) -> DemosStage {
         DemosStage {
-            task: "pick-place".into(),
+            task: routerlt_sim::Task::PickPlace,
             episodes,
             noise: 0.0,
             seed: 3,
@@ -262,7 +265,7 @@ pub(crate) mod tests {
     fn bad_task_is_a_usage_error() {
         let d = tempfile::tempdir().unwrap();
         let mut a = args(d.path().join("x"), 1);
-        a.task = "pendulum".into();
+        a.task = routerlt_sim::Task::Pendulum;
         let e = run_checked(&a, &RemoteArgs::default()).unwrap_err();
         assert!(e.downcast_ref::<crate::cmd::UsageError>().is_some(), "{e}");
     }

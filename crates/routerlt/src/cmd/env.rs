@@ -2,7 +2,7 @@
 
 use anyhow::Context;
 use routerlt_core::ResetOptions;
-use routerlt_sim::{SimConfig, TASKS, make_env, render::encode_png_side_by_side};
+use routerlt_sim::{SimConfig, Task, render::encode_png_side_by_side};
 use std::path::PathBuf;
 
 /// `routerlt env` subcommands.
@@ -17,7 +17,7 @@ pub enum Cmd {
 pub struct RenderArgs {
     /// Env name: pick-place or cable-insertion.
     #[arg(long)]
-    pub task: String,
+    pub task: Task,
     /// Episode seed.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -46,16 +46,13 @@ pub fn run(cmd: Cmd) -> anyhow::Result<()> {
 }
 
 fn render(a: RenderArgs) -> anyhow::Result<()> {
-    if !TASKS.contains(&a.task.as_str()) {
-        routerlt::usage_bail!("--task {:?}: unknown env; known: {}", a.task, TASKS.join(", "));
-    }
     if a.size == 0 || a.size > 1024 {
         routerlt::usage_bail!("--size {}: must be in 1..=1024", a.size);
     }
     let is_png = |b: &[u8]| b.starts_with(b"\x89PNG\r\n\x1a\n");
     super::check_file_out(&a.out, a.force, "a PNG image", is_png)?;
     let cfg = SimConfig { image_size: a.size, ..Default::default() };
-    let mut env = make_env(&a.task, &cfg)?;
+    let mut env = a.task.make_env(&cfg)?;
     if env.spec().cameras.is_empty() {
         routerlt::usage_bail!("--task {}: this env has no cameras", a.task);
     }

@@ -26,7 +26,7 @@ pub struct Args {
     pub method: String,
     /// Embedded task.
     #[arg(long, default_value = "pick-place")]
-    pub task: String,
+    pub task: routerlt_sim::Task,
     /// Held-out episodes.
     #[arg(long, default_value_t = 60)]
     pub episodes: usize,
@@ -173,7 +173,7 @@ fn run_with(args: &EvalStage, remote: &RemoteArgs) -> anyhow::Result<()> {
     let evaluated = evaluate_method_on(args, remote)?;
     // The report's task is the run's (a remote scene runs the pick-place protocol on the run's pick-place
     // stack); each entry says where it ran (`env`).
-    let task = if remote.env.is_some() { "pick-place" } else { args.task.as_str() };
+    let task = if remote.env.is_some() { "pick-place" } else { args.task.name() };
     let r = evaluated.record(&report, task, args.entry_state.is_some())?;
     println!(
         "{} on {}: success {}/{} ({:.1} %), stages {:?}, {:.2} successes / 1k steps, provenance {} episodes, {} violations",
@@ -236,7 +236,7 @@ mod tests {
         EvalStage {
             run: run.to_path_buf(),
             method: "vla@10".into(),
-            task: "pick-place".into(),
+            task: routerlt_sim::Task::PickPlace,
             episodes: 1,
             episode_seed: HELD_OUT_SEED_BASE,
             seed: 0,
@@ -262,7 +262,7 @@ mod tests {
         assert!(usage(&EvalStage { episodes: 2, episode_seed: u64::MAX, ..base.clone() }).contains("overflow"));
         // A pick-place run's report refuses a cable evaluation instead of mixing the two.
         update_report(&run.path().join("report.json"), "pick-place", |_| {}).unwrap();
-        let e = usage(&EvalStage { episodes: 2, task: "cable-insertion".into(), ..base.clone() });
+        let e = usage(&EvalStage { episodes: 2, task: routerlt_sim::Task::CableInsertion, ..base.clone() });
         assert!(e.contains("holds results of pick-place"), "{e}");
         let names: Vec<_> = std::fs::read_dir(run.path()).unwrap().map(|e| e.unwrap().file_name()).collect();
         assert_eq!(names.len(), 2, "nothing but the report we wrote and its lock: {names:?}");
@@ -395,7 +395,8 @@ mod tests {
         let env = serve_env(routerlt_sim::make_env("pick-place", &sim).unwrap(), &ServeOptions::default()).unwrap();
         let (_g, still) = still_server();
         let run = tempfile::tempdir().unwrap();
-        let args = EvalStage { task: "ignored".into(), ..vla10_args(run.path()) };
+        // The task is ignored on a remote env (LIBERO-Object runs the pick-place protocol).
+        let args = EvalStage { task: routerlt_sim::Task::CableInsertion, ..vla10_args(run.path()) };
         let remote = RemoteArgs { env: Some(format!("libero:{}", env.addr())), ..still };
         run_with(&args.clone(), &remote.clone()).unwrap();
         let report = read_report(&run.path().join("report.json")).unwrap().unwrap();
@@ -512,9 +513,9 @@ mod tests {
     ) -> anyhow::Result<(routerlt::pipeline::evaluate::MethodEval, Vec<u8>)> {
         let envs = super::super::remote::connect_envs(addrs, &Default::default())?;
         let spec = envs[0].spec().clone();
-        let proto = Protocol::for_task("pick-place", spec.control_hz);
+        let proto = Protocol::for_task(routerlt_sim::Task::PickPlace, spec.control_hz);
         let cfg = remote_components(Method::Vla(10), &spec, &proto, Box::new(Still))?.1;
-        let eps = held_out_episodes("pick-place", episodes, HELD_OUT_SEED_BASE, None);
+        let eps = held_out_episodes(routerlt_sim::Task::PickPlace, episodes, HELD_OUT_SEED_BASE, None);
         let n = envs.len();
         let slots = std::sync::Mutex::new(envs.into_iter().map(Some).collect::<Vec<_>>());
         let make = |i: usize| -> anyhow::Result<(Box<dyn routerlt_core::Env>, Components)> {

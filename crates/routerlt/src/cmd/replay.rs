@@ -7,7 +7,7 @@
 
 use anyhow::Context;
 use routerlt_core::ResetOptions;
-use routerlt_sim::{SimConfig, TASKS, make_env};
+use routerlt_sim::{SimConfig, Task};
 use std::io::{BufRead, BufReader, Write};
 
 /// Arguments of this command.
@@ -15,7 +15,7 @@ use std::io::{BufRead, BufReader, Write};
 pub struct Args {
     /// Env name (pick-place, cable-insertion, pendulum).
     #[arg(long)]
-    pub env: String,
+    pub env: Task,
     /// Episode seed.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -68,12 +68,9 @@ fn parse_action(line: &str) -> Result<Vec<f32>, String> {
 
 /// Run the command.
 pub fn run(args: Args) -> anyhow::Result<()> {
-    if !TASKS.contains(&args.env.as_str()) {
-        routerlt::usage_bail!("--env {:?}: unknown env; known: {}", args.env, TASKS.join(", "));
-    }
     let init_state = args.init_state.as_deref().map(parse_state).transpose()?;
     let cfg = SimConfig { render: args.render, ..Default::default() };
-    let mut env = make_env(&args.env, &cfg)?;
+    let mut env = args.env.make_env(&cfg)?;
     let opts = ResetOptions { init_state, ..args.reset.options() };
     if let Err(e) = env.reset(args.seed, &opts) {
         routerlt::usage_bail!("reset of {} failed: {e}", args.env);

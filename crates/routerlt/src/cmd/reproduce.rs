@@ -8,7 +8,7 @@ use std::path::PathBuf;
 pub struct Args {
     /// pick-place | cable-insertion.
     #[arg(long, default_value = "pick-place")]
-    pub task: String,
+    pub task: routerlt_sim::Task,
     /// Training seeds (0 … N−1).
     #[arg(long, default_value_t = 3)]
     pub seeds: u64,

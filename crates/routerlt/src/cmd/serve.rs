@@ -23,7 +23,7 @@ pub enum Cmd {
 pub struct EnvArgs {
     /// Embedded task: pick-place or cable-insertion.
     #[arg(long)]
-    pub task: String,
+    pub task: routerlt_sim::Task,
     /// Address to bind (port 0: a free port, printed at start). Loopback unless --token-file is given.
     #[arg(long, default_value = routerlt_bridge::DEFAULT_ENV_ADDR)]
     pub addr: String,
@@ -50,8 +50,8 @@ pub fn run(cmd: Cmd) -> anyhow::Result<()> {
 
 /// The options `serve env` serves with; every refusal names its flag.
 pub fn env_options(a: &EnvArgs) -> anyhow::Result<ServeOptions> {
-    if !["pick-place", "cable-insertion"].contains(&a.task.as_str()) {
-        routerlt::usage_bail!("--task {:?}: expected pick-place or cable-insertion", a.task);
+    if !a.task.is_manipulation() {
+        routerlt::usage_bail!("--task {}: expected pick-place or cable-insertion", a.task);
     }
     let addr: SocketAddr = match a.addr.parse() {
         Ok(x) => x,
@@ -95,7 +95,7 @@ pub fn env_options(a: &EnvArgs) -> anyhow::Result<ServeOptions> {
 fn env(a: &EnvArgs) -> anyhow::Result<()> {
     let opts = env_options(a)?;
     let sim = routerlt_sim::SimConfig { image_size: a.image_size, ..Default::default() };
-    let env = routerlt_sim::make_env(&a.task, &sim)?;
+    let env = a.task.make_env(&sim)?;
     let server = match routerlt_bridge::serve_env(env, &opts) {
         Ok(s) => s,
         Err(e) if e.kind() == std::io::ErrorKind::InvalidInput => {
@@ -119,7 +119,7 @@ mod tests {
 
     fn args(addr: &str) -> EnvArgs {
         EnvArgs {
-            task: "pick-place".into(),
+            task: routerlt_sim::Task::PickPlace,
             addr: addr.into(),
             image_size: 16,
             token_file: None,
@@ -151,7 +151,7 @@ mod tests {
             e.contains("--token-file") && e.contains(&empty.display().to_string()) && e.contains("empty"),
             "{e}"
         );
-        assert!(usage(&EnvArgs { task: "pendulum".into(), ..args("127.0.0.1:0") }).contains("--task"));
+        assert!(usage(&EnvArgs { task: routerlt_sim::Task::Pendulum, ..args("127.0.0.1:0") }).contains("--task"));
         assert!(usage(&args("localhost:0")).contains("--addr"));
         let e = usage(&EnvArgs {
             tls_cert: Some(dir.path().join("no.pem")),

@@ -8,7 +8,7 @@ use std::path::PathBuf;
 pub struct Args {
     /// Embedded task: pick-place or cable-insertion.
     #[arg(long)]
-    pub task: String,
+    pub task: routerlt_sim::Task,
     /// The specialist's privileged phase (pickup; insertion on cable-insertion).
     #[arg(long)]
     pub phase: String,
@@ -173,7 +173,7 @@ mod tests {
         let d = tempfile::tempdir().unwrap();
         let dir = d.path().join("demos");
         let mut a = crate::cmd::demos::tests::args(dir.clone(), 1);
-        a.task = "cable-insertion".into();
+        a.task = routerlt_sim::Task::CableInsertion;
         routerlt::pipeline::demos::collect(&a).unwrap();
         let ds = LeRobotDataset::open(&dir).unwrap();
         assert_eq!(dataset_phase(ds.info(), &dir, "insertion", 3).unwrap(), 4);

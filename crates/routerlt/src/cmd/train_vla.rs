@@ -62,7 +62,7 @@ pub struct Args {
     pub dagger_steps: Option<usize>,
     /// Embedded task of the DAgger rollouts (pick-place | cable-insertion).
     #[arg(long)]
-    pub task: Option<String>,
+    pub task: Option<routerlt_sim::Task>,
     /// Actions of each proposal the DAgger rollouts execute (C_VLA).
     #[arg(long, default_value_t = 10)]
     pub c_vla: usize,

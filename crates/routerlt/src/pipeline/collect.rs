@@ -16,7 +16,7 @@ use routerlt_core::{
 };
 use routerlt_learn::router::{CollectOptions, collect_routing_with, write_routing_dataset};
 use routerlt_learn::vla::EmbeddedGeneralist;
-use routerlt_sim::{SimConfig, make_env};
+use routerlt_sim::SimConfig;
 use serde::Serialize;
 use std::path::{Path, PathBuf};
 
@@ -28,7 +28,7 @@ pub struct EntriesStage {
     #[serde(skip)]
     pub run: PathBuf,
     /// Embedded task (pick-place).
-    pub task: String,
+    pub task: routerlt_sim::Task,
     /// The phase whose entries are recorded.
     pub phase: String,
     /// Episodes run (those that never enter the phase add no entry).
@@ -53,7 +53,7 @@ pub struct RoutingStage {
     /// Episodes to collect (train + validation).
     pub episodes: usize,
     /// Embedded env.
-    pub env: String,
+    pub env: routerlt_sim::Task,
     /// Task variants taken in turn, episode by episode (e.g. pick-place objects, `--task "tomato sauce,butter"`);
     /// default: the env's own choice per seed.
     pub task: Vec<String>,
@@ -101,7 +101,7 @@ pub fn entries(a: &EntriesStage) -> anyhow::Result<()> {
     }
     let path = a.out.clone().unwrap_or_else(|| a.run.join(format!("entries-{}.json", a.phase)));
     check_entries_out(&path, a.force)?;
-    let e = crate::pipeline::entries::collect(&a.run, &a.task, &a.phase, a.episodes, a.image_size)?;
+    let e = crate::pipeline::entries::collect(&a.run, a.task, &a.phase, a.episodes, a.image_size)?;
     // Again just before the write: a file that appeared while the rollouts ran is not replaced either.
     check_entries_out(&path, a.force)?;
     routerlt_data::atomic::write_atomic(&path, serde_json::to_string_pretty(&e)?.as_bytes())?;
@@ -149,7 +149,7 @@ pub fn routing(args: &RoutingStage) -> anyhow::Result<()> {
         );
     }
     let sim_cfg = SimConfig { image_size: args.image_size, ..SimConfig::default() };
-    let mut env = match make_env(&args.env, &sim_cfg) {
+    let mut env = match args.env.make_env(&sim_cfg) {
         Ok(e) => e,
         Err(e) => crate::usage_bail!("{e}"),
     };
@@ -198,7 +198,7 @@ pub fn routing(args: &RoutingStage) -> anyhow::Result<()> {
     );
     bar.set_prefix("routing");
     let (mut steps, mut successes) = (0u64, 0u64);
-    let mut selector: Box<dyn PhaseSelector> = if spec.name.starts_with("cable") {
+    let mut selector: Box<dyn PhaseSelector> = if args.env == routerlt_sim::Task::CableInsertion {
         // The paper's privileged routing on the cable task is the scripted end-effector-height rule.
         Box::new(RuleSelector::new(spec.critical_phases.len() + 1, |input| match input.privileged {
             Some(info) => routerlt_sim::height_rule_controller(input.observation, info),

@@ -14,6 +14,7 @@ use routerlt_core::{
     ConstantSelector, ControllerId, EnvSpec, PhaseSelector, PrivilegedSelector, ReferenceSpecialist, ResetOptions,
     RuleSelector, RuntimeConfig, Specialist, StabilizerParams,
 };
+use routerlt_sim::Task;
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
@@ -44,9 +45,9 @@ impl Protocol {
     /// C_VLA = 0.5 s · 20 Hz = 10, C = 10 / 70 Hz = 0.143 s → 2.86 → 3, Δ_r = 5 / 70 Hz = 0.071 s → 1.43 → 1.
     /// Every method, the VLA baseline included, then replans the generalist every 10 steps: the routed methods
     /// no longer run the generalist open-loop for 1.75 s while the baseline replans every 0.5 s.
-    pub fn for_task(task: &str, control_hz: f32) -> Self {
+    pub fn for_task(task: Task, control_hz: f32) -> Self {
         let stride = (0.5 * control_hz).round().max(1.0) as usize;
-        if task.starts_with("cable") {
+        if task == Task::CableInsertion {
             // Periods in seconds of the paper's 70 Hz hardware loop (see above), translated to this scene's rate.
             let steps = |seconds: f32| (seconds * control_hz).round().max(1.0) as usize;
             let delta_r = steps(5.0 / 70.0);
@@ -73,11 +74,11 @@ pub const HELD_OUT_SEED_BASE: u64 = 1_000_000_000_000;
 
 /// The held-out evaluation episodes of a task: fixed seeds, fixed order, the same for every method.
 /// Pick-place cycles the paper's three objects ([`PICK_PLACE_EVAL_ITEMS`]).
-pub fn held_out_episodes(task: &str, n: usize, base_seed: u64, protocol: Option<&str>) -> Vec<(u64, ResetOptions)> {
+pub fn held_out_episodes(task: Task, n: usize, base_seed: u64, protocol: Option<&str>) -> Vec<(u64, ResetOptions)> {
     (0..n)
         .map(|i| {
             let mut o = ResetOptions::default();
-            if task == "pick-place" {
+            if task == Task::PickPlace {
                 o.task = Some(PICK_PLACE_EVAL_ITEMS[i % PICK_PLACE_EVAL_ITEMS.len()].to_string());
             }
             o.protocol = protocol.map(String::from);
@@ -142,9 +143,9 @@ pub fn runtime_config(proto: &Protocol, spec: &EnvSpec, d_z: usize) -> RuntimeCo
     }
 }
 
-fn oracle_selector(task: &str, spec: &EnvSpec) -> Box<dyn PhaseSelector> {
+fn oracle_selector(task: Task, spec: &EnvSpec) -> Box<dyn PhaseSelector> {
     let m = spec.critical_phases.len() + 1;
-    if task.starts_with("cable") {
+    if task == Task::CableInsertion {
         // The paper's cable oracle is the scripted end-effector-height rule, not the phase label.
         Box::new(RuleSelector::new(m, |input| match input.privileged {
             Some(info) => routerlt_sim::height_rule_controller(input.observation, info),
@@ -194,7 +195,7 @@ pub fn check_fits_env(cfg: &routerlt_learn::vla::VlaConfig, spec: &EnvSpec, file
 pub fn build(
     method: Method,
     run: &Path,
-    task: &str,
+    task: Task,
     spec: &EnvSpec,
     proto: &Protocol,
 ) -> anyhow::Result<(Components, RuntimeConfig)> {
@@ -290,13 +291,13 @@ mod tests {
     #[test]
     fn cable_periods_are_the_papers_wall_clock_periods_at_the_scenes_rate() {
         // 70 Hz hardware: 35, 10 and 5 steps are 0.5 s, 0.143 s and 0.071 s.
-        let p = Protocol::for_task("cable-insertion", 20.0);
+        let p = Protocol::for_task(Task::CableInsertion, 20.0);
         assert_eq!((p.c_vla, p.c_spec, p.delta_r, p.stride), (10, 3, 1, 10));
         // At the hardware rate itself the paper's integers come back.
-        let hw = Protocol::for_task("cable-insertion", 70.0);
+        let hw = Protocol::for_task(Task::CableInsertion, 70.0);
         assert_eq!((hw.c_vla, hw.c_spec, hw.delta_r), (35, 10, 5));
         // The VLA baseline's cadence (vla@10) is the routed methods' cadence on the embedded scene.
-        assert_eq!(p.c_vla, Protocol::for_task("pick-place", 20.0).c_vla);
+        assert_eq!(p.c_vla, Protocol::for_task(Task::PickPlace, 20.0).c_vla);
     }
 
     #[test]

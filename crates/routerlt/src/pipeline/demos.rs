@@ -26,19 +26,16 @@ use rand_chacha::ChaCha8Rng;
 use routerlt_core::{ControllerId, Env, EnvError, EnvSpec, ResetOptions};
 use routerlt_data::lerobot::{DatasetConfig, DatasetSummary, DatasetWriter, FrameRecord};
 use routerlt_data::{Existing, Expected, Shape};
-use routerlt_sim::{SimConfig, SimEnv, make_env};
+use routerlt_sim::{SimConfig, SimEnv};
 use serde::Serialize;
 use std::path::{Path, PathBuf};
-
-/// Tasks with a scripted expert worth demonstrating.
-pub const DEMO_TASKS: &[&str] = &["pick-place", "cable-insertion"];
 
 /// `routerlt demos`'s typed configuration (stage 0 of `reproduce`). Its serde form, with the paths and the
 /// switches that do not change the dataset skipped, is the stage's cache key.
 #[derive(Debug, Serialize)]
 pub struct DemosStage {
     /// Env: pick-place or cable-insertion.
-    pub task: String,
+    pub task: routerlt_sim::Task,
     /// Number of episodes to run (with --successes-only, fewer may be kept).
     pub episodes: u32,
     /// σ of the expert's Gaussian action noise (normalized action units).
@@ -150,7 +147,7 @@ pub fn dataset_config(spec: &EnvSpec) -> anyhow::Result<DatasetConfig> {
 pub fn collect(a: &DemosStage) -> anyhow::Result<Collected> {
     let existing = check_out(&a.out, a.force)?;
     let sim = SimConfig { image_size: a.image_size, expert_noise: a.noise, ..Default::default() };
-    collect_from(a, Source::Sim(make_env(&a.task, &sim)?), 0, existing)
+    collect_from(a, Source::Sim(a.task.make_env(&sim)?), 0, existing)
 }
 
 /// [`collect`] from `source`, whose episodes stop after `max_steps` steps (0: the env's horizon); `existing` is

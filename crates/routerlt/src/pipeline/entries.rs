@@ -212,11 +212,17 @@ pub fn item_frame_offset(s: &[f64]) -> Option<[f32; 4]> {
 }
 
 /// Run VLA@10 of `run` on `episodes` entry seeds of `task` and record where it enters `phase`.
-pub fn collect(run: &Path, task: &str, phase: &str, episodes: u32, image_size: u32) -> anyhow::Result<EntryStates> {
-    if task != "pick-place" {
+pub fn collect(
+    run: &Path,
+    task: routerlt_sim::Task,
+    phase: &str,
+    episodes: u32,
+    image_size: u32,
+) -> anyhow::Result<EntryStates> {
+    if task != routerlt_sim::Task::PickPlace {
         anyhow::bail!("recorded entry offsets are implemented for pick-place, not {task}");
     }
-    let mut env = routerlt_sim::make_env(task, &routerlt_sim::SimConfig { image_size, ..Default::default() })?;
+    let mut env = task.make_env(&routerlt_sim::SimConfig { image_size, ..Default::default() })?;
     let spec = env.spec().clone();
     let proto = Protocol::for_task(task, spec.control_hz);
     let method = Method::Vla(10);

@@ -28,7 +28,7 @@ pub struct EvalStage {
     /// full-trajectory-rl).
     pub method: String,
     /// Embedded task.
-    pub task: String,
+    pub task: routerlt_sim::Task,
     /// Held-out episodes.
     pub episodes: usize,
     /// Seed of the first held-out episode (episode i uses SEED + i).
@@ -156,7 +156,7 @@ pub fn evaluate_method_on(args: &EvalStage, remote: Remote<'_>) -> anyhow::Resul
     }
     if !on_remote_env
         && let Some(r) = read_report(&RunDir::new(&args.run).report()).ok().flatten()
-        && r.task != args.task
+        && r.task != args.task.name()
     {
         usage_bail!(
             "--task {}: {} holds results of {}; evaluate that task, or use another run directory",
@@ -166,7 +166,7 @@ pub fn evaluate_method_on(args: &EvalStage, remote: Remote<'_>) -> anyhow::Resul
         );
     }
     let sim = routerlt_sim::SimConfig { image_size: args.image_size, ..Default::default() };
-    let make_embedded = || match routerlt_sim::make_env(&args.task, &sim) {
+    let make_embedded = || match args.task.make_env(&sim) {
         Ok(e) => Ok(e),
         Err(e) => usage_bail!("--task: {e}"),
     };
@@ -175,9 +175,9 @@ pub fn evaluate_method_on(args: &EvalStage, remote: Remote<'_>) -> anyhow::Resul
         None => make_embedded()?.spec().clone(),
     };
     // LIBERO-Object is the pick-place analogue: same protocol, same held-out item cycle.
-    let task = if on_remote_env { "pick-place" } else { args.task.as_str() };
-    let report_task = if on_remote_env { spec.name.as_str() } else { args.task.as_str() };
-    let env_key = if on_remote_env { report::remote_env(&spec.name) } else { embedded_env(&args.task) };
+    let task = if on_remote_env { routerlt_sim::Task::PickPlace } else { args.task };
+    let report_task = if on_remote_env { spec.name.as_str() } else { args.task.name() };
+    let env_key = if on_remote_env { report::remote_env(&spec.name) } else { embedded_env(args.task.name()) };
     let proto = Protocol::for_task(task, spec.control_hz);
     // The entries are checked before any stage is loaded: a bad file is a usage error naming it.
     let entries = match &args.entry_offsets {
@@ -186,7 +186,7 @@ pub fn evaluate_method_on(args: &EvalStage, remote: Remote<'_>) -> anyhow::Resul
         None => None,
     };
     if let (Some((e, _)), Some(s)) = (&entries, &args.entry_state)
-        && (e.phase != *s || e.task != task)
+        && (e.phase != *s || e.task != task.name())
     {
         usage_bail!("--entry-offsets were recorded for {} / {}, not {task} / {s}", e.task, e.phase);
     }
@@ -258,7 +258,7 @@ pub fn evaluate_method_on(args: &EvalStage, remote: Remote<'_>) -> anyhow::Resul
     let traces = RunDir::new(&args.run).traces();
     std::fs::create_dir_all(&traces)?;
     let suffix = args.entry_state.as_deref().map(|e| format!("-entry-{e}")).unwrap_or_default();
-    let trace_path = traces.join(trace_name(&format!("{method}{suffix}"), args.seed, &env_key, task));
+    let trace_path = traces.join(trace_name(&format!("{method}{suffix}"), args.seed, &env_key, task.name()));
     let mut trace_file = routerlt_data::AtomicFile::create(&trace_path)
         .with_context(|| format!("creating a temporary for {}", trace_path.display()))?;
     let mut trace = std::io::BufWriter::new(trace_file.file());

@@ -51,14 +51,15 @@ pub fn timeline(
     let Some(entry) = report.methods.iter().find(|m| m.method == name && m.seed == seed) else {
         anyhow::bail!("no {name} entry for seed {seed}");
     };
-    let mut env = routerlt_sim::make_env(&report.task, &routerlt_sim::SimConfig::default())?;
+    let task: routerlt_sim::Task = report.task.parse()?;
+    let mut env = task.make_env(&routerlt_sim::SimConfig::default())?;
     let spec = env.spec().clone();
-    let proto = Protocol::for_task(&report.task, spec.control_hz);
+    let proto = Protocol::for_task(task, spec.control_hz);
     // An entry of 0 episodes (a cached report from before `--episodes 0` was refused) has nothing to show.
     let Some(&first_seed) = entry.episode_seeds.first() else {
         anyhow::bail!("the {name} entry for seed {seed} holds no episodes");
     };
-    let episodes = held_out_episodes(&report.task, entry.episode_seeds.len(), first_seed, protocol);
+    let episodes = held_out_episodes(task, entry.episode_seeds.len(), first_seed, protocol);
     // The traces tell which episode to show without re-running them all: the first success, else the first
     // episode in which a specialist held control, else episode 0.
     let trace_path = run_seed_dir.join("traces").join(format!("{name}-seed{seed}.jsonl"));
@@ -79,7 +80,7 @@ pub fn timeline(
     }
     let pick = first_success.or(first_switch).unwrap_or(0) as usize;
     let (seed_ep, opts) = episodes[pick.min(episodes.len() - 1)].clone();
-    let (mut comps, cfg) = build(method, run_seed_dir, &report.task, &spec, &proto)?;
+    let (mut comps, cfg) = build(method, run_seed_dir, task, &spec, &proto)?;
     let mut rt = Runtime::new(cfg)?;
     let (mut controllers, mut labels, mut frames) = (Vec::new(), Vec::new(), Vec::new());
     let mut prev = ControllerId::GENERALIST;

@@ -20,6 +20,7 @@ use crate::pipeline::train::specialist::{self, SpecialistStage};
 use crate::pipeline::train::vla::{self, VlaStage};
 use crate::usage_bail;
 use anyhow::Context;
+use routerlt_sim::Task;
 use serde::Serialize;
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
@@ -216,7 +217,7 @@ impl Profile {
 #[derive(Debug, Clone)]
 pub struct ReproduceStage {
     /// pick-place | cable-insertion.
-    pub task: String,
+    pub task: routerlt_sim::Task,
     /// Training seeds (0 … N−1).
     pub seeds: u64,
     /// Budget profile: tiny | demo | default.
@@ -283,7 +284,7 @@ pub fn reproduce(args: &ReproduceStage) -> anyhow::Result<Outcome> {
     if args.no_ablations {
         (prof.image_only, prof.full_trajectory) = (false, false);
     }
-    if !routerlt_sim::TASKS.contains(&args.task.as_str()) || args.task == "pendulum" {
+    if !args.task.is_manipulation() {
         usage_bail!("--task {:?}: expected pick-place or cable-insertion", args.task);
     }
     if let Some(s) = args.only_seed
@@ -291,7 +292,7 @@ pub fn reproduce(args: &ReproduceStage) -> anyhow::Result<Outcome> {
     {
         usage_bail!("--only-seed {s}: must be below --seeds {}", args.seeds);
     }
-    let cable = args.task.starts_with("cable");
+    let cable = args.task == Task::CableInsertion;
     let run = args.run.clone().unwrap_or_else(|| PathBuf::from(format!("runs/{}-{}", args.task, prof.name)));
     // A run of another task would get this task's entries mixed into its reports: refuse before touching it.
     let reports = std::iter::once(run.join("report.json")).chain((0..args.seeds).flat_map(|s| {
@@ -300,7 +301,7 @@ pub fn reproduce(args: &ReproduceStage) -> anyhow::Result<Outcome> {
     }));
     for path in reports {
         if let Some(r) = eval::read_report(&path).ok().flatten()
-            && r.task != args.task
+            && r.task != args.task.name()
         {
             usage_bail!(
                 "--task {}: {} holds results of {}; reproduce that task, or use another --run",
@@ -312,10 +313,10 @@ pub fn reproduce(args: &ReproduceStage) -> anyhow::Result<Outcome> {
     }
     std::fs::create_dir_all(&run)?;
     let started = Instant::now();
-    let env = routerlt_sim::make_env(&args.task, &routerlt_sim::SimConfig::default())?;
+    let env = args.task.make_env(&routerlt_sim::SimConfig::default())?;
     let spec = env.spec().clone();
     drop(env);
-    let proto = Protocol::for_task(&args.task, spec.control_hz);
+    let proto = Protocol::for_task(args.task, spec.control_hz);
     let protocols: Vec<Option<String>> = if !cable {
         vec![None]
     } else if args.protocol.is_empty() {
@@ -347,7 +348,7 @@ pub fn reproduce(args: &ReproduceStage) -> anyhow::Result<Outcome> {
             evaluate_methods(
                 &mut st,
                 &sd,
-                &args.task,
+                args.task,
                 &methods,
                 &prof,
                 seed,
@@ -356,7 +357,7 @@ pub fn reproduce(args: &ReproduceStage) -> anyhow::Result<Outcome> {
                 &report_path,
             )?;
             if !cable {
-                isolated_pickup(&mut st, &sd, &args.task, &prof, seed, &report_path)?;
+                isolated_pickup(&mut st, &sd, args.task, &prof, seed, &report_path)?;
             }
             if cable {
                 // Isolated evaluations from standardized phase-entry states, router bypassed.
@@ -371,14 +372,14 @@ pub fn reproduce(args: &ReproduceStage) -> anyhow::Result<Outcome> {
                         let a = eval_args(
                             &sd,
                             method,
-                            &args.task,
+                            args.task,
                             prof.eval_episodes,
                             seed,
                             protocol.clone(),
                             Some(entry_state.into()),
                             prof.image_size,
                         );
-                        eval::evaluate_method(&a)?.record(&report_path, &args.task, true).map(drop)
+                        eval::evaluate_method(&a)?.record(&report_path, args.task.name(), true).map(drop)
                     })?;
                 }
             }
@@ -386,14 +387,14 @@ pub fn reproduce(args: &ReproduceStage) -> anyhow::Result<Outcome> {
         all_timings.extend(st.timings.iter().map(|t| (seed, t.clone())));
     }
     // Aggregate over seeds and write the report.
-    let mut combined = Report { task: args.task.clone(), profile: prof.name.clone(), ..Default::default() };
+    let mut combined = Report { task: args.task.to_string(), profile: prof.name.clone(), ..Default::default() };
     let mut md = String::new();
     let _ =
         writeln!(md, "# RouteRLT reproduction — {} ({} profile, {} seed(s))\n", args.task, prof.name, args.seeds);
     for protocol in &protocols {
         let tag = protocol.as_deref().map(|p| format!("-{p}")).unwrap_or_default();
         let mut per = Report {
-            task: args.task.clone(),
+            task: args.task.to_string(),
             profile: prof.name.clone(),
             protocol: protocol.clone(),
             ..Default::default()
@@ -408,7 +409,7 @@ pub fn reproduce(args: &ReproduceStage) -> anyhow::Result<Outcome> {
         }
         // The tables and figures are the embedded benchmark's; entries evaluated elsewhere (`eval --env`) get a
         // table of their own per env, and all of them stay in report.json with their `env`.
-        let embedded = report::embedded_env(&args.task);
+        let embedded = report::embedded_env(args.task.name());
         write_markdown_section(&mut md, &per.of_env(&embedded), protocol.as_deref(), cable);
         write_figures(&mut md, &per.of_env(&embedded), &run, &tag, protocol.as_deref());
         for env in per.other_envs(&embedded) {
@@ -464,7 +465,7 @@ pub fn reproduce(args: &ReproduceStage) -> anyhow::Result<Outcome> {
 pub fn evaluate_methods(
     st: &mut StageRunner,
     sd: &Path,
-    task: &str,
+    task: Task,
     methods: &[Method],
     prof: &Profile,
     seed: u64,
@@ -476,7 +477,7 @@ pub fn evaluate_methods(
     for &m in methods {
         if let Some(reason) = unavailable(sd, m) {
             let skip = report::Skipped { method: m.to_string(), seed, reason };
-            eval::update_report(report_path, task, |r| {
+            eval::update_report(report_path, task.name(), |r| {
                 r.skipped.retain(|x| !(x.method == skip.method && x.seed == seed));
                 r.skipped.push(skip);
             })?;
@@ -485,7 +486,7 @@ pub fn evaluate_methods(
         let cfg = (m.to_string(), &prof.eval_episodes, protocol, proto);
         st.run(&format!("eval{tag}-{m}"), &cfg, |_| {
             let a = eval_args(sd, m, task, prof.eval_episodes, seed, protocol.cloned(), None, prof.image_size);
-            eval::evaluate_method(&a)?.record(report_path, task, false).map(drop)
+            eval::evaluate_method(&a)?.record(report_path, task.name(), false).map(drop)
         })?;
     }
     Ok(())
@@ -496,7 +497,7 @@ pub fn evaluate_methods(
 pub fn isolated_pickup(
     st: &mut StageRunner,
     sd: &Path,
-    task: &str,
+    task: Task,
     prof: &Profile,
     seed: u64,
     report_path: &Path,
@@ -506,7 +507,7 @@ pub fn isolated_pickup(
         // A fresh stage folder; a re-run of the stage replaces its own file.
         force: true,
         run: sd.to_path_buf(),
-        task: task.into(),
+        task,
         phase: "pickup".into(),
         episodes: prof.eval_episodes as u32,
         image_size: prof.image_size,
@@ -530,7 +531,7 @@ pub fn isolated_pickup(
                     recorded.episodes
                 ),
             };
-            eval::update_report(report_path, task, |r| {
+            eval::update_report(report_path, task.name(), |r| {
                 r.skipped.retain(|x| !(x.method == skip.method && x.seed == seed));
                 r.skipped.push(skip);
             })?;
@@ -543,7 +544,7 @@ pub fn isolated_pickup(
             let mut a = eval_args(sd, method, task, n, seed, None, Some("pickup".into()), prof.image_size);
             a.entry_offsets = Some(entries.clone());
             a.entry_mode = crate::pipeline::entries::EntryMode::Replay;
-            eval::evaluate_method(&a)?.record(report_path, task, true).map(drop)
+            eval::evaluate_method(&a)?.record(report_path, task.name(), true).map(drop)
         })?;
     }
     Ok(())
@@ -553,7 +554,7 @@ pub fn isolated_pickup(
 fn eval_args(
     run: &Path,
     method: Method,
-    task: &str,
+    task: Task,
     episodes: usize,
     seed: u64,
     protocol: Option<String>,
@@ -563,7 +564,7 @@ fn eval_args(
     EvalStage {
         run: run.to_path_buf(),
         method: method.to_string(),
-        task: task.to_string(),
+        task,
         episodes,
         episode_seed: 1_000_000_000_000,
         seed,
@@ -586,11 +587,11 @@ fn train_seed(
 ) -> anyhow::Result<()> {
     let sd = st.dir().to_path_buf();
     // The ablations belong to Table II (pick-place); the cable experiment compares VLA, oracle-RLT and RouteRLT.
-    let pick_place = !args.task.starts_with("cable");
+    let pick_place = args.task == Task::PickPlace;
     let (with_image_only, with_full) = (prof.image_only && pick_place, prof.full_trajectory && pick_place);
     let demos = RunDir::new(&sd).demos();
-    let noise = if args.task.starts_with("cable") { prof.cable_demo_noise } else { prof.demo_noise };
-    let demo_args = demo_args(&args.task, prof, noise, stage_seed(seed, 1), &demos);
+    let noise = if args.task == Task::CableInsertion { prof.cable_demo_noise } else { prof.demo_noise };
+    let demo_args = demo_args(args.task, prof, noise, stage_seed(seed, 1), &demos);
     // The demonstrations' key is their typed configuration (DART and the items included) and the benchmark's
     // revision; every later stage's key chains it.
     st.run("demos", &(&demo_args, routerlt_sim::BENCHMARK_REVISION), |_| collect_demos(&demo_args))?;
@@ -620,7 +621,7 @@ fn train_seed(
         dagger_rounds: prof.vla_dagger_rounds,
         dagger_episodes: prof.vla_dagger_episodes,
         dagger_steps: Some(prof.vla_dagger_steps),
-        task: Some(args.task.clone()),
+        task: Some(args.task),
         c_vla: 10,
     };
     let key = stage_config(&vla_args)?;
@@ -662,7 +663,7 @@ fn train_seed(
     for (root, tag) in &roots {
         for (k, phase) in critical.iter().enumerate() {
             // λ_Δ: 25 for the cable pickup specialist π_1, 0 elsewhere (paper §V).
-            let lambda_delta = if args.task.starts_with("cable") && k == 0 { 25.0 } else { 0.0 };
+            let lambda_delta = if args.task == Task::CableInsertion && k == 0 { 25.0 } else { 0.0 };
             let mut a = specialist_args(
                 args,
                 prof,
@@ -675,7 +676,7 @@ fn train_seed(
             );
             // The cable generalist reaches the fixture in few full episodes (7 % in the default run), which would
             // leave π_2 about 310 owned steps in 200 episodes: it practises from the standardized insertion entry instead.
-            if args.task.starts_with("cable") && phase == "insertion" {
+            if args.task == Task::CableInsertion && phase == "insertion" {
                 a.entry_state = Some(phase.clone());
             }
             a.offline_demos = (prof.specialist_demo_episodes > 0).then(|| demos.clone());
@@ -696,7 +697,7 @@ fn train_seed(
             a.offline_demos = (prof.specialist_demo_episodes > 0).then(|| demos.clone());
             st.run("specialist-full-trajectory", &a, |_| specialist::run(&a))?;
         }
-        routing_and_router(st, root, tag, &args.task, prof, proto, seed)?;
+        routing_and_router(st, root, tag, args.task, prof, proto, seed)?;
     }
     Ok(())
 }
@@ -708,7 +709,7 @@ pub fn routing_and_router(
     st: &mut StageRunner,
     root: &Path,
     tag: &str,
-    task: &str,
+    task: Task,
     prof: &Profile,
     proto: &Protocol,
     seed: u64,
@@ -716,7 +717,7 @@ pub fn routing_and_router(
     let c = RoutingStage {
         run: root.to_path_buf(),
         episodes: prof.routing_episodes,
-        env: task.to_string(),
+        env: task,
         task: training_items(task, prof),
         seed: stage_seed(seed, 10),
         val_fraction: 0.25,
@@ -817,7 +818,7 @@ fn specialist_args(
     seed: u64,
 ) -> SpecialistStage {
     SpecialistStage {
-        task: args.task.clone(),
+        task: args.task,
         phase: phase.to_string(),
         run: root.to_path_buf(),
         episodes: prof.specialist_episodes as u32,
@@ -841,7 +842,7 @@ fn specialist_args(
         lambda_q_scale: 1.0,
         action_std: None,
         entry_state: None,
-        item: training_items(&args.task, prof),
+        item: training_items(args.task, prof),
         // The caller points this at the seed's demonstrations (the image-only sibling run has none of its own).
         offline_demos: None,
         offline_demo_episodes: prof.specialist_demo_episodes,
@@ -855,8 +856,8 @@ fn specialist_args(
 }
 
 /// The items every training stage of `task` takes in turn (empty: the env's choice per seed).
-fn training_items(task: &str, prof: &Profile) -> Vec<String> {
-    if task == "pick-place" && prof.train_on_eval_items {
+fn training_items(task: Task, prof: &Profile) -> Vec<String> {
+    if task == Task::PickPlace && prof.train_on_eval_items {
         PICK_PLACE_EVAL_ITEMS.iter().map(|s| s.to_string()).collect()
     } else {
         Vec::new()
@@ -864,9 +865,9 @@ fn training_items(task: &str, prof: &Profile) -> Vec<String> {
 }
 
 /// The `routerlt demos` arguments of stage 0 for a profile.
-fn demo_args(task: &str, prof: &Profile, noise: f32, seed: u64, out: &Path) -> DemosStage {
+fn demo_args(task: Task, prof: &Profile, noise: f32, seed: u64, out: &Path) -> DemosStage {
     DemosStage {
-        task: task.to_string(),
+        task,
         episodes: prof.demo_episodes as u32,
         noise,
         seed,
@@ -1238,7 +1239,7 @@ mod tests {
     fn keys(root: &Path) -> Vec<String> {
         let prof = Profile::named("tiny").unwrap();
         let args = ReproduceStage {
-            task: "pick-place".into(),
+            task: Task::PickPlace,
             seeds: 1,
             profile: "tiny".into(),
             run: Some(root.to_path_buf()),
@@ -1248,8 +1249,8 @@ mod tests {
             grad_shards: None,
             no_ablations: false,
         };
-        let proto = Protocol::for_task("pick-place", 20.0);
-        let demos = demo_args("pick-place", &prof, 0.1, 3, &root.join("demos"));
+        let proto = Protocol::for_task(Task::PickPlace, 20.0);
+        let demos = demo_args(Task::PickPlace, &prof, 0.1, 3, &root.join("demos"));
         let spec = specialist_args(&args, &prof, &proto, root, "pickup", false, 0.0, 4);
         let router = RouterStage {
             // The stage runner hands each stage a fresh folder of its own.
@@ -1291,11 +1292,12 @@ mod tests {
         // And the runner itself: a stage completed in one folder is cached after the folder moves.
         let tmp = tempfile::tempdir().unwrap();
         let (a, b) = (tmp.path().join("a"), tmp.path().join("b"));
-        let cfg = stage_config(&demo_args("pick-place", &Profile::named("tiny").unwrap(), 0.1, 3, &a)).unwrap();
+        let cfg = stage_config(&demo_args(Task::PickPlace, &Profile::named("tiny").unwrap(), 0.1, 3, &a)).unwrap();
         let mut st = StageRunner::new(&a).unwrap();
         assert!(st.run("demos", &cfg, |_| Ok(())).unwrap());
         std::fs::rename(&a, &b).unwrap();
-        let moved = stage_config(&demo_args("pick-place", &Profile::named("tiny").unwrap(), 0.1, 3, &b)).unwrap();
+        let moved =
+            stage_config(&demo_args(Task::PickPlace, &Profile::named("tiny").unwrap(), 0.1, 3, &b)).unwrap();
         let mut st = StageRunner::new(&b).unwrap();
         assert!(!st.run("demos", &moved, |_| panic!("a moved, completed stage must not run again")).unwrap());
     }
@@ -1303,9 +1305,9 @@ mod tests {
     #[test]
     fn a_training_argument_changes_the_specialist_key() {
         let prof = Profile::named("tiny").unwrap();
-        let proto = Protocol::for_task("pick-place", 20.0);
+        let proto = Protocol::for_task(Task::PickPlace, 20.0);
         let args = ReproduceStage {
-            task: "pick-place".into(),
+            task: Task::PickPlace,
             seeds: 1,
             profile: "tiny".into(),
             run: None,

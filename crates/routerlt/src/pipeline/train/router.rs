@@ -332,7 +332,11 @@ fn relabel_rounds(
     }
     let image_size = args.image_size.or(meta.image_size).unwrap_or(64);
     let sim = routerlt_sim::SimConfig { image_size, ..Default::default() };
-    let mut env = match routerlt_sim::make_env(&meta.env, &sim) {
+    let task: routerlt_sim::Task = match meta.env.parse() {
+        Ok(t) => t,
+        Err(e) => crate::usage_bail!("{}: env {:?}: {e}", dataset.join("meta.json").display(), meta.env),
+    };
+    let mut env = match task.make_env(&sim) {
         Ok(e) => e,
         Err(e) => crate::usage_bail!("{}: env {:?}: {e}", dataset.join("meta.json").display(), meta.env),
     };
@@ -346,7 +350,7 @@ fn relabel_rounds(
     let mut generalist = routerlt_learn::vla::EmbeddedGeneralist::load(&vla_dir, &enc_dir)
         .with_context(|| format!("loading the generalist from {} + {}", vla_dir.display(), enc_dir.display()))?;
     // The deployment of `eval --method routerlt`: the task's protocol, the router's η, W, Δ and Δ_r.
-    let proto = Protocol::for_task(&meta.env, spec.control_hz);
+    let proto = Protocol::for_task(task, spec.control_hz);
     let runtime = runtime_config(&proto, &spec, meta.d_z);
     let mut owned = trained_bank(&args.run, &spec.critical_phases, proto.c_spec)?;
     let mut specialists: Vec<&mut dyn routerlt_core::Specialist> =

@@ -27,7 +27,7 @@ use std::path::PathBuf;
 #[derive(Debug, Clone, Serialize)]
 pub struct SpecialistStage {
     /// Embedded task: pick-place or cable-insertion.
-    pub task: String,
+    pub task: routerlt_sim::Task,
     /// The specialist's privileged phase (pickup; insertion on cable-insertion).
     pub phase: String,
     /// Run directory (holds vla/ and encoder/).
@@ -129,17 +129,19 @@ pub fn dataset_phase(
 
 /// Run the command.
 pub fn run(args: &SpecialistStage) -> anyhow::Result<()> {
-    if !["pick-place", "cable-insertion"].contains(&args.task.as_str()) {
+    if !args.task.is_manipulation() {
         crate::usage_bail!("--task must be pick-place or cable-insertion, got {:?}", args.task);
     }
     if !(0.0..=1.0).contains(&args.offline_fraction) {
         crate::usage_bail!("--offline-fraction must be in [0, 1]");
     }
-    let mut env = routerlt_sim::make_env(&args.task, &routerlt_sim::SimConfig::default())
+    let mut env = args
+        .task
+        .make_env(&routerlt_sim::SimConfig::default())
         .with_context(|| format!("building env {}", args.task))?;
     let spec = env.spec().clone();
     // One protocol per task is the source of C, C_VLA and Δ_r; a flag overrides it explicitly.
-    let proto = crate::pipeline::components::Protocol::for_task(&args.task, spec.control_hz);
+    let proto = crate::pipeline::components::Protocol::for_task(args.task, spec.control_hz);
     let (c, c_vla, delta_r) = (
         args.chunk.unwrap_or(proto.c_spec),
         args.c_vla.unwrap_or(proto.c_vla),

@@ -96,7 +96,7 @@ pub struct VlaStage {
     /// Fine-tuning steps per DAgger round (default: `--steps`).
     pub dagger_steps: Option<usize>,
     /// Embedded task of the DAgger rollouts (pick-place | cable-insertion).
-    pub task: Option<String>,
+    pub task: Option<routerlt_sim::Task>,
     /// Actions of each proposal the DAgger rollouts execute (C_VLA).
     pub c_vla: usize,
     /// Replace an existing VLA checkpoint at the output folder (anything else there is refused, with or without it).
@@ -218,7 +218,7 @@ pub fn run(args: &VlaStage) -> anyhow::Result<()> {
             crate::usage_bail!("--dagger-episodes and --c-vla must be ≥ 1 (task {task})")
         }
         (_, Some(task)) => Some(dagger::DaggerConfig {
-            task: task.clone(),
+            task: *task,
             episodes: args.dagger_episodes,
             max_steps: 200,
             c_vla: args.c_vla,
@@ -241,7 +241,7 @@ pub fn run(args: &VlaStage) -> anyhow::Result<()> {
         Ok(d) => d,
         Err(e) => crate::usage_bail!("reading demonstrations: {e}"),
     };
-    check_action_range(&demos, &args.data, args.task.as_deref(), args.allow_out_of_range)?;
+    check_action_range(&demos, &args.data, args.task.map(|t| t.name()), args.allow_out_of_range)?;
     if demos.episodes.len() <= args.val_episodes {
         crate::usage_bail!(
             "{} has {} episodes, need more than --val-episodes {}",

@@ -11,14 +11,14 @@
 use anyhow::Context;
 use indicatif::ProgressBar;
 use routerlt_learn::vla::{DemoSet, Vla, dagger_rollout};
-use routerlt_sim::{SimConfig, make_env};
+use routerlt_sim::SimConfig;
 use serde::Serialize;
 
 /// Budget of the DAgger rounds.
 #[derive(Clone, Debug, PartialEq, Serialize)]
 pub struct DaggerConfig {
     /// Embedded task the rollouts run on.
-    pub task: String,
+    pub task: routerlt_sim::Task,
     /// Rollouts per round.
     pub episodes: usize,
     /// Steps per rollout at most (the expert finishes pick-place in ≈ 90).
@@ -54,7 +54,7 @@ pub fn collect_round(
     bar: &ProgressBar,
 ) -> anyhow::Result<RoundStats> {
     let sim = SimConfig { image_size: cfg.image_size, expert_noise: 0.0, ..SimConfig::default() };
-    let mut env = make_env(&cfg.task, &sim).with_context(|| format!("DAgger: building the `{}` env", cfg.task))?;
+    let mut env = cfg.task.make_env(&sim).with_context(|| format!("DAgger: building the `{}` env", cfg.task))?;
     let mut stats = RoundStats { round, episodes: cfg.episodes, frames: 0, successes: 0 };
     bar.set_length(cfg.episodes as u64);
     bar.set_position(0);
@@ -81,7 +81,8 @@ mod tests {
     /// A barely trained tiny generalist and the one expert episode it was cloned from.
     fn tiny_vla() -> (Vla, DemoSet) {
         let size = profile_sizes(Profile::Tiny).0;
-        let mut env = make_env("pick-place", &SimConfig { image_size: 32, ..SimConfig::default() }).unwrap();
+        let mut env =
+            routerlt_sim::make_env("pick-place", &SimConfig { image_size: 32, ..SimConfig::default() }).unwrap();
         let spec = env.spec().clone();
         let cams: Vec<String> = spec.cameras.iter().map(|c| c.name.clone()).collect();
         let mut set = DemoSet::new(cams.clone(), size, spec.proprio_dim, spec.action_dim);
@@ -107,7 +108,7 @@ mod tests {
     fn a_round_appends_one_expert_labelled_episode_per_rollout_deterministically() {
         let (vla, set) = tiny_vla();
         let cfg = DaggerConfig {
-            task: "pick-place".into(),
+            task: routerlt_sim::Task::PickPlace,
             episodes: 2,
             max_steps: 15,
             c_vla: 4,
