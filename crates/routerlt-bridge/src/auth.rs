@@ -133,16 +133,20 @@ impl ClientTls {
     }
 }
 
+/// A server asked to bind a non-loopback address without a token ([`check_bind`]).
+#[derive(Clone, Debug, PartialEq, Eq, thiserror::Error)]
+#[error(
+    "refusing to serve on {addr} without a token: anyone who can reach a non-loopback address could drive the \
+     simulator; bind 127.0.0.1 or ::1, or give the server a shared token"
+)]
+pub struct BindRefused {
+    /// The address asked for.
+    pub addr: SocketAddr,
+}
+
 /// Whether a server may bind `addr`: a loopback address always, any other only with a token.
-pub fn check_bind(addr: SocketAddr, token: Option<&Token>) -> Result<(), String> {
-    if addr.ip().is_loopback() || token.is_some() {
-        Ok(())
-    } else {
-        Err(format!(
-            "refusing to serve on {addr} without a token: anyone who can reach a non-loopback address could drive \
-             the simulator; bind 127.0.0.1 or ::1, or give the server a shared token"
-        ))
-    }
+pub fn check_bind(addr: SocketAddr, token: Option<&Token>) -> Result<(), BindRefused> {
+    if addr.ip().is_loopback() || token.is_some() { Ok(()) } else { Err(BindRefused { addr }) }
 }
 
 #[cfg(test)]
@@ -168,7 +172,10 @@ mod tests {
             assert!(check_bind(a.parse().unwrap(), None).is_ok(), "{a}");
         }
         for a in ["0.0.0.0:1", "[::]:1", "10.0.0.1:1"] {
-            assert!(check_bind(a.parse().unwrap(), None).unwrap_err().contains("without a token"), "{a}");
+            assert!(
+                check_bind(a.parse().unwrap(), None).unwrap_err().to_string().contains("without a token"),
+                "{a}"
+            );
             assert!(check_bind(a.parse().unwrap(), Some(&t)).is_ok(), "{a}");
         }
     }

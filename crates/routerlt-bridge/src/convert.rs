@@ -9,20 +9,24 @@ use routerlt_core::{
     CameraSpec, EnvSpec, Image, Observation, PrefixTokens, ResetOptions, StageFlags, Step, StepInfo,
 };
 
-/// A wire message that does not match the agreed shapes. The string names the field.
-#[derive(Clone, Debug, PartialEq, Eq)]
-pub struct WireError(pub String);
-
-impl std::fmt::Display for WireError {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(&self.0)
-    }
+/// A wire message that does not match the agreed shapes, naming the message field.
+#[derive(Clone, Debug, PartialEq, Eq, thiserror::Error)]
+pub enum WireError {
+    /// A required message is absent (e.g. `step response observation`).
+    #[error("{0} is missing")]
+    Missing(&'static str),
+    /// `field` (e.g. `observation.proprio[1]`) breaks the agreed shapes; `problem` says how (e.g. `is not finite`).
+    #[error("{field} {problem}")]
+    Invalid {
+        /// The message field, as a path into the message.
+        field: String,
+        /// What is wrong with it, as a predicate on the field.
+        problem: String,
+    },
 }
 
-impl std::error::Error for WireError {}
-
-fn err<T>(s: String) -> Result<T, WireError> {
-    Err(WireError(s))
+fn err<T>(field: impl Into<String>, problem: String) -> Result<T, WireError> {
+    Err(WireError::Invalid { field: field.into(), problem })
 }
 
 /// core → wire.
@@ -50,30 +54,32 @@ fn camera_to_pb(c: &CameraSpec) -> pb::CameraSpec {
 pub fn env_spec_from_pb(s: &pb::EnvSpec) -> Result<EnvSpec, WireError> {
     let d = s.action_dim as usize;
     if d == 0 {
-        return err("env spec: action_dim is 0".into());
+        return err("env spec action_dim", "is 0".into());
     }
     if s.action_low.len() != d || s.action_high.len() != d {
-        return err(format!(
-            "env spec: action_low has {} and action_high {} values, action_dim is {d}",
-            s.action_low.len(),
-            s.action_high.len()
-        ));
+        return err(
+            "env spec action_low",
+            format!("has {} and action_high {} values, action_dim is {d}", s.action_low.len(), s.action_high.len()),
+        );
     }
     if let Some(i) = (0..d).find(|&i| {
         !(s.action_low[i].is_finite() && s.action_high[i].is_finite()) || s.action_low[i] > s.action_high[i]
     }) {
-        return err(format!("env spec: action bound {i} is not a finite interval"));
+        return err(format!("env spec action bound {i}"), "is not a finite interval".into());
     }
     if !(s.control_hz.is_finite() && s.control_hz > 0.0) {
-        return err(format!("env spec: control_hz must be positive, got {}", s.control_hz));
+        return err("env spec control_hz", format!("must be positive, got {}", s.control_hz));
     }
     for c in &s.cameras {
         if c.name.is_empty() || c.width == 0 || c.height == 0 {
-            return err(format!("env spec: camera {:?} has an empty name or a zero size", c.name));
+            return err(format!("env spec camera {:?}", c.name), "has an empty name or a zero size".into());
         }
     }
     if let Some(c) = s.critical_phases.iter().find(|c| !s.phase_names.contains(c)) {
-        return err(format!("env spec: critical phase {c:?} is not among phase_names {:?}", s.phase_names));
+        return err(
+            format!("env spec critical phase {c:?}"),
+            format!("is not among phase_names {:?}", s.phase_names),
+        );
     }
     Ok(EnvSpec {
         name: s.name.clone(),
@@ -121,41 +127,47 @@ pub fn observation_from_pb(
     proprio_dim: usize,
 ) -> Result<Observation, WireError> {
     if !o.images.is_empty() && o.images.len() != cameras.len() {
-        return err(format!(
-            "observation.images has {} frames, the spec names {} cameras ({})",
-            o.images.len(),
-            cameras.len(),
-            camera_list(cameras)
-        ));
+        return err(
+            "observation.images",
+            format!(
+                "has {} frames, the spec names {} cameras ({})",
+                o.images.len(),
+                cameras.len(),
+                camera_list(cameras)
+            ),
+        );
     }
     let mut images = Vec::with_capacity(o.images.len());
     for (i, (img, cam)) in o.images.into_iter().zip(cameras).enumerate() {
         if img.name != cam.name {
-            return err(format!("observation.images[{i}] is {:?}, the spec expects {:?}", img.name, cam.name));
+            return err(
+                format!("observation.images[{i}]"),
+                format!("is {:?}, the spec expects {:?}", img.name, cam.name),
+            );
         }
         if img.width != cam.width || img.height != cam.height || img.channels != 3 {
-            return err(format!(
-                "observation.images[{i}] ({}) is {}×{}×{}, the spec expects {}×{}×3 (H×W×C)",
-                img.name, img.height, img.width, img.channels, cam.height, cam.width
-            ));
+            return err(
+                format!("observation.images[{i}] ({})", img.name),
+                format!(
+                    "is {}×{}×{}, the spec expects {}×{}×3 (H×W×C)",
+                    img.height, img.width, img.channels, cam.height, cam.width
+                ),
+            );
         }
         let want = img.height as usize * img.width as usize * 3;
         if img.data.len() != want {
-            return err(format!(
-                "observation.images[{i}] ({}) has {} bytes, {}×{}×3 needs {want}",
-                img.name,
-                img.data.len(),
-                img.height,
-                img.width
-            ));
+            return err(
+                format!("observation.images[{i}] ({})", img.name),
+                format!("has {} bytes, {}×{}×3 needs {want}", img.data.len(), img.height, img.width),
+            );
         }
         images.push(Image { name: img.name, width: img.width, height: img.height, rgb: img.data });
     }
     if o.proprio.len() != proprio_dim {
-        return err(format!("observation.proprio has {} values, the spec says {proprio_dim}", o.proprio.len()));
+        return err("observation.proprio", format!("has {} values, the spec says {proprio_dim}", o.proprio.len()));
     }
     if let Some(i) = o.proprio.iter().position(|v| !v.is_finite()) {
-        return err(format!("observation.proprio[{i}] is not finite"));
+        return err(format!("observation.proprio[{i}]"), "is not finite".into());
     }
     Ok(Observation { t: o.t, images, proprio: o.proprio, instruction: o.instruction })
 }
@@ -187,7 +199,7 @@ pub fn info_from_pb(i: Option<pb::StepInfo>, phase_names: &[String]) -> Result<S
     if let Some(p) = i.privileged_phase
         && p as usize >= phase_names.len()
     {
-        return err(format!("info.privileged_phase is {p}, the spec has {} phases", phase_names.len()));
+        return err("info.privileged_phase", format!("is {p}, the spec has {} phases", phase_names.len()));
     }
     let s = i.stages.unwrap_or_default();
     Ok(StepInfo {
@@ -235,9 +247,9 @@ pub fn step_to_pb(s: &Step) -> pb::StepResponse {
 
 /// wire → core, validated against `spec`.
 pub fn step_from_pb(r: pb::StepResponse, spec: &EnvSpec) -> Result<Step, WireError> {
-    let o = r.observation.ok_or_else(|| WireError("step response has no observation".into()))?;
+    let o = r.observation.ok_or(WireError::Missing("step response observation"))?;
     if !r.reward.is_finite() {
-        return err(format!("step response reward is {}", r.reward));
+        return err("step response reward", format!("is {}", r.reward));
     }
     Ok(Step {
         observation: observation_from_pb(o, &spec.cameras, spec.proprio_dim)?,
@@ -255,19 +267,19 @@ pub fn prefix_to_pb(p: &PrefixTokens) -> pb::PrefixTokens {
 
 /// wire → core: `len × dim` values, `dim` as agreed, `len` within the bound, every value finite.
 pub fn prefix_from_pb(p: Option<pb::PrefixTokens>, dim: usize, max_len: usize) -> Result<PrefixTokens, WireError> {
-    let p = p.ok_or_else(|| WireError("response has no prefix tokens".into()))?;
+    let p = p.ok_or(WireError::Missing("response prefix tokens"))?;
     let (len, d) = (p.len as usize, p.dim as usize);
     if d != dim {
-        return err(format!("prefix.dim is {d}, the generalist spec says {dim}"));
+        return err("prefix.dim", format!("is {d}, the generalist spec says {dim}"));
     }
     if len == 0 || len > max_len {
-        return err(format!("prefix.len is {len}, the generalist spec allows 1..={max_len}"));
+        return err("prefix.len", format!("is {len}, the generalist spec allows 1..={max_len}"));
     }
     if p.data.len() != len * d {
-        return err(format!("prefix.data has {} values, {len}×{d} needs {}", p.data.len(), len * d));
+        return err("prefix.data", format!("has {} values, {len}×{d} needs {}", p.data.len(), len * d));
     }
     if let Some(i) = p.data.iter().position(|v| !v.is_finite()) {
-        return err(format!("prefix.data[{i}] (token {}, channel {}) is not finite", i / d, i % d));
+        return err(format!("prefix.data[{i}] (token {}, channel {})", i / d, i % d), "is not finite".into());
     }
     Ok(PrefixTokens { len, dim: d, data: p.data })
 }
@@ -323,37 +335,39 @@ mod tests {
         let s = spec();
         let mut o = observation_to_pb(&obs());
         o.images[0].data.pop();
-        assert!(observation_from_pb(o, &s.cameras, 3).unwrap_err().0.contains("has 23 bytes"));
+        assert!(observation_from_pb(o, &s.cameras, 3).unwrap_err().to_string().contains("has 23 bytes"));
         let mut o = observation_to_pb(&obs());
         o.images[0].name = "wrist".into();
-        assert!(observation_from_pb(o, &s.cameras, 3).unwrap_err().0.contains("images[0] is \"wrist\""));
+        assert!(observation_from_pb(o, &s.cameras, 3).unwrap_err().to_string().contains("images[0] is \"wrist\""));
         let mut o = observation_to_pb(&obs());
         o.images[0].width = 5;
-        assert!(observation_from_pb(o, &s.cameras, 3).unwrap_err().0.contains("2×5×3"));
+        assert!(observation_from_pb(o, &s.cameras, 3).unwrap_err().to_string().contains("2×5×3"));
         let mut o = observation_to_pb(&obs());
         o.proprio[1] = f32::NAN;
-        assert!(observation_from_pb(o, &s.cameras, 3).unwrap_err().0.contains("proprio[1]"));
+        assert!(observation_from_pb(o, &s.cameras, 3).unwrap_err().to_string().contains("proprio[1]"));
         let o = observation_to_pb(&obs());
-        assert!(observation_from_pb(o, &s.cameras, 8).unwrap_err().0.contains("proprio has 3 values"));
+        assert!(observation_from_pb(o, &s.cameras, 8).unwrap_err().to_string().contains("proprio has 3 values"));
         let info = pb::StepInfo { privileged_phase: Some(2), ..Default::default() };
-        assert!(info_from_pb(Some(info), &s.phase_names).unwrap_err().0.contains("privileged_phase is 2"));
+        assert!(
+            info_from_pb(Some(info), &s.phase_names).unwrap_err().to_string().contains("privileged_phase is 2")
+        );
     }
 
     #[test]
     fn bad_specs_and_prefixes_are_refused() {
         let mut s = env_spec_to_pb(&spec());
         s.action_low.pop();
-        assert!(env_spec_from_pb(&s).unwrap_err().0.contains("action_low has 1"));
+        assert!(env_spec_from_pb(&s).unwrap_err().to_string().contains("action_low has 1"));
         let mut s = env_spec_to_pb(&spec());
         s.critical_phases = vec!["grasp".into()];
-        assert!(env_spec_from_pb(&s).unwrap_err().0.contains("\"grasp\""));
+        assert!(env_spec_from_pb(&s).unwrap_err().to_string().contains("\"grasp\""));
         let p = pb::PrefixTokens { len: 2, dim: 3, data: vec![0.0; 6] };
         assert_eq!(prefix_from_pb(Some(p.clone()), 3, 4).unwrap().len, 2);
-        assert!(prefix_from_pb(Some(p.clone()), 4, 4).unwrap_err().0.contains("prefix.dim is 3"));
-        assert!(prefix_from_pb(Some(p.clone()), 3, 1).unwrap_err().0.contains("prefix.len is 2"));
+        assert!(prefix_from_pb(Some(p.clone()), 4, 4).unwrap_err().to_string().contains("prefix.dim is 3"));
+        assert!(prefix_from_pb(Some(p.clone()), 3, 1).unwrap_err().to_string().contains("prefix.len is 2"));
         let mut q = p;
         q.data[4] = f32::INFINITY;
-        assert!(prefix_from_pb(Some(q), 3, 4).unwrap_err().0.contains("token 1, channel 1"));
+        assert!(prefix_from_pb(Some(q), 3, 4).unwrap_err().to_string().contains("token 1, channel 1"));
         assert!(prefix_from_pb(None, 3, 4).is_err());
     }
 }

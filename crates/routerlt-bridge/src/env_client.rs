@@ -25,7 +25,7 @@ pub struct EnvExpectation {
 
 impl EnvExpectation {
     /// Compare with a spec; the error lists every difference.
-    pub fn check(&self, spec: &EnvSpec) -> Result<(), String> {
+    pub fn check(&self, spec: &EnvSpec) -> Result<(), SpecMismatch> {
         let mut diffs = Vec::new();
         if let Some(d) = self.action_dim
             && d != spec.action_dim
@@ -45,8 +45,16 @@ impl EnvExpectation {
             };
             diffs.push(format!("cameras are [{}], expected [{}]", show(&spec.cameras), show(c)));
         }
-        if diffs.is_empty() { Ok(()) } else { Err(diffs.join("; ")) }
+        if diffs.is_empty() { Ok(()) } else { Err(SpecMismatch { differences: diffs }) }
     }
+}
+
+/// A served env that is not the one expected ([`EnvExpectation::check`]): every difference, one sentence each.
+#[derive(Clone, Debug, PartialEq, Eq, thiserror::Error)]
+#[error("{}", differences.join("; "))]
+pub struct SpecMismatch {
+    /// e.g. `action_dim is 6, expected 7`.
+    pub differences: Vec<String>,
 }
 
 /// A remote env.
@@ -138,7 +146,7 @@ fn handshake(
     let r = conn.call("env Spec", deadline, client.spec(conn.request(spec_request(), deadline)))?;
     check_version("env", &conn.cfg.addr, r.protocol_version)?;
     let spec = r.spec.ok_or_else(|| BridgeError::Handshake("env Spec answer has no spec".into()))?;
-    let spec = convert::env_spec_from_pb(&spec).map_err(|e| BridgeError::Handshake(e.0))?;
+    let spec = convert::env_spec_from_pb(&spec).map_err(|e| BridgeError::Handshake(e.to_string()))?;
     expect
         .check(&spec)
         .map_err(|d| BridgeError::Handshake(format!("env {:?} at {}: {d}", spec.name, conn.cfg.addr)))?;

@@ -43,10 +43,11 @@ impl PrefixEncoder for MeanPool {
 
     fn encode(&mut self, p: &PrefixTokens, _obs: &Observation, z: &mut Vec<f32>) -> Result<(), ControllerError> {
         if p.dim != self.dim || p.len == 0 {
-            return Err(ControllerError(format!(
-                "mean-pool encoder: prefix is {}×{}, expected L×{}",
-                p.len, p.dim, self.dim
-            )));
+            return Err(ControllerError::Shape {
+                what: "mean-pool encoder prefix",
+                expected: format!("L × {} (L ≥ 1)", self.dim),
+                got: format!("{} × {}", p.len, p.dim),
+            });
         }
         z.clear();
         z.resize(self.dim, 0.0);
@@ -173,8 +174,8 @@ impl RemoteGeneralist {
         (self.calls.0, self.calls.1, self.reused)
     }
 
-    fn fault(&self, what: &str, e: impl std::fmt::Display) -> ControllerError {
-        ControllerError(format!("remote generalist {what} failed: {e}"))
+    fn fault(&self, call: &'static str, e: impl std::fmt::Display) -> ControllerError {
+        ControllerError::Remote { call, message: e.to_string() }
     }
 }
 

@@ -34,9 +34,9 @@ pub mod pb {
 /// The bridge protocol version this crate speaks; the handshake refuses any other.
 pub const PROTOCOL_VERSION: u32 = 1;
 
-pub use auth::{ClientTls, TOKEN_ENV, TlsIdentity, Token, check_bind, client_token, read_token_file};
+pub use auth::{BindRefused, ClientTls, TOKEN_ENV, TlsIdentity, Token, check_bind, client_token, read_token_file};
 pub use client::{BridgeError, ClientConfig, DEFAULT_ENV_ADDR, DEFAULT_GENERALIST_ADDR, parse_endpoint};
 pub use convert::WireError;
-pub use env_client::{EnvExpectation, RemoteEnv};
+pub use env_client::{EnvExpectation, RemoteEnv, SpecMismatch};
 pub use generalist_client::{MeanPool, PrefixEncoder, RemoteGeneralist, check_compatible};
 pub use server::{ServeOptions, ServerHandle, serve_env, serve_generalist};

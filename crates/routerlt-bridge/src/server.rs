@@ -72,7 +72,7 @@ fn env_status(e: EnvError) -> Status {
 }
 
 fn wire_status(e: WireError) -> Status {
-    Status::invalid_argument(e.0)
+    Status::invalid_argument(e.to_string())
 }
 
 struct EnvState {

@@ -40,14 +40,43 @@ pub struct GeneralistSpec {
     pub latent_dim: usize,
 }
 
-/// A failed controller call (a remote server timing out, a shape mismatch, …). The runtime turns it into a
-/// recorded fault; it never reaches the actuator.
+/// A failed controller call. The runtime turns it into a recorded fault; it never reaches the actuator.
 #[derive(Clone, Debug, PartialEq, Eq)]
-pub struct ControllerError(pub String);
+pub enum ControllerError {
+    /// An input or output of the wrong shape: `what` (e.g. "specialist z / q") is `got` where `expected` was
+    /// expected (both as the controller states them, e.g. "≥ 5 rows × 7").
+    Shape {
+        /// Which input or output.
+        what: &'static str,
+        /// The shape the controller takes.
+        expected: String,
+        /// The shape it was given.
+        got: String,
+    },
+    /// A NaN or infinite value in `what` (an input, or what the controller computed).
+    NonFinite {
+        /// Which input or output.
+        what: &'static str,
+    },
+    /// The controller's own machinery failed (a tensor conversion, a frame that does not decode).
+    Backend(String),
+    /// A call to a remote controller (`call`: "encode", "propose") failed or missed its deadline.
+    Remote {
+        /// Which call.
+        call: &'static str,
+        /// The transport's or the server's message.
+        message: String,
+    },
+}
 
 impl fmt::Display for ControllerError {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str(&self.0)
+        match self {
+            Self::Shape { what, expected, got } => write!(f, "{what}: expected {expected}, got {got}"),
+            Self::NonFinite { what } => write!(f, "{what} is not finite"),
+            Self::Backend(m) => f.write_str(m),
+            Self::Remote { call, message } => write!(f, "remote generalist {call} failed: {message}"),
+        }
     }
 }
 

@@ -140,20 +140,18 @@ impl Specialist for Acting<'_> {
         let cfg = self.learner.config();
         let (c, d_a) = (cfg.chunk_len, cfg.action_dim);
         if reference.len() < c || reference.action_dim() != d_a {
-            return Err(ControllerError(format!(
-                "reference has {} rows × {}, need {c} × {d_a}",
-                reference.len(),
-                reference.action_dim()
-            )));
+            return Err(ControllerError::Shape {
+                what: "specialist reference",
+                expected: format!("{c} rows × {d_a}"),
+                got: format!("{} × {}", reference.len(), reference.action_dim()),
+            });
         }
         if z.len() != cfg.latent_dim || q.len() != cfg.proprio_dim {
-            return Err(ControllerError(format!(
-                "specialist expects z {} / q {}, got {} / {}",
-                cfg.latent_dim,
-                cfg.proprio_dim,
-                z.len(),
-                q.len()
-            )));
+            return Err(ControllerError::Shape {
+                what: "specialist z / q",
+                expected: format!("{} / {} values", cfg.latent_dim, cfg.proprio_dim),
+                got: format!("{} / {}", z.len(), q.len()),
+            });
         }
         let r = &reference.as_slice()[..c * d_a];
         self.state.clear();
@@ -164,7 +162,11 @@ impl Specialist for Acting<'_> {
             Mode::Explore => self.learner.act_sample(&self.state, r, self.rng),
             Mode::Eval => self.learner.act_mean(&self.state, r),
         };
-        *out = ActionChunk::new(d_a, chunk).ok_or_else(|| ControllerError("bad chunk".into()))?;
+        *out = ActionChunk::new(d_a, chunk).ok_or_else(|| ControllerError::Shape {
+            what: "specialist chunk",
+            expected: format!("a multiple of {d_a} values"),
+            got: "another length".into(),
+        })?;
         Ok(())
     }
 }

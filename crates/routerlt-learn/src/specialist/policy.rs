@@ -66,25 +66,21 @@ impl Specialist for RlSpecialist {
     ) -> Result<(), ControllerError> {
         let cfg = &self.cfg;
         if z.len() != cfg.latent_dim || proprio.len() != cfg.proprio_dim {
-            return Err(ControllerError(format!(
-                "specialist expects z of {} and q of {} values, got {} and {}",
-                cfg.latent_dim,
-                cfg.proprio_dim,
-                z.len(),
-                proprio.len()
-            )));
+            return Err(ControllerError::Shape {
+                what: "specialist z / q",
+                expected: format!("{} / {} values", cfg.latent_dim, cfg.proprio_dim),
+                got: format!("{} / {}", z.len(), proprio.len()),
+            });
         }
         if reference.action_dim() != cfg.action_dim || reference.len() < cfg.chunk_len {
-            return Err(ControllerError(format!(
-                "specialist expects a reference of ≥ {} rows × {}, got {} × {}",
-                cfg.chunk_len,
-                cfg.action_dim,
-                reference.len(),
-                reference.action_dim()
-            )));
+            return Err(ControllerError::Shape {
+                what: "specialist reference",
+                expected: format!("≥ {} rows × {}", cfg.chunk_len, cfg.action_dim),
+                got: format!("{} × {}", reference.len(), reference.action_dim()),
+            });
         }
         if !z.iter().chain(proprio).all(|v| v.is_finite()) || !reference.is_finite() {
-            return Err(ControllerError("specialist input is not finite".into()));
+            return Err(ControllerError::NonFinite { what: "specialist input" });
         }
         self.input.clear();
         self.input.extend_from_slice(z);
@@ -98,12 +94,16 @@ impl Specialist for RlSpecialist {
             .mean(s, r, residual)
             .into_data()
             .try_to_vec::<f32>()
-            .map_err(|e| ControllerError(format!("{e:?}")))?;
+            .map_err(|e| ControllerError::Backend(format!("specialist: {e:?}")))?;
         let chunk = denormalise_chunk(&mu, cfg);
         if chunk.iter().any(|v| !v.is_finite()) {
-            return Err(ControllerError("specialist produced a non-finite action".into()));
+            return Err(ControllerError::NonFinite { what: "specialist action" });
         }
-        *out = ActionChunk::new(cfg.action_dim, chunk).ok_or_else(|| ControllerError("bad chunk shape".into()))?;
+        *out = ActionChunk::new(cfg.action_dim, chunk).ok_or_else(|| ControllerError::Shape {
+            what: "specialist chunk",
+            expected: format!("a multiple of {} values", cfg.action_dim),
+            got: "another length".into(),
+        })?;
         Ok(())
     }
 }

@@ -83,15 +83,18 @@ impl EmbeddedGeneralist {
 
     fn prefix_of(&mut self, obs: &Observation) -> Result<Tensor<3>, ControllerError> {
         let cfg = &self.vla.cfg;
-        if obs.proprio.len() != cfg.proprio_dim || obs.proprio.iter().any(|v| !v.is_finite()) {
-            return Err(ControllerError(format!(
-                "generalist: proprio has {} values (or a non-finite one), the model expects {}",
-                obs.proprio.len(),
-                cfg.proprio_dim
-            )));
+        if obs.proprio.len() != cfg.proprio_dim {
+            return Err(ControllerError::Shape {
+                what: "generalist proprio",
+                expected: format!("{} values", cfg.proprio_dim),
+                got: obs.proprio.len().to_string(),
+            });
+        }
+        if obs.proprio.iter().any(|v| !v.is_finite()) {
+            return Err(ControllerError::NonFinite { what: "generalist proprio" });
         }
         let frames = frames_of(&obs.images, &cfg.cameras, cfg.image_size)
-            .map_err(|e| ControllerError(format!("generalist: {e}")))?;
+            .map_err(|e| ControllerError::Backend(format!("generalist: {e}")))?;
         let input = self.vla.prefix_input(&frames, &obs.instruction, &obs.proprio);
         self.prefix_passes += 1;
         Ok(self.vla.prefix_tokens(&input))
@@ -101,8 +104,11 @@ impl EmbeddedGeneralist {
     pub fn encode_tensors(&mut self, obs: &Observation) -> Result<(Tensor<3>, Vec<f32>), ControllerError> {
         let prefix = self.prefix_of(obs)?;
         let z = self.encoder.encode(prefix.clone());
-        let z =
-            z.into_data().convert::<f32>().try_into_vec::<f32>().map_err(|e| ControllerError(format!("{e:?}")))?;
+        let z = z
+            .into_data()
+            .convert::<f32>()
+            .try_into_vec::<f32>()
+            .map_err(|e| ControllerError::Backend(format!("generalist latent: {e:?}")))?;
         Ok((prefix, z))
     }
 }
@@ -123,9 +129,9 @@ impl Generalist for EmbeddedGeneralist {
             .into_data()
             .convert::<f32>()
             .try_into_vec::<f32>()
-            .map_err(|e| ControllerError(format!("{e:?}")))?;
+            .map_err(|e| ControllerError::Backend(format!("generalist prefix: {e:?}")))?;
         if z.iter().chain(&data).any(|v| !v.is_finite()) {
-            return Err(ControllerError("generalist: non-finite prefix or latent".into()));
+            return Err(ControllerError::NonFinite { what: "generalist prefix or latent" });
         }
         out.z = z;
         out.prefix = PrefixTokens { len: l, dim: d, data };
@@ -150,10 +156,21 @@ impl Generalist for EmbeddedGeneralist {
         };
         let seed = self.noise_seed ^ obs.t.wrapping_mul(0x9e37_79b9_7f4a_7c15);
         let chunk = self.vla.decode(prefix, seed);
-        if chunk.len() != h * da || chunk.iter().any(|v| !v.is_finite()) {
-            return Err(ControllerError("generalist: proposal has the wrong size or a non-finite value".into()));
+        if chunk.len() != h * da {
+            return Err(ControllerError::Shape {
+                what: "generalist proposal",
+                expected: format!("{h} × {da} values"),
+                got: chunk.len().to_string(),
+            });
         }
-        *out = ActionChunk::new(da, chunk).ok_or_else(|| ControllerError("generalist: bad chunk shape".into()))?;
+        if chunk.iter().any(|v| !v.is_finite()) {
+            return Err(ControllerError::NonFinite { what: "generalist proposal" });
+        }
+        *out = ActionChunk::new(da, chunk).ok_or_else(|| ControllerError::Shape {
+            what: "generalist proposal",
+            expected: format!("a multiple of {da} values"),
+            got: "another length".into(),
+        })?;
         Ok(())
     }
 }
@@ -266,7 +283,7 @@ mod tests {
         let bad = Observation { proprio: vec![0.0], ..obs.clone() };
         assert!(g.encode(&bad, &mut enc).is_err());
         let bad = Observation { images: vec![Image::black("agentview", 8, 8)], ..obs.clone() };
-        assert!(g.encode(&bad, &mut enc).unwrap_err().0.contains("cameras"));
+        assert!(g.encode(&bad, &mut enc).unwrap_err().to_string().contains("cameras"));
         let mut im = Image::black("agentview", 8, 8);
         im.rgb.truncate(5);
         let bad = Observation { images: vec![im, Image::black("wrist", 8, 8)], ..obs };

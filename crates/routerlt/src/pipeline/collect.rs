@@ -165,7 +165,7 @@ pub fn routing(args: &RoutingStage) -> anyhow::Result<()> {
     }
     let mut generalist = EmbeddedGeneralist::load(&vla_dir, &enc_dir)
         .with_context(|| format!("loading the generalist from {} + {}", vla_dir.display(), enc_dir.display()))?;
-    let mut owned = load_specialists(&args, &spec.critical_phases)?;
+    let mut owned = load_specialists(args, &spec.critical_phases)?;
     let mut specialists: Vec<&mut dyn Specialist> =
         owned.iter_mut().map(|b| b.as_mut() as &mut dyn Specialist).collect();
     let stride = (0.5 * f64::from(spec.control_hz)).round() as usize;

@@ -1194,7 +1194,7 @@ pub fn print_summary(report: &Report, only: &[&str]) {
 
 /// Run the command.
 pub fn run(args: &ReproduceStage) -> anyhow::Result<()> {
-    let out = reproduce(&args)?;
+    let out = reproduce(args)?;
     print_summary(&out.report, &[]);
     println!("report: {}", out.run.join("report.md").display());
     Ok(())

@@ -131,7 +131,7 @@ pub fn check_out(out: &Path, force: bool) -> anyhow::Result<OutDir> {
 /// exists there is refused by [`check_out`].
 pub fn run(args: &RouterStage) -> anyhow::Result<()> {
     let force = args.force;
-    let out = out_dir(&args);
+    let out = out_dir(args);
     if args.relabel_rounds > routerlt_learn::router::MAX_RELABEL_ROUNDS {
         crate::usage_bail!(
             "--relabel-rounds {}: must be at most {}",
@@ -233,7 +233,7 @@ pub fn run(args: &RouterStage) -> anyhow::Result<()> {
         .with_context(|| dataset.display().to_string())?;
         (trained, None)
     } else {
-        let r = relabel_rounds(&args, &dataset, &meta, rows, &opts, &bar)?;
+        let r = relabel_rounds(args, &dataset, &meta, rows, &opts, &bar)?;
         (r.router, Some((r.meta, r.rows)))
     };
     let fit_seconds = start.elapsed().as_secs_f64();

@@ -192,8 +192,8 @@ pub fn run(args: &SpecialistStage) -> anyhow::Result<()> {
     } else {
         Box::new(PrivilegedSelector::from_spec(&spec))
     };
-    let cfg = specialist_config(&args, c, gspec.latent_dim, &spec)?;
-    let trainer = trainer_config(&args);
+    let cfg = specialist_config(args, c, gspec.latent_dim, &spec)?;
+    let trainer = trainer_config(args);
     trainer.validate()?;
     let name = if args.full_trajectory { "full-trajectory".to_string() } else { args.phase.clone() };
     let dirs = TrainDirs {
