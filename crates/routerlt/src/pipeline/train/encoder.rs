@@ -1,4 +1,4 @@
-//! `routerlt train encoder`: stage 2, the RL-token encoder.
+//! Stage 2, the RL-token encoder (`routerlt train encoder`, and `reproduce`'s `encoder` stages).
 //!
 //! Runs the frozen generalist's prefix over the demonstration frames once (cached), trains E_φ with its parallel
 //! reconstruction decoder, drops the decoder and writes `OUT/{config.json, model.safetensors}` atomically, then

@@ -1,4 +1,5 @@
-//! `routerlt train router`: stage 4, phase selector + stabilizer grid search.
+//! Stage 4, the phase selector f_φ and the stabilizer grid search (`routerlt train router`, and `reproduce`'s
+//! `router` stages).
 //!
 //! Reads the routing dataset (`RUN/routing`, written by `routerlt collect routing`), fits f_φ with early
 //! stopping on validation AUPRC, replays the validation posteriors through the stabilizer grid and writes

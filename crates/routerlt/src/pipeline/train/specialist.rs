@@ -295,7 +295,7 @@ impl Observer for Shown {
     }
 }
 
-/// The learner's configuration from the command line.
+/// The learner's configuration from the stage's.
 fn specialist_config(
     args: &SpecialistStage,
     chunk: usize,
@@ -325,7 +325,7 @@ fn specialist_config(
     Ok(cfg)
 }
 
-/// The trainer's configuration from the command line.
+/// The trainer's configuration from the stage's.
 pub fn trainer_config(args: &SpecialistStage) -> TrainerConfig {
     TrainerConfig {
         episodes: args.episodes,

@@ -1,4 +1,4 @@
-//! `routerlt train vla`: stage 1, the generalist by behaviour cloning.
+//! Stage 1, the generalist by behaviour cloning (`routerlt train vla`, and `reproduce`'s `vla` stage).
 //!
 //! Reads a LeRobotDataset v3.0 directory of demonstrations, builds the word tokenizer from its tasks, fits the
 //! normalization statistics, trains the SmolVLA-shaped generalist and writes `OUT/{config.json,
@@ -26,7 +26,7 @@ use serde::Serialize;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-/// Action head choice on the command line.
+/// The generalist's action head (`--head`).
 #[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq, Serialize)]
 pub enum Head {
     /// Direct regression of the chunk.
@@ -35,7 +35,7 @@ pub enum Head {
     Flow,
 }
 
-/// Activation of the keypoint stem on the command line.
+/// Activation of the keypoint stem's hidden layer (`--keypoint-activation`).
 #[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq, Serialize)]
 pub enum KeypointActivationArg {
     /// GELU (the demo profile's stem, and what a config without the field loads as).
@@ -44,7 +44,7 @@ pub enum KeypointActivationArg {
     Relu,
 }
 
-/// Size preset on the command line.
+/// The generalist's size preset (`--profile`).
 #[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq, Serialize)]
 pub enum ProfileArg {
     /// Seconds; for tests.
