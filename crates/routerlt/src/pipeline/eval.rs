@@ -1,5 +1,6 @@
-//! Evaluation of one method (`routerlt eval --run RUN --method M`, and `reproduce`'s evaluation stages): evaluate it on the held-out episodes of a task and append its
-//! entry to `RUN/report.json`, with the episode traces in `RUN/traces/<method>-seed<S>.jsonl`.
+//! Evaluation of one method (`routerlt eval --run RUN --method M`, and `reproduce`'s evaluation stages): run it on
+//! the held-out episodes of a task and append its entry to `RUN/report.json`, with the episode traces in
+//! `RUN/traces/<method>-seed<S>.jsonl`.
 //!
 //! With the bridge (`--env libero:ADDR`, which the command connects) it evaluates on a remote scene (real LIBERO-Object through the bridge: the pick-place
 //! protocol and the same held-out item cycle) and `--generalist smolvla:ADDR` routes a remote SmolVLA. A remote

@@ -1,4 +1,4 @@
-//! `routerlt reproduce --task pick-place|cable-insertion`: the paper's experiments end to end.
+//! The paper's experiments end to end (`routerlt reproduce --task pick-place|cable-insertion`).
 //!
 //! Per training seed, into `RUN/seed<S>/`: demonstrations → generalist (BC) → RL-token encoders (image +
 //! language, and image only) → specialists (one per critical phase; the full-trajectory ablation; the image-only
