@@ -1,0 +1,225 @@
+"""The Ray launcher (issue 23, item 5): ``python -m routerlt_bridge.ray serve|reproduce`` on a local Ray instance.
+
+* ``serve``: 2 replicas of ``routerlt serve env --task pick-place`` (ROUTERLT_BIN) list 2 distinct loopback
+  endpoints that answer Spec; a killed server is restarted and the file rewritten; SIGINT ends every server and
+  removes the file the launcher created.
+* ``reproduce``: a fake routerlt records its argv: one Ray task per seed with ``--only-seed s``, then the
+  aggregating call last, on the driver; a failing seed is reported by its number and nothing is aggregated.
+* Argument checks (no Ray needed): a non-loopback ``--bind`` without ``--token-file``, a bad ``--env``.
+
+Skipped when Ray (the ``[ray]`` extra) is not installed, the ``serve`` test also when ROUTERLT_BIN is unset.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[2]
+PKG = ROOT / "python" / "routerlt_bridge"
+sys.path.insert(0, str(PKG))
+
+from routerlt_bridge.ray import main  # noqa: E402
+
+BIN = os.environ.get("ROUTERLT_BIN")
+
+try:
+    import ray  # noqa: F401
+
+    HAVE_RAY = True
+except ImportError:
+    HAVE_RAY = False
+needs_ray = pytest.mark.skipif(not HAVE_RAY, reason='ray is not installed (pip install "routerlt-bridge[ray]")')
+
+
+@pytest.fixture(scope="module")
+def local_ray():
+    import ray  # noqa: PLC0415
+
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    yield ray
+    ray.shutdown()
+
+
+def endpoints(path: Path):
+    return [line.strip() for line in path.read_text().splitlines() if line.strip() and not line.startswith("#")]
+
+
+def spec(endpoint: str) -> str:
+    from routerlt_bridge.ray import spec_check  # noqa: PLC0415
+
+    return spec_check(endpoint, None, 10.0)
+
+
+def alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    # A zombie still has a pid: it is gone for our purpose (nothing listens).
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().split(")")[-1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+def wait_for(cond, timeout: float, what: str):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        v = cond()
+        if v:
+            return v
+        time.sleep(0.25)
+    raise AssertionError(f"timed out after {timeout:.0f} s waiting for {what}")
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Argument checks: refused before Ray is touched.
+
+
+def test_a_non_loopback_bind_without_a_token_file_is_refused_naming_the_flag(capsys, tmp_path):
+    with pytest.raises(SystemExit) as e:
+        main(["serve", "--env", "embedded:pick-place", "--bind", "0.0.0.0", "--routerlt", sys.executable,
+              "--endpoints-file", str(tmp_path / "e.txt")])
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert "--bind 0.0.0.0" in err and "--token-file" in err, err
+    assert not (tmp_path / "e.txt").exists()
+
+
+def test_a_bad_env_bind_or_replica_count_is_refused_naming_the_flag(capsys, tmp_path):
+    for argv, want in [
+        (["--env", "mujoco:pick-place"], "--env 'mujoco:pick-place'"),
+        (["--env", "embedded:pendulum"], "embedded:cable-insertion"),
+        (["--env", "libero", "--bind", "localhost"], "--bind 'localhost'"),
+        (["--env", "libero", "--replicas", "0"], "--replicas 0"),
+        (["--env", "libero", "--bind", "0.0.0.0", "--token-file", str(tmp_path / "none")], "--token-file"),
+    ]:
+        with pytest.raises(SystemExit) as e:
+            main(["serve", *argv])
+        assert e.value.code == 2
+        err = capsys.readouterr().err
+        assert want in err, (argv, err)
+    with pytest.raises(SystemExit):
+        main(["reproduce", "--task", "pick-place", "--seeds", "2", "--run", str(tmp_path), "--only-seed", "1",
+              "--routerlt", sys.executable])
+    assert "--only-seed" in capsys.readouterr().err
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# serve
+
+
+@needs_ray
+@pytest.mark.skipif(not BIN, reason="ROUTERLT_BIN not set")
+def test_serve_lists_two_replicas_restarts_a_killed_one_and_stops_them_all(local_ray, tmp_path):
+    ep = tmp_path / "endpoints.txt"
+    log = tmp_path / "launcher.log"
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(PKG), os.environ.get("PYTHONPATH", "")]))
+    address = local_ray.get_runtime_context().gcs_address
+    with open(log, "w") as out:
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "routerlt_bridge.ray", "serve", "--env", "embedded:pick-place", "--replicas", "2",
+             "--address", address, "--endpoints-file", str(ep), "--routerlt", BIN, "--poll-interval", "0.5"],
+            stdout=out, stderr=subprocess.STDOUT, env=env, cwd=tmp_path,
+        )
+    try:
+        wait_for(lambda: ep.exists() or proc.poll() is not None, 60, "the endpoints file")
+        assert proc.poll() is None, log.read_text()
+        first = endpoints(ep)
+        assert len(first) == 2 and len(set(first)) == 2, first
+        assert all(e.startswith("127.0.0.1:") for e in first), first
+        for e in first:
+            assert "pick-place" in spec(e)
+        pids = {m[0]: int(m[1]) for m in re.findall(r"replica \d+: (\S+) up \(server pid (\d+)", log.read_text())}
+        assert set(pids) == set(first), log.read_text()
+
+        victim, survivor = first
+        os.kill(pids[victim], signal.SIGKILL)
+        second = wait_for(lambda: (lambda x: x if len(x) == 2 and victim not in x else None)(endpoints(ep)), 30,
+                          f"the endpoints file to drop {victim}")
+        assert survivor in second and len(set(second)) == 2, second
+        for e in second:
+            assert "pick-place" in spec(e)
+        text = log.read_text()
+        assert f"({victim}, server pid {pids[victim]}" in text and "restarting it" in text, text
+        pids.update({m[0]: int(m[1]) for m in re.findall(r"replica \d+: (\S+) up \(server pid (\d+)", text)})
+
+        proc.send_signal(signal.SIGINT)
+        assert proc.wait(30) == 0, log.read_text()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    wait_for(lambda: not any(alive(pids[e]) for e in second), 10, "the servers to exit")
+    assert not ep.exists(), "the launcher created the endpoints file, so it removes it"
+    assert [p.name for p in tmp_path.iterdir()] == ["launcher.log"], "no temporary file left behind"
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# reproduce
+
+FAKE = """#!{python}
+import json, os, sys, time
+argv = sys.argv[1:]
+with open({log!r}, "a") as f:
+    f.write(json.dumps({{"argv": argv, "ppid": os.getppid(), "t": time.time()}}) + "\\n")
+seed = argv[argv.index("--only-seed") + 1] if "--only-seed" in argv else None
+if seed is not None and seed == os.environ.get("FAKE_FAIL_SEED", {fail!r}):
+    print("training seed", seed, "diverged")
+    sys.exit(3)
+print("ok", seed)
+"""
+
+
+def fake_routerlt(tmp_path: Path, fail: str = "") -> tuple[Path, Path]:
+    log = tmp_path / "calls.jsonl"
+    exe = tmp_path / "routerlt"
+    exe.write_text(FAKE.format(python=sys.executable, log=str(log), fail=fail))
+    exe.chmod(0o755)
+    return exe, log
+
+
+def calls(log: Path):
+    return [json.loads(line) for line in log.read_text().splitlines()]
+
+
+@needs_ray
+def test_reproduce_runs_one_ray_task_per_seed_then_aggregates_on_the_driver(local_ray, tmp_path, capsys):
+    exe, log = fake_routerlt(tmp_path)
+    run = tmp_path / "run"
+    assert main(["reproduce", "--task", "pick-place", "--seeds", "3", "--run", str(run), "--routerlt", str(exe),
+                 "--profile", "tiny"]) == 0
+    c = calls(log)
+    assert len(c) == 4, c
+    base = ["reproduce", "--task", "pick-place", "--seeds", "3", "--run", str(run), "--profile", "tiny"]
+    seeds = sorted(x["argv"] for x in c[:3])
+    assert seeds == [base + ["--only-seed", str(s)] for s in range(3)], seeds
+    assert c[3]["argv"] == base, "the aggregating call comes last, without --only-seed"
+    # The seeds ran in Ray workers; the aggregating call on this process.
+    assert all(x["ppid"] != os.getpid() for x in c[:3]) and c[3]["ppid"] == os.getpid()
+    out = capsys.readouterr().out
+    assert "seed 2: done" in out and "every seed cached; aggregating" in out, out
+    assert (run / "ray-seed1.log").read_text() == "ok 1\n"
+
+
+@needs_ray
+def test_reproduce_names_a_failing_seed_and_does_not_aggregate(local_ray, tmp_path, capsys):
+    exe, log = fake_routerlt(tmp_path, fail="1")
+    run = tmp_path / "run"
+    assert main(["reproduce", "--task", "cable-insertion", "--seeds", "2", "--run", str(run),
+                 "--routerlt", str(exe)]) == 1
+    c = calls(log)
+    assert len(c) == 2 and all("--only-seed" in x["argv"] for x in c), "no aggregating call after a failure"
+    cap = capsys.readouterr()
+    assert "seed 1: FAILED (exit status 3)" in cap.out, cap.out
+    assert "seed 1 failed (exit status 3)" in cap.err and "training seed 1 diverged" in cap.err, cap.err
+    assert "error: seed 1 failed" in cap.err, cap.err
