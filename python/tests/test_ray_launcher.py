@@ -1,8 +1,8 @@
 """The Ray launcher (issue 23, item 5): ``python -m routerlt_bridge.ray serve|reproduce`` on a local Ray instance.
 
 * ``serve``: 2 replicas of ``routerlt serve env --task pick-place`` (ROUTERLT_BIN) list 2 distinct loopback
-  endpoints that answer Spec; a killed server is restarted and the file rewritten; SIGINT ends every server and
-  removes the file the launcher created.
+  endpoints that answer Spec; a killed server, then a killed actor (whose server goes with it), is restarted and
+  the file rewritten; SIGINT ends every server and removes the file the launcher created.
 * ``reproduce``: a fake routerlt records its argv: one Ray task per seed with ``--only-seed s``, then the
   aggregating call last, on the driver; a failing seed is reported by its number and nothing is aggregated.
 * Argument checks (no Ray needed): a non-loopback ``--bind`` without ``--token-file``, a bad ``--env``.
@@ -29,7 +29,8 @@ sys.path.insert(0, str(PKG))
 
 from routerlt_bridge.ray import main  # noqa: E402
 
-BIN = os.environ.get("ROUTERLT_BIN")
+# Absolute: the launcher under test runs in a temporary folder (CI passes target/debug/routerlt).
+BIN = str(Path(os.environ["ROUTERLT_BIN"]).absolute()) if os.environ.get("ROUTERLT_BIN") else None
 
 try:
     import ray  # noqa: F401
@@ -120,7 +121,7 @@ def test_a_bad_env_bind_or_replica_count_is_refused_naming_the_flag(capsys, tmp_
 
 @needs_ray
 @pytest.mark.skipif(not BIN, reason="ROUTERLT_BIN not set")
-def test_serve_lists_two_replicas_restarts_a_killed_one_and_stops_them_all(local_ray, tmp_path):
+def test_serve_lists_two_replicas_restarts_a_killed_server_or_actor_and_stops_them_all(local_ray, tmp_path):
     ep = tmp_path / "endpoints.txt"
     log = tmp_path / "launcher.log"
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(PKG), os.environ.get("PYTHONPATH", "")]))
@@ -153,13 +154,25 @@ def test_serve_lists_two_replicas_restarts_a_killed_one_and_stops_them_all(local
         assert f"({victim}, server pid {pids[victim]}" in text and "restarting it" in text, text
         pids.update({m[0]: int(m[1]) for m in re.findall(r"replica \d+: (\S+) up \(server pid (\d+)", text)})
 
+        # An actor that dies takes its server with it (PR_SET_PDEATHSIG) and is replaced too.
+        actors = dict(re.findall(r"replica \d+: (\S+) up \(server pid \d+ on node \S+, actor pid (\d+)", text))
+        os.kill(int(actors[survivor]), signal.SIGKILL)
+        third = wait_for(lambda: (lambda x: x if len(x) == 2 and survivor not in x else None)(endpoints(ep)), 30,
+                         f"the endpoints file to drop {survivor}")
+        for e in third:
+            assert "pick-place" in spec(e)
+        wait_for(lambda: not alive(pids[survivor]), 10, "the server of the killed actor to exit")
+        assert "its actor died" in log.read_text()
+        pids.update({m[0]: int(m[1]) for m in re.findall(r"replica \d+: (\S+) up \(server pid (\d+)",
+                                                          log.read_text())})
+
         proc.send_signal(signal.SIGINT)
         assert proc.wait(30) == 0, log.read_text()
     finally:
         if proc.poll() is None:
             proc.kill()
             proc.wait()
-    wait_for(lambda: not any(alive(pids[e]) for e in second), 10, "the servers to exit")
+    wait_for(lambda: not any(alive(pids[e]) for e in third), 10, "the servers to exit")
     assert not ep.exists(), "the launcher created the endpoints file, so it removes it"
     assert [p.name for p in tmp_path.iterdir()] == ["launcher.log"], "no temporary file left behind"
 

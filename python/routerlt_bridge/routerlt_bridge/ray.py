@@ -214,8 +214,8 @@ class ServerReplica:
             raise LaunchError(f"replica {self.index}: {e}") from None
         import ray  # noqa: PLC0415
 
-        return {"endpoint": endpoint, "pid": self.proc.pid, "node": ray.util.get_node_ip_address(),
-                "server": description}
+        return {"endpoint": endpoint, "pid": self.proc.pid, "actor_pid": os.getpid(),
+                "node": ray.util.get_node_ip_address(), "server": description}
 
     def poll(self) -> Optional[Tuple[int, List[str]]]:
         """None while the server runs; else (exit status, its last output lines)."""
@@ -288,7 +288,8 @@ class Launcher:
         except BaseException:
             self.ray.kill(actor, no_restart=True)
             raise
-        _log(f"replica {i}: {info['endpoint']} up (server pid {info['pid']} on node {info['node']}; "
+        _log(f"replica {i}: {info['endpoint']} up (server pid {info['pid']} on node {info['node']}, actor pid "
+             f"{info['actor_pid']}; "
              f"{info['server']})")
         return {"actor": actor, **info}
 
