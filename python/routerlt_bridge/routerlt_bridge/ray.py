@@ -421,7 +421,8 @@ def run_logged(cmd: List[str], log: Path) -> Tuple[int, List[str], float, str]:
     log.parent.mkdir(parents=True, exist_ok=True)
     with open(log, "w") as f:
         try:
-            rc = subprocess.run(cmd, stdout=f, stderr=subprocess.STDOUT).returncode
+            # The seed's process ends with its worker (a cancelled task, a stopped job) instead of training on.
+            rc = subprocess.run(cmd, stdout=f, stderr=subprocess.STDOUT, preexec_fn=_die_with_parent).returncode
         except OSError as e:
             f.write(f"cannot run {cmd[0]}: {e}\n")
             rc = 127
@@ -450,7 +451,15 @@ def reproduce(task: str, seeds: int, run: Path, routerlt: str, extra: Sequence[s
     results: Dict[int, Tuple[int, List[str], float, str]] = {}
     pending = list(refs)
     while pending:
-        ready, pending = ray.wait(pending, num_returns=1)
+        try:
+            ready, pending = ray.wait(pending, num_returns=1)
+        except KeyboardInterrupt:
+            for r in pending:
+                ray.cancel(r, force=True)
+            waiting = sorted(refs[r] for r in pending)
+            print(f"\ninterrupted: cancelled seed{'s' if len(waiting) > 1 else ''} "
+                  f"{', '.join(map(str, waiting))}; finished seeds stay cached in {run}", file=sys.stderr, flush=True)
+            return 130
         s = refs[ready[0]]
         try:
             results[s] = ray.get(ready[0])
@@ -588,11 +597,23 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         return 2
     try:
         if a.cmd == "reproduce":
-            return reproduce(a.task, a.seeds, Path(a.run), routerlt, extra, a.num_cpus, runtime_env)
+            # SIGTERM (a scheduler's stop) cancels the seeds as Ctrl-C does, rather than orphaning them.
+            def interrupt(*_):
+                raise KeyboardInterrupt
+
+            old = {s: signal.signal(s, interrupt) for s in (signal.SIGINT, signal.SIGTERM)}
+            try:
+                return reproduce(a.task, a.seeds, Path(a.run), routerlt, extra, a.num_cpus, runtime_env)
+            finally:
+                for s, h in old.items():
+                    signal.signal(s, h)
         return _serve(a, routerlt, runtime_env)
     except LaunchError as e:
         print(f"error: {e}", file=sys.stderr)
         return 1
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
     finally:
         if owned:
             ray.shutdown()
@@ -600,7 +621,15 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
 
 def _serve(a: argparse.Namespace, routerlt: str, runtime_env: Optional[dict]) -> int:
     done = threading.Event()
-    old = {s: signal.signal(s, lambda *_: done.set()) for s in (signal.SIGINT, signal.SIGTERM)}
+
+    # The first signal stops after the replicas being started are up (then all are stopped together); a second
+    # one interrupts at once (replicas still starting end with this job, their servers with their actors).
+    def on_signal(*_):
+        if done.is_set():
+            raise KeyboardInterrupt
+        done.set()
+
+    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     launcher = Launcher(a.env, a.replicas, Path(a.endpoints_file), routerlt, bind=a.bind, token_file=a.token_file,
                         image_size=a.image_size, start_timeout=a.start_timeout, runtime_env=runtime_env)
     try:
