@@ -7,6 +7,9 @@ Two servers the Rust runtime drives through ``routerlt-bridge``'s clients:
 * ``smolvla`` — LeRobot's SmolVLA from a local checkpoint behind ``GeneralistService``: the VLM's final-normed
   prefix hidden states and the denoised action chunk.
 
+``python -m routerlt_bridge.ray serve|reproduce`` (the ``[ray]`` extra) runs many env servers as Ray actors, and
+``routerlt reproduce``'s seeds as Ray tasks.
+
 Everything on the wire is typed protobuf; images are raw uint8 HWC with their shape.
 """
 

@@ -285,6 +285,11 @@ class Launcher:
                                                               self.start_timeout)
         try:
             info = self.ray.get(actor.start.remote(), timeout=self.start_timeout + 60)
+        except self.ray.exceptions.GetTimeoutError:
+            self.ray.kill(actor, no_restart=True)
+            # The server has its own --start-timeout inside the actor, so this is an actor never scheduled.
+            raise LaunchError(f"replica {i}: its actor did not start within {self.start_timeout + 60:.0f} s (no "
+                              "free CPU for it on the cluster? see `ray status`)") from None
         except BaseException:
             self.ray.kill(actor, no_restart=True)
             raise
