@@ -554,8 +554,10 @@ def _connect(address: Optional[str]) -> Tuple[object, bool, Optional[dict]]:
         return ray, False, {"env_vars": {"PYTHONPATH": os.pathsep.join(
             [parent] + ([os.environ["PYTHONPATH"]] if os.environ.get("PYTHONPATH") else []))}}
     # The job ships this package to every node, so that its actors run the code this command runs.
-    ray.init(address=address, runtime_env={"py_modules": [pkg]}, include_dashboard=False,
-             log_to_driver=True)
+    try:
+        ray.init(address=address, runtime_env={"py_modules": [pkg]}, include_dashboard=False, log_to_driver=True)
+    except (ConnectionError, ValueError, RuntimeError) as e:
+        raise LaunchError(f"--address {address}: cannot join the Ray cluster: {e}") from None
     return ray, True, None
 
 
