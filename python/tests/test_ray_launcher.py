@@ -115,6 +115,25 @@ def test_a_bad_env_bind_or_replica_count_is_refused_naming_the_flag(capsys, tmp_
     assert "--only-seed" in capsys.readouterr().err
 
 
+def test_server_commands_bind_port_zero_and_their_start_lines_give_the_port(tmp_path):
+    from routerlt_bridge.ray import bound_port, server_command, write_endpoints  # noqa: PLC0415
+
+    assert server_command("embedded:cable-insertion", "127.0.0.1", "/bin/routerlt", None, None, "py") == [
+        "/bin/routerlt", "serve", "env", "--task", "cable-insertion", "--addr", "127.0.0.1:0"]
+    assert server_command("libero", "0.0.0.0", "/bin/routerlt", "/t", 128, "py") == [
+        "py", "-m", "routerlt_bridge", "libero", "--addr", "0.0.0.0:0", "--token-file", "/t", "--image-size", "128"]
+    assert server_command("embedded:pick-place", "::1", "r", None, None, "py")[-1] == "[::1]:0"
+    # What `routerlt serve env` and `python -m routerlt_bridge libero` print once bound.
+    assert bound_port("routerlt serve env: pick-place on 127.0.0.1:41234\n") == 41234
+    assert bound_port("routerlt serve env: pick-place on [::1]:7, TLS, token required") == 7
+    assert bound_port("routerlt_bridge libero: listening on port 5061 (LIBERO libero_object, 128 px)") == 5061
+    assert bound_port("loading assets …") is None
+    # The endpoints file: a # header, then one HOST:PORT a line, as `--env libero:@FILE` reads it.
+    f = tmp_path / "e.txt"
+    write_endpoints(f, ["127.0.0.1:1", "[::1]:2"], "two")
+    assert f.read_text() == "# two\n127.0.0.1:1\n[::1]:2\n" and [p.name for p in tmp_path.iterdir()] == ["e.txt"]
+
+
 # ----------------------------------------------------------------------------------------------------------------
 # serve
 
