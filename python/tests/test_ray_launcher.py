@@ -2,7 +2,8 @@
 
 * ``serve``: 2 replicas of ``routerlt serve env --task pick-place`` (ROUTERLT_BIN) list 2 distinct loopback
   endpoints that answer Spec; a killed server, then a killed actor (whose server goes with it), is restarted and
-  the file rewritten; SIGINT ends every server and removes the file the launcher created.
+  the file rewritten; SIGINT ends every server and removes the file the launcher created. A server that cannot
+  start is named with its output, and an endpoints file the launcher never wrote is left as it was.
 * ``reproduce``: a fake routerlt records its argv: one Ray task per seed with ``--only-seed s``, then the
   aggregating call last, on the driver; a failing seed is reported by its number and nothing is aggregated.
 * Argument checks (no Ray needed): a non-loopback ``--bind`` without ``--token-file``, a bad ``--env``.
@@ -194,6 +195,24 @@ def test_serve_lists_two_replicas_restarts_a_killed_server_or_actor_and_stops_th
     wait_for(lambda: not any(alive(pids[e]) for e in third), 10, "the servers to exit")
     assert not ep.exists(), "the launcher created the endpoints file, so it removes it"
     assert [p.name for p in tmp_path.iterdir()] == ["launcher.log"], "no temporary file left behind"
+
+
+@needs_ray
+def test_a_server_that_cannot_start_is_named_with_its_output_and_leaves_the_endpoints_file_alone(local_ray, tmp_path):
+    from routerlt_bridge.ray import LaunchError, Launcher, _connect  # noqa: PLC0415
+
+    bad = tmp_path / "routerlt"
+    bad.write_text("#!/bin/sh\necho 'error: --addr: cannot bind' >&2\nexit 2\n")
+    bad.chmod(0o755)
+    ep = tmp_path / "endpoints.txt"
+    ep.write_text("# someone else's\n127.0.0.1:9\n")
+    _, owned, runtime_env = _connect(None)
+    assert not owned
+    launcher = Launcher("embedded:pick-place", 1, ep, str(bad), runtime_env=runtime_env, start_timeout=20)
+    with pytest.raises(LaunchError, match=r"replica 0: .* exited with status 2 before printing its address"
+                       r"(.|\n)*error: --addr: cannot bind"):
+        launcher.start()
+    assert ep.read_text() == "# someone else's\n127.0.0.1:9\n"
 
 
 # ----------------------------------------------------------------------------------------------------------------

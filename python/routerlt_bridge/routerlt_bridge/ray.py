@@ -197,12 +197,18 @@ class ServerReplica:
         threading.Thread(target=read, name=f"replica-{self.index}-output", daemon=True).start()
         deadline = time.monotonic() + self.start_timeout
         if not bound.wait(self.start_timeout) or not port_box:
+            exited = self.proc.poll()
+            if exited is None and bound.is_set():
+                # Its output ended without an address: it is exiting; let it finish saying how.
+                try:
+                    exited = self.proc.wait(5)
+                except subprocess.TimeoutExpired:
+                    pass
             self.stop()
-            raise LaunchError(
-                f"replica {self.index}: `{' '.join(self.cmd)}` printed no bound address within "
-                f"{self.start_timeout:.0f} s (exit status {self.proc.returncode}); its output:\n  "
-                + "\n  ".join(self.tail)
-            )
+            what = (f"exited with status {exited} before printing its address" if exited is not None
+                    else f"printed no bound address within {self.start_timeout:.0f} s (see --start-timeout)")
+            raise LaunchError(f"replica {self.index}: `{' '.join(self.cmd)}` {what}; its output:\n  "
+                              + "\n  ".join(self.tail))
         endpoint = host_port(self._advertised_host(), port_box[0])
         # Spec goes to the address the server bound (a wildcard is reachable on loopback from here).
         local = host_port("127.0.0.1" if self.bind == "0.0.0.0" else "::1" if self.bind == "::" else self.bind,
@@ -277,6 +283,7 @@ class Launcher:
             self.options["runtime_env"] = runtime_env
         self.slots: List[Optional[dict]] = [None] * replicas
         self.created_file = not self.path.exists()
+        self.written = False  # a file this launcher never wrote is left as it was, whatever happens
         self.failures = [0] * replicas
         self.next_try = [0.0] * replicas
 
@@ -322,12 +329,13 @@ class Launcher:
         live = self.endpoints()
         write_endpoints(self.path, live, f"routerlt_bridge.ray serve --env {self.env}: {len(live)} of {self.n} "
                         f"replicas up at {time.strftime('%Y-%m-%d %H:%M:%S')} (rewritten when one restarts)")
+        self.written = True
 
     def start(self) -> List[str]:
         errors = self._start_many(range(self.n))
         if errors:
             self.stop()
-            raise LaunchError("; ".join(_reason(i, e) for i, e in sorted(errors.items())))
+            raise LaunchError("\n".join(_reason(i, e) for i, e in sorted(errors.items())))
         self._write()
         _log(f"{self.n} replicas listed in {self.path}: routerlt eval --env libero:@{self.path} …")
         return self.endpoints()
@@ -389,8 +397,8 @@ class Launcher:
             pass
 
     def stop(self) -> None:
-        """Stop every replica; remove the endpoints file if this launcher created it, else leave it listing none
-        (its old endpoints are gone)."""
+        """Stop every replica; remove the endpoints file if this launcher created it, else (if it wrote it) leave
+        it listing none: its endpoints are gone."""
         live = [s for s in self.slots if s is not None]
         threads = [threading.Thread(target=self._kill, args=(s,)) for s in live]
         for t in threads:
@@ -398,7 +406,9 @@ class Launcher:
         for t in threads:
             t.join()
         self.slots = [None] * self.n
-        if self.created_file:
+        if not self.written:
+            pass
+        elif self.created_file:
             try:
                 self.path.unlink()
             except FileNotFoundError:
