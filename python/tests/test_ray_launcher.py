@@ -148,7 +148,8 @@ def test_serve_lists_two_replicas_restarts_a_killed_server_or_actor_and_stops_th
     address = local_ray.get_runtime_context().gcs_address
     with open(log, "w") as out:
         proc = subprocess.Popen(
-            [sys.executable, "-m", "routerlt_bridge.ray", "serve", "--env", "embedded:pick-place", "--replicas", "2",
+            [sys.executable, "-m", "routerlt_bridge.ray", "serve", "--env", "embedded:pick-place",
+             "--replicas", "2",
              "--address", address, "--endpoints-file", str(ep), "--routerlt", BIN, "--poll-interval", "0.5"],
             stdout=out, stderr=subprocess.STDOUT, env=env, cwd=tmp_path,
         )
@@ -198,7 +199,8 @@ def test_serve_lists_two_replicas_restarts_a_killed_server_or_actor_and_stops_th
 
 
 @needs_ray
-def test_a_server_that_cannot_start_is_named_with_its_output_and_leaves_the_endpoints_file_alone(local_ray, tmp_path):
+def test_a_server_that_cannot_start_is_named_with_its_output_and_leaves_the_endpoints_file_alone(
+        local_ray, tmp_path):
     from routerlt_bridge.ray import LaunchError, Launcher, _connect  # noqa: PLC0415
 
     bad = tmp_path / "routerlt"

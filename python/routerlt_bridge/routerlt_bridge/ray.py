@@ -458,7 +458,8 @@ def reproduce(task: str, seeds: int, run: Path, routerlt: str, extra: Sequence[s
     ray = _import_ray()
     run = Path(run).absolute()
     base = [routerlt, "reproduce", "--task", task, "--seeds", str(seeds), "--run", str(run), *extra]
-    remote = ray.remote(run_logged).options(num_cpus=num_cpus, **({"runtime_env": runtime_env} if runtime_env else {}))
+    opts = {"num_cpus": num_cpus, **({"runtime_env": runtime_env} if runtime_env else {})}
+    remote = ray.remote(run_logged).options(**opts)
     refs = {}
     for s in range(seeds):
         refs[remote.remote(base + ["--only-seed", str(s)], run / f"ray-seed{s}.log")] = s
@@ -473,7 +474,8 @@ def reproduce(task: str, seeds: int, run: Path, routerlt: str, extra: Sequence[s
                 ray.cancel(r, force=True)
             waiting = sorted(refs[r] for r in pending)
             print(f"\ninterrupted: cancelled seed{'s' if len(waiting) > 1 else ''} "
-                  f"{', '.join(map(str, waiting))}; finished seeds stay cached in {run}", file=sys.stderr, flush=True)
+                  f"{', '.join(map(str, waiting))}; finished seeds stay cached in {run}", file=sys.stderr,
+                  flush=True)
             return 130
         s = refs[ready[0]]
         try:
@@ -526,7 +528,9 @@ def _parser() -> argparse.ArgumentParser:
     sv.add_argument("--poll-interval", type=float, default=2.0, help="seconds between liveness checks")
     sv.add_argument("--start-timeout", type=float, default=DEFAULT_START_TIMEOUT,
                     help="seconds a server may take to bind and answer Spec")
-    rp = sub.add_parser("reproduce", help="`routerlt reproduce` with one Ray task per seed, then the report")
+    rp = sub.add_parser("reproduce", help="`routerlt reproduce` with one Ray task per seed, then the report",
+                        epilog="Other arguments (--profile, --episodes, --grad-shards, …) go to every "
+                        "`routerlt reproduce` call.")
     rp.add_argument("--task", required=True, help="pick-place or cable-insertion")
     rp.add_argument("--seeds", type=int, required=True, help="training seeds (0 … N−1)")
     rp.add_argument("--run", required=True, help="run directory, shared by every node")
