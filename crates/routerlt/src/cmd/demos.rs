@@ -140,14 +140,21 @@ pub fn connect_remote_env(
 }
 
 /// Collect `a` from the embedded env or, with `remote.env`, from a remote one.
+///
+/// `--max-steps` caps the episodes of either env (a CI check of the embedded one is kept short the same way).
 pub fn collect_with(a: &DemosStage, remote: &RemoteArgs) -> anyhow::Result<Collected> {
-    let Some(endpoint) = &remote.env else { return demos::collect(a) };
     let existing = check_out(&a.out, a.force)?;
-    let env = connect_remote_env(endpoint, &remote.auth)?;
-    if remote.image_size_given {
-        super::remote::check_image_size(a.image_size, routerlt_core::Env::spec(&env), endpoint)?;
-    }
-    demos::collect_from(a, Source::Remote(Box::new(env)), remote.max_steps, existing)
+    let source = match &remote.env {
+        None => demos::embedded_source(a)?,
+        Some(endpoint) => {
+            let env = connect_remote_env(endpoint, &remote.auth)?;
+            if remote.image_size_given {
+                super::remote::check_image_size(a.image_size, routerlt_core::Env::spec(&env), endpoint)?;
+            }
+            Source::Remote(Box::new(env))
+        }
+    };
+    demos::collect_from(a, source, remote.max_steps, existing)
 }
 
 #[cfg(test)]

@@ -146,8 +146,13 @@ pub fn dataset_config(spec: &EnvSpec) -> anyhow::Result<DatasetConfig> {
 /// callable from tests and the pipeline).
 pub fn collect(a: &DemosStage) -> anyhow::Result<Collected> {
     let existing = check_out(&a.out, a.force)?;
+    collect_from(a, embedded_source(a)?, 0, existing)
+}
+
+/// The embedded env of `a.task`, at `a`'s image size and expert noise.
+pub fn embedded_source(a: &DemosStage) -> anyhow::Result<Source> {
     let sim = SimConfig { image_size: a.image_size, expert_noise: a.noise, ..Default::default() };
-    collect_from(a, Source::Sim(a.task.make_env(&sim)?), 0, existing)
+    Ok(Source::Sim(a.task.make_env(&sim)?))
 }
 
 /// [`collect`] from `source`, whose episodes stop after `max_steps` steps (0: the env's horizon); `existing` is
