@@ -39,4 +39,4 @@ pub use client::{BridgeError, ClientConfig, DEFAULT_ENV_ADDR, DEFAULT_GENERALIST
 pub use convert::WireError;
 pub use env_client::{EnvExpectation, RemoteEnv, SpecMismatch};
 pub use generalist_client::{MeanPool, PrefixEncoder, RemoteGeneralist, check_compatible};
-pub use server::{ServeOptions, ServerHandle, serve_env, serve_generalist};
+pub use server::{ExpertEnv, ServeOptions, ServerHandle, serve_env, serve_expert_env, serve_generalist};

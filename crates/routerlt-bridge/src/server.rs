@@ -75,8 +75,40 @@ fn wire_status(e: WireError) -> Status {
     Status::invalid_argument(e.to_string())
 }
 
+/// An env whose server answers `EnvService.Expert` with a privileged scripted expert (`routerlt demos --env`
+/// records from it). The bridge knows no simulator, so the embedded env's expert comes in through this trait.
+pub trait ExpertEnv: Env + Send {
+    /// The scripted expert's action for the current state; `None`: this env has no expert.
+    fn scripted_action(&mut self) -> Option<Vec<f32>>;
+}
+
+/// A served env without an expert.
+struct NoExpert(Box<dyn Env + Send>);
+
+impl Env for NoExpert {
+    fn spec(&self) -> &routerlt_core::EnvSpec {
+        self.0.spec()
+    }
+    fn reset(
+        &mut self,
+        seed: u64,
+        options: &routerlt_core::ResetOptions,
+    ) -> Result<(routerlt_core::Observation, routerlt_core::StepInfo), EnvError> {
+        self.0.reset(seed, options)
+    }
+    fn step(&mut self, action: &[f32]) -> Result<routerlt_core::Step, EnvError> {
+        self.0.step(action)
+    }
+}
+
+impl ExpertEnv for NoExpert {
+    fn scripted_action(&mut self) -> Option<Vec<f32>> {
+        None
+    }
+}
+
 struct EnvState {
-    env: Box<dyn Env + Send>,
+    env: Box<dyn ExpertEnv>,
     /// The live episode (`None` once it ended).
     episode: Option<u64>,
     next_id: u64,
@@ -93,6 +125,11 @@ pub struct EnvServer {
 impl EnvServer {
     /// Wrap `env`. Episode ids start from the clock, so a restarted server never accepts a previous process's id.
     pub fn new(env: Box<dyn Env + Send>, version: u32, description: String) -> Self {
+        Self::with_expert(Box::new(NoExpert(env)), version, description)
+    }
+
+    /// [`Self::new`] for an env with a scripted expert, which `Expert` calls answer.
+    pub fn with_expert(env: Box<dyn ExpertEnv>, version: u32, description: String) -> Self {
         let spec = convert::env_spec_to_pb(env.spec());
         let next_id = std::time::SystemTime::now()
             .duration_since(std::time::UNIX_EPOCH)
@@ -150,8 +187,19 @@ impl EnvService for EnvServer {
         Ok(Response::new(convert::step_to_pb(&step)))
     }
 
-    async fn expert(&self, _req: Request<pb::ExpertRequest>) -> Result<Response<pb::ExpertResponse>, Status> {
-        Err(Status::unimplemented("this env server has no scripted expert"))
+    async fn expert(&self, req: Request<pb::ExpertRequest>) -> Result<Response<pb::ExpertResponse>, Status> {
+        let req = req.into_inner();
+        let mut st = self.lock()?;
+        if st.episode != Some(req.episode_id) {
+            return Err(Status::failed_precondition(format!(
+                "episode {} is not running on this server (it ended, or the server restarted); reset first",
+                req.episode_id
+            )));
+        }
+        match st.env.scripted_action() {
+            Some(action) => Ok(Response::new(pb::ExpertResponse { action })),
+            None => Err(Status::unimplemented("this env server has no scripted expert")),
+        }
     }
 }
 
@@ -363,6 +411,11 @@ fn spawn(svc: Svc, opts: &ServeOptions) -> std::io::Result<ServerHandle> {
 /// Serve `env` on a background thread.
 pub fn serve_env(env: Box<dyn Env + Send>, opts: &ServeOptions) -> std::io::Result<ServerHandle> {
     spawn(Svc::Env(EnvServer::new(env, opts.protocol_version, opts.description.clone())), opts)
+}
+
+/// [`serve_env`] for an env with a scripted expert, which answers `Expert` calls.
+pub fn serve_expert_env(env: Box<dyn ExpertEnv>, opts: &ServeOptions) -> std::io::Result<ServerHandle> {
+    spawn(Svc::Env(EnvServer::with_expert(env, opts.protocol_version, opts.description.clone())), opts)
 }
 
 /// Serve `g` (described by `spec`) on a background thread.

@@ -31,8 +31,8 @@ pub mod window;
 
 pub use analysis::{RoutingAnalysis, TraceEpisode, analyze_routing, episodes_from_trace};
 pub use collect::{
-    CollectOptions, LabelledEpisode, RolloutOutcome, collect_routing, collect_routing_with, label_rollouts,
-    split_of,
+    CollectOptions, LabelledEpisode, RolloutOutcome, RoutingWorker, collect_routing, collect_routing_endpoints,
+    collect_routing_with, label_rollouts, split_of,
 };
 pub use dataset::{
     ROUTING_FORMAT, ROUTING_FORMATS_READ, RoutingMeta, RoutingRow, RoutingSplits, RowSource, Split, ValLayout,
@@ -72,9 +72,32 @@ pub enum RouterError {
         /// Why that stops the fit.
         consequence: &'static str,
     },
+    /// A labelled rollout could not be completed (its env or the runtime failed). Typed so that a caller spreading
+    /// episodes over env endpoints can tell a lost endpoint ([`Self::is_env_backend_failure`]) from a fault
+    /// that would recur on every endpoint.
+    #[error("routing episode {episode} (seed {seed}): {source}")]
+    Rollout {
+        /// Episode index in the routing dataset.
+        episode: u64,
+        /// Its reset seed.
+        seed: u64,
+        /// What failed.
+        source: routerlt_core::RolloutError,
+    },
     /// Any other bad input or failure, with the file/field it concerns in the message.
     #[error("{0}")]
     Invalid(String),
+}
+
+impl RouterError {
+    /// Whether this is a rollout whose env backend failed (a remote env's server died or its connection
+    /// dropped): the episode can restart from its reset on another endpoint.
+    pub fn is_env_backend_failure(&self) -> bool {
+        matches!(
+            self,
+            Self::Rollout { source: routerlt_core::RolloutError::Env(routerlt_core::EnvError::Backend(_)), .. }
+        )
+    }
 }
 
 impl From<std::io::Error> for RouterError {

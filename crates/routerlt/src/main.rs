@@ -74,6 +74,14 @@ fn main() -> ExitCode {
         Command::Env(c) => cmd::env::run(c),
         Command::Replay(a) => cmd::replay::run(a),
         Command::Train(c) => cmd::train::run(c),
+        Command::Collect(cmd::collect::Cmd::Routing(mut a)) => {
+            a.image_size_given = matches
+                .subcommand_matches("collect")
+                .and_then(|m| m.subcommand_matches("routing"))
+                .and_then(|m| m.value_source("image_size"))
+                == Some(clap::parser::ValueSource::CommandLine);
+            cmd::collect::routing(a)
+        }
         Command::Collect(c) => cmd::collect::run(c),
         Command::Analyze(a) => cmd::analyze::run(a),
         Command::Audit(a) => cmd::audit::run(a),

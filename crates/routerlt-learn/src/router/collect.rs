@@ -16,8 +16,8 @@
 
 use super::{ROUTING_FORMAT, RouterError, RoutingMeta, RoutingRow, RowSource, Split, router_bail};
 use routerlt_core::{
-    ControllerId, Controllers, Env, Generalist, PhaseSelector, PrivilegedSelector, ResetOptions, Runtime,
-    RuntimeConfig, Specialist, StabilizerParams, run_episode,
+    ControllerId, Controllers, Env, EnvSpec, Generalist, PhaseSelector, PrivilegedSelector, ResetOptions, Runtime,
+    RuntimeConfig, Specialist, SpreadError, SpreadStats, StabilizerParams, run_episode, spread_over_endpoints,
 };
 
 /// What to collect.
@@ -86,49 +86,9 @@ pub fn collect_routing_with(
     on_episode: &mut dyn FnMut(usize, u64, bool),
 ) -> Result<(RoutingMeta, Vec<RoutingRow>), RouterError> {
     let spec = env.spec().clone();
-    if spec.critical_phases.is_empty() {
-        router_bail!("env {} defines no critical phase: there is nothing to route", spec.name);
-    }
-    if specialists.len() != spec.critical_phases.len() {
-        router_bail!(
-            "env {} has {} critical phases ({:?}) but {} specialists were given",
-            spec.name,
-            spec.critical_phases.len(),
-            spec.critical_phases,
-            specialists.len()
-        );
-    }
-    if opts.seed.checked_add(opts.episodes as u64).is_none() {
-        router_bail!("seed {}: the last routing episode's seed would overflow u64", opts.seed);
-    }
-    if opts.episodes < 2 {
-        router_bail!("routing collection needs at least 2 episodes (one per split), got {}", opts.episodes);
-    }
-    if !(opts.val_fraction > 0.0 && opts.val_fraction < 1.0) {
-        router_bail!("validation fraction {} must lie strictly between 0 and 1", opts.val_fraction);
-    }
-    let mut cfg = runtime.clone();
-    cfg.eta = StabilizerParams { tau_enter: 0.5, tau_exit: 0.5, d_enter: 1, d_exit: 1, d_occ: 0 };
-    cfg.num_specialists = specialists.len();
-    let d_z = generalist.spec().latent_dim;
-    cfg.latent_dim = d_z;
-    let mut rt =
-        Runtime::new(cfg.clone()).map_err(|e| RouterError::Invalid(format!("runtime config: {}", e.message())))?;
-    if selector.num_controllers() != specialists.len() + 1 {
-        router_bail!(
-            "the routing selector has {} controllers, the bank {}",
-            selector.num_controllers(),
-            specialists.len() + 1
-        );
-    }
-    let plan: Vec<LabelledEpisode> = (0..opts.episodes)
-        .map(|i| LabelledEpisode {
-            episode: i as u64,
-            seed: opts.seed + i as u64,
-            reset: episode_reset(opts, i),
-            split: split_of(i, opts.episodes, opts.val_fraction),
-        })
-        .collect();
+    let (cfg, plan) = routing_plan(&spec, runtime, generalist.spec().latent_dim, opts)?;
+    check_bank(&spec, specialists.len(), selector.num_controllers())?;
+    let mut rt = routing_runtime(&cfg)?;
     let mut rows = Vec::new();
     label_rollouts(
         env,
@@ -141,16 +101,158 @@ pub fn collect_routing_with(
         &mut rows,
         &mut |i, o| on_episode(i, o.steps, o.success),
     )?;
+    Ok((routing_meta(&spec, &cfg, opts), rows))
+}
+
+/// One worker of [`collect_routing_endpoints`]: its env endpoint and its own copy of the frozen controllers.
+pub struct RoutingWorker {
+    /// The env (one endpoint).
+    pub env: Box<dyn Env>,
+    /// The frozen generalist.
+    pub generalist: Box<dyn Generalist>,
+    /// The frozen specialists, in critical-phase order.
+    pub specialists: Vec<Box<dyn Specialist>>,
+    /// The oracle selector ([`PrivilegedSelector`], or the cable task's height rule).
+    pub selector: Box<dyn PhaseSelector>,
+}
+
+/// [`collect_routing_with`] spread over `endpoints` env endpoints of `spec`, one worker each (built by `make(i)`
+/// on its own thread), through core's [`spread_over_endpoints`]. `runtime.latent_dim` is the generalist's d_z.
+///
+/// The dataset is bitwise the one of a single endpoint: an episode is reseeded at its reset and its rows are put
+/// back in episode order. An episode whose env backend fails ([`RouterError::is_env_backend_failure`]) restarts
+/// from its reset on another endpoint, counted in the returned [`SpreadStats`]; the collection completes while
+/// one endpoint lives. `on_episode` sees (episode index, steps, success) in completion order.
+pub fn collect_routing_endpoints(
+    make: &(dyn Fn(usize) -> Result<RoutingWorker, RouterError> + Sync),
+    endpoints: usize,
+    spec: &EnvSpec,
+    runtime: &RuntimeConfig,
+    opts: &CollectOptions,
+    on_episode: &mut (dyn FnMut(usize, u64, bool) + Send),
+) -> Result<(RoutingMeta, Vec<RoutingRow>, SpreadStats), RouterError> {
+    let (cfg, plan) = routing_plan(spec, runtime, runtime.latent_dim, opts)?;
+    let start = |w: usize| -> Result<(RoutingWorker, Runtime), RouterError> {
+        let worker = make(w)?;
+        if worker.env.spec() != spec {
+            router_bail!(
+                "env endpoint {w} serves {:?}, not {:?} (every endpoint must serve one env)",
+                worker.env.spec().name,
+                spec.name
+            );
+        }
+        if worker.generalist.spec().latent_dim != cfg.latent_dim {
+            router_bail!(
+                "worker {w}'s generalist has d_z = {}, expected {}",
+                worker.generalist.spec().latent_dim,
+                cfg.latent_dim
+            );
+        }
+        check_bank(spec, worker.specialists.len(), worker.selector.num_controllers())?;
+        Ok((worker, routing_runtime(&cfg)?))
+    };
+    let run = |(w, rt): &mut (RoutingWorker, Runtime),
+               i: usize|
+     -> Result<(Vec<RoutingRow>, RolloutOutcome), RouterError> {
+        let mut specs: Vec<&mut dyn Specialist> = w.specialists.iter_mut().map(|b| b.as_mut() as _).collect();
+        let (mut rows, mut outcome) = (Vec::new(), RolloutOutcome::default());
+        label_rollouts(
+            w.env.as_mut(),
+            rt,
+            w.generalist.as_mut(),
+            &mut specs,
+            w.selector.as_mut(),
+            &plan[i..=i],
+            RowSource::Privileged,
+            &mut rows,
+            &mut |_, o| outcome = o.clone(),
+        )?;
+        Ok((rows, outcome))
+    };
+    let mut done = std::collections::BTreeMap::new();
+    let mut sink = |i: usize, (rows, o): (Vec<RoutingRow>, RolloutOutcome)| -> Result<(), RouterError> {
+        on_episode(i, o.steps, o.success);
+        done.insert(i, rows);
+        Ok(())
+    };
+    let stats =
+        spread_over_endpoints(endpoints, plan.len(), &start, &run, &RouterError::is_env_backend_failure, &mut sink)
+            .map_err(|e| match e {
+                SpreadError::Failed { error, .. } => error,
+                all_lost => RouterError::Invalid(all_lost.to_string()),
+            })?;
+    let rows = done.into_values().flatten().collect();
+    Ok((routing_meta(spec, &cfg, opts), rows, stats))
+}
+
+/// Check `opts` against `spec` and build the privileged-routing runtime configuration (η = (0.5, 0.5, 1, 1, 0),
+/// one specialist per critical phase, d_z) and the labelled episodes.
+fn routing_plan(
+    spec: &EnvSpec,
+    runtime: &RuntimeConfig,
+    d_z: usize,
+    opts: &CollectOptions,
+) -> Result<(RuntimeConfig, Vec<LabelledEpisode>), RouterError> {
+    if spec.critical_phases.is_empty() {
+        router_bail!("env {} defines no critical phase: there is nothing to route", spec.name);
+    }
+    if opts.seed.checked_add(opts.episodes as u64).is_none() {
+        router_bail!("seed {}: the last routing episode's seed would overflow u64", opts.seed);
+    }
+    if opts.episodes < 2 {
+        router_bail!("routing collection needs at least 2 episodes (one per split), got {}", opts.episodes);
+    }
+    if !(opts.val_fraction > 0.0 && opts.val_fraction < 1.0) {
+        router_bail!("validation fraction {} must lie strictly between 0 and 1", opts.val_fraction);
+    }
+    let mut cfg = runtime.clone();
+    cfg.eta = StabilizerParams { tau_enter: 0.5, tau_exit: 0.5, d_enter: 1, d_exit: 1, d_occ: 0 };
+    cfg.num_specialists = spec.critical_phases.len();
+    cfg.latent_dim = d_z;
+    routing_runtime(&cfg)?;
+    let plan = (0..opts.episodes)
+        .map(|i| LabelledEpisode {
+            episode: i as u64,
+            seed: opts.seed + i as u64,
+            reset: episode_reset(opts, i),
+            split: split_of(i, opts.episodes, opts.val_fraction),
+        })
+        .collect();
+    Ok((cfg, plan))
+}
+
+fn routing_runtime(cfg: &RuntimeConfig) -> Result<Runtime, RouterError> {
+    Runtime::new(cfg.clone()).map_err(|e| RouterError::Invalid(format!("runtime config: {}", e.message())))
+}
+
+/// The bank routes `spec`: one specialist per critical phase, and a selector over the bank and the generalist.
+fn check_bank(spec: &EnvSpec, specialists: usize, selector_controllers: usize) -> Result<(), RouterError> {
+    if specialists != spec.critical_phases.len() {
+        router_bail!(
+            "env {} has {} critical phases ({:?}) but {} specialists were given",
+            spec.name,
+            spec.critical_phases.len(),
+            spec.critical_phases,
+            specialists
+        );
+    }
+    if selector_controllers != specialists + 1 {
+        router_bail!("the routing selector has {selector_controllers} controllers, the bank {}", specialists + 1);
+    }
+    Ok(())
+}
+
+fn routing_meta(spec: &EnvSpec, cfg: &RuntimeConfig, opts: &CollectOptions) -> RoutingMeta {
     let n_val = (0..opts.episodes).filter(|&i| split_of(i, opts.episodes, opts.val_fraction) == Split::Val).count();
-    let meta = RoutingMeta {
+    RoutingMeta {
         format: ROUTING_FORMAT.to_string(),
         env: spec.name.clone(),
         phase_names: spec.phase_names.clone(),
         critical_phases: spec.critical_phases.clone(),
         control_hz: spec.control_hz,
         delta_r: cfg.delta_r,
-        d_z,
-        controllers: specialists.len() + 1,
+        d_z: cfg.latent_dim,
+        controllers: cfg.num_specialists + 1,
         train_episodes: opts.episodes - n_val,
         val_episodes: n_val,
         seed: opts.seed,
@@ -158,8 +260,7 @@ pub fn collect_routing_with(
         image_size: None,
         relabel: Vec::new(),
         rounds: Vec::new(),
-    };
-    Ok((meta, rows))
+    }
 }
 
 /// One rollout to label: its episode index in the routing dataset, reset seed and options, and split.
@@ -233,7 +334,7 @@ pub fn label_rollouts(
             });
             true
         })
-        .map_err(|err| RouterError::Invalid(format!("routing episode {e} (seed {}): {err}", ep.seed)))?;
+        .map_err(|source| RouterError::Rollout { episode: e, seed: ep.seed, source })?;
         if let Some(b) = bad {
             return Err(RouterError::Invalid(b));
         }

@@ -124,30 +124,27 @@ fn run_checked(a: &DemosStage, remote: &RemoteArgs) -> anyhow::Result<()> {
     println!("frames       {}", d.frames);
     println!("success rate {:.1}% ({}/{})", 100.0 * rate, c.successes, c.run);
     println!("size on disk {:.2} MiB in {} data file(s)", d.bytes_on_disk as f64 / (1024.0 * 1024.0), d.data_files);
+    if remote.env.is_some() {
+        println!("retries      {} (episodes restarted on another endpoint)", c.retries);
+        for l in &c.lost_endpoints {
+            eprintln!("warning: lost an env endpoint: {l}");
+        }
+    }
     Ok(())
 }
 
-/// Connect to `--env libero:ADDR`.
-pub fn connect_remote_env(
-    endpoint: &str,
-    auth: &super::remote::BridgeAuthArgs,
-) -> anyhow::Result<routerlt_bridge::RemoteEnv> {
-    let list = super::remote::env_endpoints(endpoint)?;
-    if list.len() > 1 {
-        routerlt::usage_bail!("--env lists {} endpoints; this command drives one", list.len());
-    }
-    super::remote::connect_env(&list[0], auth)
-}
-
-/// Collect `a` from the embedded env or, with `remote.env`, from a remote one.
+/// Collect `a` from the embedded env or, with `remote.env`, from a remote one: every endpoint of
+/// `--env libero:H1:P1,H2:P2|@FILE`, one worker each.
 pub fn collect_with(a: &DemosStage, remote: &RemoteArgs) -> anyhow::Result<Collected> {
     let Some(endpoint) = &remote.env else { return demos::collect(a) };
     let existing = check_out(&a.out, a.force)?;
-    let env = connect_remote_env(endpoint, &remote.auth)?;
+    let list = super::remote::env_endpoints(endpoint)?;
+    let envs = super::remote::connect_envs(&list, &remote.auth)?;
     if remote.image_size_given {
-        super::remote::check_image_size(a.image_size, routerlt_core::Env::spec(&env), endpoint)?;
+        super::remote::check_image_size(a.image_size, routerlt_core::Env::spec(&envs[0]), "--env", endpoint)?;
     }
-    demos::collect_from(a, Source::Remote(Box::new(env)), remote.max_steps, existing)
+    let sources = envs.into_iter().map(|e| Source::Remote(Box::new(e))).collect();
+    demos::collect_from_sources(a, sources, remote.max_steps, existing)
 }
 
 #[cfg(test)]
@@ -323,5 +320,35 @@ pub(crate) mod tests {
         LeRobotDataset::open(&empty).unwrap();
         let names: Vec<_> = std::fs::read_dir(d.path()).unwrap().map(|e| e.unwrap().file_name()).collect();
         assert_eq!(names.len(), 2, "no temporary or old folder is left: {names:?}");
+    }
+
+    /// `demos --env libero:ADDRS` of 3 noisy episodes capped at 12 steps into `out` (the servers' 16 px).
+    fn over_endpoints(out: PathBuf, addrs: &[String]) -> anyhow::Result<Collected> {
+        let mut a = args(out, 3);
+        a.noise = 0.1;
+        let remote =
+            RemoteArgs { env: Some(format!("libero:{}", addrs.join(","))), max_steps: 12, ..Default::default() };
+        collect_with(&a, &remote)
+    }
+
+    #[test]
+    fn demos_over_two_endpoints_write_the_files_of_one_and_survive_a_killed_endpoint() {
+        use crate::cmd::eval::tests::{dying_server, expert_server};
+        use crate::cmd::train_vla::tests::snapshot;
+        let (a, b) = (expert_server(), expert_server());
+        let d = tempfile::tempdir().unwrap();
+        let one = over_endpoints(d.path().join("one"), &[a.addr().to_string()]).unwrap();
+        let two = over_endpoints(d.path().join("two"), &[a.addr().to_string(), b.addr().to_string()]).unwrap();
+        assert_eq!((one.run, one.dataset.episodes, one.retries, two.retries), (3, 3, 0, 0));
+        let files = snapshot(&d.path().join("one"));
+        assert!(files.keys().any(|f| f.ends_with("file-000.parquet")), "{:?}", files.keys());
+        assert!(snapshot(&d.path().join("two")) == files, "two endpoints wrote other files than one");
+        // The first endpoint dies at the 5th step of its first episode: that episode restarts from its reset on the
+        // second, and the dataset is still the one endpoint's, byte for byte.
+        let (dying, killer) = dying_server(5);
+        let survived = over_endpoints(d.path().join("survived"), &[dying, b.addr().to_string()]).unwrap();
+        killer.join().unwrap();
+        assert_eq!((survived.retries, survived.lost_endpoints.len()), (1, 1), "{:?}", survived.lost_endpoints);
+        assert!(snapshot(&d.path().join("survived")) == files, "a retried episode changed the dataset");
     }
 }

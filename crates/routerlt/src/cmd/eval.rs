@@ -148,7 +148,12 @@ pub fn evaluate_method_on(args: &EvalStage, remote: &RemoteArgs) -> anyhow::Resu
             }
             let envs = super::remote::connect_envs(&list, &remote.auth)?;
             if remote.image_size_given {
-                super::remote::check_image_size(args.image_size, routerlt_core::Env::spec(&envs[0]), endpoint)?;
+                super::remote::check_image_size(
+                    args.image_size,
+                    routerlt_core::Env::spec(&envs[0]),
+                    "--env",
+                    endpoint,
+                )?;
             }
             Some(envs)
         }
@@ -192,7 +197,7 @@ fn run_with(args: &EvalStage, remote: &RemoteArgs) -> anyhow::Result<()> {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use indicatif::ProgressBar;
     use routerlt::pipeline::components::{Protocol, held_out_episodes};
@@ -472,9 +477,9 @@ mod tests {
 
     /// The embedded pick-place env at 16 px that fails like a killed server once `die_at` steps (over all its
     /// episodes) have run: the flag is raised and that step takes long enough for the test to stop the server
-    /// under it.
+    /// under it. Served with its scripted expert (for `demos`).
     struct DiesAt {
-        env: Box<dyn routerlt_core::Env + Send>,
+        env: crate::cmd::serve::SimExpert,
         steps: usize,
         die_at: usize,
         dying: std::sync::Arc<std::sync::atomic::AtomicBool>,
@@ -501,7 +506,40 @@ mod tests {
         }
     }
 
-    fn pick_place16() -> Box<dyn routerlt_core::Env + Send> {
+    impl routerlt_bridge::ExpertEnv for DiesAt {
+        fn scripted_action(&mut self) -> Option<Vec<f32>> {
+            routerlt_bridge::ExpertEnv::scripted_action(&mut self.env)
+        }
+    }
+
+    /// The embedded pick-place env at 16 px with its scripted expert.
+    fn sim16() -> crate::cmd::serve::SimExpert {
+        let sim = routerlt_sim::SimConfig { image_size: 16, ..Default::default() };
+        crate::cmd::serve::SimExpert(routerlt_sim::make_env("pick-place", &sim).unwrap())
+    }
+
+    /// Serve pick-place at 16 px with its scripted expert.
+    pub(crate) fn expert_server() -> routerlt_bridge::ServerHandle {
+        routerlt_bridge::serve_expert_env(Box::new(sim16()), &ServeOptions::default()).unwrap()
+    }
+
+    /// Serve a [`DiesAt`] pick-place that dies at step `die_at`, with the thread that stops its server the moment
+    /// it does (join it after the run): the server's address and that thread.
+    pub(crate) fn dying_server(die_at: usize) -> (String, std::thread::JoinHandle<()>) {
+        let dying = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+        let env = DiesAt { env: sim16(), steps: 0, die_at, dying: dying.clone() };
+        let server = routerlt_bridge::serve_expert_env(Box::new(env), &ServeOptions::default()).unwrap();
+        let addr = server.addr().to_string();
+        let killer = std::thread::spawn(move || {
+            while !dying.load(std::sync::atomic::Ordering::SeqCst) {
+                std::thread::sleep(std::time::Duration::from_millis(2));
+            }
+            server.stop();
+        });
+        (addr, killer)
+    }
+
+    pub(crate) fn pick_place16() -> Box<dyn routerlt_core::Env + Send> {
         let sim = routerlt_sim::SimConfig { image_size: 16, ..Default::default() };
         routerlt_sim::make_env("pick-place", &sim).unwrap()
     }
@@ -538,17 +576,9 @@ mod tests {
         assert_eq!((one.retries, two.retries), (0, 0));
         // Endpoint c dies in the middle of its first episode (step 20 of ≥ 100): that episode restarts from its reset
         // on d, the run completes on d alone, and the results are still bitwise those of one endpoint.
-        let dying = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
-        let c_env = DiesAt { env: pick_place16(), steps: 0, die_at: 20, dying: dying.clone() };
-        let c = serve_env(Box::new(c_env), &ServeOptions::default()).unwrap();
+        let (c, killer) = dying_server(20);
         let d = serve_env(pick_place16(), &ServeOptions::default()).unwrap();
-        let addrs = [c.addr().to_string(), d.addr().to_string()];
-        let killer = std::thread::spawn(move || {
-            while !dying.load(std::sync::atomic::Ordering::SeqCst) {
-                std::thread::sleep(std::time::Duration::from_millis(2));
-            }
-            c.stop();
-        });
+        let addrs = [c, d.addr().to_string()];
         let (survived, survived_trace) = over_endpoints(&addrs, 4).unwrap();
         killer.join().unwrap();
         assert_eq!(survived.episodes, one.episodes);

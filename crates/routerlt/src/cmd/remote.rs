@@ -47,16 +47,21 @@ pub const MAX_ENDPOINTS: usize = 1024;
 /// blank lines skipped) or `--env libero:` (the loopback default). A duplicate address is refused: two workers on
 /// one server would share its single episode.
 pub fn env_endpoints(endpoint: &str) -> anyhow::Result<Vec<String>> {
+    flag_endpoints("--env", endpoint)
+}
+
+/// [`env_endpoints`] of another flag (`collect routing --remote-env`), which its usage errors name.
+pub fn flag_endpoints(flag: &str, endpoint: &str) -> anyhow::Result<Vec<String>> {
     let rest = match routerlt_bridge::parse_endpoint(endpoint, "libero") {
         Ok(a) => a,
-        Err(e) => routerlt::usage_bail!("--env: {e} (several: libero:H1:P1,H2:P2 or libero:@endpoints.txt)"),
+        Err(e) => routerlt::usage_bail!("{flag}: {e} (several: libero:H1:P1,H2:P2 or libero:@endpoints.txt)"),
     };
     let (list, from): (Vec<String>, String) = match rest.strip_prefix('@') {
-        Some(file) => (read_endpoints_file(Path::new(file))?, file.to_string()),
+        Some(file) => (read_endpoints_file(flag, Path::new(file))?, file.to_string()),
         None if rest.is_empty() => (vec![String::new()], String::new()),
         None => (rest.split(',').map(|s| s.trim().to_string()).collect(), String::new()),
     };
-    let what = if from.is_empty() { "--env".to_string() } else { format!("--env: {from}") };
+    let what = if from.is_empty() { flag.to_string() } else { format!("{flag}: {from}") };
     if list.is_empty() {
         routerlt::usage_bail!("{what}: no endpoint listed");
     }
@@ -74,13 +79,13 @@ pub fn env_endpoints(endpoint: &str) -> anyhow::Result<Vec<String>> {
     Ok(list)
 }
 
-fn read_endpoints_file(path: &Path) -> anyhow::Result<Vec<String>> {
+fn read_endpoints_file(flag: &str, path: &Path) -> anyhow::Result<Vec<String>> {
     let meta = match std::fs::metadata(path) {
         Ok(m) => m,
-        Err(e) => routerlt::usage_bail!("--env: endpoints file {}: {e}", path.display()),
+        Err(e) => routerlt::usage_bail!("{flag}: endpoints file {}: {e}", path.display()),
     };
     if !meta.is_file() || meta.len() > MAX_ENDPOINTS_FILE {
-        routerlt::usage_bail!("--env: endpoints file {}: not a file of at most 1 MiB", path.display());
+        routerlt::usage_bail!("{flag}: endpoints file {}: not a file of at most 1 MiB", path.display());
     }
     let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
     let mut out = Vec::new();
@@ -91,7 +96,7 @@ fn read_endpoints_file(path: &Path) -> anyhow::Result<Vec<String>> {
         }
         if l.contains(char::is_whitespace) || l.contains(',') {
             routerlt::usage_bail!(
-                "--env: endpoints file {} line {}: {l:?} is not one HOST:PORT",
+                "{flag}: endpoints file {} line {}: {l:?} is not one HOST:PORT",
                 path.display(),
                 n + 1
             );
@@ -102,11 +107,16 @@ fn read_endpoints_file(path: &Path) -> anyhow::Result<Vec<String>> {
 }
 
 /// With `--env`, the cameras are the server's: an `--image-size` given on the command line that they do not have
-/// is refused (the size is the server's `--image-size`).
-pub fn check_image_size(size: u32, spec: &routerlt_core::EnvSpec, endpoint: &str) -> anyhow::Result<()> {
+/// is refused (the size is the server's `--image-size`). `flag` is the flag that named the server.
+pub fn check_image_size(
+    size: u32,
+    spec: &routerlt_core::EnvSpec,
+    flag: &str,
+    endpoint: &str,
+) -> anyhow::Result<()> {
     if let Some(c) = spec.cameras.iter().find(|c| c.width != size || c.height != size) {
         routerlt::usage_bail!(
-            "--image-size {size}: the env server of --env {endpoint} renders {} at {}×{} px; start the server with \
+            "--image-size {size}: the env server of {flag} {endpoint} renders {} at {}×{} px; start the server with \
              --image-size {size} (python -m routerlt_bridge libero, routerlt serve env), or drop the flag",
             c.name,
             c.width,

@@ -92,11 +92,36 @@ pub fn env_options(a: &EnvArgs) -> anyhow::Result<ServeOptions> {
     })
 }
 
+/// An embedded env served with its scripted expert, so `routerlt demos --env` can record from `serve env`.
+pub struct SimExpert(pub Box<dyn routerlt_sim::SimEnv>);
+
+impl routerlt_core::Env for SimExpert {
+    fn spec(&self) -> &routerlt_core::EnvSpec {
+        self.0.spec()
+    }
+    fn reset(
+        &mut self,
+        seed: u64,
+        options: &routerlt_core::ResetOptions,
+    ) -> Result<(routerlt_core::Observation, routerlt_core::StepInfo), routerlt_core::EnvError> {
+        self.0.reset(seed, options)
+    }
+    fn step(&mut self, action: &[f32]) -> Result<routerlt_core::Step, routerlt_core::EnvError> {
+        self.0.step(action)
+    }
+}
+
+impl routerlt_bridge::ExpertEnv for SimExpert {
+    fn scripted_action(&mut self) -> Option<Vec<f32>> {
+        Some(self.0.expert_action())
+    }
+}
+
 fn env(a: &EnvArgs) -> anyhow::Result<()> {
     let opts = env_options(a)?;
     let sim = routerlt_sim::SimConfig { image_size: a.image_size, ..Default::default() };
     let env = a.task.make_env(&sim)?;
-    let server = match routerlt_bridge::serve_env(env, &opts) {
+    let server = match routerlt_bridge::serve_expert_env(Box::new(SimExpert(env)), &opts) {
         Ok(s) => s,
         Err(e) if e.kind() == std::io::ErrorKind::InvalidInput => {
             routerlt::usage_bail!("--tls-cert/--tls-key: {e}")

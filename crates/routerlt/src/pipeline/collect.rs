@@ -5,20 +5,25 @@
 //! privileged selector, and stores z_t, ȳ_t = g(y_t) and y_t per step, split into train/validation by episode,
 //! in `RUN/routing`. Privileged routing is the phase label through g, except on cable-insertion where it is the
 //! paper's scripted end-effector-height rule (the labels are g(y_t) either way). The collection loop itself is `routerlt_learn::router::collect_routing`, generic over core's
-//! traits.
+//! traits. `--remote-env libero:H1:P1,H2:P2|@FILE` collects from a remote env instead, one worker per endpoint
+//! ([`routing_remote`]).
 
 use crate::pipeline::run_dir::RunDir;
 use anyhow::Context;
 use indicatif::{ProgressBar, ProgressStyle};
 use routerlt_core::{
-    ControllerId, Generalist, PhaseSelector, PrivilegedSelector, ReferenceSpecialist, ResetOptions, RuleSelector,
-    RuntimeConfig, Specialist, StabilizerParams,
+    ControllerId, Env, Generalist, PhaseSelector, PrivilegedSelector, ReferenceSpecialist, ResetOptions,
+    RuleSelector, RuntimeConfig, Specialist, SpreadStats, StabilizerParams,
 };
-use routerlt_learn::router::{CollectOptions, collect_routing_with, write_routing_dataset};
+use routerlt_learn::router::{
+    CollectOptions, RouterError, RoutingWorker, collect_routing_endpoints, collect_routing_with,
+    write_routing_dataset,
+};
 use routerlt_learn::vla::EmbeddedGeneralist;
 use routerlt_sim::SimConfig;
 use serde::Serialize;
 use std::path::{Path, PathBuf};
+use std::sync::Mutex;
 
 /// The stage's typed configuration (what the command's flags and `reproduce` build). Its serde form, with the
 /// paths and the switches that do not change the artifact skipped, is the stage's cache key.
@@ -138,7 +143,31 @@ fn load_specialists(args: &RoutingStage, critical: &[String]) -> anyhow::Result<
     Ok(out)
 }
 
+/// `collect routing` on the embedded env of `args.env`.
 pub fn routing(args: &RoutingStage) -> anyhow::Result<()> {
+    check_routing(args)?;
+    let sim_cfg = SimConfig { image_size: args.image_size, ..SimConfig::default() };
+    let env = match args.env.make_env(&sim_cfg) {
+        Ok(e) => e,
+        Err(e) => crate::usage_bail!("{e}"),
+    };
+    routing_on(args, vec![env], false).map(drop)
+}
+
+/// `collect routing` on the endpoints of one remote env (all serving one spec; `args.env` and `args.image_size`
+/// are not used, the cameras are the server's), one worker per endpoint through
+/// [`routerlt_learn::router::collect_routing_endpoints`]: the routing dataset is bitwise the one of a single
+/// endpoint, and an episode whose endpoint dies restarts from its reset on another (the retries and lost
+/// endpoints are returned).
+pub fn routing_remote(args: &RoutingStage, envs: Vec<Box<dyn Env + Send>>) -> anyhow::Result<SpreadStats> {
+    check_routing(args)?;
+    if envs.is_empty() {
+        anyhow::bail!("no env endpoint to collect routing labels from");
+    }
+    routing_on(args, envs, true)
+}
+
+fn check_routing(args: &RoutingStage) -> anyhow::Result<()> {
     if args.entry_state.is_some() && args.entry_every == 0 {
         crate::usage_bail!("--entry-every 0 with --entry-state: no episode would start from the entry (use K ≥ 1)");
     }
@@ -148,12 +177,17 @@ pub fn routing(args: &RoutingStage) -> anyhow::Result<()> {
             args.episodes
         );
     }
-    let sim_cfg = SimConfig { image_size: args.image_size, ..SimConfig::default() };
-    let mut env = match args.env.make_env(&sim_cfg) {
-        Ok(e) => e,
-        Err(e) => crate::usage_bail!("{e}"),
-    };
-    let spec = env.spec().clone();
+    Ok(())
+}
+
+/// The body of [`routing`] and [`routing_remote`]: `envs` serve one spec; with `spread` the episodes are spread
+/// over them, otherwise the single env runs them in order on this thread.
+fn routing_on(
+    args: &RoutingStage,
+    mut envs: Vec<Box<dyn Env + Send>>,
+    spread: bool,
+) -> anyhow::Result<SpreadStats> {
+    let spec = envs[0].spec().clone();
     if spec.critical_phases.is_empty() {
         crate::usage_bail!("env {} has no critical phase to route", spec.name);
     }
@@ -163,11 +197,13 @@ pub fn routing(args: &RoutingStage) -> anyhow::Result<()> {
             crate::usage_bail!("{} is missing (train stages 1 and 2 first)", d.display());
         }
     }
-    let mut generalist = EmbeddedGeneralist::load(&vla_dir, &enc_dir)
-        .with_context(|| format!("loading the generalist from {} + {}", vla_dir.display(), enc_dir.display()))?;
+    let load_generalist = || {
+        EmbeddedGeneralist::load(&vla_dir, &enc_dir)
+            .with_context(|| format!("loading the generalist from {} + {}", vla_dir.display(), enc_dir.display()))
+    };
+    let mut generalist = load_generalist()?;
+    // Loaded here also to refuse a missing specialist with a usage error before any worker starts.
     let mut owned = load_specialists(args, &spec.critical_phases)?;
-    let mut specialists: Vec<&mut dyn Specialist> =
-        owned.iter_mut().map(|b| b.as_mut() as &mut dyn Specialist).collect();
     let stride = (0.5 * f64::from(spec.control_hz)).round() as usize;
     let stride = stride.div_ceil(args.delta_r).max(1) * args.delta_r;
     let runtime = RuntimeConfig {
@@ -198,33 +234,60 @@ pub fn routing(args: &RoutingStage) -> anyhow::Result<()> {
     );
     bar.set_prefix("routing");
     let (mut steps, mut successes) = (0u64, 0u64);
-    let mut selector: Box<dyn PhaseSelector> = if args.env == routerlt_sim::Task::CableInsertion {
-        // The paper's privileged routing on the cable task is the scripted end-effector-height rule.
-        Box::new(RuleSelector::new(spec.critical_phases.len() + 1, |input| match input.privileged {
-            Some(info) => routerlt_sim::height_rule_controller(input.observation, info),
-            None => ControllerId::GENERALIST,
-        }))
-    } else {
-        Box::new(PrivilegedSelector::from_spec(&spec))
+    // The paper's privileged routing on the cable task is the scripted end-effector-height rule (named by the
+    // env's spec, so a served cable env routes as the embedded one).
+    let cable = spec.name.parse::<routerlt_sim::Task>().ok() == Some(routerlt_sim::Task::CableInsertion);
+    let selector_of = || -> Box<dyn PhaseSelector> {
+        if cable {
+            Box::new(RuleSelector::new(spec.critical_phases.len() + 1, |input| match input.privileged {
+                Some(info) => routerlt_sim::height_rule_controller(input.observation, info),
+                None => ControllerId::GENERALIST,
+            }))
+        } else {
+            Box::new(PrivilegedSelector::from_spec(&spec))
+        }
     };
-    let mut on_episode = |i: usize, n: u64, ok: bool| {
+    let mut on_episode = |_: usize, n: u64, ok: bool| {
         steps += n;
         successes += u64::from(ok);
-        bar.set_position(i as u64 + 1);
+        bar.inc(1);
         bar.set_message(format!("{steps} steps, {successes} successes"));
     };
-    let (mut meta, rows) = collect_routing_with(
-        env.as_mut(),
-        &runtime,
-        &mut generalist,
-        &mut specialists,
-        selector.as_mut(),
-        &opts,
-        &mut on_episode,
-    )
-    .map_err(|e| anyhow::anyhow!(e))?;
-    meta.image_size = Some(args.image_size);
+    let (mut meta, rows, stats) = if spread {
+        let n = envs.len();
+        let slots = Mutex::new(envs.into_iter().map(Some).collect::<Vec<_>>());
+        let invalid = |e: anyhow::Error| RouterError::Invalid(format!("{e:#}"));
+        let make = |w: usize| -> Result<RoutingWorker, RouterError> {
+            let env = slots.lock().unwrap()[w]
+                .take()
+                .ok_or_else(|| RouterError::Invalid(format!("env endpoint {w} was taken twice")))?;
+            Ok(RoutingWorker {
+                env,
+                generalist: Box::new(load_generalist().map_err(invalid)?),
+                specialists: load_specialists(args, &spec.critical_phases).map_err(invalid)?,
+                selector: selector_of(),
+            })
+        };
+        collect_routing_endpoints(&make, n, &spec, &runtime, &opts, &mut on_episode)
+            .map_err(|e| anyhow::anyhow!(e))?
+    } else {
+        let mut specialists: Vec<&mut dyn Specialist> =
+            owned.iter_mut().map(|b| b.as_mut() as &mut dyn Specialist).collect();
+        let (meta, rows) = collect_routing_with(
+            envs[0].as_mut(),
+            &runtime,
+            &mut generalist,
+            &mut specialists,
+            selector_of().as_mut(),
+            &opts,
+            &mut on_episode,
+        )
+        .map_err(|e| anyhow::anyhow!(e))?;
+        (meta, rows, SpreadStats::default())
+    };
     bar.finish_and_clear();
+    // The cameras the labels were collected at: the embedded env's, or the server's.
+    meta.image_size = Some(spec.cameras.first().map_or(args.image_size, |c| c.width));
     let out = RunDir::new(&args.run).routing();
     write_routing_dataset(&out, &meta, &rows).map_err(|e| anyhow::anyhow!(e))?;
     println!(
@@ -236,7 +299,13 @@ pub fn routing(args: &RoutingStage) -> anyhow::Result<()> {
         successes,
         out.display()
     );
-    Ok(())
+    if spread {
+        println!("retries: {} (episodes restarted on another env endpoint)", stats.retries);
+        for l in &stats.lost_endpoints {
+            eprintln!("warning: lost an env endpoint: {l}");
+        }
+    }
+    Ok(stats)
 }
 
 #[cfg(test)]

@@ -13,7 +13,9 @@
 //!
 //! From a remote scene (`--env libero:ADDR`, real LIBERO through the bridge) it records with the server's
 //! privileged scripted expert (`EnvService.Expert`); `--max-steps` caps an episode (the last frame is then
-//! marked done), which keeps a CI check of a slow renderer short.
+//! marked done), which keeps a CI check of a slow renderer short. Several endpoints of one env
+//! (`--env libero:H1:P1,H2:P2` or `libero:@FILE`) record in parallel, one worker each, into the dataset one
+//! endpoint would write ([`collect_from_sources`]).
 //!
 //! `--out` is checked before any episode runs ([`check_out`]): it may be absent, an empty folder, or (with
 //! `--force`) a dataset to replace (a folder with `meta/info.json`); a run directory, a checkpoint, any other
@@ -23,12 +25,17 @@ use anyhow::Context;
 use indicatif::{ProgressBar, ProgressStyle};
 use rand::{RngCore, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use routerlt_core::{ControllerId, Env, EnvError, EnvSpec, ResetOptions};
+use routerlt_core::{
+    ControllerId, Env, EnvError, EnvSpec, Observation, ResetOptions, SpreadError, SpreadStats,
+    spread_over_endpoints,
+};
 use routerlt_data::lerobot::{DatasetConfig, DatasetSummary, DatasetWriter, FrameRecord};
 use routerlt_data::{Existing, Expected, Shape};
 use routerlt_sim::{SimConfig, SimEnv};
 use serde::Serialize;
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
+use std::sync::Mutex;
 
 /// `routerlt demos`'s typed configuration (stage 0 of `reproduce`). Its serde form, with the paths and the
 /// switches that do not change the dataset skipped, is the stage's cache key.
@@ -74,6 +81,10 @@ pub struct Collected {
     pub successes: u32,
     /// The written dataset.
     pub dataset: DatasetSummary,
+    /// Episodes restarted from their reset on another env endpoint because theirs failed mid-episode.
+    pub retries: u64,
+    /// Env endpoints lost during the collection, each with the error that ended it.
+    pub lost_endpoints: Vec<String>,
 }
 
 /// Where demonstrations come from: the embedded sim or a remote env with a server-side scripted expert.
@@ -154,17 +165,38 @@ pub fn collect(a: &DemosStage) -> anyhow::Result<Collected> {
 /// what [`check_out`] found at `a.out`.
 pub fn collect_from(
     a: &DemosStage,
-    mut source: Source,
+    source: Source,
     max_steps: u64,
     existing: Existing,
 ) -> anyhow::Result<Collected> {
-    let spec = source.env().spec().clone();
-    let config = dataset_config(&spec)?;
-    let mut writer = DatasetWriter::create(&a.out, config, existing)
-        .with_context(|| format!("creating dataset {}", a.out.display()))?;
-    let base = ResetOptions { protocol: a.protocol.clone(), ..Default::default() };
-    let opts_of = |e: u32| base.for_episode(&a.item, u64::from(e));
+    collect_from_sources(a, vec![source], max_steps, existing)
+}
 
+/// [`collect_from`] spread over `sources` (the endpoints of one remote env, all serving one spec), one worker
+/// each, through core's [`spread_over_endpoints`].
+///
+/// The dataset is bitwise the one of a single source: episode `e` keeps its seed from the `ChaCha8Rng(seed)`
+/// stream, and episodes are written in episode order (an episode recorded ahead of its turn waits in memory).
+/// An episode whose env backend fails (the server died, the connection dropped) restarts from its reset on
+/// another source, counted in [`Collected::retries`]; the collection completes while one source lives.
+pub fn collect_from_sources(
+    a: &DemosStage,
+    mut sources: Vec<Source>,
+    max_steps: u64,
+    existing: Existing,
+) -> anyhow::Result<Collected> {
+    let Some(first) = sources.first_mut() else { anyhow::bail!("no env to record demonstrations from") };
+    let spec = first.env().spec().clone();
+    if let Some(i) = sources.iter_mut().position(|s| s.env().spec() != &spec) {
+        anyhow::bail!(
+            "env source {i} serves {:?}, source 0 {:?} (every source must serve one env)",
+            sources[i].env().spec().name,
+            spec.name
+        );
+    }
+    let config = dataset_config(&spec)?;
+    let writer = DatasetWriter::create(&a.out, config, existing)
+        .with_context(|| format!("creating dataset {}", a.out.display()))?;
     let bar = if a.quiet { ProgressBar::hidden() } else { ProgressBar::new(a.episodes as u64) };
     bar.set_style(
         ProgressStyle::with_template(
@@ -174,49 +206,136 @@ pub fn collect_from(
         .progress_chars("=> "),
     );
     let mut seeds = ChaCha8Rng::seed_from_u64(a.seed);
-    let (mut successes, mut frames) = (0u32, 0u64);
-    for e in 0..a.episodes {
-        let seed = seeds.next_u64();
-        let (mut obs, mut info) =
-            source.env().reset(seed, &opts_of(e)).with_context(|| format!("reset of episode {e} (seed {seed})"))?;
-        let mut success = false;
-        loop {
-            let (mut label, mut action) =
-                source.expert_action(a.dart).with_context(|| format!("episode {e} step {}", obs.t))?;
-            spec.clamp_action(&mut label);
-            spec.clamp_action(&mut action);
-            let step = source.env().step(&action).with_context(|| format!("episode {e} step {}", obs.t))?;
-            let capped = max_steps > 0 && obs.t + 1 >= max_steps;
-            let done = step.terminated || step.truncated || capped;
-            writer.add_frame(&FrameRecord {
-                observation: &obs,
-                action: &label,
-                reward: step.reward,
-                done,
-                privileged_phase: info.privileged_phase,
-                controller: ControllerId::GENERALIST,
-            })?;
-            success |= step.info.stages.success;
-            frames += 1;
-            obs = step.observation;
-            info = step.info;
-            if done {
-                break;
-            }
+    let seeds: Vec<u64> = (0..a.episodes).map(|_| seeds.next_u64()).collect();
+    let base = ResetOptions { protocol: a.protocol.clone(), ..Default::default() };
+    let record = |source: &mut Source, e: usize| {
+        record_episode(source, a, &spec, e as u32, seeds[e], &base.for_episode(&a.item, e as u64), max_steps)
+    };
+    let mut out = Ordered { a, writer, bar, next: 0, ahead: BTreeMap::new(), successes: 0, frames: 0 };
+    let mut stats = SpreadStats::default();
+    if sources.len() == 1 {
+        let source = &mut sources[0];
+        for e in 0..seeds.len() {
+            out.push(e, record(source, e)?)?;
         }
-        successes += u32::from(success);
-        if a.successes_only && !success {
-            writer.discard_episode();
-        } else {
-            writer.end_episode(success)?;
-        }
-        bar.inc(1);
-        bar.set_message(format!("{frames} frames, success {successes}/{}", e + 1));
+    } else {
+        let n = sources.len();
+        let slots = Mutex::new(sources.into_iter().map(Some).collect::<Vec<_>>());
+        let take = |w: usize| slots.lock().unwrap()[w].take().context("an env source was taken twice");
+        let is_endpoint_failure = |e: &anyhow::Error| {
+            e.chain().any(|c| matches!(c.downcast_ref::<EnvError>(), Some(EnvError::Backend(_))))
+        };
+        stats = spread_over_endpoints(n, seeds.len(), &take, &record, &is_endpoint_failure, &mut |e, ep| {
+            out.push(e, ep)
+        })
+        .map_err(|e| match e {
+            SpreadError::Failed { error, .. } => error,
+            all_lost => anyhow::anyhow!("{all_lost}"),
+        })?;
     }
+    let Ordered { writer, bar, successes, .. } = out;
     bar.finish_and_clear();
     if writer.episodes().is_empty() {
         anyhow::bail!("no successful episode among {} (nothing written to {})", a.episodes, a.out.display());
     }
     let dataset = writer.finish().with_context(|| format!("writing dataset {}", a.out.display()))?;
-    Ok(Collected { run: a.episodes, successes, dataset })
+    Ok(Collected {
+        run: a.episodes,
+        successes,
+        dataset,
+        retries: stats.retries,
+        lost_endpoints: stats.lost_endpoints,
+    })
+}
+
+/// One step as recorded, owned until its episode is written.
+struct Frame {
+    observation: Observation,
+    label: Vec<f32>,
+    reward: f32,
+    done: bool,
+    privileged_phase: Option<u32>,
+}
+
+/// One episode as recorded.
+struct Recorded {
+    frames: Vec<Frame>,
+    success: bool,
+}
+
+/// Run episode `e` (reset seed `seed`, options `opts`) with the source's expert, capped at `max_steps` (0: none).
+fn record_episode(
+    source: &mut Source,
+    a: &DemosStage,
+    spec: &EnvSpec,
+    e: u32,
+    seed: u64,
+    opts: &ResetOptions,
+    max_steps: u64,
+) -> anyhow::Result<Recorded> {
+    let (mut obs, mut info) =
+        source.env().reset(seed, opts).with_context(|| format!("reset of episode {e} (seed {seed})"))?;
+    let mut ep = Recorded { frames: Vec::new(), success: false };
+    loop {
+        let (mut label, mut action) =
+            source.expert_action(a.dart).with_context(|| format!("episode {e} step {}", obs.t))?;
+        spec.clamp_action(&mut label);
+        spec.clamp_action(&mut action);
+        let step = source.env().step(&action).with_context(|| format!("episode {e} step {}", obs.t))?;
+        let capped = max_steps > 0 && obs.t + 1 >= max_steps;
+        let done = step.terminated || step.truncated || capped;
+        ep.success |= step.info.stages.success;
+        ep.frames.push(Frame {
+            observation: obs,
+            label,
+            reward: step.reward,
+            done,
+            privileged_phase: info.privileged_phase,
+        });
+        obs = step.observation;
+        info = step.info;
+        if done {
+            return Ok(ep);
+        }
+    }
+}
+
+/// The dataset writer fed in episode order: an episode that arrives ahead of its turn waits in `ahead`.
+struct Ordered<'a> {
+    a: &'a DemosStage,
+    writer: DatasetWriter,
+    bar: ProgressBar,
+    next: usize,
+    ahead: BTreeMap<usize, Recorded>,
+    successes: u32,
+    frames: u64,
+}
+
+impl Ordered<'_> {
+    fn push(&mut self, e: usize, ep: Recorded) -> anyhow::Result<()> {
+        self.ahead.insert(e, ep);
+        while let Some(ep) = self.ahead.remove(&self.next) {
+            for f in &ep.frames {
+                self.writer.add_frame(&FrameRecord {
+                    observation: &f.observation,
+                    action: &f.label,
+                    reward: f.reward,
+                    done: f.done,
+                    privileged_phase: f.privileged_phase,
+                    controller: ControllerId::GENERALIST,
+                })?;
+            }
+            self.frames += ep.frames.len() as u64;
+            self.successes += u32::from(ep.success);
+            if self.a.successes_only && !ep.success {
+                self.writer.discard_episode();
+            } else {
+                self.writer.end_episode(ep.success)?;
+            }
+            self.next += 1;
+            self.bar.inc(1);
+            self.bar.set_message(format!("{} frames, success {}/{}", self.frames, self.successes, self.next));
+        }
+        Ok(())
+    }
 }

@@ -5,8 +5,8 @@ use indicatif::ProgressBar;
 use routerlt_core::metrics::{self, RoutingSummary};
 use routerlt_core::{
     ControllerId, Controllers, Env, EnvSpec, EpisodeSummary, EpisodeTrace, Generalist, PhaseSelector,
-    ProvenanceReport, ResetOptions, RolloutError, Runtime, RuntimeConfig, Specialist, StageFlags, StepContext,
-    TraceRecord, run_episode,
+    ProvenanceReport, ResetOptions, RolloutError, Runtime, RuntimeConfig, Specialist, SpreadError, StageFlags,
+    StepContext, TraceRecord, run_episode, spread_over_endpoints,
 };
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
@@ -159,24 +159,13 @@ fn is_endpoint_failure(e: &anyhow::Error) -> bool {
     matches!(e.downcast_ref::<RolloutError>(), Some(RolloutError::Env(routerlt_core::EnvError::Backend(_))))
 }
 
-/// The shared queue of [`evaluate_endpoints`].
-#[derive(Default)]
-struct Queue {
-    pending: std::collections::VecDeque<usize>,
-    in_flight: usize,
-    done: Evaluated,
-    retries: u64,
-    lost: Vec<String>,
-    failed: Option<anyhow::Error>,
-}
-
 /// [`evaluate`] spread over `endpoints` workers, one per env endpoint (worker `i`'s env and components from
-/// `make(i)`), taking the next episode from a shared queue.
+/// `make(i)`), through core's [`spread_over_endpoints`].
 ///
 /// The result is bitwise the one of a single endpoint: episodes are reseeded at reset and put back in evaluation
 /// order. An endpoint that fails (its env's backend errs: the server died, the connection dropped) ends its
-/// worker; the episode it was running goes back to the queue and restarts from its reset on another endpoint,
-/// counted in [`MethodEval::retries`]. The evaluation completes while one endpoint lives, and fails, naming every
+/// worker; the episode it was running restarts from its reset on another endpoint, counted in
+/// [`MethodEval::retries`]. The evaluation completes while one endpoint lives, and fails, naming every
 /// endpoint's error, when none does. Any other error fails it at once.
 pub fn evaluate_endpoints(
     make: &EndpointFactory<'_>,
@@ -186,87 +175,32 @@ pub fn evaluate_endpoints(
     trace: Option<&mut dyn Write>,
     pb: &ProgressBar,
 ) -> anyhow::Result<MethodEval> {
-    let q = std::sync::Mutex::new(Queue { pending: (0..episodes.len()).collect(), ..Default::default() });
-    let wake = std::sync::Condvar::new();
-    let work = |w: usize| {
-        let lose = |q: &mut Queue, e: anyhow::Error| {
-            q.lost.push(format!("endpoint {w}: {e:#}"));
-            wake.notify_all();
-        };
-        let (mut env, mut comps) = match make(w) {
-            Ok(x) => x,
-            Err(e) => return lose(&mut q.lock().unwrap(), e),
-        };
+    let start = |w: usize| -> anyhow::Result<_> {
+        let (env, comps) = make(w)?;
         let spec = env.spec().clone();
-        let mut rt = match Runtime::new(cfg.clone()) {
-            Ok(r) => r,
-            Err(e) => {
-                q.lock().unwrap().failed.get_or_insert(e.into());
-                return wake.notify_all();
-            }
-        };
-        loop {
-            let i = {
-                let mut g = q.lock().unwrap();
-                loop {
-                    if g.failed.is_some() {
-                        return;
-                    }
-                    if let Some(i) = g.pending.pop_front() {
-                        g.in_flight += 1;
-                        break i;
-                    }
-                    if g.in_flight == 0 {
-                        return;
-                    }
-                    g = wake.wait(g).unwrap();
-                }
-            };
-            let (seed, opts) = &episodes[i];
-            let r = run_one(env.as_mut(), &spec, &mut rt, &mut comps, i, *seed, opts);
-            let mut g = q.lock().unwrap();
-            g.in_flight -= 1;
-            match r {
-                Ok((rec, ep_trace)) => {
-                    g.done.push((i, rec, ep_trace));
-                    pb.inc(1);
-                    wake.notify_all();
-                }
-                Err(e) if is_endpoint_failure(&e) => {
-                    g.pending.push_front(i);
-                    g.retries += 1;
-                    return lose(&mut g, e.context(format!("episode {i} (seed {seed}) lost")));
-                }
-                Err(e) => {
-                    g.failed.get_or_insert(e.context(format!("episode {i} (seed {seed})")));
-                    return wake.notify_all();
-                }
-            }
-        }
+        Ok((env, comps, spec, Runtime::new(cfg.clone())?))
     };
-    std::thread::scope(|s| {
-        let work = &work;
-        for w in 0..endpoints {
-            s.spawn(move || work(w));
-        }
-    });
-    let q = q.into_inner().unwrap();
-    if let Some(e) = q.failed {
-        return Err(e);
-    }
-    if !q.pending.is_empty() {
-        anyhow::bail!(
-            "every env endpoint failed with {} of {} episodes left: {}",
-            q.pending.len(),
-            episodes.len(),
-            q.lost.join("; ")
-        );
-    }
-    // A retried episode was counted at its failure; the one that ran it again is in `done`.
-    let retries = q.retries;
-    let mut out = finish(q.done, trace)?;
-    out.retries = retries;
-    out.lost_endpoints = q.lost;
+    let run = |(env, comps, spec, rt): &mut (Box<dyn Env>, Components, EnvSpec, Runtime), i: usize| {
+        let (seed, opts) = &episodes[i];
+        run_one(env.as_mut(), spec, rt, comps, i, *seed, opts)
+    };
+    let mut done: Evaluated = Vec::with_capacity(episodes.len());
+    let mut sink = |i: usize, (rec, ep_trace): (EpisodeRecord, EpisodeTrace)| -> anyhow::Result<()> {
+        done.push((i, rec, ep_trace));
+        pb.inc(1);
+        Ok(())
+    };
+    let stats = spread_over_endpoints(endpoints, episodes.len(), &start, &run, &is_endpoint_failure, &mut sink)
+        .map_err(|e| match e {
+            SpreadError::Failed { episode: Some(i), error } => {
+                error.context(format!("episode {i} (seed {})", episodes[i].0))
+            }
+            SpreadError::Failed { episode: None, error } => error,
+            all_lost => anyhow::anyhow!("{all_lost}"),
+        })?;
+    let mut out = finish(done, trace)?;
+    out.retries = stats.retries;
+    out.lost_endpoints = stats.lost_endpoints;
     Ok(out)
 }
 
