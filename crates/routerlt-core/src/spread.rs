@@ -72,17 +72,14 @@ struct Queue<'s, T, E> {
 /// running episode goes back to the front of the queue, counted in [`SpreadStats::retries`], and another worker
 /// restarts it. The run completes while one endpoint lives and fails with [`SpreadError::AllLost`] when none
 /// does. Any other error, from `make`, `run` or `sink`, stops every worker and is returned.
-pub fn spread_over_endpoints<W, T, E: Send>(
+pub fn spread_over_endpoints<W, T, E: Send + fmt::Display>(
     endpoints: usize,
     episodes: usize,
     make: &(dyn Fn(usize) -> Result<W, E> + Sync),
     run: &(dyn Fn(&mut W, usize) -> Result<T, E> + Sync),
     is_endpoint_failure: &(dyn Fn(&E) -> bool + Sync),
     sink: &mut (dyn FnMut(usize, T) -> Result<(), E> + Send),
-) -> Result<SpreadStats, SpreadError<E>>
-where
-    E: fmt::Display,
-{
+) -> Result<SpreadStats, SpreadError<E>> {
     let q = Mutex::new(Queue {
         pending: (0..episodes).collect(),
         in_flight: 0,
