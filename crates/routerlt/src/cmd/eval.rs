@@ -530,8 +530,11 @@ pub(crate) mod tests {
         let env = DiesAt { env: sim16(), steps: 0, die_at, dying: dying.clone() };
         let server = routerlt_bridge::serve_expert_env(Box::new(env), &ServeOptions::default()).unwrap();
         let addr = server.addr().to_string();
+        // Bounded: should the other endpoint take every episode before this one steps (a starved scheduler), the
+        // server is stopped anyway after two minutes, and the test's retry count fails instead of hanging CI.
         let killer = std::thread::spawn(move || {
-            while !dying.load(std::sync::atomic::Ordering::SeqCst) {
+            let deadline = std::time::Instant::now() + std::time::Duration::from_secs(120);
+            while !dying.load(std::sync::atomic::Ordering::SeqCst) && std::time::Instant::now() < deadline {
                 std::thread::sleep(std::time::Duration::from_millis(2));
             }
             server.stop();
