@@ -82,6 +82,16 @@ pub trait ExpertEnv: Env + Send {
     fn scripted_action(&mut self) -> Option<Vec<f32>>;
 }
 
+/// Refuse a call for `episode_id` unless it is the episode this server is running (`running`).
+fn running(running: Option<u64>, episode_id: u64) -> Result<(), Status> {
+    if running == Some(episode_id) {
+        return Ok(());
+    }
+    Err(Status::failed_precondition(format!(
+        "episode {episode_id} is not running on this server (it ended, or the server restarted); reset first"
+    )))
+}
+
 /// A served env without an expert.
 struct NoExpert(Box<dyn Env + Send>);
 
@@ -174,12 +184,7 @@ impl EnvService for EnvServer {
     async fn step(&self, req: Request<pb::StepRequest>) -> Result<Response<pb::StepResponse>, Status> {
         let req = req.into_inner();
         let mut st = self.lock()?;
-        if st.episode != Some(req.episode_id) {
-            return Err(Status::failed_precondition(format!(
-                "episode {} is not running on this server (it ended, or the server restarted); reset first",
-                req.episode_id
-            )));
-        }
+        running(st.episode, req.episode_id)?;
         let step = st.env.step(&req.action).map_err(env_status)?;
         if step.terminated || step.truncated {
             st.episode = None;
@@ -190,12 +195,7 @@ impl EnvService for EnvServer {
     async fn expert(&self, req: Request<pb::ExpertRequest>) -> Result<Response<pb::ExpertResponse>, Status> {
         let req = req.into_inner();
         let mut st = self.lock()?;
-        if st.episode != Some(req.episode_id) {
-            return Err(Status::failed_precondition(format!(
-                "episode {} is not running on this server (it ended, or the server restarted); reset first",
-                req.episode_id
-            )));
-        }
+        running(st.episode, req.episode_id)?;
         match st.env.scripted_action() {
             Some(action) => Ok(Response::new(pb::ExpertResponse { action })),
             None => Err(Status::unimplemented("this env server has no scripted expert")),
