@@ -14,6 +14,7 @@ set -euo pipefail
 ROOT=${1:-runs}
 B=${ROUTERLT:-target/release/routerlt}
 SEEDS=${SEEDS:-101 102 103}
+VARIANTS=${VARIANTS:-D}   # which design-table variants' specialists (e.g. VARIANTS="W P")
 base=$ROOT/base
 E=$base/entries-pickup-replay.json
 [ -e "$E" ] || $B collect entries --run "$base" --phase pickup --episodes 60 --out "$E"
@@ -22,7 +23,7 @@ link() { # DIR NAME TARGET
   ln -sfn "$(realpath "$3")" "$1/$2"
 }
 cells=(base)
-for s in $SEEDS; do cells+=("D-s$s"); done
+for s in $SEEDS; do for v in $VARIANTS; do cells+=("$v-s$s"); done; done
 for c in "${cells[@]}"; do
   d=$ROOT/replay/$c
   m=oracle-rlt
@@ -39,4 +40,4 @@ for c in "${cells[@]}"; do
     > "$d/entry-seeds/full.log"
   head -1 "$d/entry-seeds/full.log"
 done
-python3 scripts/isolated-failures.py "$ROOT" $SEEDS
+if [ "$VARIANTS" = D ]; then python3 scripts/isolated-failures.py "$ROOT" $SEEDS; fi

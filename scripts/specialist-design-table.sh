@@ -8,9 +8,15 @@
 #   scripts/specialist-design-table.sh [ROOT]          # all cells (≈ 15 min each on one core; run two at once:
 #   JOBS=2 scripts/specialist-design-table.sh runs     #   JOBS cells in parallel)
 #   python3 scripts/specialist-design-table.py ROOT/design
+#   VARIANTS="W P" JOBS=2 scripts/specialist-design-table.sh runs   # only these variants
+#
+# Variants: D (default), R (residual), S05 (σ 0.05), Q (Q-scale normalization), and the upper-bound pair, both
+# trained from the warm-up rollouts only because recorded demonstrations hold no target pose: W (the default
+# learner without demonstrations, the control) and P (the same with the privileged target pose in q_t).
 set -euo pipefail
 ROOT=${1:-runs}
 JOBS=${JOBS:-1}
+VARIANTS=${VARIANTS:-D R S05 Q W P}
 B=${ROUTERLT:-target/release/routerlt}
 ITEMS="tomato sauce,butter,chocolate pudding"
 base=$ROOT/base
@@ -31,9 +37,11 @@ cell() { # NAME SEED FLAGS...
   local d=$ROOT/design/$name-s$seed
   mkdir -p "$d"
   for p in vla encoder demos entries-pickup.json; do [ -e "$d/$p" ] || ln -s "../../base/$p" "$d/$p"; done
+  local demos=(--offline-demos "$d/demos")
+  case $name in W | P) demos=() ;; esac
   if [ ! -e "$d/specialist-pickup/.done" ]; then
     /usr/bin/time -f "%e s wall" -o "$d/train.time" $B train specialist --task pick-place --phase pickup --run "$d" \
-      --item "$ITEMS" --offline-demos "$d/demos" --seed "$seed" --force "$@" > "$d/train.log" 2>&1
+      --item "$ITEMS" "${demos[@]}" --seed "$seed" --force "$@" > "$d/train.log" 2>&1
     touch "$d/specialist-pickup/.done"
   fi
   $B eval --run "$d" --method oracle-rlt --entry-state pickup --entry-offsets "$d/entries-pickup.json" --entry-mode offset \
@@ -59,9 +67,19 @@ cell() { # NAME SEED FLAGS...
   echo "$name s$seed done"
 }
 
+flags() { # VARIANT → its flags
+  case $1 in
+    D | W) ;;
+    R) echo --residual-bound 0.25 ;;
+    S05) echo --action-std 0.05 ;;
+    Q) echo --q-normalize ;;
+    P) echo --privileged-pose ;;
+    *) echo "unknown variant $1" >&2; exit 2 ;;
+  esac
+}
 CELLS=()
 for s in 101 102 103; do
-  CELLS+=("D $s" "R $s --residual-bound 0.25" "S05 $s --action-std 0.05" "Q $s --q-normalize")
+  for v in $VARIANTS; do CELLS+=("$v $s $(flags "$v")"); done
 done
 export -f cell; export ROOT B ITEMS
 printf '%s\n' "${CELLS[@]}" | xargs -P "$JOBS" -I{} bash -c 'cell {}'

@@ -89,6 +89,16 @@ impl Task {
             Task::CableInsertion => Box::new(cable::CableInsertion::new(cfg)),
         })
     }
+
+    /// The privileged target pose relative to the TCP ([`pick_place::pose_error`]) where the task exposes it in
+    /// `info.state` (pick-place; `None` elsewhere): the input the specialist design table's upper-bound row appends
+    /// to q_t.
+    pub fn pose_error(self, info: &StepInfo) -> Option<[f32; pick_place::POSE_ERROR_DIM]> {
+        match self {
+            Task::PickPlace => info.state.as_deref().and_then(pick_place::pose_error),
+            Task::CableInsertion | Task::Pendulum => None,
+        }
+    }
 }
 
 impl std::fmt::Display for Task {

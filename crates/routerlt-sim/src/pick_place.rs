@@ -170,6 +170,22 @@ pub struct PickPlace {
     grasp_offset: f32,
 }
 
+/// Width of [`pose_error`].
+pub const POSE_ERROR_DIM: usize = 4;
+
+/// The target item's pose relative to the TCP, from pick-place's `info.state` (target x, y, z, yaw, then TCP x, y,
+/// z, yaw): the offset target − TCP in cm (cm, not m, so the values are O(1) beside z_t and q_t at the learner's
+/// input) and the yaw difference modulo a half turn (rad, in (−π/2, π/2]: the two-finger grasp is symmetric under
+/// a half turn). Privileged: only the upper-bound learner of the specialist design table reads it; `None` when
+/// `state` is not that layout.
+pub fn pose_error(state: &[f64]) -> Option<[f32; POSE_ERROR_DIM]> {
+    let &[tx, ty, tz, tyaw, px, py, pz, pyaw] = state else { return None };
+    let cm = |a: f64, b: f64| ((a - b) * 100.0) as f32;
+    let dyaw = crate::world::wrap_pi(2.0 * (tyaw - pyaw) as f32) / 2.0;
+    let out = [cm(tx, px), cm(ty, py), cm(tz, pz), dyaw];
+    out.iter().all(|v| v.is_finite()).then_some(out)
+}
+
 impl PickPlace {
     /// A pick-place env (call `reset` before `step`).
     pub fn new(cfg: &SimConfig) -> Self {
@@ -664,5 +680,36 @@ impl PickPlace {
     /// TCP height of a centred grasp on the target (privileged).
     pub fn grasp_height(&self) -> Option<f32> {
         self.scene.as_ref().map(|s| grasp_z(&s.items[0].0, s.rest_z))
+    }
+}
+
+#[cfg(test)]
+mod pose_error_tests {
+    use super::*;
+
+    #[test]
+    fn the_pose_error_is_target_minus_tcp_in_cm_with_the_yaw_modulo_a_half_turn() {
+        let e = pose_error(&[0.10, -0.02, 0.03, 0.5, 0.08, 0.01, 0.13, 0.2]).unwrap();
+        let want = [2.0, -3.0, -10.0, 0.3];
+        for (a, b) in e.iter().zip(want) {
+            assert!((a - b).abs() < 1e-4, "{e:?} vs {want:?}");
+        }
+        // A half turn apart is the same grasp for two fingers; just under a quarter turn stays as it is.
+        assert!(pose_error(&[0.0, 0.0, 0.0, std::f64::consts::PI, 0.0, 0.0, 0.0, 0.0]).unwrap()[3].abs() < 1e-5);
+        assert!((pose_error(&[0.0, 0.0, 0.0, 1.5, 0.0, 0.0, 0.0, 0.0]).unwrap()[3] - 1.5).abs() < 1e-5);
+        // Another layout, or a non-finite value, is no pose error.
+        assert!(pose_error(&[0.0; 7]).is_none());
+        assert!(pose_error(&[f64::NAN, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]).is_none());
+    }
+
+    #[test]
+    fn every_pick_place_step_reports_a_pose_error() {
+        let mut env = PickPlace::new(&SimConfig { image_size: 8, ..Default::default() });
+        let (_, info) = env.reset(3, &ResetOptions::default()).unwrap();
+        let e = pose_error(info.state.as_deref().unwrap()).unwrap();
+        // The arm starts above the item: the item is below the TCP.
+        assert!(e[2] < 0.0, "{e:?}");
+        let step = env.step(&[0.0; 7]).unwrap();
+        assert!(pose_error(step.info.state.as_deref().unwrap()).is_some());
     }
 }

@@ -287,3 +287,50 @@ fn train_vla_dagger_rounds_add_labelled_rollouts_and_steps() {
     assert_eq!(cfg["config"]["keypoint_hidden"], 32, "the stem is stored with the checkpoint");
     assert_eq!(cfg["config"]["keypoint_activation"], "gelu");
 }
+
+#[test]
+fn a_privileged_pose_specialist_trains_and_runs_oracle_routed_and_nowhere_else() {
+    // The design table's upper-bound learner on the shipped stack's generalist and encoder, with a tiny budget.
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    let stack = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("assets/demo-stack");
+    for part in ["vla", "encoder"] {
+        std::fs::create_dir_all(run.join(part)).unwrap();
+        for f in std::fs::read_dir(stack.join(part)).unwrap() {
+            let f = f.unwrap();
+            std::fs::copy(f.path(), run.join(part).join(f.file_name())).unwrap();
+        }
+    }
+    let train = |extra: &[&str]| {
+        routerlt()
+            .args(["train", "specialist", "--task", "pick-place", "--phase", "pickup", "--run"])
+            .arg(&run)
+            .args(["--episodes", "2", "--warmup-episodes", "1", "--offline-updates", "10", "--eval-episodes", "1"])
+            .args(["--min-buffer", "8", "--hidden", "16", "--batch", "8", "--seed", "5", "--force"])
+            .args(["--item", "tomato sauce", "--privileged-pose"])
+            .args(extra)
+            .output()
+            .unwrap()
+    };
+    let out = train(&[]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let cfg: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run.join("specialist-pickup/config.json")).unwrap()).unwrap();
+    let cfg = cfg.get("config").unwrap_or(&cfg);
+    // q_t is the env's 8 values and the 4 of the pose.
+    assert_eq!((cfg["proprio_dim"].as_u64(), cfg["privileged_pose"].as_bool()), (Some(12), Some(true)), "{cfg}");
+    let eval = routerlt()
+        .args(["eval", "--method", "oracle-rlt", "--episodes", "2", "--workers", "1", "--run"])
+        .arg(&run)
+        .output()
+        .unwrap();
+    assert!(eval.status.success(), "{}", String::from_utf8_lossy(&eval.stderr));
+    // A deployed method that is not oracle-routed would hand it a q_t without the pose: refused, naming the folder.
+    let routing = routerlt().args(["collect", "routing", "--episodes", "1", "--run"]).arg(&run).output().unwrap();
+    let err = String::from_utf8_lossy(&routing.stderr);
+    assert!(!routing.status.success() && err.contains("specialist-pickup") && err.contains("privileged"), "{err}");
+    // Recorded demonstrations hold no pose.
+    let out = train(&["--offline-demos", "/nonexistent"]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.contains("--offline-demos") && err.contains("pose"), "{err}");
+}

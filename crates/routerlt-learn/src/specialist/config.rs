@@ -173,7 +173,16 @@ pub struct SpecialistConfig {
     /// (no gradient through the scale), so λ_Q trades against λ_ref at the same scale whatever the return scale.
     #[serde(default)]
     pub q_normalize: bool,
+    /// The upper-bound learner of the design table: the last [`PRIVILEGED_POSE_DIM`] values of q are the
+    /// privileged target pose relative to the TCP, appended by the pipeline's env wrapper (and stripped again
+    /// before the generalist), so `proprio_dim` counts them. Never a deployable specialist: it reads the
+    /// simulator's state. Left out of `config.json` when false, so every other specialist's file is unchanged.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub privileged_pose: bool,
 }
+
+/// Width of the privileged pose a [`SpecialistConfig::privileged_pose`] learner reads (offset in cm, yaw).
+pub const PRIVILEGED_POSE_DIM: usize = 4;
 
 impl SpecialistConfig {
     /// Defaults for a specialist on the given dimensions with action bounds `[low, high]`.
@@ -201,7 +210,6 @@ impl SpecialistConfig {
             critic_lr: 3e-4,
             batch_size: 256,
             ref_dropout: 0.5,
-            // RLinf-style: anchored to the reference early, return-seeking later.
             // RLinf-style: anchored to the reference early, return-seeking later. RLinf holds for 20k of its
             // 70k updates and ramps over the rest; here the ramp is placed on the online budget itself.
             lambda_q: Schedule::Progress { from: 0.05, to: 0.45, start: 0.1, end: 0.8 },
@@ -212,6 +220,7 @@ impl SpecialistConfig {
             residual_bound: None,
             lambda_delta_dims: None,
             q_normalize: false,
+            privileged_pose: false,
         }
     }
 
@@ -250,6 +259,12 @@ impl SpecialistConfig {
         }
         if self.chunk_len == 0 {
             return bad("chunk_len", "C must be ≥ 1".into());
+        }
+        if self.privileged_pose && self.proprio_dim < PRIVILEGED_POSE_DIM {
+            return bad(
+                "privileged_pose",
+                format!("needs the {PRIVILEGED_POSE_DIM} pose values inside proprio_dim {}", self.proprio_dim),
+            );
         }
         if self.state_dim() == 0 {
             return bad("latent_dim/proprio_dim", "the state s = (z, q) is empty".into());
@@ -379,6 +394,17 @@ mod tests {
         }
         let back: SpecialistConfig = serde_json::from_value(v).unwrap();
         assert_eq!(back, c);
+        // An ordinary specialist's config.json does not mention the privileged pose at all.
+        assert!(serde_json::to_value(&c).unwrap().get("privileged_pose").is_none());
+        let mut p = c.clone();
+        p.privileged_pose = true;
+        assert!(
+            field(p.validate().unwrap_err()).starts_with("privileged_pose"),
+            "q_t of 3 cannot hold 4 pose values"
+        );
+        p.proprio_dim = 3 + PRIVILEGED_POSE_DIM;
+        p.validate().unwrap();
+        assert_eq!(serde_json::to_value(&p).unwrap()["privileged_pose"], true);
         let mut bad = c;
         bad.lambda_delta_dims = Some(vec![2]);
         assert!(field(bad.validate().unwrap_err()).starts_with("lambda_delta_dims"));

@@ -95,6 +95,10 @@ pub struct Args {
     /// TD3+BC-style Q-scale normalization of the actor's Q term.
     #[arg(long)]
     pub q_normalize: bool,
+    /// The design table's upper-bound learner: q_t also holds the target's pose relative to the TCP, read from the
+    /// simulator (pick-place; warm-up rollouts only, no --offline-demos). Only `eval --method oracle-rlt` runs it.
+    #[arg(long)]
+    pub privileged_pose: bool,
     /// Start every warm-up and online episode from the env's standardized entry state of this phase (reset option
     /// `entry_state`, e.g. `insertion`) instead of a full reset: phase-local practice for a phase the generalist
     /// rarely reaches on its own (cable insertion: 7 % of full episodes get to the fixture).
@@ -147,6 +151,7 @@ impl From<Args> for SpecialistStage {
             residual_bound: a.residual_bound,
             lambda_delta_dims: a.lambda_delta_dims,
             q_normalize: a.q_normalize,
+            privileged_pose: a.privileged_pose,
             entry_state: a.entry_state,
             item: a.item,
             resume: a.resume,

@@ -6,7 +6,7 @@
 //! `router-relabel/routing/`); the image-only ablation is the sibling run `image-only/`
 //! (its own `encoder` → `../encoder-image-only`, specialists, routing labels and router).
 
-use super::evaluate::Components;
+use super::evaluate::{Components, PrivilegedPose};
 use super::method::Method;
 use crate::pipeline::run_dir::RunDir;
 use anyhow::Context;
@@ -106,12 +106,28 @@ pub fn specialist_dir(run: &Path, phase: &str) -> PathBuf {
     RunDir::new(run).specialist(phase)
 }
 
-/// Load a trained specialist for deployment (deterministic mean action).
+/// Load a trained specialist for deployment (deterministic mean action). A privileged-pose learner (the design
+/// table's upper bound, [`crate::pipeline::privileged`]) is refused: it reads the simulator's state, so only the
+/// oracle-routed evaluations that put the pose into its q_t ([`build`]) may run it.
 pub fn load_specialist(dir: &Path) -> anyhow::Result<Box<dyn Specialist>> {
+    let (s, privileged) = load_specialist_any(dir)?;
+    if privileged {
+        crate::usage_bail!(
+            "{}: a privileged-pose specialist (trained with --privileged-pose) reads the simulator's target pose; \
+             only `eval --method oracle-rlt` runs it",
+            dir.display()
+        );
+    }
+    Ok(s)
+}
+
+/// Load a trained specialist and say whether it reads the privileged pose.
+fn load_specialist_any(dir: &Path) -> anyhow::Result<(Box<dyn Specialist>, bool)> {
     let s = routerlt_learn::specialist::RlSpecialist::load(dir)
         .map_err(|e| anyhow::anyhow!("{e}"))
         .with_context(|| format!("loading the specialist from {}", dir.display()))?;
-    Ok(Box::new(s))
+    let privileged = s.config().privileged_pose;
+    Ok((Box::new(s), privileged))
 }
 
 /// The run's trained specialists of the critical `phases`, in specialist order, each checked to emit C = `c_spec`.
@@ -123,6 +139,27 @@ pub fn trained_bank(run: &Path, phases: &[String], c_spec: usize) -> anyhow::Res
             load_specialist(&dir).and_then(|s| check_chunk(s, &dir, c_spec))
         })
         .collect()
+}
+
+/// [`trained_bank`] where privileged-pose specialists are allowed: the bank, and whether any reads the pose (then
+/// every specialist must, since one q_t is handed to all).
+fn oracle_bank(run: &Path, phases: &[String], c_spec: usize) -> anyhow::Result<(Vec<Box<dyn Specialist>>, bool)> {
+    let mut bank = Vec::new();
+    let mut reads = Vec::new();
+    for p in phases {
+        let dir = specialist_dir(run, p);
+        let (s, privileged) = load_specialist_any(&dir)?;
+        bank.push(check_chunk(s, &dir, c_spec)?);
+        reads.push(privileged);
+    }
+    let any = reads.iter().any(|&r| r);
+    if any && !reads.iter().all(|&r| r) {
+        crate::usage_bail!(
+            "{}: some specialists read the privileged pose and some do not; one q_t is handed to all",
+            run.display()
+        );
+    }
+    Ok((bank, any))
 }
 
 /// The protocol's runtime configuration on `spec` for latents of `d_z`, with privileged routing's η (every
@@ -226,6 +263,7 @@ pub fn build(
         (0..m).map(|_| Box::new(ReferenceSpecialist { chunk_len: proto.c_spec }) as Box<dyn Specialist>).collect()
     };
     let trained_bank = || trained_bank(run, phases, proto.c_spec);
+    let mut privileged_pose = None;
     let (specialists, selector): (Vec<Box<dyn Specialist>>, Box<dyn PhaseSelector>) = match method {
         Method::Vla(k) => {
             cfg.c_vla = k;
@@ -235,7 +273,14 @@ pub fn build(
             )
         }
         Method::OracleSelfRoute => (reference_bank(), oracle_selector(task, spec)),
-        Method::OracleRlt => (trained_bank()?, oracle_selector(task, spec)),
+        Method::OracleRlt => {
+            let (bank, reads) = oracle_bank(run, phases, proto.c_spec)?;
+            if reads {
+                privileged_pose =
+                    Some(PrivilegedPose { task, generalist_proprio: generalist.vla().cfg.proprio_dim });
+            }
+            (bank, oracle_selector(task, spec))
+        }
         Method::RouterLt | Method::RouterLtImageOnly | Method::RouterLtRelabel => {
             let dir = run.join(if method == Method::RouterLtRelabel { "router-relabel" } else { "router" });
             let (rcfg, selector) = routerlt_learn::router::load_router(&dir)
@@ -254,7 +299,7 @@ pub fn build(
             (vec![spec], Box::new(ConstantSelector { num_controllers: 2, controller: ControllerId::specialist(0) }))
         }
     };
-    Ok((Components { generalist: Box::new(generalist), specialists, selector }, cfg))
+    Ok((Components { generalist: Box::new(generalist), specialists, selector, privileged_pose }, cfg))
 }
 
 #[cfg(test)]

@@ -551,6 +551,7 @@ mod tests {
             generalist: Box::new(Wander(ChaCha8Rng::seed_from_u64(0))),
             specialists: vec![Box::new(ReferenceSpecialist { chunk_len: 5 })],
             selector: Box::new(ConstantSelector { num_controllers: 2, controller: ControllerId::GENERALIST }),
+            privileged_pose: None,
         };
         let cfg = RuntimeConfig {
             delta_r: 1,

@@ -90,7 +90,7 @@ pub fn remote_components(
     let specialists = (0..m)
         .map(|_| Box::new(ReferenceSpecialist { chunk_len: proto.c_spec }) as Box<dyn routerlt_core::Specialist>)
         .collect();
-    Ok((Components { generalist, specialists, selector }, cfg))
+    Ok((Components { generalist, specialists, selector, privileged_pose: None }, cfg))
 }
 
 /// A finished evaluation whose trace is still under a temporary name: [`Evaluated::record`] puts the trace and the

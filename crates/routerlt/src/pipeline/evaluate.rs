@@ -21,6 +21,18 @@ pub struct Components {
     pub specialists: Vec<Box<dyn Specialist>>,
     /// f_φ (learned, privileged or constant).
     pub selector: Box<dyn PhaseSelector>,
+    /// Set when the specialists are the design table's privileged-pose learners: every episode's q_t then ends
+    /// with the target pose ([`crate::pipeline::privileged`]). `None` for every deployable method.
+    pub privileged_pose: Option<PrivilegedPose>,
+}
+
+/// What [`Components::run_episode`] needs to hand privileged-pose specialists their input.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct PrivilegedPose {
+    /// The env's task (the one with a pose in `info.state`).
+    pub task: routerlt_sim::Task,
+    /// Width of the q_t the generalist was trained on (the env's own).
+    pub generalist_proprio: usize,
 }
 
 impl Components {
@@ -34,6 +46,18 @@ impl Components {
         on_step: &mut dyn FnMut(&StepContext<'_>) -> bool,
     ) -> Result<EpisodeSummary, RolloutError> {
         let mut specs: Vec<&mut dyn Specialist> = self.specialists.iter_mut().map(|b| b.as_mut() as _).collect();
+        if let Some(p) = self.privileged_pose {
+            let mut env =
+                crate::pipeline::privileged::PoseInProprio::new(env, p.task).map_err(RolloutError::Env)?;
+            let mut generalist =
+                crate::pipeline::privileged::ProprioPrefix::new(self.generalist.as_mut(), p.generalist_proprio);
+            let mut ctl = Controllers {
+                generalist: &mut generalist,
+                specialists: &mut specs,
+                selector: self.selector.as_mut(),
+            };
+            return run_episode(&mut env, rt, &mut ctl, seed, opts, on_step);
+        }
         let mut ctl = Controllers {
             generalist: self.generalist.as_mut(),
             specialists: &mut specs,
@@ -433,6 +457,7 @@ mod tests {
             generalist: Box::new(Jitter(ChaCha8Rng::seed_from_u64(0))),
             specialists: vec![Box::new(ReferenceSpecialist { chunk_len: 5 })],
             selector,
+            privileged_pose: None,
         };
         Ok((env, comps))
     }

@@ -849,6 +849,7 @@ fn specialist_args(
         residual_bound: None,
         lambda_delta_dims: Vec::new(),
         q_normalize: false,
+        privileged_pose: false,
         resume: false,
         force: true,
         seed,

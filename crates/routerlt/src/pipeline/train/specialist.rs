@@ -96,6 +96,12 @@ pub struct SpecialistStage {
     /// Task variants taken in turn, episode by episode (pick-place: target items, e.g. `--item "tomato
     /// sauce,butter,chocolate pudding"`); default: the env's choice per seed.
     pub item: Vec<String>,
+    /// The design table's upper-bound learner: q_t also holds the target's pose relative to the TCP, read from
+    /// the simulator ([`crate::pipeline::privileged`]; pick-place, without `--offline-demos`, whose recorded frames
+    /// hold no pose). Not a deployable specialist: only `eval --method oracle-rlt` runs it. Left out of the stage
+    /// key when false, so every other run keeps its cache.
+    #[serde(skip_serializing_if = "std::ops::Not::not")]
+    pub privileged_pose: bool,
     /// Continue from the last checkpoint in RUN/specialist-<phase>.train/ (refused when a training argument
     /// differs).
     #[serde(skip)]
@@ -163,6 +169,18 @@ pub fn run(args: &SpecialistStage) -> anyhow::Result<()> {
         );
     }
     let controller = if controller.is_generalist() { ControllerId::specialist(0) } else { controller };
+    if args.privileged_pose {
+        if args.task != routerlt_sim::Task::PickPlace {
+            crate::usage_bail!("--privileged-pose: {} exposes no target pose; pick-place does", args.task);
+        }
+        if let Some(dir) = &args.offline_demos {
+            crate::usage_bail!(
+                "--privileged-pose with --offline-demos {}: the recorded frames hold no target pose; \
+                 train from the warm-up rollouts only",
+                dir.display()
+            );
+        }
+    }
     let mut generalist = routerlt_learn::vla::EmbeddedGeneralist::load(
         &RunDir::new(&args.run).vla(),
         &RunDir::new(&args.run).encoder(),
@@ -192,6 +210,16 @@ pub fn run(args: &SpecialistStage) -> anyhow::Result<()> {
     } else {
         Box::new(PrivilegedSelector::from_spec(&spec))
     };
+    let generalist_proprio = generalist.vla().cfg.proprio_dim;
+    let mut pose_env;
+    let env: &mut dyn Env = if args.privileged_pose {
+        pose_env = crate::pipeline::privileged::PoseInProprio::new(env.as_mut(), args.task)
+            .map_err(|e| anyhow::anyhow!("--privileged-pose: {e}"))?;
+        &mut pose_env
+    } else {
+        env.as_mut()
+    };
+    let spec = env.spec().clone();
     let cfg = specialist_config(args, c, gspec.latent_dim, &spec)?;
     let trainer = trainer_config(args);
     trainer.validate()?;
@@ -235,16 +263,18 @@ pub fn run(args: &SpecialistStage) -> anyhow::Result<()> {
             .unwrap_or_else(|_| ProgressStyle::default_bar()),
     );
     let mut observer = Shown { bar: bar.clone(), title: format!("{} {name} specialist", args.task), failed: None };
+    let mut stripped;
+    let scene_generalist: &mut dyn routerlt_core::Generalist = if args.privileged_pose {
+        stripped = crate::pipeline::privileged::ProprioPrefix::new(&mut generalist, generalist_proprio);
+        &mut stripped
+    } else {
+        &mut generalist
+    };
     let summary = training::train(
         &trainer,
         cfg,
         &task,
-        Scene {
-            env: env.as_mut() as &mut dyn Env,
-            rt: &mut rt,
-            generalist: &mut generalist,
-            selector: selector.as_mut(),
-        },
+        Scene { env, rt: &mut rt, generalist: scene_generalist, selector: selector.as_mut() },
         offline_extra,
         &dirs,
         args.resume,
@@ -318,6 +348,8 @@ fn specialist_config(
     cfg.residual_bound = args.residual_bound;
     cfg.lambda_delta_dims = (!args.lambda_delta_dims.is_empty()).then(|| args.lambda_delta_dims.clone());
     cfg.q_normalize = args.q_normalize;
+    // `spec` is the env the learner sees: with --privileged-pose its q_t already counts the pose.
+    cfg.privileged_pose = args.privileged_pose;
     if let Some(s) = args.action_std {
         cfg.action_std = s;
     }
