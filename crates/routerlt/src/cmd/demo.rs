@@ -162,7 +162,7 @@ fn deploy(args: &Args) -> anyhow::Result<()> {
         })?;
     }
     let task = routerlt_sim::Task::PickPlace;
-    let mut prof = routerlt::pipeline::reproduce::Profile::named("default").expect("the default profile exists");
+    let mut prof = routerlt::pipeline::profile::Profile::named("default").expect("the default profile exists");
     prof.eval_episodes = args.episodes;
     prof.routing_episodes = args.routing_episodes;
     // The demo deploys the shipped stack as the README describes it: no relabel rounds.

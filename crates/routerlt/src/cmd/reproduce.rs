@@ -1,5 +1,6 @@
 //! `routerlt reproduce`: the flags of the end-to-end run; the pipeline itself is [`routerlt::pipeline::reproduce`].
 
+use routerlt::pipeline::profile::Profile;
 use routerlt::pipeline::reproduce::ReproduceStage;
 use std::path::PathBuf;
 
@@ -12,9 +13,15 @@ pub struct Args {
     /// Training seeds (0 … N−1).
     #[arg(long, default_value_t = 3)]
     pub seeds: u64,
-    /// Budget profile: tiny | demo | default.
+    /// Budget profile: tiny | demo | default, or the path of a profile JSON file (start from the output of
+    /// `--print-profile`).
     #[arg(long, default_value = "default")]
     pub profile: String,
+    /// Print the profile NAME (or the checked profile FILE) as JSON and exit, without running anything: edit a
+    /// copy and pass it to --profile. The other flags' overrides (--episodes, --grad-shards, --no-ablations) are
+    /// not applied to what is printed.
+    #[arg(long, value_name = "NAME|FILE")]
+    pub print_profile: Option<String>,
     /// Run directory (default runs/<task>-<profile>).
     #[arg(long)]
     pub run: Option<PathBuf>,
@@ -56,5 +63,12 @@ impl From<Args> for ReproduceStage {
 
 /// Run the command.
 pub fn run(args: Args) -> anyhow::Result<()> {
+    if let Some(spec) = &args.print_profile {
+        match Profile::resolve(spec) {
+            Ok(p) => println!("{}", p.to_json()),
+            Err(e) => routerlt::usage_bail!("--print-profile {spec}: {e}"),
+        }
+        return Ok(());
+    }
     routerlt::pipeline::reproduce::run(&args.into())
 }

@@ -10,6 +10,7 @@ pub mod evaluate;
 pub mod figures;
 pub mod method;
 pub mod plots;
+pub mod profile;
 pub mod report;
 pub mod reproduce;
 pub mod run_dir;

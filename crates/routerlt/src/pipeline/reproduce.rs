@@ -11,6 +11,7 @@ use crate::pipeline::components::{PICK_PLACE_EVAL_ITEMS, Protocol};
 use crate::pipeline::demos::{self, DemosStage};
 use crate::pipeline::eval::{self, EvalStage};
 use crate::pipeline::method::Method;
+use crate::pipeline::profile::{Profile, VLA_HORIZON};
 use crate::pipeline::report::{self, Report};
 use crate::pipeline::run_dir::RunDir;
 use crate::pipeline::stages::StageRunner;
@@ -26,192 +27,6 @@ use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-/// Budgets of a reproduction.
-#[derive(Clone, Debug, Serialize)]
-pub struct Profile {
-    /// Profile name.
-    pub name: String,
-    /// Expert demonstrations for BC.
-    pub demo_episodes: usize,
-    /// σ of the Gaussian demonstration noise on pick-place.
-    pub demo_noise: f32,
-    /// DART demonstrations (noisy execution, clean labels).
-    pub dart: bool,
-    /// Pick-place demonstrations, specialist practice and routing labels cycle through the evaluated items
-    /// ([`PICK_PLACE_EVAL_ITEMS`]), as LIBERO trains and tests a suite on the same tasks; `false`: the env's
-    /// choice among all ten items per seed.
-    pub train_on_eval_items: bool,
-    /// σ on cable-insertion: the 1 mm port tolerates far less white action noise (σ 0.05 already fails every
-    /// expert episode), so the demonstrations there are cleaner.
-    pub cable_demo_noise: f32,
-    /// Generalist size profile (`tiny` | `default`).
-    pub vla_profile: String,
-    /// Generalist gradient steps (None: the profile's default).
-    pub vla_steps: Option<usize>,
-    /// Generalist peak learning rate.
-    pub vla_lr: f64,
-    /// Actions per action-expert query of the generalist (`train vla --actions-per-query`).
-    pub vla_actions_per_query: usize,
-    /// Hidden width of the generalist's keypoint stem (`train vla --keypoint-hidden`).
-    pub vla_keypoint_hidden: usize,
-    /// ReLU in the keypoint stem instead of GELU (`train vla --keypoint-activation`).
-    pub vla_keypoint_relu: bool,
-    /// Gradient shards per step of the generalist and the encoder, one thread each (`--grad-shards`).
-    pub grad_shards: usize,
-    /// DAgger rounds after behaviour cloning (pick-place; 0: plain BC).
-    pub vla_dagger_rounds: usize,
-    /// Expert-labelled generalist rollouts per DAgger round.
-    pub vla_dagger_episodes: usize,
-    /// Fine-tuning steps per DAgger round.
-    pub vla_dagger_steps: usize,
-    /// Encoder gradient steps.
-    pub encoder_steps: usize,
-    /// Online episodes per specialist.
-    pub specialist_episodes: usize,
-    /// Validate each specialist every N online updates (0: after the offline fit and at the end only).
-    pub specialist_eval_every: u64,
-    /// Validation episodes per point (training-validation seeds); the deployed actor is the best point.
-    pub specialist_eval_episodes: u32,
-    /// Demonstrations whose phase windows join each specialist's offline buffer (0: warm-up rollouts only).
-    pub specialist_demo_episodes: usize,
-    /// Offline critic updates per specialist before online fine-tuning.
-    pub specialist_offline_updates: u32,
-    /// Hidden width of the specialists' actor and critics.
-    pub specialist_hidden: usize,
-    /// Specialist mini-batch size.
-    pub specialist_batch: usize,
-    /// Routing-label episodes.
-    pub routing_episodes: usize,
-    /// Every K-th routing episode starts from the pickup entry state (0: none; see `collect routing
-    /// --entry-every`).
-    pub routing_entry_every: usize,
-    /// Router epochs.
-    pub router_epochs: usize,
-    /// Relabel rounds of the `routerlt-relabel` router (`train router --relabel-rounds`; 0: no such row).
-    pub relabel_rounds: u32,
-    /// Deployed-RouteRLT rollouts per relabel round (0: as many as the routing episodes).
-    pub relabel_episodes: usize,
-    /// Near-boundary tolerance k (steps) of the relabelled router's η constraints. The privileged router keeps
-    /// the paper's k (the protocol's, 2): its labels put the boundary where the oracle does, so an entry a step
-    /// early is label noise. The relabel labels come from the states the deployed policy actually reached, and
-    /// what relabelling is for is to remove the false entries that policy makes — which are counted strictly, so
-    /// its grid counts them strictly too (0).
-    pub relabel_tolerance: usize,
-    /// Held-out evaluation episodes.
-    pub eval_episodes: usize,
-    /// Whether to run the image-only ablation (a second encoder, specialist and router).
-    pub image_only: bool,
-    /// Whether to run the full-trajectory ablation.
-    pub full_trajectory: bool,
-    /// Camera size.
-    pub image_size: u32,
-}
-
-impl Profile {
-    /// `tiny` (CI end-to-end test), `demo` (≤ 5 min), `default` (the paper's budgets).
-    pub fn named(name: &str) -> Option<Self> {
-        let base = Profile {
-            name: name.into(),
-            // 300 demonstrations, 100 per evaluated item: with 100 demonstrations over all ten items 12000 steps
-            // gained nothing over 6000 (VLA@5 16/60 vs 17/60), with 300 over ten they reached 28–29/60, and with
-            // 300 over the three evaluated items 41/60 (measured with the generalist-premise commands of BENCHMARKS.md).
-            demo_episodes: 300,
-            demo_noise: 0.15,
-            dart: true,
-            train_on_eval_items: true,
-            cable_demo_noise: 0.01,
-            vla_profile: "default".into(),
-            // 288k samples, sized to the stage's 8-minute budget on 2 cores (2 shards, 5 actions per query, the ReLU-16
-            // keypoint stem); on the three evaluated items they reach VLA@10 44/60 and VLA@5 50/60 (BENCHMARKS.md).
-            vla_steps: Some(9000),
-            vla_lr: 2e-3,
-            // Quality-neutral (VLA@10/@5 21/28 vs 21/29 of 60) and 1.37× the samples/s of one query per action.
-            vla_actions_per_query: 5,
-            vla_keypoint_hidden: routerlt_learn::vla::KEYPOINT_HIDDEN,
-            vla_keypoint_relu: true,
-            grad_shards: 2,
-            vla_dagger_rounds: 0,
-            vla_dagger_episodes: 100,
-            vla_dagger_steps: 3000,
-            // 1800, not 2000: the stage fits its 4-minute budget with margin (2000 steps take 210–232 s of training
-            // alone, 3 min 59.9 s in all), at a held-out reconstruction of 18.2 % instead of 17.5 % of the
-            // mean-token predictor's MSE.
-            encoder_steps: 1800,
-            specialist_episodes: 200,
-            specialist_eval_every: 4_000,
-            specialist_eval_episodes: 20,
-            specialist_demo_episodes: 300,
-            specialist_offline_updates: 2_000,
-            specialist_hidden: 256,
-            specialist_batch: 256,
-            routing_episodes: 60,
-            routing_entry_every: 0,
-            router_epochs: 100,
-            relabel_rounds: 1,
-            relabel_episodes: 0,
-            relabel_tolerance: 0,
-            eval_episodes: 60,
-            image_only: true,
-            full_trajectory: true,
-            image_size: 64,
-        };
-        Some(match name {
-            "default" => base,
-            // ≤ 5 minutes on 2 cores after the build: the small generalist, short RL, one seed. With 300 encoder
-            // steps it takes 321 s on an idle machine (encoder 64 s); 150 steps bring it under 5 minutes.
-            // The demo keeps the generalist it was measured with (one query per action, one shard, the first
-            // keypoint stem).
-            "demo" => Profile {
-                demo_episodes: 60,
-                vla_steps: Some(1000),
-                vla_lr: 1e-3,
-                vla_actions_per_query: 1,
-                vla_keypoint_hidden: 32,
-                vla_keypoint_relu: false,
-                grad_shards: 1,
-                encoder_steps: 150,
-                specialist_episodes: 20,
-                specialist_eval_every: 0,
-                specialist_eval_episodes: 6,
-                specialist_offline_updates: 300,
-                specialist_hidden: 128,
-                specialist_batch: 128,
-                routing_episodes: 16,
-                router_epochs: 40,
-                relabel_rounds: 0,
-                eval_episodes: 20,
-                image_only: false,
-                full_trajectory: false,
-                ..base
-            },
-            "tiny" => Profile {
-                demo_episodes: 4,
-                specialist_offline_updates: 20,
-                specialist_eval_every: 0,
-                specialist_eval_episodes: 1,
-                specialist_hidden: 32,
-                specialist_batch: 32,
-                vla_profile: "tiny".into(),
-                vla_steps: Some(30),
-                encoder_steps: 30,
-                specialist_episodes: 2,
-                routing_episodes: 4,
-                // The tiny generalist (30 steps on 4 demonstrations) never reaches the item, so without this its
-                // labels hold no π_1 decision and CI would never fit or evaluate a learned router.
-                routing_entry_every: 2,
-                router_epochs: 3,
-                // One round of two rollouts: CI exercises the relabel path and its evaluation in seconds.
-                relabel_rounds: 1,
-                relabel_episodes: 2,
-                eval_episodes: 2,
-                image_size: 32,
-                ..base
-            },
-            _ => return None,
-        })
-    }
-}
-
 /// The stage's typed configuration (what the command's flags and `reproduce` build). Its serde form, with the
 /// paths and the switches that do not change the artifact skipped, is the stage's cache key.
 #[derive(Debug, Clone)]
@@ -220,7 +35,7 @@ pub struct ReproduceStage {
     pub task: routerlt_sim::Task,
     /// Training seeds (0 … N−1).
     pub seeds: u64,
-    /// Budget profile: tiny | demo | default.
+    /// Budget profile: a name of [`Profile::NAMES`], or else the path of a profile JSON file.
     pub profile: String,
     /// Run directory (default runs/<task>-<profile>).
     pub run: Option<PathBuf>,
@@ -266,8 +81,9 @@ fn stage_seed(seed: u64, stage: u64) -> u64 {
 
 /// Run the whole pipeline.
 pub fn reproduce(args: &ReproduceStage) -> anyhow::Result<Outcome> {
-    let Some(mut prof) = Profile::named(&args.profile) else {
-        usage_bail!("--profile {:?}: expected tiny, demo or default", args.profile)
+    let mut prof = match Profile::resolve(&args.profile) {
+        Ok(p) => p,
+        Err(e) => usage_bail!("--profile {}: {e}", args.profile),
     };
     if let Some(n) = args.episodes {
         if n == 0 || n > 100_000 {
@@ -601,9 +417,9 @@ fn train_seed(
         allow_out_of_range: false,
         data: demos.clone(),
         out: RunDir::new(&sd).vla(),
-        profile: if prof.vla_profile == "tiny" { vla::ProfileArg::Tiny } else { vla::ProfileArg::Default },
+        profile: prof.vla_profile,
         head: vla::Head::Regression,
-        horizon: 50,
+        horizon: VLA_HORIZON,
         actions_per_query: prof.vla_actions_per_query,
         keypoint_hidden: prof.vla_keypoint_hidden,
         keypoint_activation: if prof.vla_keypoint_relu {
@@ -1237,11 +1053,16 @@ mod tests {
 
     /// Every stage's key from its typed configuration, with `root` as the run directory.
     fn keys(root: &Path) -> Vec<String> {
-        let prof = Profile::named("tiny").unwrap();
+        profile_keys(root, "tiny")
+    }
+
+    /// Every stage's key under the profile `spec` (a name or a file), with `root` as the run directory.
+    fn profile_keys(root: &Path, spec: &str) -> Vec<String> {
+        let prof = Profile::resolve(spec).unwrap();
         let args = ReproduceStage {
             task: Task::PickPlace,
             seeds: 1,
-            profile: "tiny".into(),
+            profile: spec.into(),
             run: Some(root.to_path_buf()),
             episodes: None,
             protocol: vec![],
@@ -1300,6 +1121,45 @@ mod tests {
             stage_config(&demo_args(Task::PickPlace, &Profile::named("tiny").unwrap(), 0.1, 3, &b)).unwrap();
         let mut st = StageRunner::new(&b).unwrap();
         assert!(!st.run("demos", &moved, |_| panic!("a moved, completed stage must not run again")).unwrap());
+    }
+
+    #[test]
+    fn a_profile_file_gives_the_stage_keys_of_the_named_profile_it_copies() {
+        let tmp = tempfile::tempdir().unwrap();
+        let file = tmp.path().join("tiny-copy.json");
+        std::fs::write(&file, Profile::named("tiny").unwrap().to_json()).unwrap();
+        let root = Path::new("/tmp/somewhere/run");
+        assert_eq!(profile_keys(root, file.to_str().unwrap()), keys(root));
+        // The keys depend on the budgets, not on where they were read from: an edited budget changes them.
+        let edited = Profile { specialist_hidden: 64, ..Profile::named("tiny").unwrap() };
+        std::fs::write(&file, edited.to_json()).unwrap();
+        assert_ne!(profile_keys(root, file.to_str().unwrap()), keys(root));
+    }
+
+    #[test]
+    fn a_bad_profile_file_is_a_usage_error_naming_the_file_and_the_field_before_anything_is_written() {
+        let tmp = tempfile::tempdir().unwrap();
+        let file = tmp.path().join("bad.json");
+        let mut v = serde_json::to_value(Profile::named("tiny").unwrap()).unwrap();
+        v["grad_shards"] = 0.into();
+        std::fs::write(&file, v.to_string()).unwrap();
+        let run = tmp.path().join("run");
+        let args = ReproduceStage {
+            task: Task::PickPlace,
+            seeds: 1,
+            profile: file.to_str().unwrap().into(),
+            run: Some(run.clone()),
+            episodes: None,
+            protocol: vec![],
+            only_seed: None,
+            grad_shards: None,
+            no_ablations: false,
+        };
+        let e = reproduce(&args).err().unwrap();
+        assert!(e.downcast_ref::<crate::UsageError>().is_some(), "{e:#}");
+        let msg = e.to_string();
+        assert!(msg.contains(file.to_str().unwrap()) && msg.contains("grad_shards: 0 is not in 1..=32"), "{msg}");
+        assert!(!run.exists(), "a refused profile leaves no run directory");
     }
 
     #[test]
