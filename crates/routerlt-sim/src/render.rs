@@ -206,11 +206,32 @@ fn raster_tri(rgb: &mut [u8], depth: &mut [f32], s: usize, a: [f32; 3], b: [f32;
     }
 }
 
+/// Why [`encode_png_side_by_side`] could not encode its images.
+#[derive(Debug, thiserror::Error)]
+pub enum PngError {
+    /// The slice of images was empty.
+    #[error("no images to encode")]
+    NoImages,
+    /// Side by side needs one height; `index` is the first image whose height differs from the first image's.
+    #[error("images differ in height: image {index} is {height} px high, image 0 is {first} px")]
+    HeightsDiffer {
+        /// The first image's height.
+        first: u32,
+        /// The index of the first image of another height.
+        index: usize,
+        /// Its height.
+        height: u32,
+    },
+    /// The PNG encoder failed.
+    #[error("PNG encoding: {0}")]
+    Encoding(#[from] png::EncodingError),
+}
+
 /// Encode one or more images side by side as a PNG (all must share the same height).
-pub fn encode_png_side_by_side(images: &[Image]) -> Result<Vec<u8>, String> {
-    let h = images.first().map(|i| i.height).ok_or("no images to encode")?;
-    if images.iter().any(|i| i.height != h) {
-        return Err("images differ in height".into());
+pub fn encode_png_side_by_side(images: &[Image]) -> Result<Vec<u8>, PngError> {
+    let h = images.first().map(|i| i.height).ok_or(PngError::NoImages)?;
+    if let Some((index, i)) = images.iter().enumerate().find(|(_, i)| i.height != h) {
+        return Err(PngError::HeightsDiffer { first: h, index, height: i.height });
     }
     let w: u32 = images.iter().map(|i| i.width).sum();
     let mut buf = vec![0u8; (w * h * 3) as usize];
@@ -228,8 +249,23 @@ pub fn encode_png_side_by_side(images: &[Image]) -> Result<Vec<u8>, String> {
         let mut enc = png::Encoder::new(&mut out, w, h);
         enc.set_color(png::ColorType::Rgb);
         enc.set_depth(png::BitDepth::Eight);
-        let mut wr = enc.write_header().map_err(|e| e.to_string())?;
-        wr.write_image_data(&buf).map_err(|e| e.to_string())?;
+        let mut wr = enc.write_header()?;
+        wr.write_image_data(&buf)?;
     }
     Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn side_by_side_needs_images_of_one_height_and_says_which_differs() {
+        assert!(matches!(encode_png_side_by_side(&[]), Err(PngError::NoImages)));
+        let (a, b) = (Image::black("a", 4, 3), Image::black("b", 5, 2));
+        let e = encode_png_side_by_side(&[a.clone(), a.clone(), b]).unwrap_err();
+        assert!(matches!(e, PngError::HeightsDiffer { first: 3, index: 2, height: 2 }), "{e}");
+        let png = encode_png_side_by_side(&[a.clone(), a]).unwrap();
+        assert_eq!(&png[1..4], b"PNG");
+    }
 }

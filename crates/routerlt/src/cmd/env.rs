@@ -69,7 +69,7 @@ fn render(a: RenderArgs) -> anyhow::Result<()> {
             break;
         }
     }
-    let png = encode_png_side_by_side(&obs.images).map_err(|e| anyhow::anyhow!("encoding the PNG failed: {e}"))?;
+    let png = encode_png_side_by_side(&obs.images).context("encoding the PNG failed")?;
     super::check_file_out(&a.out, a.force, "a PNG image", is_png)?;
     routerlt_data::write_atomic(&a.out, &png).with_context(|| format!("writing {}", a.out.display()))?;
     eprintln!("{} (seed {}, t {}): \"{}\" -> {}", a.task, a.seed, obs.t, obs.instruction, a.out.display());
