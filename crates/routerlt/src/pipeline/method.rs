@@ -68,14 +68,28 @@ impl fmt::Display for Method {
     }
 }
 
+/// A string that is not a method name.
+#[derive(Clone, Debug, PartialEq, Eq, thiserror::Error)]
+pub enum MethodError {
+    /// `vla@K` whose K is not a positive integer.
+    #[error("bad method {0:?}: vla@K needs a positive integer K")]
+    BadK(String),
+    /// None of the names.
+    #[error(
+        "unknown method {0:?}; known: vla@K, oracle-self-route, oracle-rlt, routerlt, routerlt-relabel, \
+         routerlt-image-only, full-trajectory-rl"
+    )]
+    Unknown(String),
+}
+
 impl FromStr for Method {
-    type Err = String;
+    type Err = MethodError;
 
     fn from_str(s: &str) -> Result<Self, Self::Err> {
         if let Some(k) = s.strip_prefix("vla@") {
             return match k.parse::<usize>() {
                 Ok(k) if k >= 1 => Ok(Method::Vla(k)),
-                _ => Err(format!("bad method {s:?}: vla@K needs a positive integer K")),
+                _ => Err(MethodError::BadK(s.to_string())),
             };
         }
         match s {
@@ -85,10 +99,7 @@ impl FromStr for Method {
             "routerlt-relabel" => Ok(Method::RouterLtRelabel),
             "routerlt-image-only" => Ok(Method::RouterLtImageOnly),
             "full-trajectory-rl" => Ok(Method::FullTrajectoryRl),
-            _ => Err(format!(
-                "unknown method {s:?}; known: vla@K, oracle-self-route, oracle-rlt, routerlt, routerlt-relabel, \
-                 routerlt-image-only, full-trajectory-rl"
-            )),
+            _ => Err(MethodError::Unknown(s.to_string())),
         }
     }
 }
@@ -103,7 +114,8 @@ mod tests {
             assert_eq!(m.to_string().parse::<Method>().unwrap(), m);
         }
         assert_eq!("vla@3".parse::<Method>().unwrap(), Method::Vla(3));
-        assert!("vla@0".parse::<Method>().is_err());
-        assert!("rlt".parse::<Method>().unwrap_err().contains("known"));
+        assert_eq!("vla@0".parse::<Method>(), Err(MethodError::BadK("vla@0".into())));
+        assert!(matches!("rlt".parse::<Method>(), Err(MethodError::Unknown(m)) if m == "rlt"));
+        assert!("rlt".parse::<Method>().unwrap_err().to_string().contains("known: vla@K"));
     }
 }
