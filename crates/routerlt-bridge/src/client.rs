@@ -89,7 +89,10 @@ pub enum BridgeError {
     Transport(String),
     /// The handshake failed: protocol versions or shapes do not match.
     Handshake(String),
-    /// The server answered with an error status.
+    /// The server refused the request's arguments (status INVALID_ARGUMENT: a reset option it does not know, an
+    /// action of the wrong width), so a retry with the same request fails the same way.
+    InvalidArgument(String),
+    /// The server answered with another error status.
     Server(String),
     /// The server's answer does not match the agreed shapes (names the field).
     Wire(String),
@@ -103,7 +106,7 @@ impl fmt::Display for BridgeError {
             Self::Config(s) => write!(f, "bridge config: {s}"),
             Self::Transport(s) => write!(f, "bridge transport: {s}"),
             Self::Handshake(s) => write!(f, "bridge handshake: {s}"),
-            Self::Server(s) => write!(f, "bridge server error: {s}"),
+            Self::InvalidArgument(s) | Self::Server(s) => write!(f, "bridge server error: {s}"),
             Self::Wire(s) => write!(f, "bridge message: {s}"),
             Self::Auth(s) => write!(
                 f,
@@ -214,6 +217,7 @@ fn status_error(what: &str, addr: &str, deadline: Duration, s: &tonic::Status) -
         Code::ResourceExhausted => {
             BridgeError::Wire(format!("{what} at {addr}: message over the size bound ({msg})"))
         }
+        c @ Code::InvalidArgument => BridgeError::InvalidArgument(format!("{what} at {addr}: {c:?}: {msg}")),
         c => BridgeError::Server(format!("{what} at {addr}: {c:?}: {msg}")),
     }
 }

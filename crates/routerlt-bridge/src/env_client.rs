@@ -181,7 +181,7 @@ impl Env for RemoteEnv {
                 self.redial |= e.is_transport();
                 return Err(match e {
                     // The server rejects an option it does not know with INVALID_ARGUMENT.
-                    BridgeError::Server(s) if s.contains("InvalidArgument") => EnvError::BadOption(s),
+                    BridgeError::InvalidArgument(s) => EnvError::BadOption(s),
                     e => self.backend(e),
                 });
             }
