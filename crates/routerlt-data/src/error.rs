@@ -51,6 +51,9 @@ pub enum DataError {
     /// A caller passed something the writer cannot record (wrong action length, image size mismatch…).
     #[error("bad input: {0}")]
     BadInput(String),
+    /// A thread decoding a dataset's images panicked: a fault of this crate, not of the caller's input.
+    #[error("an image decoding thread panicked")]
+    DecoderPanicked,
 }
 
 impl DataError {

@@ -119,7 +119,7 @@ impl BcLoader {
                 })
                 .collect();
             for h in handles {
-                h.join().map_err(|_| DataError::BadInput("image decoding thread panicked".into()))??;
+                h.join().map_err(|_| DataError::DecoderPanicked)??;
             }
             Ok(())
         })?;
