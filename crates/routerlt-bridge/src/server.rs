@@ -92,26 +92,8 @@ fn running(running: Option<u64>, episode_id: u64) -> Result<(), Status> {
     )))
 }
 
-/// A served env without an expert.
-struct NoExpert(Box<dyn Env + Send>);
-
-impl Env for NoExpert {
-    fn spec(&self) -> &routerlt_core::EnvSpec {
-        self.0.spec()
-    }
-    fn reset(
-        &mut self,
-        seed: u64,
-        options: &routerlt_core::ResetOptions,
-    ) -> Result<(routerlt_core::Observation, routerlt_core::StepInfo), EnvError> {
-        self.0.reset(seed, options)
-    }
-    fn step(&mut self, action: &[f32]) -> Result<routerlt_core::Step, EnvError> {
-        self.0.step(action)
-    }
-}
-
-impl ExpertEnv for NoExpert {
+/// A plain env has no expert: its server refuses `Expert` calls.
+impl ExpertEnv for Box<dyn Env + Send> {
     fn scripted_action(&mut self) -> Option<Vec<f32>> {
         None
     }
@@ -135,7 +117,7 @@ pub struct EnvServer {
 impl EnvServer {
     /// Wrap `env`. Episode ids start from the clock, so a restarted server never accepts a previous process's id.
     pub fn new(env: Box<dyn Env + Send>, version: u32, description: String) -> Self {
-        Self::with_expert(Box::new(NoExpert(env)), version, description)
+        Self::with_expert(Box::new(env), version, description)
     }
 
     /// [`Self::new`] for an env with a scripted expert, which `Expert` calls answer.

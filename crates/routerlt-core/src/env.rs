@@ -249,6 +249,20 @@ pub trait Env {
     fn step(&mut self, action: &[f32]) -> Result<Step, EnvError>;
 }
 
+/// A boxed env is an env, so a `Box<dyn Env + Send>` goes wherever an `E: Env` does without a forwarding
+/// newtype.
+impl<E: Env + ?Sized> Env for Box<E> {
+    fn spec(&self) -> &EnvSpec {
+        (**self).spec()
+    }
+    fn reset(&mut self, seed: u64, options: &ResetOptions) -> Result<(Observation, StepInfo), EnvError> {
+        (**self).reset(seed, options)
+    }
+    fn step(&mut self, action: &[f32]) -> Result<Step, EnvError> {
+        (**self).step(action)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -92,7 +92,9 @@ pub fn env_options(a: &EnvArgs) -> anyhow::Result<ServeOptions> {
     })
 }
 
-/// An embedded env served with its scripted expert, so `routerlt demos --env` can record from `serve env`.
+/// An embedded env served with its scripted expert, so `routerlt demos --env` can record from `serve env`. A
+/// newtype because the orphan rule allows `impl ExpertEnv for Box<dyn SimEnv>` in neither the bridge (which knows
+/// no simulator) nor here (neither the trait nor the type is this crate's).
 pub struct SimExpert(pub Box<dyn routerlt_sim::SimEnv>);
 
 impl routerlt_core::Env for SimExpert {
