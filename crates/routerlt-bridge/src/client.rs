@@ -222,6 +222,8 @@ fn status_error(what: &str, addr: &str, deadline: Duration, s: &tonic::Status) -
     }
 }
 
+/// Whether a status message is tonic's report of a broken connection: tonic gives some of those the code Unknown,
+/// which a server's own failure also has, so only its text tells them apart.
 fn is_transport_message(msg: &str) -> bool {
     let m = msg.to_ascii_lowercase();
     m.contains("transport") || m.contains("connection") || m.contains("broken pipe") || m.contains("h2 protocol")
