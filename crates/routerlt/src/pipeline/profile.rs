@@ -134,15 +134,17 @@ impl Profile {
             name: name.into(),
             // 300 demonstrations, 100 per evaluated item: with 100 demonstrations over all ten items 12000 steps
             // gained nothing over 6000 (VLA@5 16/60 vs 17/60), with 300 over ten they reached 28–29/60, and with
-            // 300 over the three evaluated items 41/60 (measured with the generalist-premise commands of BENCHMARKS.md).
+            // 300 over the three evaluated items 41/60 (measured with the generalist-premise commands of
+            // BENCHMARKS.md).
             demo_episodes: 300,
             demo_noise: 0.15,
             dart: true,
             train_on_eval_items: true,
             cable_demo_noise: 0.01,
             vla_profile: ProfileArg::Default,
-            // 288k samples, sized to the stage's 8-minute budget on 2 cores (2 shards, 5 actions per query, the ReLU-16
-            // keypoint stem); on the three evaluated items they reach VLA@10 44/60 and VLA@5 50/60 (BENCHMARKS.md).
+            // 288k samples, sized to the stage's 8-minute budget on 2 cores (2 shards, 5 actions per query, the
+            // ReLU-16 keypoint stem); on the three evaluated items they reach VLA@10 44/60 and VLA@5 50/60
+            // (BENCHMARKS.md).
             vla_steps: Some(9000),
             vla_lr: 2e-3,
             // Quality-neutral (VLA@10/@5 21/28 vs 21/29 of 60) and 1.37× the samples/s of one query per action.
@@ -276,6 +278,13 @@ impl Profile {
         }
         let profile: Profile = serde_json::from_value(value).map_err(|e| ProfileError::Syntax(e.to_string()))?;
         profile.check()?;
+        // The name labels the report and the default run directory: an edited copy that kept a built-in name
+        // would present other budgets as that profile's.
+        if Profile::named(&profile.name).is_some_and(|named| named != profile) {
+            let why =
+                "is a built-in profile's name, and these budgets differ from it; give the edited profile its own";
+            return Err(field("name", format!("{:?} {why}", profile.name)));
+        }
         Ok(profile)
     }
 
@@ -432,6 +441,10 @@ mod tests {
         bad("relabel_rounds", 11.into());
         bad("vla_lr", 0.into());
         bad("name", "../elsewhere".into());
+        // An edited copy that kept its built-in name.
+        let mut v = serde_json::to_value(Profile::named("tiny").unwrap()).unwrap();
+        v["eval_episodes"] = 7.into();
+        assert_eq!(field_of(Profile::from_json(&v.to_string()).unwrap_err()), "name");
     }
 
     #[test]

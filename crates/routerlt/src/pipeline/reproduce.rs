@@ -1131,7 +1131,7 @@ mod tests {
         let root = Path::new("/tmp/somewhere/run");
         assert_eq!(profile_keys(root, file.to_str().unwrap()), keys(root));
         // The keys depend on the budgets, not on where they were read from: an edited budget changes them.
-        let edited = Profile { specialist_hidden: 64, ..Profile::named("tiny").unwrap() };
+        let edited = Profile { name: "tiny-wide".into(), specialist_hidden: 64, ..Profile::named("tiny").unwrap() };
         std::fs::write(&file, edited.to_json()).unwrap();
         assert_ne!(profile_keys(root, file.to_str().unwrap()), keys(root));
     }
