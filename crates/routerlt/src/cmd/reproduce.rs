@@ -22,7 +22,7 @@ pub struct Args {
     /// not applied to what is printed.
     #[arg(long, value_name = "NAME|FILE")]
     pub print_profile: Option<String>,
-    /// Run directory (default runs/<task>-<profile>).
+    /// Run directory (default runs/<task>-<name>, the profile's name).
     #[arg(long)]
     pub run: Option<PathBuf>,
     /// Held-out evaluation episodes (overrides the profile).

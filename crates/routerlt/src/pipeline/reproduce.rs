@@ -37,7 +37,7 @@ pub struct ReproduceStage {
     pub seeds: u64,
     /// Budget profile: a name of [`Profile::NAMES`], or else the path of a profile JSON file.
     pub profile: String,
-    /// Run directory (default runs/<task>-<profile>).
+    /// Run directory (default runs/<task>-<name>, the profile's name).
     pub run: Option<PathBuf>,
     /// Held-out evaluation episodes (overrides the profile).
     pub episodes: Option<usize>,
