@@ -11,6 +11,7 @@ pub mod figures;
 pub mod method;
 pub mod plots;
 pub mod privileged;
+pub mod profile;
 pub mod report;
 pub mod reproduce;
 pub mod run_dir;
