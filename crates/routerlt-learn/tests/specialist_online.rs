@@ -403,8 +403,26 @@ fn a_run_killed_mid_way_resumes_to_the_same_actor_bit_for_bit() {
         serde_json::from_slice(&std::fs::read(state.join("progress.json")).unwrap()).unwrap();
     let done = progress["online_done"].as_u64().unwrap();
     assert!((1..8).contains(&done), "the snapshot holds a mid-run checkpoint, not {done}");
+    // The same kill one instant later, inside the next checkpoint's swap: the last state has been moved aside
+    // (`state.old-*`) and the new one is still a temporary. The resume must find the moved-aside state.
+    let in_swap = tempfile::tempdir().unwrap();
+    copy_dir(killed.path(), in_swap.path());
+    let train_dir = in_swap.path().join("specialist-pickup.train");
+    std::fs::rename(train_dir.join("state"), train_dir.join("state.old-4242-3")).unwrap();
+    std::fs::create_dir(train_dir.join("state.tmp-4242-4")).unwrap();
+    std::fs::write(train_dir.join("state.tmp-4242-4").join("progress.json"), b"{ half written").unwrap();
+
     let b = train_tiny(&cfg, killed.path(), true, false).unwrap();
     assert_eq!((a.updates, a.successes, &a.chosen), (b.updates, b.successes, &b.chosen));
     let read = |d: &std::path::Path| std::fs::read(d.join("specialist-pickup").join("model.safetensors")).unwrap();
     assert_eq!(read(full.path()), read(killed.path()), "the deployed actor must be the same bytes");
+
+    let c = train_tiny(&cfg, in_swap.path(), true, false).unwrap();
+    assert_eq!((a.updates, a.successes, &a.chosen), (c.updates, c.successes, &c.chosen));
+    assert_eq!(read(full.path()), read(in_swap.path()), "resumed from the moved-aside state");
+    let left: Vec<String> = std::fs::read_dir(&train_dir)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    assert!(left.iter().all(|n| !n.starts_with("state.")), "temporaries and old states are cleared: {left:?}");
 }

@@ -29,6 +29,7 @@ use crate::replay::{ReplayBuffer, ReplayError, Transition, sample_mixed};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use routerlt_core::{Env, Generalist, PhaseSelector, Runtime};
+use routerlt_data::{AtomicDir, Existing};
 use serde::{Deserialize, Serialize};
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
@@ -420,8 +421,7 @@ pub fn train(
     let (mut learner, mut offline, mut online, mut progress) = if resume {
         load_checkpoint(&dirs.train, cfg, &spec)?
     } else {
-        for name in [STATE.to_string(), format!("{STATE}.old")] {
-            let p = dirs.train.join(&name);
+        for p in state_candidates(&dirs.train)? {
             if p.exists() {
                 if !force {
                     return Err(TrainError::Exists(p));
@@ -768,12 +768,16 @@ fn write_curve(dirs: &TrainDirs, rows: &[CurveRow], observer: &mut dyn Observer)
     Ok(())
 }
 
-/// Remove `.state.tmp-<pid>` folders a killed run left behind (they are never read).
+/// Remove the temporaries a killed run left behind: `state.tmp-*` (and `.state.tmp-*` of older runs) are never
+/// read. A moved-aside `state.old-*` is kept while `state` is incomplete, since it is then the last whole state.
 fn remove_stale_temps(train_dir: &Path) -> Result<(), TrainError> {
-    let prefix = format!(".{STATE}.tmp-");
+    let complete = train_dir.join(STATE).join("progress.json").exists();
     for e in std::fs::read_dir(train_dir).map_err(io(train_dir))? {
         let e = e.map_err(io(train_dir))?;
-        if e.file_name().to_string_lossy().starts_with(&prefix) {
+        let name = e.file_name().to_string_lossy().into_owned();
+        let temp = name.starts_with(&format!("{STATE}.tmp-")) || name.starts_with(&format!(".{STATE}.tmp-"));
+        let aside = name.starts_with(&format!("{STATE}.old-"));
+        if temp || (aside && complete) {
             let p = e.path();
             std::fs::remove_dir_all(&p).map_err(io(&p))?;
         }
@@ -788,31 +792,41 @@ fn save_checkpoint(
     online: &ReplayBuffer,
     progress: &Progress,
 ) -> Result<(), TrainError> {
-    let tmp = train_dir.join(format!(".{STATE}.tmp-{}", std::process::id()));
-    if tmp.exists() {
-        std::fs::remove_dir_all(&tmp).map_err(io(&tmp))?;
-    }
-    learner.save_state(&tmp)?;
+    // The one atomic directory commit of the workspace (data's `AtomicDir`, as checkpoints and datasets use): the
+    // state is written under `state.tmp-*` and swapped in. A kill -9 between the swap's two renames leaves the
+    // previous state complete as `state.old-*`, which `load_checkpoint` falls back to: never a mix of two states.
+    let cur = train_dir.join(STATE);
+    let out = AtomicDir::begin(&cur).map_err(io(&cur))?;
+    let tmp = out.path();
+    learner.save_state(tmp)?;
     offline.save(&tmp.join("offline.bin"))?;
     online.save(&tmp.join("online.bin"))?;
     let pj = tmp.join("progress.json");
     let text = serde_json::to_string_pretty(progress)
         .map_err(|e| TrainError::Json { path: pj.clone(), message: e.to_string() })?;
     super::atomic_write(&pj, text.as_bytes()).map_err(io(&pj))?;
-    // Swap the folder in: a kill -9 leaves `state` or `state.old` complete, never a mix.
-    let cur = train_dir.join(STATE);
-    let old = train_dir.join(format!("{STATE}.old"));
-    if cur.exists() {
-        if old.exists() {
-            std::fs::remove_dir_all(&old).map_err(io(&old))?;
-        }
-        std::fs::rename(&cur, &old).map_err(io(&cur))?;
-    }
-    std::fs::rename(&tmp, &cur).map_err(io(&cur))?;
-    if old.exists() {
-        std::fs::remove_dir_all(&old).map_err(io(&old))?;
+    out.commit(Existing::Replace).map_err(io(&cur))?;
+    // States a killed swap moved aside are older than the one just committed.
+    for p in state_candidates(train_dir)?.into_iter().skip(1) {
+        std::fs::remove_dir_all(&p).map_err(io(&p))?;
     }
     Ok(())
+}
+
+/// The folders a previous state may sit in: `state` itself, then the states a swap moved aside (`state.old-*`,
+/// and `state.old` of runs written before the swap was data's `AtomicDir`), newest first.
+fn state_candidates(train_dir: &Path) -> Result<Vec<PathBuf>, TrainError> {
+    let mut aside = Vec::new();
+    for e in std::fs::read_dir(train_dir).map_err(io(train_dir))? {
+        let e = e.map_err(io(train_dir))?;
+        let name = e.file_name().to_string_lossy().into_owned();
+        if name == format!("{STATE}.old") || name.starts_with(&format!("{STATE}.old-")) {
+            let modified = e.metadata().and_then(|m| m.modified()).map_err(io(&e.path()))?;
+            aside.push((modified, e.path()));
+        }
+    }
+    aside.sort_by_key(|a| std::cmp::Reverse(a.0));
+    Ok(std::iter::once(train_dir.join(STATE)).chain(aside.into_iter().map(|(_, p)| p)).collect())
 }
 
 fn load_checkpoint(
@@ -820,10 +834,8 @@ fn load_checkpoint(
     cfg: &TrainerConfig,
     spec: &SpecialistConfig,
 ) -> Result<(Learner, ReplayBuffer, ReplayBuffer, Progress), TrainError> {
-    let mut dir = train_dir.join(STATE);
-    if !dir.join("progress.json").exists() {
-        dir = train_dir.join(format!("{STATE}.old"));
-    }
+    let candidates = state_candidates(train_dir)?;
+    let dir = candidates.iter().find(|d| d.join("progress.json").exists()).unwrap_or(&candidates[0]).clone();
     let pj = dir.join("progress.json");
     let bytes =
         std::fs::read(&pj).map_err(|e| TrainError::Resume(format!("no checkpoint at {}: {e}", pj.display())))?;
