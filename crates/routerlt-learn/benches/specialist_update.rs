@@ -17,7 +17,7 @@ fn main() {
 #[divan::bench(args = [(3, 1, 1), (72, 10, 7)], sample_count = 20, sample_size = 5)]
 fn update_batch256(bencher: divan::Bencher, (ds, c, da): (usize, usize, usize)) {
     let cfg = SpecialistConfig::new(ds, 0, c, vec![-1.0; da], vec![1.0; da]);
-    let mut learner = Learner::new(cfg.clone()).unwrap();
+    let mut learner = Learner::new(cfg.clone(), &routerlt_learn::default_device()).unwrap();
     let mut rng = ChaCha8Rng::seed_from_u64(0);
     let mut buf = ReplayBuffer::new(ds, c, da, 4096);
     let v = |n: usize, rng: &mut ChaCha8Rng| (0..n).map(|_| rng.random_range(-1.0f32..1.0)).collect::<Vec<_>>();

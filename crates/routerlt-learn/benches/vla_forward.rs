@@ -4,7 +4,6 @@
 //!
 //! `cargo bench -p routerlt-learn --bench vla_forward`
 
-use burn::tensor::Device;
 use routerlt_core::{ActionChunk, Encoding, Generalist, Image, Observation};
 use routerlt_learn::encoder::{EncoderConfig, FrozenEncoder, RlTokenEncoder};
 use routerlt_learn::tokenizer::Tokenizer;
@@ -43,10 +42,10 @@ fn generalist(head: ActionHead) -> (EmbeddedGeneralist, Observation) {
             action_std: vec![1.0; 7],
         },
     };
-    let model = VlaModel::new(&cfg, 0, &Device::flex());
+    let model = VlaModel::new(&cfg, 0, &routerlt_learn::default_device());
     let vla = Vla { cfg, tokenizer, model };
     let ecfg = EncoderConfig::for_vla(&vla, false, 64);
-    let enc = FrozenEncoder::new(ecfg.clone(), RlTokenEncoder::new(&ecfg, 0, &Device::flex()));
+    let enc = FrozenEncoder::new(ecfg.clone(), RlTokenEncoder::new(&ecfg, 0, &routerlt_learn::default_device()));
     let g = EmbeddedGeneralist::new(vla, enc).unwrap();
     let obs = Observation {
         t: 0,

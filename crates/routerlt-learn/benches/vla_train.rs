@@ -40,9 +40,10 @@ fn steps(bencher: divan::Bencher, hidden: usize, act: StemActivation) {
     cfg.actions_per_query = 5;
     (cfg.keypoint_hidden, cfg.keypoint_activation) = (hidden, act);
     let tc = VlaTrainConfig { steps: STEPS, batch_size: 32, lr: 2e-3, seed: 0, grad_shards: 1 };
-    bencher
-        .counter(divan::counter::ItemsCount::new(STEPS * 32))
-        .bench(|| train_vla(cfg.clone(), tok.clone(), &demos, None, &tc, |_, _| {}).expect("training runs"));
+    bencher.counter(divan::counter::ItemsCount::new(STEPS * 32)).bench(|| {
+        train_vla(cfg.clone(), tok.clone(), &demos, None, &tc, &routerlt_learn::default_device(), |_, _| {})
+            .expect("training runs")
+    });
 }
 
 fn main() {

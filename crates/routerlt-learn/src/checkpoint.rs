@@ -500,7 +500,7 @@ mod tests {
 
     #[test]
     fn module_round_trip_is_exact() {
-        let device = Device::flex();
+        let device = crate::default_device();
         let m = tiny(&device, 4);
         let t = module_to_tensors(&m);
         let names: Vec<&str> = t.names().collect();
@@ -519,7 +519,7 @@ mod tests {
 
     #[test]
     fn saving_twice_replaces_and_leaves_no_temp_dirs() {
-        let device = Device::flex();
+        let device = crate::default_device();
         let dir = tempfile::tempdir().unwrap();
         let p = dir.path().join("ck");
         save(&p, "tiny", &Cfg { width: 4 }, &module_to_tensors(&tiny(&device, 4)), &[]).unwrap();
@@ -531,7 +531,7 @@ mod tests {
 
     #[test]
     fn shape_mismatch_names_file_and_tensor() {
-        let device = Device::flex();
+        let device = crate::default_device();
         let dir = tempfile::tempdir().unwrap();
         let p = dir.path().join("ck");
         save(&p, "tiny", &Cfg { width: 4 }, &module_to_tensors(&tiny(&device, 4)), &[]).unwrap();
@@ -544,7 +544,7 @@ mod tests {
 
     #[test]
     fn missing_and_unexpected_tensors_are_errors() {
-        let device = Device::flex();
+        let device = crate::default_device();
         let mut t = module_to_tensors(&tiny(&device, 4));
         t.remove("b.1.weight");
         let err = load_module(tiny(&device, 4), &t, Path::new("x/model.safetensors")).unwrap_err();
@@ -557,7 +557,7 @@ mod tests {
 
     #[test]
     fn config_mismatch_names_config_file() {
-        let device = Device::flex();
+        let device = crate::default_device();
         let dir = tempfile::tempdir().unwrap();
         let p = dir.path().join("ck");
         save(&p, "tiny", &Cfg { width: 4 }, &module_to_tensors(&tiny(&device, 4)), &[]).unwrap();
@@ -587,7 +587,7 @@ mod tests {
 
     #[test]
     fn non_finite_weights_are_rejected() {
-        let device = Device::flex();
+        let device = crate::default_device();
         let mut t = module_to_tensors(&tiny(&device, 4));
         let mut w = t.get("a.bias").unwrap().clone();
         w.data[1] = f32::NAN;
@@ -598,7 +598,7 @@ mod tests {
 
     #[test]
     fn prefixes_split_back() {
-        let device = Device::flex();
+        let device = crate::default_device();
         let t = module_to_tensors(&tiny(&device, 4));
         let mut all = NamedTensors::new();
         all.extend_prefixed("m", t.clone());

@@ -10,7 +10,6 @@
 
 use burn::module::Module;
 use burn::nn::{Linear, LinearConfig};
-use burn::tensor::Device;
 use proptest::prelude::*;
 use rand::SeedableRng;
 use routerlt_core::StabilizerParams;
@@ -37,7 +36,7 @@ struct TinyCfg {
 }
 
 fn tiny(width: usize) -> Tiny {
-    let device = Device::flex();
+    let device = routerlt_learn::default_device();
     Tiny {
         a: LinearConfig::new(3, width).init(&device),
         b: LinearConfig::new(width, 2).with_bias(false).init(&device),
@@ -139,7 +138,7 @@ fn pristine_vla() -> &'static (tempfile::TempDir, PathBuf) {
         let tok = Tokenizer::build(demos.tasks(), None);
         let cfg = config_for(&demos, &tok, Profile::Tiny, ActionHead::Regression, 4);
         let tc = VlaTrainConfig { steps: 1, batch_size: 2, lr: 1e-3, seed: 0, grad_shards: 1 };
-        let t = train_vla(cfg, tok, &demos, None, &tc, |_, _| {}).unwrap();
+        let t = train_vla(cfg, tok, &demos, None, &tc, &routerlt_learn::default_device(), |_, _| {}).unwrap();
         let d = tempfile::tempdir().unwrap();
         let dir = d.path().join("vla");
         t.vla.save(&dir).unwrap();
@@ -217,7 +216,7 @@ proptest! {
 
 #[test]
 fn the_unmutated_generalist_loads() {
-    routerlt_learn::vla::Vla::load(&pristine_vla().1).unwrap();
+    routerlt_learn::vla::Vla::load(&pristine_vla().1, &routerlt_learn::default_device()).unwrap();
 }
 
 proptest! {
@@ -242,6 +241,6 @@ proptest! {
             std::fs::copy(f.path(), dir.join(f.file_name())).unwrap();
         }
         std::fs::write(dir.join("config.json"), config.to_string()).unwrap();
-        let _ = routerlt_learn::vla::Vla::load(&dir);
+        let _ = routerlt_learn::vla::Vla::load(&dir, &routerlt_learn::default_device());
     }
 }

@@ -62,14 +62,31 @@ fn selector_learns_a_label_of_two_window_positions() {
     let splits = build_splits(&rows, spec, d_z, 2).unwrap();
     let st = Standardization::fit(&splits.train_latents, d_z).unwrap();
     let cfg = FitConfig { epochs: 60, batch_size: 128, lr: 3e-3, patience: 15, seed: 7, ..FitConfig::default() };
-    let (_, report) =
-        fit_selector(&splits.train, &splits.val, &st, SelectorKind::Binary, &cfg, &mut |_| {}).unwrap();
+    let (_, report) = fit_selector(
+        &splits.train,
+        &splits.val,
+        &st,
+        SelectorKind::Binary,
+        &cfg,
+        &routerlt_learn::default_device(),
+        &mut |_| {},
+    )
+    .unwrap();
     assert!(report.best_val_auprc >= 0.95, "val AUPRC {} (epochs {:?})", report.best_val_auprc, report.epochs);
 
     // The same data with the old window member removed cannot be learned: the test depends on the window.
     let spec1 = WindowSpec { w: 1, stride, delta_r: 1 };
     let s1 = build_splits(&rows, spec1, d_z, 2).unwrap();
-    let (_, r1) = fit_selector(&s1.train, &s1.val, &st, SelectorKind::Binary, &cfg, &mut |_| {}).unwrap();
+    let (_, r1) = fit_selector(
+        &s1.train,
+        &s1.val,
+        &st,
+        SelectorKind::Binary,
+        &cfg,
+        &routerlt_learn::default_device(),
+        &mut |_| {},
+    )
+    .unwrap();
     assert!(r1.best_val_auprc < 0.8, "a W = 1 selector should not see z_(t−Δ): AUPRC {}", r1.best_val_auprc);
 }
 
@@ -82,8 +99,26 @@ fn fitting_is_bitwise_deterministic() {
     let splits = build_splits(&rows, spec, d_z, 2).unwrap();
     let st = Standardization::fit(&splits.train_latents, d_z).unwrap();
     let cfg = FitConfig { epochs: 3, batch_size: 32, seed: 11, ..FitConfig::default() };
-    let (a, ra) = fit_selector(&splits.train, &splits.val, &st, SelectorKind::Binary, &cfg, &mut |_| {}).unwrap();
-    let (b, rb) = fit_selector(&splits.train, &splits.val, &st, SelectorKind::Binary, &cfg, &mut |_| {}).unwrap();
+    let (a, ra) = fit_selector(
+        &splits.train,
+        &splits.val,
+        &st,
+        SelectorKind::Binary,
+        &cfg,
+        &routerlt_learn::default_device(),
+        &mut |_| {},
+    )
+    .unwrap();
+    let (b, rb) = fit_selector(
+        &splits.train,
+        &splits.val,
+        &st,
+        SelectorKind::Binary,
+        &cfg,
+        &routerlt_learn::default_device(),
+        &mut |_| {},
+    )
+    .unwrap();
     assert_eq!(a.weights(), b.weights());
     assert_eq!(ra, rb);
 }
@@ -138,7 +173,7 @@ fn multi_controller_routing_picks_each_specialist_in_its_phase() {
         constraints: GridConstraints::default(),
         critical_phases: vec!["pickup".into(), "insertion".into()],
     };
-    let trained = train_router(&rows, d_z, 3, &opts, &mut |_| {}).unwrap();
+    let trained = train_router(&rows, d_z, 3, &opts, &routerlt_learn::default_device(), &mut |_| {}).unwrap();
     assert!(trained.fit.best_val_auprc > 0.9, "macro AUPRC {}", trained.fit.best_val_auprc);
     assert!(trained.grid.feasible, "{:?}", trained.grid.chosen);
 

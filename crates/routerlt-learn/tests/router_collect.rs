@@ -218,7 +218,9 @@ fn router_trained_on_collected_rows_recovers_the_phase() {
         critical_phases: meta.critical_phases.clone(),
         ..train_options(meta.delta_r)
     };
-    let trained = train_router(&rows, meta.d_z, meta.controllers, &opts, &mut |_| {}).unwrap();
+    let trained =
+        train_router(&rows, meta.d_z, meta.controllers, &opts, &routerlt_learn::default_device(), &mut |_| {})
+            .unwrap();
     assert!(trained.fit.best_val_auprc > 0.95, "AUPRC {}", trained.fit.best_val_auprc);
     assert!(trained.grid.feasible && trained.grid.chosen.entry_recall == 1.0, "{:?}", trained.grid.chosen);
     let lines = String::from_utf8(trained.val_predictions_jsonl()).unwrap();
@@ -327,6 +329,7 @@ fn relabel_once(
         rows,
         &train_options(meta.delta_r),
         &opts,
+        &routerlt_learn::default_device(),
         &mut |_, _| {},
         &mut |r, _, _| per_round[r as usize] += 1,
     )
@@ -422,6 +425,7 @@ fn relabelling_refuses_a_privileged_set_whose_seeds_meet_the_relabel_range() {
         rows.clone(),
         &train_options(meta.delta_r),
         &opts,
+        &routerlt_learn::default_device(),
         &mut |_, _| {},
         &mut |_, _, _| {},
     )
@@ -439,6 +443,7 @@ fn relabelling_refuses_a_privileged_set_whose_seeds_meet_the_relabel_range() {
             rows.clone(),
             &train_options(2),
             &RelabelOptions { rounds, ..opts.clone() },
+            &routerlt_learn::default_device(),
             &mut |_, _| {},
             &mut |_, _, _| {},
         )

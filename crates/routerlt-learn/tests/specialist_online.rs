@@ -105,7 +105,7 @@ fn setup() -> (Line, Runtime, PrivilegedSelector, Learner, PhaseTask) {
     cfg.actor_hidden = vec![16];
     cfg.critic_hidden = vec![16];
     cfg.batch_size = 8;
-    let learner = Learner::new(cfg).unwrap();
+    let learner = Learner::new(cfg, &routerlt_learn::default_device()).unwrap();
     let task = PhaseTask {
         controller: ControllerId::specialist(0),
         phase: 1,

@@ -4,7 +4,6 @@ use super::model::RlTokenEncoder;
 use crate::vla::Vla;
 use crate::{Error, limits};
 use burn::module::Module;
-use burn::tensor::Device;
 use serde::{Deserialize, Serialize};
 
 /// Configuration of E_φ (stored as `config.json`).
@@ -96,7 +95,7 @@ impl EncoderConfig {
             (self.layers, limits::MAX_LAYERS, "layers"),
             (self.decoder_layers, limits::MAX_LAYERS, "decoder_layers"),
         ])?;
-        limits::check_param_budget(RlTokenEncoder::skeleton(self, &Device::flex()).num_params())?;
+        limits::check_param_budget(RlTokenEncoder::skeleton(self, &crate::default_device()).num_params())?;
         Ok(())
     }
 

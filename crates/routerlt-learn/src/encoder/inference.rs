@@ -39,14 +39,14 @@ impl FrozenEncoder {
         checkpoint::save(dir, KIND, &self.cfg, &checkpoint::module_to_tensors(&self.model), &[])
     }
 
-    /// Load and validate a checkpoint folder.
-    pub fn load(dir: &Path) -> Result<Self, CheckpointError> {
+    /// Load and validate a checkpoint folder onto the inference `device`.
+    pub fn load(dir: &Path, device: &Device) -> Result<Self, CheckpointError> {
         let ck = checkpoint::load::<EncoderConfig>(dir, KIND)?;
         ck.config.validate().map_err(|e| CheckpointError::Config {
             path: dir.join(checkpoint::CONFIG_FILE),
             message: e.to_string(),
         })?;
-        let fresh = RlTokenEncoder::skeleton(&ck.config, &Device::flex());
+        let fresh = RlTokenEncoder::skeleton(&ck.config, &device.clone().without_autodiff());
         let model = checkpoint::load_module(fresh, &ck.tensors, &ck.weights_path)?;
         Ok(Self::new(ck.config, model))
     }
@@ -63,9 +63,9 @@ mod tests {
         let frozen = FrozenEncoder::new(enc.cfg.clone(), enc.encoder);
         let dir = tempfile::tempdir().unwrap();
         frozen.save(&dir.path().join("encoder")).unwrap();
-        let back = FrozenEncoder::load(&dir.path().join("encoder")).unwrap();
+        let back = FrozenEncoder::load(&dir.path().join("encoder"), &crate::default_device()).unwrap();
         assert!(back.cfg.check_vla(&vla).is_ok());
-        let device = Device::flex();
+        let device = crate::default_device();
         let x = Tensor::<3>::from_data(
             TensorData::new(cache.data[..cache.len * cache.dim].to_vec(), [1, cache.len, cache.dim]),
             &device,

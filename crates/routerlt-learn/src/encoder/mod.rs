@@ -57,7 +57,7 @@ pub(crate) mod tests {
         };
         let cache = prefix_cache(&t.vla, &cfg, &demos, 96);
         let tc = EncoderTrainConfig { steps, batch_size: 32, lr: 3e-3, seed: 2, grad_shards };
-        let enc = train_encoder(cfg, &cache, None, &tc, |_, _| {}).unwrap();
+        let enc = train_encoder(cfg, &cache, None, &tc, &crate::default_device(), |_, _| {}).unwrap();
         (t.vla, enc, cache)
     }
 }

@@ -59,13 +59,14 @@ fn recon_mse(enc: &RlTokenEncoder, dec: &RlTokenDecoder, c: &PrefixCache) -> f32
     (se / (c.n * w).max(1) as f64) as f32
 }
 
-/// Train E_φ and its decoder on cached prefix tokens; returns the frozen encoder and the reconstruction error on
-/// `val` (or `train`) next to the mean-token baseline.
+/// Train E_φ and its decoder on cached prefix tokens, with autodiff enabled on `device`; returns the frozen
+/// encoder and the reconstruction error on `val` (or `train`) next to the mean-token baseline.
 pub fn train_encoder(
     cfg: EncoderConfig,
     train: &PrefixCache,
     val: Option<&PrefixCache>,
     tc: &EncoderTrainConfig,
+    device: &Device,
     mut progress: impl FnMut(usize, f32),
 ) -> Result<TrainedEncoder, Error> {
     cfg.validate()?;
@@ -79,7 +80,7 @@ pub fn train_encoder(
     if tc.steps == 0 || tc.batch_size == 0 {
         return Err(Error::config("steps", "steps and batch_size must be ≥ 1"));
     }
-    let device = Device::flex().autodiff();
+    let device = device.clone().autodiff();
     let mut ae = AutoEncoder {
         enc: RlTokenEncoder::new(&cfg, tc.seed, &device),
         dec: RlTokenDecoder::new(&cfg, tc.seed ^ 0xdec0, &device),

@@ -221,13 +221,14 @@ fn class_weights(labels: &[u8], kind: SelectorKind) -> Result<Vec<f64>, RouterEr
 
 /// Fit f_φ on `train`, early-stopped on `val`. `standardization` must be fitted on the training split's
 /// single latents ([`Standardization::fit`]); it is applied to both splits and stored in the returned selector.
-/// `on_epoch` sees every epoch (progress reporting).
+/// The net trains with autodiff enabled on `device`. `on_epoch` sees every epoch (progress reporting).
 pub fn fit_selector(
     train: &WindowedSplit,
     val: &WindowedSplit,
     standardization: &Standardization,
     kind: SelectorKind,
     cfg: &FitConfig,
+    device: &Device,
     on_epoch: &mut dyn FnMut(&EpochStats),
 ) -> Result<(LearnedSelector, FitReport), RouterError> {
     let (d, w, c) = (train.d_z, train.w, kind.num_controllers());
@@ -251,7 +252,7 @@ pub fn fit_selector(
     let mut val_std = val.clone();
     standardization.apply(&mut val_std.windows);
 
-    let device = Device::flex().autodiff();
+    let device = device.clone().autodiff();
     let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
     let init = SelectorNet::init(d, w, cfg.hidden, kind.outputs(), &mut rng);
     let mut net = SelectorNet::from_weights(&init, &device);

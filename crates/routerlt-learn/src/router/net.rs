@@ -97,7 +97,7 @@ mod tests {
     fn weights_round_trip_through_the_module() {
         let mut rng = ChaCha8Rng::seed_from_u64(3);
         let w = SelectorNet::init(5, 2, 4, 3, &mut rng);
-        let net = SelectorNet::from_weights(&w, &Device::flex());
+        let net = SelectorNet::from_weights(&w, &crate::default_device());
         assert_eq!(net.to_weights(5, 2), w);
     }
 
@@ -107,12 +107,12 @@ mod tests {
         let (d, w, h) = (7, 2, 64);
         for outputs in [1, 3] {
             let weights = SelectorNet::init(d, w, h, outputs, &mut rng);
-            let net = SelectorNet::from_weights(&weights, &Device::flex());
+            let net = SelectorNet::from_weights(&weights, &crate::default_device());
             let mut plain = LearnedSelector::new(weights, Standardization::identity(d)).unwrap();
             let batch = 4;
             let x: Vec<f32> = (0..batch * w * d).map(|_| rng.random_range(-2.0..2.0)).collect();
             let out = tensor_values(
-                net.forward(Tensor::from_data(TensorData::new(x.clone(), [batch, w, d]), &Device::flex())),
+                net.forward(Tensor::from_data(TensorData::new(x.clone(), [batch, w, d]), &crate::default_device())),
             );
             for (i, win) in x.chunks_exact(w * d).enumerate() {
                 let l = plain.logits(win);

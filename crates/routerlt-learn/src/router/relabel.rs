@@ -25,6 +25,7 @@ use super::{
     EpochStats, GridRow, RouterError, RouterTrainOptions, RoutingMeta, RoutingRow, RowSource, Split, TrainedRouter,
     ValEpisode, pooled_routing_episode, router_bail, score_eta, train_router, val_auprc,
 };
+use burn::tensor::Device;
 use routerlt_core::metrics::{RoutingSummary, summarize_routing};
 use routerlt_core::{Env, Generalist, ResetOptions, Runtime, RuntimeConfig, Specialist, StabilizerParams};
 use serde::{Deserialize, Serialize};
@@ -195,7 +196,8 @@ impl RoutingMeta {
 /// Fit round 0 on the privileged `rows`, then N times: run the deployed RouteRLT (the last fit's f_φ and η*,
 /// with `runtime`'s C_VLA, C and action bounds, and the router's W, Δ, Δ_r) on fresh relabel seeds, label its
 /// steps with the privileged phase of the states reached, add them, refit on the union and redo the grid search.
-/// `on_episode` sees (round, rollout, outcome). The same inputs give bitwise the same union and router.
+/// Every fit runs on `device`. `on_episode` sees (round, rollout, outcome). The same inputs give bitwise the
+/// same union and router.
 #[allow(clippy::too_many_arguments)]
 pub fn relabel(
     env: &mut dyn Env,
@@ -206,13 +208,14 @@ pub fn relabel(
     rows: Vec<RoutingRow>,
     train: &RouterTrainOptions,
     opts: &RelabelOptions,
+    device: &Device,
     on_epoch: &mut dyn FnMut(u32, &EpochStats),
     on_episode: &mut dyn FnMut(u32, usize, &RolloutOutcome),
 ) -> Result<Relabelled, RouterError> {
     check(&*env, &*generalist, &*specialists, meta, &rows, opts)?;
     let privileged: BTreeSet<u64> = rows.iter().map(|r| r.episode).collect();
     let mut rows = rows;
-    let mut trained = train_router(&rows, meta.d_z, meta.controllers, train, &mut |e| on_epoch(0, e))?;
+    let mut trained = train_router(&rows, meta.d_z, meta.controllers, train, device, &mut |e| on_epoch(0, e))?;
     let mut rounds = vec![RoundMetrics::of(0, &trained, &privileged, train)?];
     let mut out_meta = meta.clone();
     let last = privileged.last().copied().unwrap_or(0);
@@ -278,7 +281,7 @@ pub fn relabel(
             },
         });
         next_episode += opts.episodes as u64;
-        trained = train_router(&rows, meta.d_z, meta.controllers, train, &mut |e| on_epoch(round, e))?;
+        trained = train_router(&rows, meta.d_z, meta.controllers, train, device, &mut |e| on_epoch(round, e))?;
         rounds.push(RoundMetrics::of(round, &trained, &privileged, train)?);
     }
     out_meta.format = super::ROUTING_FORMAT.to_string();

@@ -9,6 +9,7 @@ use super::{
     select_eta,
 };
 use crate::router::fit::EpochStats;
+use burn::tensor::Device;
 use serde::{Deserialize, Serialize};
 use serde_json::json;
 use std::path::Path;
@@ -62,19 +63,21 @@ pub struct TrainedRouter {
     pub rounds: Vec<super::RoundMetrics>,
 }
 
-/// Fit f_φ and choose η* from routing rows of a bank of `controllers` = |𝒞| controllers with latents of d_z.
+/// Fit f_φ on `device` and choose η* from routing rows of a bank of `controllers` = |𝒞| controllers with latents
+/// of d_z.
 pub fn train_router(
     rows: &[RoutingRow],
     d_z: usize,
     controllers: usize,
     opts: &RouterTrainOptions,
+    device: &Device,
     on_epoch: &mut dyn FnMut(&EpochStats),
 ) -> Result<TrainedRouter, RouterError> {
     let kind = SelectorKind::for_controllers(controllers)?;
     let splits = build_splits(rows, opts.window, d_z, controllers)?;
     let standardization = Standardization::fit(&splits.train_latents, d_z)?;
     let (mut selector, fit) =
-        fit_selector(&splits.train, &splits.val, &standardization, kind, &opts.fit, on_epoch)?;
+        fit_selector(&splits.train, &splits.val, &standardization, kind, &opts.fit, device, on_epoch)?;
     let post = predict_split(&mut selector, &splits.val);
     let c = controllers;
     let mut episodes = Vec::with_capacity(splits.val_episodes.len());

@@ -7,6 +7,7 @@
 use super::config::{Schedule, SpecialistConfig};
 use super::learner::Learner;
 use crate::replay::{ChunkWindower, ReplayBuffer, Source, StepRecord, WindowConfig};
+use burn::tensor::Device;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use routerlt_core::{ControllerId, Env, ResetOptions};
@@ -92,16 +93,17 @@ pub fn pendulum_config(opts: &PendulumOptions, obs_dim: usize, low: Vec<f32>, hi
     cfg
 }
 
-/// Train on `env` (Pendulum-v1) and evaluate; `progress` is called after every episode with (env steps done,
-/// last training return).
+/// Train on `env` (Pendulum-v1) on `device` and evaluate; `progress` is called after every episode with (env
+/// steps done, last training return).
 pub fn train_pendulum(
     env: &mut dyn Env,
     opts: &PendulumOptions,
+    device: &Device,
     progress: &mut dyn FnMut(u64, f64),
 ) -> Result<PendulumReport, crate::Error> {
     let spec = env.spec().clone();
     let cfg = pendulum_config(opts, spec.proprio_dim, spec.action_low.clone(), spec.action_high.clone());
-    let mut learner = Learner::new(cfg.clone())?;
+    let mut learner = Learner::new(cfg.clone(), device)?;
     let wcfg = WindowConfig { chunk_len: opts.chunk_len, anchor_stride: opts.anchor_stride };
     let mut windower = ChunkWindower::new(wcfg, Source::Online)?;
     let mut replay = ReplayBuffer::new(cfg.state_dim(), cfg.chunk_len, cfg.action_dim, opts.steps as usize + 1);

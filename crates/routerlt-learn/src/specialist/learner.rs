@@ -69,12 +69,6 @@ pub struct Learner {
     progress: f32,
 }
 
-/// The CPU devices the learner runs on (flex, with and without autodiff).
-pub fn cpu_devices() -> (Device, Device) {
-    let plain = Device::flex();
-    (plain.clone().autodiff(), plain)
-}
-
 fn tensor2(data: &[f32], rows: usize, cols: usize, device: &Device) -> Tensor<2> {
     Tensor::from_data(TensorData::new(data.to_vec(), [rows, cols]), device)
 }
@@ -84,10 +78,12 @@ fn to_vec(t: Tensor<2>) -> Vec<f32> {
 }
 
 impl Learner {
-    /// A freshly initialised learner (weights from `cfg.seed`).
-    pub fn new(cfg: SpecialistConfig) -> Result<Self, Error> {
+    /// A freshly initialised learner (weights from `cfg.seed`) on `device`: the networks train with autodiff
+    /// enabled on it, and the inference copy of the actor that acts runs on it without autodiff.
+    pub fn new(cfg: SpecialistConfig, device: &Device) -> Result<Self, Error> {
         cfg.validate()?;
-        let (device, plain) = cpu_devices();
+        let plain = device.clone().without_autodiff();
+        let device = plain.clone().autodiff();
         let mut init = ChaCha8Rng::seed_from_u64(cfg.seed);
         let actor = Actor::new(&cfg, &mut init, &device);
         let critic = TwinCritic::new(&cfg, &mut init, &device);
@@ -274,10 +270,13 @@ impl Learner {
         write("learner.json", serde_json::to_string_pretty(&meta).map_err(|e| err(dir, e.to_string()))?.as_bytes())
     }
 
-    /// Restore a state written by [`Self::save_state`]. The stored config must equal `cfg`.
+    /// Restore a state written by [`Self::save_state`] onto [`crate::default_device`]. The stored config must
+    /// equal `cfg`.
     pub fn load_state(cfg: SpecialistConfig, dir: &Path) -> Result<Self, Error> {
         let err = |p: &Path, e: String| Error::file(p, e);
-        let mut me = Self::new(cfg).map_err(|e| err(dir, e.to_string()))?;
+        // Its one caller, the trainer's resume path, receives no device: a resumed learner goes where the
+        // trainer puts a fresh one.
+        let mut me = Self::new(cfg, &crate::default_device()).map_err(|e| err(dir, e.to_string()))?;
         let read = |name: &str| {
             let p = dir.join(name);
             std::fs::read(&p).map_err(|e| err(&p, e.to_string()))
@@ -433,6 +432,7 @@ pub fn denormalise_chunk(x: &[f32], cfg: &SpecialistConfig) -> Vec<f32> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::default_device;
     use crate::replay::{ReplayBuffer, Source, Transition};
     use routerlt_core::ControllerId;
 
@@ -472,7 +472,7 @@ mod tests {
         let mut cfg = tiny();
         cfg.critic_lr = 3e-3;
         let buf = buffer(&cfg, 1.0, true);
-        let mut l = Learner::new(cfg.clone()).unwrap();
+        let mut l = Learner::new(cfg.clone(), &default_device()).unwrap();
         let mut rng = ChaCha8Rng::seed_from_u64(3);
         let mut last = UpdateStats::default();
         for _ in 0..300 {
@@ -493,14 +493,14 @@ mod tests {
                 .map(|_| l.update(&buf.sample(8, rng, cfg.gamma, &cfg.action_low, &cfg.action_high)))
                 .collect::<Vec<_>>()
         };
-        let mut a = Learner::new(cfg.clone()).unwrap();
+        let mut a = Learner::new(cfg.clone(), &default_device()).unwrap();
         let mut ra = ChaCha8Rng::seed_from_u64(9);
         let first = run(&mut a, &mut ra, 6);
         let dir = tempfile::tempdir().unwrap();
         a.save_state(dir.path()).unwrap();
         let cont_a = run(&mut a, &mut ra.clone(), 6);
 
-        let mut b = Learner::new(cfg.clone()).unwrap();
+        let mut b = Learner::new(cfg.clone(), &default_device()).unwrap();
         let mut rb = ChaCha8Rng::seed_from_u64(9);
         assert_eq!(run(&mut b, &mut rb, 6), first);
 
@@ -518,7 +518,7 @@ mod tests {
     }
 
     fn t2(v: &[f32], cols: usize) -> Tensor<2> {
-        tensor2(v, v.len() / cols, cols, &Device::flex())
+        tensor2(v, v.len() / cols, cols, &default_device())
     }
 
     #[test]
@@ -528,7 +528,7 @@ mod tests {
         cfg.actor_hidden = vec![8];
         cfg.critic_hidden = vec![8];
         cfg.lambda_delta = 2.0;
-        let critic = TwinCritic::new(&cfg, &mut ChaCha8Rng::seed_from_u64(1), &Device::flex());
+        let critic = TwinCritic::new(&cfg, &mut ChaCha8Rng::seed_from_u64(1), &default_device());
         let (s, a_hat, a_ref) =
             (t2(&[0.3, -0.2, 0.7], 3), t2(&[0.5, 0.1, 0.3, 0.4], 4), t2(&[0.0, 0.0, 0.1, 0.4], 4));
         let run = |cfg: &SpecialistConfig, lq: f32, lr: f32| {
@@ -564,7 +564,7 @@ mod tests {
         let buf = buffer(&cfg, 0.0, false);
         let tr = &buf.items()[3];
         let batch = buf.batch_of(&[tr], cfg.gamma, &cfg.action_low, &cfg.action_high);
-        let mut l = Learner::new(cfg.clone()).unwrap();
+        let mut l = Learner::new(cfg.clone(), &default_device()).unwrap();
         // The actor's input is always zeroed: â = μ(s, 0); the penalty compares it with ã = (0.2, −0.2).
         let mu = l.act_mean(&tr.state, &[0.0, 0.0]);
         let want = ((mu[0] - 0.2).powi(2) + (mu[1] + 0.2).powi(2)) / 2.0;
@@ -578,7 +578,7 @@ mod tests {
     fn a_residual_actor_starts_within_its_bound_of_the_reference() {
         let mut cfg = tiny();
         cfg.residual_bound = Some(0.05);
-        let mut l = Learner::new(cfg).unwrap();
+        let mut l = Learner::new(cfg, &default_device()).unwrap();
         let a = l.act_mean(&[0.1, 0.2, 0.3], &[0.4, -0.6]);
         assert!((a[0] - 0.4).abs() <= 0.05 + 1e-6 && (a[1] + 0.6).abs() <= 0.05 + 1e-6, "{a:?}");
     }

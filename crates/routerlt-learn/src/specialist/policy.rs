@@ -39,14 +39,14 @@ impl RlSpecialist {
         checkpoint::save(dir, KIND, &self.cfg, &checkpoint::module_to_tensors(&self.actor), &[])
     }
 
-    /// Load `dir`; the config is validated and every actor tensor must be present with its shape.
-    pub fn load(dir: &Path) -> Result<Self, CheckpointError> {
+    /// Load `dir` onto the inference `device`; the config is validated and every actor tensor must be present
+    /// with its shape.
+    pub fn load(dir: &Path, device: &Device) -> Result<Self, CheckpointError> {
         let ckpt = checkpoint::load::<SpecialistConfig>(dir, KIND)?;
         ckpt.config
             .validate()
             .map_err(|e| CheckpointError::Config { path: dir.join("config.json"), message: e.to_string() })?;
-        let device = Device::flex();
-        let fresh = Actor::skeleton(&ckpt.config, &device);
+        let fresh = Actor::skeleton(&ckpt.config, &device.clone().without_autodiff());
         let actor = checkpoint::load_module(fresh, &ckpt.tensors, &ckpt.weights_path)?;
         Ok(Self::new(ckpt.config, actor))
     }
@@ -111,6 +111,7 @@ impl Specialist for RlSpecialist {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::default_device;
     use crate::specialist::Learner;
     use rand::SeedableRng;
     use rand_chacha::ChaCha8Rng;
@@ -120,12 +121,12 @@ mod tests {
         let mut cfg = SpecialistConfig::new(3, 2, 2, vec![-1.0, -2.0], vec![1.0, 2.0]);
         cfg.actor_hidden = vec![8];
         cfg.critic_hidden = vec![8];
-        let mut learner = Learner::new(cfg.clone()).unwrap();
+        let mut learner = Learner::new(cfg.clone(), &default_device()).unwrap();
         let mut a = RlSpecialist::new(cfg.clone(), learner.actor_snapshot());
         let dir = tempfile::tempdir().unwrap();
         let p = dir.path().join("specialist-pickup");
         a.save(&p).unwrap();
-        let mut b = RlSpecialist::load(&p).unwrap();
+        let mut b = RlSpecialist::load(&p, &default_device()).unwrap();
         let reference = ActionChunk::new(2, vec![0.1, 0.5, -0.2, 1.0, 0.0, 0.0]).unwrap();
         let (mut oa, mut ob) = (ActionChunk::empty(2), ActionChunk::empty(2));
         a.act(&[0.1, 0.2, 0.3], &[0.0, 1.0], &reference, &mut oa).unwrap();
@@ -143,12 +144,12 @@ mod tests {
         other.actor_hidden = vec![4];
         let c = RlSpecialist::new(
             other.clone(),
-            Actor::new(&other, &mut ChaCha8Rng::seed_from_u64(1), &Device::flex()),
+            Actor::new(&other, &mut ChaCha8Rng::seed_from_u64(1), &default_device()),
         );
         c.save(&p).unwrap();
         let tensors = crate::checkpoint::load::<SpecialistConfig>(&p, KIND).unwrap().tensors;
         checkpoint::save(&p, KIND, &cfg, &tensors, &[]).unwrap();
-        let e = RlSpecialist::load(&p).err().unwrap().to_string();
+        let e = RlSpecialist::load(&p, &default_device()).err().unwrap().to_string();
         assert!(e.contains("model.safetensors"), "{e}");
     }
 }

@@ -436,7 +436,8 @@ pub fn train(
             offline.push(t)?;
         }
         (
-            Learner::new(spec.clone())?,
+            // The same device as a resumed learner's (`Learner::load_state`).
+            Learner::new(spec.clone(), &crate::default_device())?,
             offline,
             mk(),
             Progress {

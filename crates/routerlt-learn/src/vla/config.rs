@@ -5,7 +5,6 @@ use super::model::{KEYPOINT_HIDDEN, VlaModel};
 use crate::tokenizer::Tokenizer;
 use crate::{Error, limits};
 use burn::module::Module;
-use burn::tensor::Device;
 use serde::{Deserialize, Serialize};
 
 /// How the action expert produces the chunk.
@@ -222,7 +221,7 @@ impl VlaConfig {
             (self.action_dim, limits::MAX_WIDTH, "action_dim"),
             (self.cameras.len(), 16, "cameras"),
         ])?;
-        limits::check_param_budget(VlaModel::skeleton(self, &Device::flex()).num_params())?;
+        limits::check_param_budget(VlaModel::skeleton(self, &crate::default_device()).num_params())?;
         let n = &self.normalization;
         if n.state_mean.len() != self.proprio_dim || n.state_std.len() != self.proprio_dim {
             return Err(Error::config(

@@ -8,7 +8,7 @@
 use super::{Vla, frames_of};
 use crate::checkpoint::CheckpointError;
 use crate::encoder::FrozenEncoder;
-use burn::tensor::{Tensor, TensorData};
+use burn::tensor::{Device, Tensor, TensorData};
 use routerlt_core::{
     ActionChunk, ControllerError, Encoding, Generalist, GeneralistSpec, Observation, PrefixTokens,
 };
@@ -47,10 +47,10 @@ impl EmbeddedGeneralist {
         Ok(Self { vla, encoder, noise_seed: 0x0f10_5eed, prefix_passes: 0 })
     }
 
-    /// Load from checkpoint folders (`RUN/vla`, `RUN/encoder`).
-    pub fn load(vla_dir: &Path, encoder_dir: &Path) -> Result<Self, GeneralistError> {
-        let vla = Vla::load(vla_dir)?;
-        let enc = FrozenEncoder::load(encoder_dir)?;
+    /// Load from checkpoint folders (`RUN/vla`, `RUN/encoder`) onto the inference `device`.
+    pub fn load(vla_dir: &Path, encoder_dir: &Path, device: &Device) -> Result<Self, GeneralistError> {
+        let vla = Vla::load(vla_dir, device)?;
+        let enc = FrozenEncoder::load(encoder_dir, device)?;
         Self::new(vla, enc).map_err(|e| match e {
             GeneralistError::Mismatch { source, .. } => {
                 GeneralistError::Mismatch { encoder: Some(encoder_dir.to_path_buf()), source }
@@ -180,7 +180,6 @@ mod tests {
     use super::*;
     use crate::encoder::{EncoderConfig, EncoderTrainConfig, FrozenEncoder, prefix_cache, train_encoder};
     use crate::vla::ActionHead;
-    use burn::tensor::Device;
     use routerlt_core::Image;
 
     fn generalist() -> (EmbeddedGeneralist, Observation) {
@@ -204,6 +203,7 @@ mod tests {
             &cache,
             None,
             &EncoderTrainConfig { steps: 2, batch_size: 4, lr: 1e-3, seed: 1, grad_shards: 1 },
+            &crate::default_device(),
             |_, _| {},
         )
         .unwrap();
@@ -297,9 +297,14 @@ mod tests {
         g.vla().save(&dir.path().join("vla")).unwrap();
         let mut cfg = g.encoder().cfg.clone();
         cfg.prefix_len += 2;
-        let enc = crate::encoder::RlTokenEncoder::new(&cfg, 0, &Device::flex());
+        let enc = crate::encoder::RlTokenEncoder::new(&cfg, 0, &crate::default_device());
         FrozenEncoder::new(cfg, enc).save(&dir.path().join("encoder")).unwrap();
-        let err = EmbeddedGeneralist::load(&dir.path().join("vla"), &dir.path().join("encoder")).unwrap_err();
+        let err = EmbeddedGeneralist::load(
+            &dir.path().join("vla"),
+            &dir.path().join("encoder"),
+            &crate::default_device(),
+        )
+        .unwrap_err();
         assert!(err.to_string().contains("encoder"), "{err}");
     }
 }

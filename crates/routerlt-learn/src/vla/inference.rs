@@ -37,9 +37,9 @@ impl Vla {
         )
     }
 
-    /// Load a checkpoint folder written by [`Self::save`]; config, tokenizer and every tensor shape are
-    /// validated.
-    pub fn load(dir: &Path) -> Result<Self, CheckpointError> {
+    /// Load a checkpoint folder written by [`Self::save`] onto the inference `device`; config, tokenizer and every
+    /// tensor shape are validated.
+    pub fn load(dir: &Path, device: &Device) -> Result<Self, CheckpointError> {
         let ck = checkpoint::load::<VlaConfig>(dir, KIND)?;
         let cfg_path = dir.join(checkpoint::CONFIG_FILE);
         ck.config
@@ -63,7 +63,7 @@ impl Vla {
                 ),
             });
         }
-        let device = Device::flex();
+        let device = device.clone().without_autodiff();
         let model =
             checkpoint::load_module(VlaModel::skeleton(&ck.config, &device), &ck.tensors, &ck.weights_path)?;
         Ok(Self { cfg: ck.config, tokenizer, model })
@@ -136,7 +136,7 @@ mod tests {
         let (t, demos) = tiny_vla(ActionHead::Flow { steps: 4 }, 3, 3);
         let dir = tempfile::tempdir().unwrap();
         t.vla.save(&dir.path().join("vla")).unwrap();
-        let back = Vla::load(&dir.path().join("vla")).unwrap();
+        let back = Vla::load(&dir.path().join("vla"), &crate::default_device()).unwrap();
         assert_eq!(back.cfg, t.vla.cfg);
         let f = &demos.episodes[0].frames[0];
         let pi = t.vla.prefix_input(&f.images, &demos.episodes[0].task, &f.state);
@@ -158,7 +158,7 @@ mod tests {
         let edited = text.replace(from, to);
         assert_ne!(edited, text, "{from:?} is not in the saved config");
         std::fs::write(&cfg_path, edited).unwrap();
-        Vla::load(&p).unwrap_err().to_string()
+        Vla::load(&p, &crate::default_device()).unwrap_err().to_string()
     }
 
     #[test]
@@ -190,7 +190,7 @@ mod tests {
         let (t, _) = tiny_vla(ActionHead::Regression, 1, 3);
         let mut c = t.vla.cfg.clone();
         (c.d_model, c.d_ff, c.prefix_layers, c.expert_layers) = (4096, 4096, 64, 64);
-        let skeleton = VlaModel::skeleton(&c, &Device::flex());
+        let skeleton = VlaModel::skeleton(&c, &crate::default_device());
         assert!(skeleton.num_params() > 5_000_000_000);
         let tensors = checkpoint::module_to_tensors(&t.vla.model);
         let err = checkpoint::load_module(skeleton, &tensors, Path::new("x/model.safetensors")).unwrap_err();
@@ -204,7 +204,7 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let p = dir.path().join("vla");
         t.vla.save(&p).unwrap();
-        let mut back = Vla::load(&p).unwrap();
+        let mut back = Vla::load(&p, &crate::default_device()).unwrap();
         assert_eq!(back.model.kp_activation, StemActivation::Relu);
         let f = &demos.episodes[0].frames[0];
         let pi = t.vla.prefix_input(&f.images, &demos.episodes[0].task, &f.state);

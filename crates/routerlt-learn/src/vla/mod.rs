@@ -101,6 +101,6 @@ pub(crate) mod tests {
         let tok = Tokenizer::build(demos.tasks(), None);
         let cfg = config_for(&demos, &tok, Profile::Tiny, head, 4);
         let tc = VlaTrainConfig { steps, batch_size: 16, lr: 3e-3, seed, grad_shards };
-        (train_vla(cfg, tok, &demos, None, &tc, |_, _| {}).unwrap(), demos)
+        (train_vla(cfg, tok, &demos, None, &tc, &crate::default_device(), |_, _| {}).unwrap(), demos)
     }
 }

@@ -321,7 +321,7 @@ mod tests {
         let tok = Tokenizer::build(demos.tasks(), None);
         let mut cfg = config_for(&demos, &tok, Profile::Tiny, ActionHead::Regression, 6);
         cfg.actions_per_query = 3;
-        let device = Device::flex();
+        let device = crate::default_device();
         let mut m = VlaModel::new(&cfg, 0, &device);
         // A head that ignores its input and writes slot r·d_a + c of every query as the value r·d_a + c.
         let (da, apq) = (cfg.action_dim, cfg.actions_per_query);

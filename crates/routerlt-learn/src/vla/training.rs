@@ -128,21 +128,24 @@ fn lr_at(step: usize, total: usize, peak: f64) -> f64 {
     peak * (0.1 + 0.9 * 0.5 * (1.0 + (std::f64::consts::PI * p).cos()))
 }
 
-/// Train the generalist by behaviour cloning on `demos`. `val` (held-out episodes) is evaluated at every curve
-/// point. `progress(step, loss)` is called after every optimizer step (for a progress bar).
+/// Train the generalist by behaviour cloning on `demos`, with autodiff enabled on `device`. `val` (held-out
+/// episodes) is evaluated at every curve point. `progress(step, loss)` is called after every optimizer step (for
+/// a progress bar).
 pub fn train_vla(
     arch: VlaConfig,
     tokenizer: Tokenizer,
     demos: &DemoSet,
     val: Option<&DemoSet>,
     tc: &VlaTrainConfig,
+    device: &Device,
     progress: impl FnMut(usize, f32),
 ) -> Result<TrainedVla, Error> {
-    train_vla_from(arch, tokenizer, None, demos, val, tc, progress)
+    train_vla_from(arch, tokenizer, None, demos, val, tc, device, progress)
 }
 
 /// [`train_vla`] continuing from `init`'s weights (a fresh optimizer and learning-rate schedule): the DAgger
 /// rounds of stage 1 fine-tune the previous round's generalist on the aggregated data.
+#[allow(clippy::too_many_arguments)]
 pub fn train_vla_from(
     arch: VlaConfig,
     tokenizer: Tokenizer,
@@ -150,6 +153,7 @@ pub fn train_vla_from(
     demos: &DemoSet,
     val: Option<&DemoSet>,
     tc: &VlaTrainConfig,
+    device: &Device,
     mut progress: impl FnMut(usize, f32),
 ) -> Result<TrainedVla, Error> {
     arch.validate()?;
@@ -167,7 +171,7 @@ pub fn train_vla_from(
     if demos.cameras != arch.cameras || demos.image_size != arch.image_size {
         return Err(Error::Mismatch("demonstrations were prepared for another camera layout or image size".into()));
     }
-    let device = Device::flex().autodiff();
+    let device = device.clone().autodiff();
     let mut model = VlaModel::new(&arch, tc.seed, &device);
     if let Some(init) = init {
         model = model.load_record(init.clone().into_record());
@@ -271,7 +275,7 @@ mod tests {
         let demos = synthetic_demos(8, 12, 16, 5);
         let tok = Tokenizer::build(demos.tasks(), None);
         let cfg = config_for(&demos, &tok, Profile::Tiny, ActionHead::Regression, 4);
-        let device = Device::flex().autodiff();
+        let device = crate::default_device().autodiff();
         let model = VlaModel::new(&cfg, 5, &device);
         // Ends of episodes included, so the shards' horizon masks differ.
         let samples: Vec<(usize, usize)> = (0..7).map(|i| (i % 8, (5 * i) % 12)).collect();
@@ -346,7 +350,7 @@ mod tests {
         let mut cfg = config_for(&demos, &tok, Profile::Tiny, ActionHead::Regression, 4);
         cfg.actions_per_query = 2;
         let tc = VlaTrainConfig { steps: 400, batch_size: 16, lr: 3e-3, seed: 4, grad_shards: 1 };
-        let t = train_vla(cfg, tok, &demos, None, &tc, |_, _| {}).unwrap();
+        let t = train_vla(cfg, tok, &demos, None, &tc, &crate::default_device(), |_, _| {}).unwrap();
         assert_eq!(t.vla.model.action_query_emb.dims(), [2, t.vla.cfg.d_model], "H / 2 expert tokens");
         let l = eval_loss(&t.vla.model, &t.vla.cfg, &t.vla.tokenizer, &demos, 0);
         assert!(l < 0.6, "train-set loss {l}");
@@ -357,7 +361,7 @@ mod tests {
         // Checkpoints carry the grouping: a round trip gives the same proposal.
         let dir = tempfile::tempdir().unwrap();
         t.vla.save(&dir.path().join("vla")).unwrap();
-        let back = Vla::load(&dir.path().join("vla")).unwrap();
+        let back = Vla::load(&dir.path().join("vla"), &crate::default_device()).unwrap();
         assert_eq!(back.cfg.actions_per_query, 2);
         let b = back.decode(back.prefix_tokens(&back.prefix_input(&f.images, &ep.task, &f.state)), 0);
         assert_eq!(a, b);

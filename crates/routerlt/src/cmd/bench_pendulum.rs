@@ -63,7 +63,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             .unwrap_or_else(|_| ProgressStyle::default_bar()),
     );
     let started = std::time::Instant::now();
-    let report = train_pendulum(env.as_mut(), &opts, &mut |steps, ret| {
+    let device = routerlt_learn::default_device();
+    let report = train_pendulum(env.as_mut(), &opts, &device, &mut |steps, ret| {
         bar.set_position(steps);
         bar.set_message(format!("last return {ret:.1}"));
     })

@@ -223,7 +223,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let _ = std::fs::remove_dir_all(&dir);
     let (mut torch, hello) = started?;
 
-    let mut learner = Learner::new(spec_cfg.clone())?;
+    let device = routerlt_learn::default_device();
+    let mut learner = Learner::new(spec_cfg.clone(), &device)?;
     let ours_spec = |learner: &mut Learner, n: usize| {
         let t = Instant::now();
         for _ in 0..n {
@@ -237,7 +238,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         let tc = VlaTrainConfig { steps: n, batch_size: VLA_BATCH, lr: VLA_LR, seed: 0, grad_shards: 1 };
         let mut first = None;
         let mut last = None;
-        train_vla(vla_cfg.clone(), tok.clone(), &demos, None, &tc, |step, _| {
+        train_vla(vla_cfg.clone(), tok.clone(), &demos, None, &tc, &device, |step, _| {
             let now = Instant::now();
             if step == 1 {
                 first = Some(now);

@@ -136,6 +136,6 @@ pub(crate) mod tests {
         a.seed = 5;
         super::run(Args { force: true, ..a }).unwrap();
         assert!(snapshot(&enc) != before, "the encoder was retrained");
-        routerlt_learn::encoder::FrozenEncoder::load(&enc).unwrap();
+        routerlt_learn::encoder::FrozenEncoder::load(&enc, &routerlt_learn::default_device()).unwrap();
     }
 }

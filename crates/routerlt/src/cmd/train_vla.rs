@@ -317,7 +317,7 @@ pub(crate) mod tests {
         assert!(snapshot(&vla) == before);
         super::run(Args { force: true, ..vla_args(&run.join("demos"), &vla, 7) }).unwrap();
         assert!(snapshot(&vla) != before, "the checkpoint was retrained");
-        routerlt_learn::vla::Vla::load(&vla).unwrap();
+        routerlt_learn::vla::Vla::load(&vla, &routerlt_learn::default_device()).unwrap();
         let empty = d.path().join("empty");
         std::fs::create_dir(&empty).unwrap();
         super::run(vla_args(&run.join("demos"), &empty, 7)).unwrap();

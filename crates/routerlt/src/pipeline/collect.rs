@@ -122,7 +122,11 @@ pub fn entries(a: &EntriesStage) -> anyhow::Result<()> {
     Ok(())
 }
 
-fn load_specialists(args: &RoutingStage, critical: &[String]) -> anyhow::Result<Vec<Box<dyn Specialist>>> {
+fn load_specialists(
+    args: &RoutingStage,
+    critical: &[String],
+    device: &routerlt_learn::Device,
+) -> anyhow::Result<Vec<Box<dyn Specialist>>> {
     let mut out: Vec<Box<dyn Specialist>> = Vec::new();
     for phase in critical {
         if args.self_route {
@@ -138,7 +142,7 @@ fn load_specialists(args: &RoutingStage, critical: &[String]) -> anyhow::Result<
             );
         }
         // The frozen-specialist loader the evaluation uses, so collection and deployment run the same weights.
-        out.push(crate::pipeline::components::load_specialist(&dir)?);
+        out.push(crate::pipeline::components::load_specialist(&dir, device)?);
     }
     Ok(out)
 }
@@ -197,13 +201,14 @@ fn routing_on(
             crate::usage_bail!("{} is missing (train stages 1 and 2 first)", d.display());
         }
     }
+    let device = routerlt_learn::default_device();
     let load_generalist = || {
-        EmbeddedGeneralist::load(&vla_dir, &enc_dir)
+        EmbeddedGeneralist::load(&vla_dir, &enc_dir, &device)
             .with_context(|| format!("loading the generalist from {} + {}", vla_dir.display(), enc_dir.display()))
     };
     let mut generalist = load_generalist()?;
     // Loaded here also to refuse a missing specialist with a usage error before any worker starts.
-    let mut owned = load_specialists(args, &spec.critical_phases)?;
+    let mut owned = load_specialists(args, &spec.critical_phases, &device)?;
     let stride = (0.5 * f64::from(spec.control_hz)).round() as usize;
     let stride = stride.div_ceil(args.delta_r).max(1) * args.delta_r;
     let runtime = RuntimeConfig {
@@ -264,7 +269,7 @@ fn routing_on(
             Ok(RoutingWorker {
                 env,
                 generalist: Box::new(load_generalist().map_err(invalid)?),
-                specialists: load_specialists(args, &spec.critical_phases).map_err(invalid)?,
+                specialists: load_specialists(args, &spec.critical_phases, &device).map_err(invalid)?,
                 selector: selector_of(),
             })
         };

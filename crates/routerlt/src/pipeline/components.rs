@@ -14,6 +14,7 @@ use routerlt_core::{
     ConstantSelector, ControllerId, EnvSpec, PhaseSelector, PrivilegedSelector, ReferenceSpecialist, ResetOptions,
     RuleSelector, RuntimeConfig, Specialist, StabilizerParams,
 };
+use routerlt_learn::Device;
 use routerlt_sim::Task;
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
@@ -109,8 +110,8 @@ pub fn specialist_dir(run: &Path, phase: &str) -> PathBuf {
 /// Load a trained specialist for deployment (deterministic mean action). A privileged-pose learner (the design
 /// table's upper bound, [`crate::pipeline::privileged`]) is refused: it reads the simulator's state, so only the
 /// oracle-routed evaluations that put the pose into its q_t ([`build`]) may run it.
-pub fn load_specialist(dir: &Path) -> anyhow::Result<Box<dyn Specialist>> {
-    let (s, privileged) = load_specialist_any(dir)?;
+pub fn load_specialist(dir: &Path, device: &Device) -> anyhow::Result<Box<dyn Specialist>> {
+    let (s, privileged) = load_specialist_any(dir, device)?;
     if privileged {
         crate::usage_bail!(
             "{}: a privileged-pose specialist (trained with --privileged-pose) reads the simulator's target pose; \
@@ -122,8 +123,8 @@ pub fn load_specialist(dir: &Path) -> anyhow::Result<Box<dyn Specialist>> {
 }
 
 /// Load a trained specialist and say whether it reads the privileged pose.
-fn load_specialist_any(dir: &Path) -> anyhow::Result<(Box<dyn Specialist>, bool)> {
-    let s = routerlt_learn::specialist::RlSpecialist::load(dir)
+fn load_specialist_any(dir: &Path, device: &Device) -> anyhow::Result<(Box<dyn Specialist>, bool)> {
+    let s = routerlt_learn::specialist::RlSpecialist::load(dir, device)
         .map_err(|e| anyhow::anyhow!("{e}"))
         .with_context(|| format!("loading the specialist from {}", dir.display()))?;
     let privileged = s.config().privileged_pose;
@@ -131,24 +132,34 @@ fn load_specialist_any(dir: &Path) -> anyhow::Result<(Box<dyn Specialist>, bool)
 }
 
 /// The run's trained specialists of the critical `phases`, in specialist order, each checked to emit C = `c_spec`.
-pub fn trained_bank(run: &Path, phases: &[String], c_spec: usize) -> anyhow::Result<Vec<Box<dyn Specialist>>> {
+pub fn trained_bank(
+    run: &Path,
+    phases: &[String],
+    c_spec: usize,
+    device: &Device,
+) -> anyhow::Result<Vec<Box<dyn Specialist>>> {
     phases
         .iter()
         .map(|p| {
             let dir = specialist_dir(run, p);
-            load_specialist(&dir).and_then(|s| check_chunk(s, &dir, c_spec))
+            load_specialist(&dir, device).and_then(|s| check_chunk(s, &dir, c_spec))
         })
         .collect()
 }
 
 /// [`trained_bank`] where privileged-pose specialists are allowed: the bank, and whether any reads the pose (then
 /// every specialist must, since one q_t is handed to all).
-fn oracle_bank(run: &Path, phases: &[String], c_spec: usize) -> anyhow::Result<(Vec<Box<dyn Specialist>>, bool)> {
+fn oracle_bank(
+    run: &Path,
+    phases: &[String],
+    c_spec: usize,
+    device: &Device,
+) -> anyhow::Result<(Vec<Box<dyn Specialist>>, bool)> {
     let mut bank = Vec::new();
     let mut reads = Vec::new();
     for p in phases {
         let dir = specialist_dir(run, p);
-        let (s, privileged) = load_specialist_any(&dir)?;
+        let (s, privileged) = load_specialist_any(&dir, device)?;
         bank.push(check_chunk(s, &dir, c_spec)?);
         reads.push(privileged);
     }
@@ -228,19 +239,20 @@ pub fn check_fits_env(cfg: &routerlt_learn::vla::VlaConfig, spec: &EnvSpec, file
     Ok(())
 }
 
-/// Components and runtime configuration of `method` on `task` from `run`.
+/// Components and runtime configuration of `method` on `task` from `run`, its models loaded onto `device`.
 pub fn build(
     method: Method,
     run: &Path,
     task: Task,
     spec: &EnvSpec,
     proto: &Protocol,
+    device: &Device,
 ) -> anyhow::Result<(Components, RuntimeConfig)> {
     if method == Method::RouterLtImageOnly {
-        return build(Method::RouterLt, RunDir::new(run).image_only().root(), task, spec, proto);
+        return build(Method::RouterLt, RunDir::new(run).image_only().root(), task, spec, proto, device);
     }
     let encoder = RunDir::new(run).encoder();
-    let generalist = routerlt_learn::vla::EmbeddedGeneralist::load(&RunDir::new(run).vla(), &encoder)
+    let generalist = routerlt_learn::vla::EmbeddedGeneralist::load(&RunDir::new(run).vla(), &encoder, device)
         .with_context(|| {
             format!("loading the generalist from {} and {}", RunDir::new(run).vla().display(), encoder.display())
         })?;
@@ -262,7 +274,7 @@ pub fn build(
     let reference_bank = || {
         (0..m).map(|_| Box::new(ReferenceSpecialist { chunk_len: proto.c_spec }) as Box<dyn Specialist>).collect()
     };
-    let trained_bank = || trained_bank(run, phases, proto.c_spec);
+    let trained_bank = || trained_bank(run, phases, proto.c_spec, device);
     let mut privileged_pose = None;
     let (specialists, selector): (Vec<Box<dyn Specialist>>, Box<dyn PhaseSelector>) = match method {
         Method::Vla(k) => {
@@ -274,7 +286,7 @@ pub fn build(
         }
         Method::OracleSelfRoute => (reference_bank(), oracle_selector(task, spec)),
         Method::OracleRlt => {
-            let (bank, reads) = oracle_bank(run, phases, proto.c_spec)?;
+            let (bank, reads) = oracle_bank(run, phases, proto.c_spec, device)?;
             if reads {
                 privileged_pose =
                     Some(PrivilegedPose { task, generalist_proprio: generalist.vla().cfg.proprio_dim });
@@ -295,7 +307,7 @@ pub fn build(
         Method::FullTrajectoryRl => {
             cfg.num_specialists = 1;
             let dir = run.join("specialist-full-trajectory");
-            let spec = check_chunk(load_specialist(&dir)?, &dir, proto.c_spec)?;
+            let spec = check_chunk(load_specialist(&dir, device)?, &dir, proto.c_spec)?;
             (vec![spec], Box::new(ConstantSelector { num_controllers: 2, controller: ControllerId::specialist(0) }))
         }
     };

@@ -226,7 +226,7 @@ pub fn collect(
     let spec = env.spec().clone();
     let proto = Protocol::for_task(task, spec.control_hz);
     let method = Method::Vla(10);
-    let (mut comps, cfg) = build(method, run, task, &spec, &proto)?;
+    let (mut comps, cfg) = build(method, run, task, &spec, &proto, &routerlt_learn::default_device())?;
     let eps: Vec<(u64, ResetOptions)> = (0..episodes)
         .map(|i| {
             let o = ResetOptions {

@@ -223,7 +223,8 @@ pub fn evaluate_method_on(args: &EvalStage, remote: Remote<'_>) -> anyhow::Resul
         Some(connect) => Some(remote_components(method, &spec, &proto, connect(&spec)?)?),
         None => None,
     };
-    let local = || build(method, &args.run, task, &spec, &proto);
+    let device = routerlt_learn::default_device();
+    let local = || build(method, &args.run, task, &spec, &proto, &device);
     // The runtime configuration; building it here also fails early, on this thread, when a stage is missing.
     let rt_cfg = match &remote_comps {
         Some((_, cfg)) => cfg.clone(),
@@ -234,7 +235,7 @@ pub fn evaluate_method_on(args: &EvalStage, remote: Remote<'_>) -> anyhow::Resul
     let replay = match (&entries, replayed) {
         (Some((e, path)), Some((eps, source))) => {
             episodes = eps;
-            let cfg = build(source, &args.run, task, &spec, &proto)?.1;
+            let cfg = build(source, &args.run, task, &spec, &proto, &device)?.1;
             Some((e, path, source, cfg))
         }
         (Some((e, _)), None) => {
@@ -275,7 +276,7 @@ pub fn evaluate_method_on(args: &EvalStage, remote: Remote<'_>) -> anyhow::Resul
                 let env = make_embedded()?;
                 let env: Box<dyn routerlt_core::Env> = match &replay {
                     Some((e, path, source, cfg)) => {
-                        let comps = build(*source, &args.run, task, &spec, &proto)?.0;
+                        let comps = build(*source, &args.run, task, &spec, &proto, &device)?.0;
                         Box::new(ReplayEnv::new(env, comps, cfg.clone(), e, path)?)
                     }
                     None => env,

@@ -80,7 +80,7 @@ pub fn timeline(
     }
     let pick = first_success.or(first_switch).unwrap_or(0) as usize;
     let (seed_ep, opts) = episodes[pick.min(episodes.len() - 1)].clone();
-    let (mut comps, cfg) = build(method, run_seed_dir, task, &spec, &proto)?;
+    let (mut comps, cfg) = build(method, run_seed_dir, task, &spec, &proto, &routerlt_learn::default_device())?;
     let mut rt = Runtime::new(cfg)?;
     let (mut controllers, mut labels, mut frames) = (Vec::new(), Vec::new(), Vec::new());
     let mut prev = ControllerId::GENERALIST;

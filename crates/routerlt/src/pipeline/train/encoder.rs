@@ -78,8 +78,9 @@ pub fn run(args: &EncoderStage) -> anyhow::Result<()> {
         crate::usage_bail!("--grad-shards {}: must be in 1..=--batch-size ({})", args.grad_shards, args.batch_size);
     }
     check_out(&args.out, force)?;
-    let vla =
-        Vla::load(&args.vla).with_context(|| format!("loading the generalist from {}", args.vla.display()))?;
+    let device = routerlt_learn::default_device();
+    let vla = Vla::load(&args.vla, &device)
+        .with_context(|| format!("loading the generalist from {}", args.vla.display()))?;
     let bar = ProgressBar::new(0).with_style(
         ProgressStyle::with_template("{msg:12} [{bar:40}] {pos}/{len} {elapsed_precise} eta {eta}")
             .unwrap_or_else(|_| ProgressStyle::default_bar()),
@@ -115,7 +116,7 @@ pub fn run(args: &EncoderStage) -> anyhow::Result<()> {
     bar.set_length(args.steps as u64);
     bar.set_position(0);
     let t0 = Instant::now();
-    let trained = train_encoder(cfg, &train_cache, val_cache.as_ref(), &tc, |s, l| {
+    let trained = train_encoder(cfg, &train_cache, val_cache.as_ref(), &tc, &device, |s, l| {
         bar.set_position(s as u64);
         if s % 10 == 0 {
             bar.set_message(format!("mse {l:.4}"));

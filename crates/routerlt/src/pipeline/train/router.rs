@@ -224,9 +224,10 @@ pub fn run(args: &RouterStage) -> anyhow::Result<()> {
             .unwrap_or_else(|_| ProgressStyle::default_bar()),
     );
     bar.set_prefix("router");
+    let device = routerlt_learn::default_device();
     let start = Instant::now();
     let (trained, union) = if args.relabel_rounds == 0 {
-        let trained = train_router(&rows, meta.d_z, meta.controllers, &opts, &mut |e| {
+        let trained = train_router(&rows, meta.d_z, meta.controllers, &opts, &device, &mut |e| {
             bar.set_position(e.epoch as u64);
             bar.set_message(format!("loss {:.4} val AUPRC {:.4}", e.train_loss, e.val_auprc));
         })
@@ -234,7 +235,7 @@ pub fn run(args: &RouterStage) -> anyhow::Result<()> {
         .with_context(|| dataset.display().to_string())?;
         (trained, None)
     } else {
-        let r = relabel_rounds(args, &dataset, &meta, rows, &opts, &bar)?;
+        let r = relabel_rounds(args, &dataset, &meta, rows, &opts, &device, &bar)?;
         (r.router, Some((r.meta, r.rows)))
     };
     let fit_seconds = start.elapsed().as_secs_f64();
@@ -320,6 +321,7 @@ fn relabel_rounds(
     meta: &RoutingMeta,
     rows: Vec<RoutingRow>,
     opts: &RouterTrainOptions,
+    device: &routerlt_learn::Device,
     bar: &ProgressBar,
 ) -> anyhow::Result<Relabelled> {
     use crate::pipeline::components::{Protocol, runtime_config, trained_bank};
@@ -348,12 +350,12 @@ fn relabel_rounds(
             crate::usage_bail!("{} is missing: relabel rounds deploy the run's generalist", d.display());
         }
     }
-    let mut generalist = routerlt_learn::vla::EmbeddedGeneralist::load(&vla_dir, &enc_dir)
+    let mut generalist = routerlt_learn::vla::EmbeddedGeneralist::load(&vla_dir, &enc_dir, device)
         .with_context(|| format!("loading the generalist from {} + {}", vla_dir.display(), enc_dir.display()))?;
     // The deployment of `eval --method routerlt`: the task's protocol, the router's η, W, Δ and Δ_r.
     let proto = Protocol::for_task(task, spec.control_hz);
     let runtime = runtime_config(&proto, &spec, meta.d_z);
-    let mut owned = trained_bank(&args.run, &spec.critical_phases, proto.c_spec)?;
+    let mut owned = trained_bank(&args.run, &spec.critical_phases, proto.c_spec, device)?;
     let mut specialists: Vec<&mut dyn routerlt_core::Specialist> =
         owned.iter_mut().map(|b| b.as_mut() as &mut dyn routerlt_core::Specialist).collect();
     let episodes = args.relabel_episodes.unwrap_or(meta.train_episodes + meta.val_episodes);
@@ -377,6 +379,7 @@ fn relabel_rounds(
         rows,
         opts,
         &ropts,
+        device,
         &mut |round, e| {
             bar.set_position(e.epoch as u64);
             bar.set_message(format!("round {round}: loss {:.4} val AUPRC {:.4}", e.train_loss, e.val_auprc));

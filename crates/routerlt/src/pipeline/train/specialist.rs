@@ -184,6 +184,7 @@ pub fn run(args: &SpecialistStage) -> anyhow::Result<()> {
     let mut generalist = routerlt_learn::vla::EmbeddedGeneralist::load(
         &RunDir::new(&args.run).vla(),
         &RunDir::new(&args.run).encoder(),
+        &routerlt_learn::default_device(),
     )
     .with_context(|| format!("loading the generalist from {}/vla + encoder", args.run.display()))?;
     let gspec = routerlt_core::Generalist::spec(&generalist);

@@ -270,6 +270,7 @@ pub fn run(args: &VlaStage) -> anyhow::Result<()> {
     bar.set_message("training");
     bar.set_length(steps as u64);
     bar.set_position(0);
+    let device = routerlt_learn::default_device();
     let t1 = Instant::now();
     let progress = |s: usize, l: f32| {
         bar.set_position(s as u64);
@@ -277,7 +278,7 @@ pub fn run(args: &VlaStage) -> anyhow::Result<()> {
             bar.set_message(format!("loss {l:.4}"));
         }
     };
-    let mut trained = train_vla(cfg, tokenizer, &demos, val.as_ref(), &tc, progress)
+    let mut trained = train_vla(cfg, tokenizer, &demos, val.as_ref(), &tc, &device, progress)
         .map_err(|e| anyhow::anyhow!("training the generalist: {e}"))?;
     let mut curve = trained.curve.clone();
     let mut rounds = Vec::new();
@@ -302,6 +303,7 @@ pub fn run(args: &VlaStage) -> anyhow::Result<()> {
                 &demos,
                 val.as_ref(),
                 &tc_r,
+                &device,
                 progress,
             )
             .map_err(|e| anyhow::anyhow!("fine-tuning the generalist (DAgger round {round}): {e}"))?;

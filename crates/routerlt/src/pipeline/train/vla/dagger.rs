@@ -101,7 +101,7 @@ mod tests {
         let tok = Tokenizer::build(set.tasks(), None);
         let cfg = config_for(&set, &tok, Profile::Tiny, ActionHead::Regression, 8);
         let tc = VlaTrainConfig { steps: 2, batch_size: 4, lr: 1e-3, seed: 0, grad_shards: 1 };
-        (train_vla(cfg, tok, &set, None, &tc, |_, _| {}).unwrap().vla, set)
+        (train_vla(cfg, tok, &set, None, &tc, &routerlt_learn::default_device(), |_, _| {}).unwrap().vla, set)
     }
 
     #[test]
