@@ -326,7 +326,7 @@ fn a_privileged_pose_specialist_trains_and_runs_oracle_routed_and_nowhere_else()
         .unwrap();
     assert!(eval.status.success(), "{}", String::from_utf8_lossy(&eval.stderr));
     // A deployed method that is not oracle-routed would hand it a q_t without the pose: refused, naming the folder.
-    let routing = routerlt().args(["collect", "routing", "--episodes", "1", "--run"]).arg(&run).output().unwrap();
+    let routing = routerlt().args(["collect", "routing", "--episodes", "2", "--run"]).arg(&run).output().unwrap();
     let err = String::from_utf8_lossy(&routing.stderr);
     assert!(!routing.status.success() && err.contains("specialist-pickup") && err.contains("privileged"), "{err}");
     // Recorded demonstrations hold no pose.
