@@ -9,9 +9,20 @@ use rand_distr::{Distribution, StandardNormal};
 use routerlt_core::{ControllerId, LatentWindow, Observation, PhaseSelector, SelectorInput, Stabilizer};
 use routerlt_learn::router::grid::score_eta;
 use routerlt_learn::router::{
-    FitConfig, GridConstraints, RouterTrainOptions, RoutingRow, RowSource, SelectorKind, Split, StabilizerGrid,
-    Standardization, ValEpisode, WindowSpec, build_splits, fit_selector, load_router, select_eta, train_router,
+    FitConfig, FitReport, GridConstraints, RouterTrainOptions, RoutingRow, RowSource, SelectorKind, Split,
+    StabilizerGrid, Standardization, ValEpisode, WindowSpec, WindowedSplit, build_splits, fit_selector,
+    load_router, select_eta, train_router,
 };
+
+/// A binary selector fitted on the CPU device, without progress output.
+fn fit_binary(
+    train: &WindowedSplit,
+    val: &WindowedSplit,
+    st: &Standardization,
+    cfg: &FitConfig,
+) -> (routerlt_learn::router::LearnedSelector, FitReport) {
+    fit_selector(train, val, st, SelectorKind::Binary, cfg, &routerlt_learn::default_device(), &mut |_| {}).unwrap()
+}
 
 fn normal(rng: &mut ChaCha8Rng) -> f32 {
     StandardNormal.sample(rng)
@@ -62,31 +73,13 @@ fn selector_learns_a_label_of_two_window_positions() {
     let splits = build_splits(&rows, spec, d_z, 2).unwrap();
     let st = Standardization::fit(&splits.train_latents, d_z).unwrap();
     let cfg = FitConfig { epochs: 60, batch_size: 128, lr: 3e-3, patience: 15, seed: 7, ..FitConfig::default() };
-    let (_, report) = fit_selector(
-        &splits.train,
-        &splits.val,
-        &st,
-        SelectorKind::Binary,
-        &cfg,
-        &routerlt_learn::default_device(),
-        &mut |_| {},
-    )
-    .unwrap();
+    let (_, report) = fit_binary(&splits.train, &splits.val, &st, &cfg);
     assert!(report.best_val_auprc >= 0.95, "val AUPRC {} (epochs {:?})", report.best_val_auprc, report.epochs);
 
     // The same data with the old window member removed cannot be learned: the test depends on the window.
     let spec1 = WindowSpec { w: 1, stride, delta_r: 1 };
     let s1 = build_splits(&rows, spec1, d_z, 2).unwrap();
-    let (_, r1) = fit_selector(
-        &s1.train,
-        &s1.val,
-        &st,
-        SelectorKind::Binary,
-        &cfg,
-        &routerlt_learn::default_device(),
-        &mut |_| {},
-    )
-    .unwrap();
+    let (_, r1) = fit_binary(&s1.train, &s1.val, &st, &cfg);
     assert!(r1.best_val_auprc < 0.8, "a W = 1 selector should not see z_(t−Δ): AUPRC {}", r1.best_val_auprc);
 }
 
@@ -99,26 +92,8 @@ fn fitting_is_bitwise_deterministic() {
     let splits = build_splits(&rows, spec, d_z, 2).unwrap();
     let st = Standardization::fit(&splits.train_latents, d_z).unwrap();
     let cfg = FitConfig { epochs: 3, batch_size: 32, seed: 11, ..FitConfig::default() };
-    let (a, ra) = fit_selector(
-        &splits.train,
-        &splits.val,
-        &st,
-        SelectorKind::Binary,
-        &cfg,
-        &routerlt_learn::default_device(),
-        &mut |_| {},
-    )
-    .unwrap();
-    let (b, rb) = fit_selector(
-        &splits.train,
-        &splits.val,
-        &st,
-        SelectorKind::Binary,
-        &cfg,
-        &routerlt_learn::default_device(),
-        &mut |_| {},
-    )
-    .unwrap();
+    let (a, ra) = fit_binary(&splits.train, &splits.val, &st, &cfg);
+    let (b, rb) = fit_binary(&splits.train, &splits.val, &st, &cfg);
     assert_eq!(a.weights(), b.weights());
     assert_eq!(ra, rb);
 }

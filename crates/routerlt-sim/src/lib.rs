@@ -94,10 +94,15 @@ impl Task {
     /// `info.state` (pick-place; `None` elsewhere): the input the specialist design table's upper-bound row appends
     /// to q_t.
     pub fn pose_error(self, info: &StepInfo) -> Option<[f32; pick_place::POSE_ERROR_DIM]> {
-        match self {
-            Task::PickPlace => info.state.as_deref().and_then(pick_place::pose_error),
-            Task::CableInsertion | Task::Pendulum => None,
+        if !self.exposes_pose() {
+            return None;
         }
+        info.state.as_deref().and_then(pick_place::pose_error)
+    }
+
+    /// Whether [`Task::pose_error`] can be read from this task's `info.state` (pick-place only).
+    pub fn exposes_pose(self) -> bool {
+        self == Task::PickPlace
     }
 }
 

@@ -770,15 +770,12 @@ fn write_curve(dirs: &TrainDirs, rows: &[CurveRow], observer: &mut dyn Observer)
 }
 
 /// Remove the temporaries a killed run left behind: `state.tmp-*` (and `.state.tmp-*` of older runs) are never
-/// read. A moved-aside `state.old-*` is kept while `state` is incomplete, since it is then the last whole state.
+/// read. A moved-aside `state.old-*` may be the last whole state; the next checkpoint's commit clears it.
 fn remove_stale_temps(train_dir: &Path) -> Result<(), TrainError> {
-    let complete = train_dir.join(STATE).join("progress.json").exists();
     for e in std::fs::read_dir(train_dir).map_err(io(train_dir))? {
         let e = e.map_err(io(train_dir))?;
         let name = e.file_name().to_string_lossy().into_owned();
-        let temp = name.starts_with(&format!("{STATE}.tmp-")) || name.starts_with(&format!(".{STATE}.tmp-"));
-        let aside = name.starts_with(&format!("{STATE}.old-"));
-        if temp || (aside && complete) {
+        if name.starts_with(&format!("{STATE}.tmp-")) || name.starts_with(&format!(".{STATE}.tmp-")) {
             let p = e.path();
             std::fs::remove_dir_all(&p).map_err(io(&p))?;
         }

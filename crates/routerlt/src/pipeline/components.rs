@@ -132,34 +132,31 @@ fn load_specialist_any(dir: &Path, device: &Device) -> anyhow::Result<(Box<dyn S
 }
 
 /// The run's trained specialists of the critical `phases`, in specialist order, each checked to emit C = `c_spec`.
+/// Privileged-pose specialists are refused ([`load_specialist`]).
 pub fn trained_bank(
     run: &Path,
     phases: &[String],
     c_spec: usize,
     device: &Device,
 ) -> anyhow::Result<Vec<Box<dyn Specialist>>> {
-    phases
-        .iter()
-        .map(|p| {
-            let dir = specialist_dir(run, p);
-            load_specialist(&dir, device).and_then(|s| check_chunk(s, &dir, c_spec))
-        })
-        .collect()
+    Ok(load_bank(run, phases, c_spec, device, false)?.0)
 }
 
-/// [`trained_bank`] where privileged-pose specialists are allowed: the bank, and whether any reads the pose (then
-/// every specialist must, since one q_t is handed to all).
-fn oracle_bank(
+/// The bank of [`trained_bank`], and whether it reads the privileged pose; with `allow_pose` such specialists are
+/// loaded (then every specialist must read it, since one q_t is handed to all), without it refused.
+fn load_bank(
     run: &Path,
     phases: &[String],
     c_spec: usize,
     device: &Device,
+    allow_pose: bool,
 ) -> anyhow::Result<(Vec<Box<dyn Specialist>>, bool)> {
     let mut bank = Vec::new();
     let mut reads = Vec::new();
     for p in phases {
         let dir = specialist_dir(run, p);
-        let (s, privileged) = load_specialist_any(&dir, device)?;
+        let (s, privileged) =
+            if allow_pose { load_specialist_any(&dir, device)? } else { (load_specialist(&dir, device)?, false) };
         bank.push(check_chunk(s, &dir, c_spec)?);
         reads.push(privileged);
     }
@@ -286,7 +283,7 @@ pub fn build(
         }
         Method::OracleSelfRoute => (reference_bank(), oracle_selector(task, spec)),
         Method::OracleRlt => {
-            let (bank, reads) = oracle_bank(run, phases, proto.c_spec, device)?;
+            let (bank, reads) = load_bank(run, phases, proto.c_spec, device, true)?;
             if reads {
                 privileged_pose =
                     Some(PrivilegedPose { task, generalist_proprio: generalist.vla().cfg.proprio_dim });

@@ -46,23 +46,19 @@ impl Components {
         on_step: &mut dyn FnMut(&StepContext<'_>) -> bool,
     ) -> Result<EpisodeSummary, RolloutError> {
         let mut specs: Vec<&mut dyn Specialist> = self.specialists.iter_mut().map(|b| b.as_mut() as _).collect();
-        if let Some(p) = self.privileged_pose {
-            let mut env =
-                crate::pipeline::privileged::PoseInProprio::new(env, p.task).map_err(RolloutError::Env)?;
-            let mut generalist =
-                crate::pipeline::privileged::ProprioPrefix::new(self.generalist.as_mut(), p.generalist_proprio);
-            let mut ctl = Controllers {
-                generalist: &mut generalist,
-                specialists: &mut specs,
-                selector: self.selector.as_mut(),
-            };
-            return run_episode(&mut env, rt, &mut ctl, seed, opts, on_step);
-        }
-        let mut ctl = Controllers {
-            generalist: self.generalist.as_mut(),
-            specialists: &mut specs,
-            selector: self.selector.as_mut(),
+        // Privileged-pose specialists read the pose in q_t; the generalist keeps the q_t it was trained on.
+        let (mut pose_env, mut stripped);
+        let (env, generalist): (&mut dyn Env, &mut dyn Generalist) = match self.privileged_pose {
+            Some(p) => {
+                pose_env =
+                    crate::pipeline::privileged::PoseInProprio::new(env, p.task).map_err(RolloutError::Env)?;
+                stripped =
+                    crate::pipeline::privileged::ProprioPrefix::new(self.generalist.as_mut(), p.generalist_proprio);
+                (&mut pose_env, &mut stripped)
+            }
+            None => (env, self.generalist.as_mut()),
         };
+        let mut ctl = Controllers { generalist, specialists: &mut specs, selector: self.selector.as_mut() };
         run_episode(env, rt, &mut ctl, seed, opts, on_step)
     }
 }

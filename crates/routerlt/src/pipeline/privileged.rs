@@ -29,7 +29,7 @@ pub struct PoseInProprio<'a> {
 impl<'a> PoseInProprio<'a> {
     /// Wrap `inner`, an env of `task`; refused for a task without a pose in `info.state`.
     pub fn new(inner: &'a mut dyn Env, task: Task) -> Result<Self, EnvError> {
-        if task != Task::PickPlace {
+        if !task.exposes_pose() {
             return Err(EnvError::BadOption(format!(
                 "privileged pose: {task} exposes no target pose in info.state (pick-place does)"
             )));

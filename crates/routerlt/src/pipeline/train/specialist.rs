@@ -170,7 +170,7 @@ pub fn run(args: &SpecialistStage) -> anyhow::Result<()> {
     }
     let controller = if controller.is_generalist() { ControllerId::specialist(0) } else { controller };
     if args.privileged_pose {
-        if args.task != routerlt_sim::Task::PickPlace {
+        if !args.task.exposes_pose() {
             crate::usage_bail!("--privileged-pose: {} exposes no target pose; pick-place does", args.task);
         }
         if let Some(dir) = &args.offline_demos {
