@@ -4,6 +4,43 @@ use super::config::EncoderConfig;
 use crate::vla::{DemoSet, Vla};
 use burn::tensor::{Int, Tensor, TensorData};
 
+/// What a prefix position holds, in the VLA's prefix order (patch tokens, keypoint tokens, language, state).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum TokenKind {
+    /// An image patch token.
+    Patch,
+    /// A spatial-softmax keypoint token: an expected (x, y) in one camera, the prefix's sub-pixel position signal.
+    Keypoint,
+    /// A language token.
+    Language,
+    /// The state token (q_t).
+    State,
+}
+
+impl TokenKind {
+    /// Every kind, in prefix order.
+    pub const ALL: [TokenKind; 4] = [TokenKind::Patch, TokenKind::Keypoint, TokenKind::Language, TokenKind::State];
+
+    /// The kind of each prefix position of `vla`, `[L]`.
+    pub fn of_prefix(vla: &Vla) -> Vec<TokenKind> {
+        let c = &vla.cfg;
+        (0..c.prefix_len())
+            .map(|i| {
+                if i < c.patch_tokens() {
+                    TokenKind::Patch
+                } else if i < c.image_tokens() {
+                    TokenKind::Keypoint
+                } else if c.lang_range().contains(&i) {
+                    TokenKind::Language
+                } else {
+                    TokenKind::State
+                }
+            })
+            .collect()
+    }
+}
+
 /// Prefix tokens of every frame of a demo set, computed once with the frozen VLA: [N, L_in, d] row-major.
 pub struct PrefixCache {
     /// N frames.
@@ -14,6 +51,9 @@ pub struct PrefixCache {
     pub dim: usize,
     /// Values.
     pub data: Vec<f32>,
+    /// The kind of each of the L_in kept positions (what the per-kind reconstruction report and the keypoint
+    /// weight read).
+    pub kinds: Vec<TokenKind>,
 }
 
 /// Run the frozen VLA's prefix over up to `max_frames` evenly spaced frames of `demos` and keep the encoder's
@@ -40,19 +80,14 @@ pub fn prefix_cache(vla: &Vla, cfg: &EncoderConfig, demos: &DemoSet, max_frames:
         let p = vla.prefix_tokens(&input).select(1, idx_t.clone());
         data.extend(p.into_data().convert::<f32>().try_into_vec::<f32>().unwrap_or_default());
     }
-    PrefixCache { n: frames.len(), len: keep.len(), dim: cfg.d_prefix, data }
+    let all = TokenKind::of_prefix(vla);
+    let kinds = keep.iter().map(|&i| all[i]).collect();
+    PrefixCache { n: frames.len(), len: keep.len(), dim: cfg.d_prefix, data, kinds }
 }
 
 /// MSE of the trivial mean-token predictor (per-position mean of `train`) on `eval`.
 pub fn mean_token_mse(train: &PrefixCache, eval: &PrefixCache) -> f32 {
-    let w = train.len * train.dim;
-    let mut mean = vec![0f64; w];
-    for i in 0..train.n {
-        for (m, v) in mean.iter_mut().zip(&train.data[i * w..(i + 1) * w]) {
-            *m += f64::from(*v);
-        }
-    }
-    mean.iter_mut().for_each(|m| *m /= train.n.max(1) as f64);
+    let (mean, w) = (token_mean(train), train.len * train.dim);
     let mut se = 0f64;
     for i in 0..eval.n {
         for (m, v) in mean.iter().zip(&eval.data[i * w..(i + 1) * w]) {
@@ -60,4 +95,29 @@ pub fn mean_token_mse(train: &PrefixCache, eval: &PrefixCache) -> f32 {
         }
     }
     (se / (eval.n * w).max(1) as f64) as f32
+}
+
+/// The mean-token predictor's squared error on `eval`, summed over frames and channels, per position `[L_in]`.
+pub(super) fn mean_token_se(train: &PrefixCache, eval: &PrefixCache) -> Vec<f64> {
+    let (mean, w) = (token_mean(train), train.len * train.dim);
+    let mut se = vec![0f64; train.len];
+    for i in 0..eval.n {
+        for (k, (m, v)) in mean.iter().zip(&eval.data[i * w..(i + 1) * w]).enumerate() {
+            se[k / train.dim.max(1)] += (f64::from(*v) - m).powi(2);
+        }
+    }
+    se
+}
+
+/// The per-position, per-channel mean of a cache's tokens, `[L_in · d]`.
+fn token_mean(c: &PrefixCache) -> Vec<f64> {
+    let w = c.len * c.dim;
+    let mut mean = vec![0f64; w];
+    for i in 0..c.n {
+        for (m, v) in mean.iter_mut().zip(&c.data[i * w..(i + 1) * w]) {
+            *m += f64::from(*v);
+        }
+    }
+    mean.iter_mut().for_each(|m| *m /= c.n.max(1) as f64);
+    mean
 }

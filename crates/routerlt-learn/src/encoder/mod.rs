@@ -25,10 +25,10 @@ mod model;
 mod training;
 
 pub use config::EncoderConfig;
-pub use data::{PrefixCache, mean_token_mse, prefix_cache};
+pub use data::{PrefixCache, TokenKind, mean_token_mse, prefix_cache};
 pub use inference::FrozenEncoder;
 pub use model::{RlTokenDecoder, RlTokenEncoder};
-pub use training::{EncoderTrainConfig, TrainedEncoder, train_encoder};
+pub use training::{EncoderTrainConfig, KindRecon, TrainedEncoder, train_encoder};
 
 /// Checkpoint kind written into `config.json`.
 pub const KIND: &str = "encoder";
@@ -47,6 +47,15 @@ pub(crate) mod tests {
         steps: usize,
         grad_shards: usize,
     ) -> (Vla, TrainedEncoder, PrefixCache) {
+        setup_weighted(image_only, steps, grad_shards, 1.0)
+    }
+
+    pub(crate) fn setup_weighted(
+        image_only: bool,
+        steps: usize,
+        grad_shards: usize,
+        keypoint_weight: f32,
+    ) -> (Vla, TrainedEncoder, PrefixCache) {
         let (t, demos) = crate::vla::tests::tiny_vla(ActionHead::Regression, 40, 11);
         let cfg = EncoderConfig {
             n_heads: 2,
@@ -56,7 +65,7 @@ pub(crate) mod tests {
             ..EncoderConfig::for_vla(&t.vla, image_only, 16)
         };
         let cache = prefix_cache(&t.vla, &cfg, &demos, 96);
-        let tc = EncoderTrainConfig { steps, batch_size: 32, lr: 3e-3, seed: 2, grad_shards };
+        let tc = EncoderTrainConfig { steps, batch_size: 32, lr: 3e-3, seed: 2, grad_shards, keypoint_weight };
         let enc = train_encoder(cfg, &cache, None, &tc, &crate::default_device(), |_, _| {}).unwrap();
         (t.vla, enc, cache)
     }

@@ -270,13 +270,10 @@ impl Learner {
         write("learner.json", serde_json::to_string_pretty(&meta).map_err(|e| err(dir, e.to_string()))?.as_bytes())
     }
 
-    /// Restore a state written by [`Self::save_state`] onto [`crate::default_device`]. The stored config must
-    /// equal `cfg`.
-    pub fn load_state(cfg: SpecialistConfig, dir: &Path) -> Result<Self, Error> {
+    /// Restore a state written by [`Self::save_state`] onto `device`. The stored config must equal `cfg`.
+    pub fn load_state(cfg: SpecialistConfig, dir: &Path, device: &Device) -> Result<Self, Error> {
         let err = |p: &Path, e: String| Error::file(p, e);
-        // Its one caller, the trainer's resume path, receives no device: a resumed learner goes where the
-        // trainer puts a fresh one.
-        let mut me = Self::new(cfg, &crate::default_device()).map_err(|e| err(dir, e.to_string()))?;
+        let mut me = Self::new(cfg, device).map_err(|e| err(dir, e.to_string()))?;
         let read = |name: &str| {
             let p = dir.join(name);
             std::fs::read(&p).map_err(|e| err(&p, e.to_string()))
@@ -504,7 +501,7 @@ mod tests {
         let mut rb = ChaCha8Rng::seed_from_u64(9);
         assert_eq!(run(&mut b, &mut rb, 6), first);
 
-        let mut resumed = Learner::load_state(cfg.clone(), dir.path()).unwrap();
+        let mut resumed = Learner::load_state(cfg.clone(), dir.path(), &default_device()).unwrap();
         assert_eq!(resumed.counters(), LearnerCounters { critic_updates: 6, actor_updates: 3 });
         let cont_r = run(&mut resumed, &mut rb, 6);
         assert_eq!(cont_r, cont_a, "a resumed learner must continue bit for bit");
@@ -513,7 +510,7 @@ mod tests {
 
         let mut other = cfg;
         other.gamma = 0.5;
-        let e = Learner::load_state(other, dir.path()).err().unwrap().to_string();
+        let e = Learner::load_state(other, dir.path(), &default_device()).err().unwrap().to_string();
         assert!(e.contains("learner.json"), "{e}");
     }
 

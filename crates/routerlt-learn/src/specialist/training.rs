@@ -387,6 +387,8 @@ pub struct Scene<'a> {
     pub generalist: &'a mut dyn Generalist,
     /// Privileged selector (phase specialist) or a constant one (full trajectory).
     pub selector: &'a mut dyn PhaseSelector,
+    /// Where the learner's networks live and train, a fresh one's or a resumed one's.
+    pub device: &'a burn::tensor::Device,
 }
 
 const STATE: &str = "state";
@@ -408,7 +410,7 @@ pub fn train(
 ) -> Result<TrainSummary, TrainError> {
     cfg.validate()?;
     spec.validate()?;
-    let Scene { env, rt, generalist, selector } = scene;
+    let Scene { env, rt, generalist, selector, device } = scene;
     if rt.config().c_spec != spec.chunk_len {
         return Err(TrainError::Config(format!(
             "the runtime's C = {} differs from the specialist's chunk_len {}",
@@ -419,7 +421,7 @@ pub fn train(
     std::fs::create_dir_all(&dirs.train).map_err(io(&dirs.train))?;
     remove_stale_temps(&dirs.train)?;
     let (mut learner, mut offline, mut online, mut progress) = if resume {
-        load_checkpoint(&dirs.train, cfg, &spec)?
+        load_checkpoint(&dirs.train, cfg, &spec, device)?
     } else {
         for p in state_candidates(&dirs.train)? {
             if p.exists() {
@@ -436,8 +438,7 @@ pub fn train(
             offline.push(t)?;
         }
         (
-            // The same device as a resumed learner's (`Learner::load_state`).
-            Learner::new(spec.clone(), &crate::default_device())?,
+            Learner::new(spec.clone(), device)?,
             offline,
             mk(),
             Progress {
@@ -831,6 +832,7 @@ fn load_checkpoint(
     train_dir: &Path,
     cfg: &TrainerConfig,
     spec: &SpecialistConfig,
+    device: &burn::tensor::Device,
 ) -> Result<(Learner, ReplayBuffer, ReplayBuffer, Progress), TrainError> {
     let candidates = state_candidates(train_dir)?;
     let dir = candidates.iter().find(|d| d.join("progress.json").exists()).unwrap_or(&candidates[0]).clone();
@@ -851,7 +853,7 @@ fn load_checkpoint(
             pj.display()
         )));
     }
-    let learner = Learner::load_state(spec.clone(), &dir)?;
+    let learner = Learner::load_state(spec.clone(), &dir, device)?;
     let (ds, c, da) = (spec.state_dim(), spec.chunk_len, spec.action_dim);
     let offline = ReplayBuffer::load(&dir.join("offline.bin"), ds, c, da)?;
     let online = ReplayBuffer::load(&dir.join("online.bin"), ds, c, da)?;

@@ -202,7 +202,14 @@ mod tests {
             cfg,
             &cache,
             None,
-            &EncoderTrainConfig { steps: 2, batch_size: 4, lr: 1e-3, seed: 1, grad_shards: 1 },
+            &EncoderTrainConfig {
+                steps: 2,
+                batch_size: 4,
+                lr: 1e-3,
+                seed: 1,
+                grad_shards: 1,
+                keypoint_weight: 1.0,
+            },
             &crate::default_device(),
             |_, _| {},
         )

@@ -42,6 +42,10 @@ pub struct Args {
     /// Gradient shards per step, one thread each (the weights depend on this count, not on the cores).
     #[arg(long, value_parser = super::bounded::<usize>(1, 1024), default_value_t = 1)]
     pub grad_shards: usize,
+    /// Weight of the keypoint tokens' squared error in the reconstruction loss, relative to every other token's 1
+    /// (1: the paper's plain MSE).
+    #[arg(long, default_value_t = 1.0)]
+    pub keypoint_weight: f32,
     /// Replace an existing encoder checkpoint at the output folder (anything else there is refused, with or without it).
     #[arg(long)]
     pub force: bool,
@@ -62,6 +66,7 @@ impl From<Args> for EncoderStage {
             max_frames: a.max_frames,
             val_episodes: a.val_episodes,
             grad_shards: a.grad_shards,
+            keypoint_weight: a.keypoint_weight,
             force: a.force,
         }
     }
@@ -94,7 +99,37 @@ pub(crate) mod tests {
             max_frames: 20,
             val_episodes: 0,
             grad_shards: 1,
+            keypoint_weight: 1.0,
         }
+    }
+
+    #[test]
+    fn a_keypoint_weight_enters_the_stage_key_and_the_metrics_and_a_bad_one_is_refused_before_any_write() {
+        let run = run_dir();
+        let d = tempfile::tempdir().unwrap();
+        let key = |w: f32| {
+            let stage: EncoderStage = Args { keypoint_weight: w, ..encoder_args(run, d.path()) }.into();
+            serde_json::to_value(&stage).unwrap()
+        };
+        assert!(
+            key(1.0).get("keypoint_weight").is_none(),
+            "weight 1 keeps the keys of runs from before the option"
+        );
+        assert_eq!(key(4.0)["keypoint_weight"], 4.0);
+        for w in [0.0, -2.0, f32::NAN] {
+            let out = d.path().join("bad");
+            let e = usage_error(super::run(Args { keypoint_weight: w, ..encoder_args(run, &out) }));
+            assert!(e.contains("--keypoint-weight"), "{e}");
+            assert!(!out.exists(), "a refused weight wrote {}", out.display());
+        }
+        let out = d.path().join("weighted");
+        super::run(Args { keypoint_weight: 4.0, ..encoder_args(run, &out) }).unwrap();
+        let m: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(out.join("metrics.json")).unwrap()).unwrap();
+        assert_eq!(m["keypoint_weight"], 4.0);
+        let kinds: Vec<&str> =
+            m["recon_by_kind"].as_array().unwrap().iter().map(|k| k["kind"].as_str().unwrap()).collect();
+        assert!(kinds.contains(&"keypoint") && kinds.contains(&"patch"), "{kinds:?}");
     }
 
     #[test]

@@ -462,6 +462,7 @@ fn train_seed(
             max_frames: 8000,
             val_episodes: 1.min(prof.demo_episodes.saturating_sub(1)),
             grad_shards: prof.grad_shards,
+            keypoint_weight: 1.0,
         };
         let key = stage_config(&a)?;
         st.run(name, &key, |_| encoder::run(&a))?;

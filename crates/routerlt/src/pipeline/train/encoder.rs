@@ -50,9 +50,17 @@ pub struct EncoderStage {
     pub val_episodes: usize,
     /// Gradient shards per step, one thread each (the weights depend on this count, not on the cores).
     pub grad_shards: usize,
+    /// Weight of the keypoint tokens in the reconstruction loss ([`EncoderTrainConfig::keypoint_weight`]). Left out
+    /// of the stage key at 1, the plain MSE, so runs from before the option keep their keys.
+    #[serde(skip_serializing_if = "is_one")]
+    pub keypoint_weight: f32,
     /// Replace an existing encoder checkpoint at the output folder (anything else there is refused, with or without it).
     #[serde(skip)]
     pub force: bool,
+}
+
+fn is_one(w: &f32) -> bool {
+    *w == 1.0
 }
 
 /// Whether `train encoder` may write `out`: absent, an empty folder, or (with `force`) an encoder checkpoint —
@@ -73,6 +81,9 @@ pub fn run(args: &EncoderStage) -> anyhow::Result<()> {
     let force = args.force;
     if args.d_z == 0 || args.steps == 0 || args.batch_size == 0 {
         crate::usage_bail!("--d-z, --steps and --batch-size must be ≥ 1");
+    }
+    if !(args.keypoint_weight.is_finite() && args.keypoint_weight > 0.0) {
+        crate::usage_bail!("--keypoint-weight {}: must be finite and > 0", args.keypoint_weight);
     }
     if args.grad_shards == 0 || args.grad_shards > args.batch_size {
         crate::usage_bail!("--grad-shards {}: must be in 1..=--batch-size ({})", args.grad_shards, args.batch_size);
@@ -111,6 +122,7 @@ pub fn run(args: &EncoderStage) -> anyhow::Result<()> {
         lr: args.lr,
         seed: args.seed,
         grad_shards: args.grad_shards,
+        keypoint_weight: args.keypoint_weight,
     };
     bar.set_message("training");
     bar.set_length(args.steps as u64);
@@ -149,6 +161,8 @@ pub fn run(args: &EncoderStage) -> anyhow::Result<()> {
         "recon_mse": trained.recon_mse,
         "mean_token_mse": trained.mean_token_mse,
         "ratio": trained.recon_mse / trained.mean_token_mse.max(f32::MIN_POSITIVE),
+        "keypoint_weight": args.keypoint_weight,
+        "recon_by_kind": trained.recon_by_kind,
         "train_wall_s": train_s,
     });
     routerlt_data::write_atomic(args.out.join("metrics.json"), serde_json::to_string_pretty(&metrics)?.as_bytes())
@@ -161,5 +175,14 @@ pub fn run(args: &EncoderStage) -> anyhow::Result<()> {
         100.0 * trained.recon_mse / trained.mean_token_mse.max(f32::MIN_POSITIVE),
         args.out.display()
     );
+    let kinds: Vec<String> = trained
+        .recon_by_kind
+        .iter()
+        .map(|k| {
+            let pct = 100.0 * k.recon_mse / k.mean_token_mse.max(f32::MIN_POSITIVE);
+            format!("{:?} {pct:.1} %", k.kind).to_lowercase()
+        })
+        .collect();
+    println!("  by token kind (of the mean token's error): {}", kinds.join(", "));
     Ok(())
 }

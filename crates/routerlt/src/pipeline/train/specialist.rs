@@ -181,10 +181,11 @@ pub fn run(args: &SpecialistStage) -> anyhow::Result<()> {
             );
         }
     }
+    let device = routerlt_learn::default_device();
     let mut generalist = routerlt_learn::vla::EmbeddedGeneralist::load(
         &RunDir::new(&args.run).vla(),
         &RunDir::new(&args.run).encoder(),
-        &routerlt_learn::default_device(),
+        &device,
     )
     .with_context(|| format!("loading the generalist from {}/vla + encoder", args.run.display()))?;
     let gspec = routerlt_core::Generalist::spec(&generalist);
@@ -275,7 +276,7 @@ pub fn run(args: &SpecialistStage) -> anyhow::Result<()> {
         &trainer,
         cfg,
         &task,
-        Scene { env, rt: &mut rt, generalist: scene_generalist, selector: selector.as_mut() },
+        Scene { env, rt: &mut rt, generalist: scene_generalist, selector: selector.as_mut(), device: &device },
         offline_extra,
         &dirs,
         args.resume,
