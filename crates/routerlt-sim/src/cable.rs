@@ -130,7 +130,11 @@ pub struct CableInsertion {
     mode: Mode,
     since_pinch: u32,
     insert_best: f32,
+    /// Steps after which the episode is truncated: [`MAX_STEPS`], or the reset option [`TIME_LIMIT`].
+    time_limit: u32,
 }
+
+pub use crate::manip::TIME_LIMIT;
 
 const INSTRUCTION: &str = "pick up the connector and insert it into the port";
 
@@ -151,7 +155,19 @@ impl CableInsertion {
             mode: Mode::Approach,
             since_pinch: u32::MAX,
             insert_best: f32::MAX,
+            time_limit: MAX_STEPS,
         }
+    }
+
+    /// `info.state`: the connector's position (m, the plug's bottom centre) and yaw (rad), then the TCP position and
+    /// yaw — pick-place's layout with the connector as the target item, so where a policy entered or missed the grasp
+    /// is measured the same way on both tasks; never an input of a policy.
+    fn connector_state(&self) -> Vec<f64> {
+        let s = self.scene.as_ref().expect("scene built by reset");
+        let c = s.world.pose(s.connector);
+        let tcp = s.gripper.tcp(&s.world).translation;
+        let (p, yaw, tcp_yaw) = (c.translation, yaw_of(c.rotation), s.gripper.yaw(&s.world));
+        [p.x, p.y, p.z, yaw, tcp.x, tcp.y, tcp.z, tcp_yaw].iter().map(|&v| f64::from(v)).collect()
     }
 
     /// Connector pose (privileged); its origin is the plug's bottom centre.
@@ -501,7 +517,9 @@ impl Env for CableInsertion {
             return Err(EnvError::BadOption(format!("task {t:?}: cable-insertion has no task variants")));
         }
         let random_layout = manip::random_layout(options)?;
+        let time_limit = manip::parse_time_limit(options, MAX_STEPS)?;
         self.protocol = protocol;
+        self.time_limit = time_limit;
         self.build(seed, random_layout);
         self.noise_rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5eed_0fe4_be47);
         self.handoff_rng = ChaCha8Rng::seed_from_u64(seed ^ 0x00a1_19ed);
@@ -534,7 +552,8 @@ impl Env for CableInsertion {
         self.t = 0;
         let obs = self.observation();
         let (stages, phase, _) = self.flags_and_phase();
-        Ok((obs, StepInfo { privileged_phase: Some(phase), stages, state: None, action_clamped: false }))
+        let state = Some(self.connector_state());
+        Ok((obs, StepInfo { privileged_phase: Some(phase), stages, state, action_clamped: false }))
     }
 
     fn step(&mut self, action: &[f32]) -> Result<Step, EnvError> {
@@ -549,7 +568,7 @@ impl Env for CableInsertion {
         self.maybe_handoff(phase);
         let (stages, phase, fell) = self.flags_and_phase();
         let terminated = stages.success || fell;
-        let truncated = !terminated && self.t >= MAX_STEPS;
+        let truncated = !terminated && self.t >= self.time_limit;
         if terminated || truncated {
             self.running = false;
         }
@@ -559,7 +578,12 @@ impl Env for CableInsertion {
             reward: if stages.success { 1.0 } else { 0.0 },
             terminated,
             truncated,
-            info: StepInfo { privileged_phase: Some(phase), stages, state: None, action_clamped: clamped },
+            info: StepInfo {
+                privileged_phase: Some(phase),
+                stages,
+                state: Some(self.connector_state()),
+                action_clamped: clamped,
+            },
         })
     }
 }

@@ -10,6 +10,23 @@ use rand_distr::{Distribution, Normal};
 use rapier3d::prelude::*;
 use routerlt_core::{CameraSpec, EnvError, EnvSpec, Observation, ResetOptions, check_action};
 
+/// Reset option (`ResetOptions::extra`) of both manipulation tasks that truncates the episode after this many
+/// steps instead of the task's `MAX_STEPS` (1..=100000). An isolated evaluation that replays a generalist's rollout
+/// up to its phase entry sets it to the replayed steps + `MAX_STEPS`, so the evaluated controller gets the same 300
+/// steps after the handover as from a teleported entry state. The spec's `max_steps` stays `MAX_STEPS`.
+pub const TIME_LIMIT: &str = "time_limit";
+
+/// The [`TIME_LIMIT`] of `options`, `default` (the task's `MAX_STEPS`) when it is not set.
+pub fn parse_time_limit(options: &ResetOptions, default: u32) -> Result<u32, EnvError> {
+    match options.extra.get(TIME_LIMIT) {
+        None => Ok(default),
+        Some(text) => match text.trim().parse::<u32>() {
+            Ok(n) if (1..=100_000).contains(&n) => Ok(n),
+            _ => Err(EnvError::BadOption(format!("{TIME_LIMIT} {text:?}: expected a step count in 1..=100000"))),
+        },
+    }
+}
+
 /// Camera names, in observation order.
 pub const CAMERAS: [&str; 2] = ["agentview", "wrist"];
 

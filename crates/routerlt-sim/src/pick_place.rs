@@ -526,21 +526,7 @@ impl PickPlace {
 /// within π.
 pub const ENTRY_OFFSET: &str = "entry_offset";
 
-/// Reset option (`ResetOptions::extra`) that truncates the episode after this many steps instead of [`MAX_STEPS`]
-/// (1..=100000). An isolated evaluation that replays a generalist's rollout up to its phase entry sets it to the
-/// replayed steps + [`MAX_STEPS`], so the evaluated controller gets the same 300 steps after the handover as from
-/// a teleported entry state. The spec's `max_steps` stays [`MAX_STEPS`].
-pub const TIME_LIMIT: &str = "time_limit";
-
-fn parse_time_limit(options: &ResetOptions) -> Result<u32, EnvError> {
-    match options.extra.get(TIME_LIMIT) {
-        None => Ok(MAX_STEPS),
-        Some(text) => match text.trim().parse::<u32>() {
-            Ok(n) if (1..=100_000).contains(&n) => Ok(n),
-            _ => Err(EnvError::BadOption(format!("{TIME_LIMIT} {text:?}: expected a step count in 1..=100000"))),
-        },
-    }
-}
+pub use crate::manip::TIME_LIMIT;
 
 fn parse_entry_offset(text: &str) -> Result<(Vector, Option<f32>), EnvError> {
     let bad = || {
@@ -578,7 +564,7 @@ impl Env for PickPlace {
         if options.init_state.is_some() {
             return Err(EnvError::BadOption("init_state: pick-place has no low-dimensional state".into()));
         }
-        let time_limit = parse_time_limit(options)?;
+        let time_limit = crate::manip::parse_time_limit(options, MAX_STEPS)?;
         self.build(seed, options)?;
         self.time_limit = time_limit;
         self.noise_rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5eed_0fe4_be47);

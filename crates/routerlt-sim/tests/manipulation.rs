@@ -397,31 +397,51 @@ fn a_recorded_pickup_entry_puts_the_tcp_at_its_offset_and_yaw_from_the_item() {
 
 #[test]
 fn the_time_limit_option_moves_the_truncation_step_and_bad_values_are_named() {
-    use routerlt_sim::pick_place::{MAX_STEPS, TIME_LIMIT};
-    let mut pp = make_env("pick-place", &no_render()).unwrap();
-    let steps_until_truncated = |pp: &mut Box<dyn routerlt_sim::SimEnv>, opts: &ResetOptions| {
-        pp.reset(5, opts).unwrap();
-        let still = [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0];
-        let mut n = 0u32;
-        loop {
-            n += 1;
-            let s = pp.step(&still).unwrap();
-            assert!(!s.terminated, "holding still above the table ends nothing");
-            if s.truncated {
-                return n;
+    use routerlt_sim::manip::TIME_LIMIT;
+    for (task, item, max_steps) in [
+        ("pick-place", Some("butter"), routerlt_sim::pick_place::MAX_STEPS),
+        ("cable-insertion", None, routerlt_sim::cable::MAX_STEPS),
+    ] {
+        let mut env = make_env(task, &no_render()).unwrap();
+        let steps_until_truncated = |env: &mut Box<dyn routerlt_sim::SimEnv>, opts: &ResetOptions| {
+            env.reset(5, opts).unwrap();
+            let still = [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0];
+            let mut n = 0u32;
+            loop {
+                n += 1;
+                let s = env.step(&still).unwrap();
+                assert!(!s.terminated, "{task}: holding still above the table ends nothing");
+                if s.truncated {
+                    return n;
+                }
+            }
+        };
+        let mut opts = ResetOptions { task: item.map(String::from), ..Default::default() };
+        assert_eq!(steps_until_truncated(&mut env, &opts), max_steps, "{task}");
+        opts.extra.insert(TIME_LIMIT.into(), "17".into());
+        assert_eq!(steps_until_truncated(&mut env, &opts), 17, "{task}");
+        assert_eq!(env.spec().max_steps, max_steps, "{task}: the spec's horizon is unchanged");
+        for bad in ["0", "-3", "x", "100001"] {
+            opts.extra.insert(TIME_LIMIT.into(), bad.into());
+            match env.reset(5, &opts) {
+                Err(EnvError::BadOption(m)) => assert!(m.contains(TIME_LIMIT) && m.contains(bad), "{task}: {m}"),
+                other => panic!("{task} {bad}: {other:?}"),
             }
         }
-    };
-    let mut opts = ResetOptions { task: Some("butter".into()), ..Default::default() };
-    assert_eq!(steps_until_truncated(&mut pp, &opts), MAX_STEPS);
-    opts.extra.insert(TIME_LIMIT.into(), "17".into());
-    assert_eq!(steps_until_truncated(&mut pp, &opts), 17);
-    assert_eq!(pp.spec().max_steps, MAX_STEPS, "the spec's horizon is unchanged");
-    for bad in ["0", "-3", "x", "100001"] {
-        opts.extra.insert(TIME_LIMIT.into(), bad.into());
-        match pp.reset(5, &opts) {
-            Err(EnvError::BadOption(m)) => assert!(m.contains(TIME_LIMIT) && m.contains(bad), "{m}"),
-            other => panic!("{bad}: {other:?}"),
-        }
     }
+}
+
+#[test]
+fn cable_info_state_is_the_connector_then_the_tcp_as_pick_places_item_then_tcp() {
+    let mut env = make_env("cable-insertion", &no_render()).unwrap();
+    let opts = ResetOptions { entry_state: Some("pickup".into()), ..Default::default() };
+    let (_, info) = env.reset(3, &opts).unwrap();
+    let s = info.state.expect("cable exposes info.state");
+    assert_eq!(s.len(), 8);
+    // The pickup entry is the expert's pre-grasp pose ± 2 mm: the TCP straight above the connector.
+    let lateral = ((s[4] - s[0]).powi(2) + (s[5] - s[1]).powi(2)).sqrt();
+    assert!(lateral < 0.01, "TCP {:?} vs connector {:?}: {lateral} m apart laterally", &s[4..7], &s[..3]);
+    assert!(s[6] > s[2], "the TCP is above the plug's bottom");
+    let step = env.step(&[0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0]).unwrap();
+    assert_eq!(step.info.state.map(|s| s.len()), Some(8), "every step carries it");
 }

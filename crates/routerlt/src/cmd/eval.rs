@@ -307,12 +307,26 @@ pub(crate) mod tests {
         usage(&base, "recorded at 64 px");
         usage(&EvalStage { image_size: 64, episodes: 2, ..base.clone() }, "1 replayable entries, 2 episodes asked");
         // A file from before replayable entries: refused in replay mode, naming the missing field.
-        let old = EntryStates { seeds: vec![], steps: vec![], reset_options: vec![], image_size: None, ..e };
+        let old =
+            EntryStates { seeds: vec![], steps: vec![], reset_options: vec![], image_size: None, ..e.clone() };
         std::fs::write(&path, serde_json::to_string(&old).unwrap()).unwrap();
         usage(&EvalStage { image_size: 64, ..base.clone() }, "`seeds`");
         // Offset mode takes it (and then fails only for the missing generalist of this empty run).
-        let err = evaluate_method(&EvalStage { entry_mode: EntryMode::Offset, ..base }).unwrap_err().to_string();
+        let err =
+            evaluate_method(&EvalStage { entry_mode: EntryMode::Offset, ..base.clone() }).unwrap_err().to_string();
         assert!(err.contains("loading the generalist"), "{err}");
+        // Cable entries replay only: offset mode teleports pick-place's arm.
+        let cable = EntryStates {
+            task: "cable-insertion".into(),
+            items: vec![String::new()],
+            reset_options: vec![routerlt_core::ResetOptions::default()],
+            ..e
+        };
+        std::fs::write(&path, serde_json::to_string(&cable).unwrap()).unwrap();
+        let on_cable = EvalStage { task: routerlt_sim::Task::CableInsertion, image_size: 64, ..base };
+        usage(&EvalStage { entry_mode: EntryMode::Offset, ..on_cable.clone() }, "--entry-mode replay");
+        let err = evaluate_method(&on_cable).unwrap_err().to_string();
+        assert!(err.contains("loading the generalist"), "replay mode takes cable entries: {err}");
         assert!(!run.path().join("traces").exists(), "nothing written");
     }
 

@@ -6,7 +6,8 @@
 //! itself hands over. So the entries are measured: VLA@10 runs on training-entry reset seeds
 //! ([`ENTRY_SEED_BASE`] + i, disjoint from online, validation and held-out seeds), and at the first step of the
 //! phase `collect` records the episode's reset seed and options, the step T of that first observation, and the
-//! TCP's offset from its target item (`info.state`: item xyz, yaw, TCP xyz, yaw).
+//! TCP's offset from its target item (`info.state`: item xyz, yaw, TCP xyz, yaw; on cable-insertion the connector is
+//! the item).
 //!
 //! Two ways to start isolated episode j from that list (`routerlt eval --entry-state pickup --entry-offsets FILE
 //! [--entry-mode replay|offset]`), the same list for every controller:
@@ -19,7 +20,7 @@
 //!   camera size or benchmark revision. The evaluated runtime starts fresh at the handover (empty queue, its own
 //!   t = 0; the oracle routes to π₁ at its first decision), and gets [`MAX_STEPS`] steps from there, as from a
 //!   teleported entry: the prefix does not count against its horizon. Episodes run on the entry seeds' scenes.
-//! - **offset**: held-out episode j (seed 10¹² + j) starts with the arm at rest at offset j (mod the count, from
+//! - **offset** (pick-place only): held-out episode j (seed 10¹² + j) starts with the arm at rest at offset j (mod the count, from
 //!   its own item) and its yaw, fingers open (`routerlt_sim::pick_place::ENTRY_OFFSET`). Files recorded before
 //!   replayable entries (no `seeds`, `steps`, `reset_options`) still load for this mode; replay refuses them,
 //!   naming the file and the missing field.
@@ -34,7 +35,8 @@ use anyhow::Context;
 use routerlt_core::{
     Env, EnvError, EnvSpec, Observation, ResetOptions, RolloutError, Runtime, RuntimeConfig, StepInfo,
 };
-use routerlt_sim::pick_place::{MAX_STEPS, TIME_LIMIT};
+use routerlt_sim::manip::TIME_LIMIT;
+use routerlt_sim::pick_place::MAX_STEPS;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -219,8 +221,10 @@ pub fn collect(
     episodes: u32,
     image_size: u32,
 ) -> anyhow::Result<EntryStates> {
-    if task != routerlt_sim::Task::PickPlace {
-        anyhow::bail!("recorded entry offsets are implemented for pick-place, not {task}");
+    if !task.is_manipulation() {
+        anyhow::bail!(
+            "phase entries are recorded on the manipulation tasks (pick-place, cable-insertion), not {task}"
+        );
     }
     let mut env = task.make_env(&routerlt_sim::SimConfig { image_size, ..Default::default() })?;
     let spec = env.spec().clone();
@@ -229,8 +233,10 @@ pub fn collect(
     let (mut comps, cfg) = build(method, run, task, &spec, &proto, &routerlt_learn::default_device())?;
     let eps: Vec<(u64, ResetOptions)> = (0..episodes)
         .map(|i| {
+            // Pick-place cycles the evaluated items as held-out episodes do; cable has one task.
+            let item = PICK_PLACE_EVAL_ITEMS[i as usize % PICK_PLACE_EVAL_ITEMS.len()];
             let o = ResetOptions {
-                task: Some(PICK_PLACE_EVAL_ITEMS[i as usize % PICK_PLACE_EVAL_ITEMS.len()].to_string()),
+                task: (task == routerlt_sim::Task::PickPlace).then(|| item.to_string()),
                 ..ResetOptions::default()
             };
             (ENTRY_SEED_BASE + u64::from(i), o)
@@ -370,7 +376,7 @@ impl Env for ReplayEnv {
         }
         // The same horizon after the handover as from a teleported entry; the prefix never reaches it.
         let mut opts = options.clone();
-        opts.extra.insert(TIME_LIMIT.into(), (steps + MAX_STEPS).to_string());
+        opts.extra.insert(TIME_LIMIT.into(), (steps + self.inner.spec().max_steps).to_string());
         let phase = self.phase;
         let (mut t, mut early, mut handover) = (0u32, None, None);
         if steps == 0 {
@@ -518,8 +524,12 @@ mod tests {
 
     impl PickupAt {
         fn new(at: u64) -> Self {
+            Self::on("pick-place", at)
+        }
+        /// The same on another embedded task whose phase 1 is its pickup.
+        fn on(task: &str, at: u64) -> Self {
             let sim = routerlt_sim::SimConfig { image_size: 16, ..Default::default() };
-            Self { inner: routerlt_sim::make_env("pick-place", &sim).unwrap(), at, t: 0 }
+            Self { inner: routerlt_sim::make_env(task, &sim).unwrap(), at, t: 0 }
         }
         fn relabel(&self, info: &mut StepInfo) {
             info.privileged_phase = Some(u32::from(self.t >= self.at));
@@ -628,6 +638,27 @@ mod tests {
         // A second reset replays from scratch: the source's components and runtime keep nothing between resets.
         let (o2, _) = replay.reset(ENTRY_SEED_BASE + 9, &e.reset_options[1]).unwrap();
         assert_eq!(o2, o_t);
+    }
+
+    #[test]
+    fn cable_entries_are_recorded_against_the_connector_and_replayed_bitwise() {
+        let cable = || PickupAt::on("cable-insertion", 6);
+        assert_eq!(cable().spec().phase_index("pickup"), Some(1));
+        let (mut comps, cfg) = source();
+        // Cable has no task variants: its entries carry no item.
+        let eps =
+            vec![(ENTRY_SEED_BASE + 2, ResetOptions::default()), (ENTRY_SEED_BASE + 5, ResetOptions::default())];
+        let mut e = record(&mut cable(), &mut comps, cfg, "pickup", &eps).unwrap();
+        e.source = "vla@10".into();
+        assert_eq!((e.task.as_str(), e.steps.clone()), ("cable-insertion", vec![6, 6]));
+        assert_eq!(e.items, ["", ""]);
+        let (comps, cfg) = source();
+        let mut replay = ReplayEnv::new(Box::new(cable()), comps, cfg, &e, Path::new("f.json")).unwrap();
+        let (o, info) = replay.reset(e.seeds[1], &e.reset_options[1]).unwrap();
+        assert_eq!(o.t, 6);
+        // The handover checked the replayed connector offset bit for bit against the recorded one.
+        let offset = info.state.as_deref().and_then(item_frame_offset).unwrap();
+        assert_eq!(offset.map(f32::to_bits), e.offsets[1].map(f32::to_bits));
     }
 
     #[test]

@@ -191,6 +191,16 @@ pub fn evaluate_method_on(args: &EvalStage, remote: Remote<'_>) -> anyhow::Resul
     {
         usage_bail!("--entry-offsets were recorded for {} / {}, not {task} / {s}", e.task, e.phase);
     }
+    if let Some((_, path)) = &entries
+        && args.entry_mode == EntryMode::Offset
+        && task != routerlt_sim::Task::PickPlace
+    {
+        usage_bail!(
+            "--entry-mode offset teleports pick-place's arm to a recorded offset; {} ({task}) is replayed: pass \
+             --entry-mode replay",
+            path.display()
+        );
+    }
     let replayed = match &entries {
         Some((e, path)) if args.entry_mode == EntryMode::Replay => {
             if on_remote_env || remote_generalist.is_some() {
