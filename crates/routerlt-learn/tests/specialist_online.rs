@@ -196,7 +196,7 @@ fn online_episodes_update_between_steps_and_are_deterministic() {
         for t in sink.drain(..) {
             offline.push(t).unwrap();
         }
-        let plan = UpdatePlan { utd: 2.0, offline_fraction: 0.5, min_buffer: 1 };
+        let plan = UpdatePlan { utd: 2.0, offline_fraction: 0.5, min_buffer: 1, online_mix_min: 0 };
         let mut outs = Vec::new();
         for ep in 0..3 {
             outs.push(
@@ -247,6 +247,7 @@ fn trainer(episodes: u32, eval_episodes: u32) -> TrainerConfig {
         budget: Budget::Utd { ratio: 1.5 },
         offline_fraction: 0.5,
         min_buffer: 1,
+        online_mix_min: 0,
         anchor_stride: 1,
         checkpoint_every: 5,
         eval_every: 10,

@@ -207,11 +207,24 @@ pub struct UpdatePlan {
     /// Updates begin once the offline and online buffers together hold this many transitions; credit earned
     /// before that is dropped, so the realized UTD of the first episodes shows the wait.
     pub min_buffer: usize,
+    /// Online transitions before batches take the configured mix; until then they sample both buffers in
+    /// proportion to their sizes ([`TrainerConfig::online_mix_min`](super::training::TrainerConfig)).
+    pub online_mix_min: usize,
 }
 
 impl UpdatePlan {
     /// No learning.
-    pub const NONE: Self = Self { utd: 0.0, offline_fraction: 0.0, min_buffer: 1 };
+    pub const NONE: Self = Self { utd: 0.0, offline_fraction: 0.0, min_buffer: 1, online_mix_min: 0 };
+
+    /// The offline share of a batch drawn from buffers holding `offline` and `online` transitions.
+    pub fn offline_fraction_at(&self, offline: usize, online: usize) -> f32 {
+        if online >= self.online_mix_min || offline + online == 0 {
+            self.offline_fraction
+        } else {
+            // Uniform over every stored transition, never below the configured offline share.
+            (offline as f32 / (offline + online) as f32).max(self.offline_fraction)
+        }
+    }
 }
 
 /// Where an episode's transitions go.
@@ -364,7 +377,7 @@ pub fn run_phase_episode(
                         let batch = sample_mixed(
                             offline,
                             online,
-                            plan.offline_fraction,
+                            plan.offline_fraction_at(offline.len(), online.len()),
                             cfg.batch_size,
                             rng,
                             cfg.gamma,
@@ -386,4 +399,24 @@ pub fn run_phase_episode(
         }
     }
     Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::UpdatePlan;
+
+    #[test]
+    fn batches_sample_uniformly_until_the_online_buffer_holds_its_minimum() {
+        let plan = UpdatePlan { utd: 5.0, offline_fraction: 0.5, min_buffer: 1, online_mix_min: 100 };
+        // One online transition beside 299 offline ones: 1/300 of the batch, not half of it.
+        assert!((plan.offline_fraction_at(299, 1) - 299.0 / 300.0).abs() < 1e-6);
+        assert!((plan.offline_fraction_at(300, 60) - 300.0 / 360.0).abs() < 1e-6);
+        // Never below the configured offline share, and the configured share from the minimum on.
+        assert_eq!(plan.offline_fraction_at(10, 90), 0.5);
+        assert_eq!(plan.offline_fraction_at(3000, 100), 0.5);
+        // 0 (the default) keeps the configured share from the first online transition.
+        let rlpd = UpdatePlan { online_mix_min: 0, ..plan };
+        assert_eq!(rlpd.offline_fraction_at(299, 1), 0.5);
+        assert_eq!(plan.offline_fraction_at(0, 0), 0.5);
+    }
 }

@@ -66,6 +66,10 @@ pub enum Budget {
     },
 }
 
+fn is_zero(n: &usize) -> bool {
+    *n == 0
+}
+
 /// The trainer's configuration: what [`train`] does, path-free (a stage key hashes it).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -82,6 +86,12 @@ pub struct TrainerConfig {
     pub offline_fraction: f32,
     /// Online updates begin once the offline and online buffers together hold this many transitions.
     pub min_buffer: usize,
+    /// Online transitions the online buffer must hold before each batch takes its configured online share
+    /// (1 − `offline_fraction`); until then a batch samples every stored transition uniformly, so the first few
+    /// online transitions are not each drawn into half of hundreds of batches. 0 (the default): the configured
+    /// share from the first online transition.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub online_mix_min: usize,
     /// Δ_b, the transition anchor stride.
     pub anchor_stride: usize,
     /// Save the resumable state every N critic updates (checked at episode ends).
@@ -577,7 +587,12 @@ pub fn train(
             Mode::Explore,
             cfg.anchor_stride,
             cfg.episode_seed(i),
-            UpdatePlan { utd, offline_fraction: cfg.offline_fraction, min_buffer: cfg.min_buffer },
+            UpdatePlan {
+                utd,
+                offline_fraction: cfg.offline_fraction,
+                min_buffer: cfg.min_buffer,
+                online_mix_min: cfg.online_mix_min,
+            },
             Store::Online,
             &mut sink,
         )?;

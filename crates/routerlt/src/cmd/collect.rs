@@ -20,7 +20,7 @@ pub struct EntriesArgs {
     /// Run directory (reads RUN/vla, RUN/encoder; writes RUN/entries-<phase>.json).
     #[arg(long)]
     pub run: PathBuf,
-    /// Embedded task (pick-place).
+    /// Embedded manipulation task (pick-place, cable-insertion; the connector is cable's item).
     #[arg(long, default_value = "pick-place")]
     pub task: routerlt_sim::Task,
     /// The phase whose entries are recorded.

@@ -41,6 +41,10 @@ pub struct Args {
     /// Online updates begin once the offline and online buffers hold this many transitions.
     #[arg(long, value_parser = crate::cmd::bounded::<usize>(1, 10_000_000), default_value_t = 256)]
     pub min_buffer: usize,
+    /// Online transitions before each batch takes its configured online share (1 − --offline-fraction); until
+    /// then batches sample every stored transition uniformly. 0: the configured share from the first one.
+    #[arg(long, value_parser = crate::cmd::bounded::<usize>(0, 10_000_000), default_value_t = 0)]
+    pub online_mix_min: usize,
     /// Validate the deterministic actor every N online updates (and after the offline fit and at the end); the
     /// deployed actor is the best point. 0: only those two.
     #[arg(long, default_value_t = 4_000)]
@@ -134,6 +138,7 @@ impl From<Args> for SpecialistStage {
             utd: a.utd,
             update_budget: a.update_budget,
             min_buffer: a.min_buffer,
+            online_mix_min: a.online_mix_min,
             eval_every: a.eval_every,
             eval_episodes: a.eval_episodes,
             offline_fraction: a.offline_fraction,
@@ -168,7 +173,29 @@ pub fn run(args: Args) -> anyhow::Result<()> {
 
 #[cfg(test)]
 mod tests {
-    use routerlt::pipeline::train::specialist::dataset_phase;
+    use clap::Parser;
+    use routerlt::pipeline::train::specialist::{SpecialistStage, dataset_phase, trainer_config};
+
+    #[derive(clap::Parser)]
+    struct Cmd {
+        #[command(flatten)]
+        args: super::Args,
+    }
+
+    #[test]
+    fn the_online_mix_minimum_reaches_the_trainer_and_enters_the_stage_key_only_when_set() {
+        let parse = |extra: &[&str]| {
+            let mut argv = vec!["x", "--task", "pick-place", "--phase", "pickup", "--run", "R"];
+            argv.extend_from_slice(extra);
+            SpecialistStage::from(Cmd::try_parse_from(argv).unwrap().args)
+        };
+        let plain = parse(&[]);
+        assert_eq!(trainer_config(&plain).online_mix_min, 0);
+        assert!(serde_json::to_value(&plain).unwrap().get("online_mix_min").is_none(), "old stage keys unchanged");
+        let mixed = parse(&["--online-mix-min", "2000"]);
+        assert_eq!(trainer_config(&mixed).online_mix_min, 2000);
+        assert_eq!(serde_json::to_value(&mixed).unwrap()["online_mix_min"], 2000);
+    }
     use routerlt_data::lerobot::LeRobotDataset;
 
     /// A cable dataset stores insertion as the shared vocabulary's index 4, not the env's 3; the window of the

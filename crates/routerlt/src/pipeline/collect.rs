@@ -32,7 +32,7 @@ pub struct EntriesStage {
     /// Run directory (reads RUN/vla, RUN/encoder; writes RUN/entries-<phase>.json).
     #[serde(skip)]
     pub run: PathBuf,
-    /// Embedded task (pick-place).
+    /// Embedded manipulation task (pick-place, cable-insertion; the connector is cable's item).
     pub task: routerlt_sim::Task,
     /// The phase whose entries are recorded.
     pub phase: String,

@@ -644,6 +644,7 @@ fn specialist_args(
         utd: 5.0,
         update_budget: None,
         min_buffer: 256,
+        online_mix_min: 0,
         eval_every: prof.specialist_eval_every,
         eval_episodes: prof.specialist_eval_episodes,
         offline_fraction: 0.5,

@@ -52,6 +52,12 @@ pub struct SpecialistStage {
     pub update_budget: Option<u64>,
     /// Online updates begin once the offline and online buffers hold this many transitions.
     pub min_buffer: usize,
+    /// Online transitions the online buffer must hold before each batch takes its configured online share
+    /// (1 − `offline_fraction`); until then a batch samples every stored transition uniformly, so the first few
+    /// online transitions are not each drawn into half of hundreds of batches. 0 (the default): the configured
+    /// share from the first online transition.
+    #[serde(skip_serializing_if = "is_zero")]
+    pub online_mix_min: usize,
     /// Validate the deterministic actor every N online updates (and after the offline fit and at the end); the
     /// deployed actor is the best point. 0: only those two.
     pub eval_every: u64,
@@ -359,6 +365,10 @@ fn specialist_config(
     Ok(cfg)
 }
 
+fn is_zero(n: &usize) -> bool {
+    *n == 0
+}
+
 /// The trainer's configuration from the stage's.
 pub fn trainer_config(args: &SpecialistStage) -> TrainerConfig {
     TrainerConfig {
@@ -371,6 +381,7 @@ pub fn trainer_config(args: &SpecialistStage) -> TrainerConfig {
         },
         offline_fraction: args.offline_fraction,
         min_buffer: args.min_buffer,
+        online_mix_min: args.online_mix_min,
         anchor_stride: args.anchor_stride,
         checkpoint_every: args.checkpoint_every,
         eval_every: args.eval_every,
