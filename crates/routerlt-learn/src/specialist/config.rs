@@ -179,6 +179,12 @@ pub struct SpecialistConfig {
     /// simulator's state. Left out of `config.json` when false, so every other specialist's file is unchanged.
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub privileged_pose: bool,
+    /// [low, high] bounds of the critic's TD target y: the returns a task's reward can produce (a phase
+    /// specialist's sparse exit reward of 1, then done: [0, 1]), so a target critic that extrapolates above any
+    /// reachable return cannot teach the critic, and through it the actor, values no episode earns. `None` (the
+    /// default, left out of `config.json`): TD3's unclipped target.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub target_clip: Option<[f32; 2]>,
 }
 
 /// Width of the privileged pose a [`SpecialistConfig::privileged_pose`] learner reads (offset in cm, yaw).
@@ -221,6 +227,7 @@ impl SpecialistConfig {
             lambda_delta_dims: None,
             q_normalize: false,
             privileged_pose: false,
+            target_clip: None,
         }
     }
 
@@ -336,6 +343,11 @@ impl SpecialistConfig {
                 return bad("lambda_delta_dims", format!("component {d} ≥ action_dim {}", self.action_dim));
             }
         }
+        if let Some([lo, hi]) = self.target_clip
+            && !(lo.is_finite() && hi.is_finite() && lo < hi)
+        {
+            return bad("target_clip", format!("[{lo}, {hi}] is not a finite interval with low < high"));
+        }
         self.lambda_q.validate("lambda_q")?;
         self.lambda_ref.validate("lambda_ref")
     }
@@ -394,8 +406,12 @@ mod tests {
         }
         let back: SpecialistConfig = serde_json::from_value(v).unwrap();
         assert_eq!(back, c);
-        // An ordinary specialist's config.json does not mention the privileged pose at all.
+        // An ordinary specialist's config.json does not mention the privileged pose or a target clip at all.
         assert!(serde_json::to_value(&c).unwrap().get("privileged_pose").is_none());
+        assert!(serde_json::to_value(&c).unwrap().get("target_clip").is_none());
+        let mut t = c.clone();
+        t.target_clip = Some([1.0, 0.0]);
+        assert!(t.validate().unwrap_err().to_string().contains("target_clip"));
         let mut p = c.clone();
         p.privileged_pose = true;
         assert!(

@@ -155,7 +155,12 @@ impl Learner {
         let a_next = a_next.add(tensor2(&noise, b, dc, &plain)).clamp(-1.0, 1.0);
         let (tq1, tq2) = self.target.forward(s_next, a_next);
         let q_next = to_vec(tq1.min_pair(tq2));
-        let y: Vec<f32> = (0..b).map(|i| batch.reward_sum[i] + batch.bootstrap[i] * q_next[i]).collect();
+        let y: Vec<f32> = (0..b)
+            .map(|i| {
+                let y = batch.reward_sum[i] + batch.bootstrap[i] * q_next[i];
+                self.cfg.target_clip.map_or(y, |[lo, hi]| y.clamp(lo, hi))
+            })
+            .collect();
 
         // ---- Critic step.
         let dev = self.device.clone();
@@ -569,6 +574,27 @@ mod tests {
         assert!((st.actor_deviation.unwrap() - want).abs() < 1e-6, "{st:?} vs {want}");
         let zero_ref = (mu[0].powi(2) + mu[1].powi(2)) / 2.0;
         assert!((want - zero_ref).abs() > 1e-3, "the test must tell the two references apart");
+    }
+
+    #[test]
+    fn a_target_clip_bounds_the_td_target_and_changes_nothing_inside_its_bounds() {
+        // A terminal transition with reward 3: y = 3 unclipped, 1 under [0, 1]. The critic's regression target is
+        // all the first update's critic loss depends on (same seed, same networks).
+        let cfg = tiny();
+        let buf = buffer(&cfg, 3.0, true);
+        let batch = buf.batch_of(&[&buf.items()[5]], cfg.gamma, &cfg.action_low, &cfg.action_high);
+        let loss = |clip: Option<[f32; 2]>| {
+            let mut c = cfg.clone();
+            c.target_clip = clip;
+            let mut l = Learner::new(c, &default_device()).unwrap();
+            l.update(&batch)
+        };
+        let (plain, wide, unit) = (loss(None), loss(Some([0.0, 10.0])), loss(Some([0.0, 1.0])));
+        assert_eq!(plain.critic_loss.to_bits(), wide.critic_loss.to_bits(), "a bound the target never reaches");
+        assert_eq!(plain.q_mean.to_bits(), unit.q_mean.to_bits(), "the same critic before the step");
+        // (q₁ − y)² + (q₂ − y)² with both q near 0: ≈ 2·9 unclipped, ≈ 2·1 clipped.
+        assert!(plain.critic_loss > 4.0 * unit.critic_loss, "{} vs {}", plain.critic_loss, unit.critic_loss);
+        assert!((unit.critic_loss - 2.0).abs() < 1.0, "{}", unit.critic_loss);
     }
 
     #[test]

@@ -99,6 +99,10 @@ pub struct Args {
     /// TD3+BC-style Q-scale normalization of the actor's Q term.
     #[arg(long)]
     pub q_normalize: bool,
+    /// Clip the critic's TD target to `LOW,HIGH`, the returns the reward can produce (a phase specialist: `0,1`);
+    /// default: unclipped.
+    #[arg(long, value_delimiter = ',', num_args = 2)]
+    pub target_clip: Vec<f32>,
     /// The design table's upper-bound learner: q_t also holds the target's pose relative to the TCP, read from the
     /// simulator (pick-place; warm-up rollouts only, no --offline-demos). Only `eval --method oracle-rlt` runs it.
     #[arg(long)]
@@ -156,6 +160,7 @@ impl From<Args> for SpecialistStage {
             residual_bound: a.residual_bound,
             lambda_delta_dims: a.lambda_delta_dims,
             q_normalize: a.q_normalize,
+            target_clip: a.target_clip,
             privileged_pose: a.privileged_pose,
             entry_state: a.entry_state,
             item: a.item,

@@ -95,6 +95,10 @@ pub struct SpecialistStage {
     pub lambda_delta_dims: Vec<usize>,
     /// TD3+BC-style Q-scale normalization of the actor's Q term.
     pub q_normalize: bool,
+    /// [low, high] clip of the critic's TD target ([`SpecialistConfig::target_clip`]); empty: unclipped (and left
+    /// out of the stage key).
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub target_clip: Vec<f32>,
     /// Start every warm-up and online episode from the env's standardized entry state of this phase (reset option
     /// `entry_state`, e.g. `insertion`) instead of a full reset: phase-local practice for a phase the generalist
     /// rarely reaches on its own (cable insertion: 7 % of full episodes get to the fixture).
@@ -356,6 +360,11 @@ fn specialist_config(
     cfg.residual_bound = args.residual_bound;
     cfg.lambda_delta_dims = (!args.lambda_delta_dims.is_empty()).then(|| args.lambda_delta_dims.clone());
     cfg.q_normalize = args.q_normalize;
+    cfg.target_clip = match args.target_clip[..] {
+        [] => None,
+        [lo, hi] => Some([lo, hi]),
+        _ => crate::usage_bail!("--target-clip takes LOW,HIGH, got {:?}", args.target_clip),
+    };
     // `spec` is the env the learner sees: with --privileged-pose its q_t already counts the pose.
     cfg.privileged_pose = args.privileged_pose;
     if let Some(s) = args.action_std {
