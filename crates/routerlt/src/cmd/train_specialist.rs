@@ -101,7 +101,7 @@ pub struct Args {
     pub q_normalize: bool,
     /// Clip the critic's TD target to `LOW,HIGH`, the returns the reward can produce (a phase specialist: `0,1`);
     /// default: unclipped.
-    #[arg(long, value_delimiter = ',', num_args = 2)]
+    #[arg(long, value_delimiter = ',')]
     pub target_clip: Vec<f32>,
     /// The design table's upper-bound learner: q_t also holds the target's pose relative to the TCP, read from the
     /// simulator (pick-place; warm-up rollouts only, no --offline-demos). Only `eval --method oracle-rlt` runs it.
@@ -200,6 +200,9 @@ mod tests {
         let mixed = parse(&["--online-mix-min", "2000"]);
         assert_eq!(trainer_config(&mixed).online_mix_min, 2000);
         assert_eq!(serde_json::to_value(&mixed).unwrap()["online_mix_min"], 2000);
+        let clipped = parse(&["--target-clip", "0,1"]);
+        assert_eq!(clipped.target_clip, [0.0, 1.0]);
+        assert!(serde_json::to_value(&plain).unwrap().get("target_clip").is_none(), "old stage keys unchanged");
     }
     use routerlt_data::lerobot::LeRobotDataset;
 
