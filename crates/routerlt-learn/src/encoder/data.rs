@@ -19,6 +19,16 @@ pub enum TokenKind {
 }
 
 impl TokenKind {
+    /// The name in `metrics.json` (its serde name) and in the stage's summary line.
+    pub fn name(self) -> &'static str {
+        match self {
+            TokenKind::Patch => "patch",
+            TokenKind::Keypoint => "keypoint",
+            TokenKind::Language => "language",
+            TokenKind::State => "state",
+        }
+    }
+
     /// Every kind, in prefix order.
     pub const ALL: [TokenKind; 4] = [TokenKind::Patch, TokenKind::Keypoint, TokenKind::Language, TokenKind::State];
 
@@ -87,37 +97,27 @@ pub fn prefix_cache(vla: &Vla, cfg: &EncoderConfig, demos: &DemoSet, max_frames:
 
 /// MSE of the trivial mean-token predictor (per-position mean of `train`) on `eval`.
 pub fn mean_token_mse(train: &PrefixCache, eval: &PrefixCache) -> f32 {
-    let (mean, w) = (token_mean(train), train.len * train.dim);
-    let mut se = 0f64;
-    for i in 0..eval.n {
-        for (m, v) in mean.iter().zip(&eval.data[i * w..(i + 1) * w]) {
-            se += (f64::from(*v) - m).powi(2);
-        }
-    }
-    (se / (eval.n * w).max(1) as f64) as f32
+    mean_token_errors(train, eval).0
 }
 
-/// The mean-token predictor's squared error on `eval`, summed over frames and channels, per position `[L_in]`.
-pub(super) fn mean_token_se(train: &PrefixCache, eval: &PrefixCache) -> Vec<f64> {
-    let (mean, w) = (token_mean(train), train.len * train.dim);
-    let mut se = vec![0f64; train.len];
-    for i in 0..eval.n {
-        for (k, (m, v)) in mean.iter().zip(&eval.data[i * w..(i + 1) * w]).enumerate() {
-            se[k / train.dim.max(1)] += (f64::from(*v) - m).powi(2);
-        }
-    }
-    se
-}
-
-/// The per-position, per-channel mean of a cache's tokens, `[L_in · d]`.
-fn token_mean(c: &PrefixCache) -> Vec<f64> {
-    let w = c.len * c.dim;
+/// The mean-token predictor's MSE on `eval`, and its squared error per position `[L_in]` summed over frames and
+/// channels, from one pass (the MSE sums in the same order as it always did, so it is the same bits).
+pub(super) fn mean_token_errors(train: &PrefixCache, eval: &PrefixCache) -> (f32, Vec<f64>) {
+    let w = train.len * train.dim;
     let mut mean = vec![0f64; w];
-    for i in 0..c.n {
-        for (m, v) in mean.iter_mut().zip(&c.data[i * w..(i + 1) * w]) {
+    for i in 0..train.n {
+        for (m, v) in mean.iter_mut().zip(&train.data[i * w..(i + 1) * w]) {
             *m += f64::from(*v);
         }
     }
-    mean.iter_mut().for_each(|m| *m /= c.n.max(1) as f64);
-    mean
+    mean.iter_mut().for_each(|m| *m /= train.n.max(1) as f64);
+    let (mut se, mut per_position) = (0f64, vec![0f64; train.len]);
+    for i in 0..eval.n {
+        for (k, (m, v)) in mean.iter().zip(&eval.data[i * w..(i + 1) * w]).enumerate() {
+            let e = (f64::from(*v) - m).powi(2);
+            se += e;
+            per_position[k / train.dim.max(1)] += e;
+        }
+    }
+    ((se / (eval.n * w).max(1) as f64) as f32, per_position)
 }

@@ -1,7 +1,7 @@
 //! Stage 2's training: E_φ and its decoder on cached prefix tokens, reconstruction loss ([`train_encoder`]).
 
 use super::config::EncoderConfig;
-use super::data::{PrefixCache, TokenKind, mean_token_mse, mean_token_se};
+use super::data::{PrefixCache, TokenKind, mean_token_errors};
 use super::model::{AutoEncoder, RlTokenDecoder, RlTokenEncoder};
 use crate::Error;
 use burn::module::Module;
@@ -211,8 +211,8 @@ pub fn train_encoder(
     let ae = ae.valid();
     let eval = val.unwrap_or(train);
     let (recon, recon_se) = recon_mse(&ae.enc, &ae.dec, eval);
-    let base = mean_token_mse(train, eval);
-    let recon_by_kind = by_kind(eval, &recon_se, &mean_token_se(train, eval));
+    let (base, base_se) = mean_token_errors(train, eval);
+    let recon_by_kind = by_kind(eval, &recon_se, &base_se);
     Ok(TrainedEncoder { cfg, encoder: ae.enc, curve, recon_mse: recon, mean_token_mse: base, recon_by_kind })
 }
 

@@ -83,13 +83,8 @@ pub struct RoutingStage {
     #[serde(skip_serializing_if = "Option::is_none")]
     pub entry_state: Option<String>,
     /// K of `--entry-state` (episode i starts from the entry when i mod K = K − 1; 1: every episode).
-    #[serde(skip_serializing_if = "is_zero")]
+    #[serde(skip_serializing_if = "crate::pipeline::is_default")]
     pub entry_every: usize,
-}
-
-/// serde's `skip_serializing_if` for an unused count, so adding the option left existing stage keys as they were.
-fn is_zero(k: &usize) -> bool {
-    *k == 0
 }
 
 /// Whether `collect entries` may write `path` (see [`crate::check_file_out`]): an entries file it wrote before.

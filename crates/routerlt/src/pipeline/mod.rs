@@ -17,3 +17,9 @@ pub mod reproduce;
 pub mod run_dir;
 pub mod stages;
 pub mod train;
+
+/// serde's `skip_serializing_if` for an option at its default (an unused count, an unset flag): the field is left
+/// out of stage keys and reports, so adding an option keeps the keys and files written before it.
+pub(crate) fn is_default<T: Default + PartialEq>(v: &T) -> bool {
+    *v == T::default()
+}

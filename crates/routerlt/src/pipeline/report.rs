@@ -58,7 +58,7 @@ pub struct MethodReport {
     pub real_fault_steps: u64,
     /// Episodes restarted from their reset on another env endpoint after theirs failed mid-episode (`eval --env
     /// libero:H1:P1,H2:P2`); the episodes counted above are the complete reruns. Absent when none was.
-    #[serde(default, skip_serializing_if = "is_zero")]
+    #[serde(default, skip_serializing_if = "crate::pipeline::is_default")]
     pub retries: u64,
     /// The env endpoints lost during the evaluation, with their errors. Absent when none was.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
@@ -69,10 +69,6 @@ pub struct MethodReport {
     /// before the field existed (those are offset-mode on pick-place).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub entry_mode: Option<String>,
-}
-
-fn is_zero(k: &u64) -> bool {
-    *k == 0
 }
 
 /// DESIGN §5 provenance block.

@@ -180,7 +180,7 @@ pub fn run(args: &EncoderStage) -> anyhow::Result<()> {
         .iter()
         .map(|k| {
             let pct = 100.0 * k.recon_mse / k.mean_token_mse.max(f32::MIN_POSITIVE);
-            format!("{:?} {pct:.1} %", k.kind).to_lowercase()
+            format!("{} {pct:.1} %", k.kind.name())
         })
         .collect();
     println!("  by token kind (of the mean token's error): {}", kinds.join(", "));

@@ -71,7 +71,7 @@ pub struct RouterStage {
     pub force: bool,
     /// Relabel rounds N (0: none): refit on labels from the deployed RouteRLT's own rollouts N times and write
     /// `RUN/router-relabel` instead of `RUN/router` (at most 10).
-    #[serde(skip_serializing_if = "is_zero")]
+    #[serde(skip_serializing_if = "crate::pipeline::is_default")]
     pub relabel_rounds: u32,
     /// Rollouts per relabel round (default: as many as the routing set's episodes).
     #[serde(skip_serializing_if = "Option::is_none")]
@@ -83,11 +83,6 @@ pub struct RouterStage {
     /// Camera size of the relabel rollouts (default: the routing set's, else 64).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub image_size: Option<u32>,
-}
-
-/// serde's `skip_serializing_if` for an unused count, so adding the option left existing stage keys as they were.
-fn is_zero(k: &u32) -> bool {
-    *k == 0
 }
 
 /// Where `train router` writes: `RUN/router`, or `RUN/router-relabel` with relabel rounds.

@@ -56,7 +56,7 @@ pub struct SpecialistStage {
     /// (1 − `offline_fraction`); until then a batch samples every stored transition uniformly, so the first few
     /// online transitions are not each drawn into half of hundreds of batches. 0 (the default): the configured
     /// share from the first online transition.
-    #[serde(skip_serializing_if = "is_zero")]
+    #[serde(skip_serializing_if = "crate::pipeline::is_default")]
     pub online_mix_min: usize,
     /// Validate the deterministic actor every N online updates (and after the offline fit and at the end); the
     /// deployed actor is the best point. 0: only those two.
@@ -372,10 +372,6 @@ fn specialist_config(
     }
     cfg.validate()?;
     Ok(cfg)
-}
-
-fn is_zero(n: &usize) -> bool {
-    *n == 0
 }
 
 /// The trainer's configuration from the stage's.
