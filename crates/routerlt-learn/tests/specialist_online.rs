@@ -111,6 +111,7 @@ fn setup() -> (Line, Runtime, PrivilegedSelector, Learner, PhaseTask) {
         phase: 1,
         full_trajectory: false,
         reset: ResetOptions::default(),
+        owned_step_limit: None,
     };
     (env, rt, sel, learner, task)
 }
@@ -161,6 +162,45 @@ fn warmup_episode_covers_exactly_the_phase_window_and_ends_at_phase_exit() {
     assert!(got[..4].iter().all(|t| !t.done && t.rewards == vec![0.0, 0.0]));
     // The reference stored is the generalist's ã_t = ã^VLA_{t,1:C}.
     assert_eq!(last.reference, vec![0.5, 0.5]);
+}
+
+#[test]
+fn an_owned_step_limit_truncates_the_episode_and_its_last_window_bootstraps() {
+    let (mut env, mut rt, mut sel, mut learner, task) = setup();
+    let limited = PhaseTask { owned_step_limit: Some(5), ..task };
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    let offline = ReplayBuffer::new(3, 2, 1, 100);
+    let mut online = ReplayBuffer::new(3, 2, 1, 100);
+    let mut got: Vec<Transition> = Vec::new();
+    let mut credit = 0.0;
+    let out = run_phase_episode(
+        EpisodeParts {
+            env: &mut env,
+            rt: &mut rt,
+            generalist: &mut Slow,
+            selector: &mut sel,
+            learner: &mut learner,
+            rng: &mut rng,
+            offline: &offline,
+            online: &mut online,
+            credit: &mut credit,
+        },
+        &limited,
+        Mode::Reference,
+        2,
+        0,
+        NO_UPDATES,
+        Store::Offline,
+        &mut got,
+    )
+    .unwrap();
+    // The same reference that exits pickup after 10 owned steps (the warm-up test) stops at 5: 10 VLA steps, then 5.
+    assert!(!out.success);
+    assert_eq!((out.owned_steps, out.steps), (5, 15));
+    // Anchors at owned steps 1, 3, 5; the window of the last is closed at the truncation with L = 1 and no reward,
+    // and none is done: a truncation is not a terminal state, so every target still bootstraps.
+    assert_eq!(got.iter().map(Transition::len).collect::<Vec<_>>(), vec![2, 2, 1]);
+    assert!(got.iter().all(|t| !t.done && t.rewards.iter().all(|&r| r == 0.0)));
 }
 
 #[test]
@@ -248,6 +288,7 @@ fn trainer(episodes: u32, eval_episodes: u32) -> TrainerConfig {
         offline_fraction: 0.5,
         min_buffer: 1,
         online_mix_min: 0,
+        owned_step_limit: None,
         anchor_stride: 1,
         checkpoint_every: 5,
         eval_every: 10,
@@ -308,6 +349,22 @@ fn realized_utd_equals_the_configured_ratio_and_the_curve_records_it() {
     )
     .unwrap();
     assert!(sel.chosen.is_none() && sel.points.is_empty());
+}
+
+#[test]
+fn the_trainer_truncates_warmup_and_online_episodes_at_the_owned_step_limit() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut cfg = trainer(3, 0);
+    cfg.owned_step_limit = Some(3);
+    let s = train_tiny(&cfg, dir.path(), false, false).unwrap();
+    let owned = training::read_curve_column(&dir.path().join("specialist-pickup.train"), "owned_steps").unwrap();
+    // Pickup needs ≥ 5 owned steps at the largest action, so no limited episode exits its phase.
+    assert_eq!(owned, vec![Some(3.0); 3]);
+    assert_eq!(s.successes, 0);
+    let mut bad = cfg.clone();
+    bad.owned_step_limit = Some(0);
+    let e = train_tiny(&bad, dir.path(), false, true).unwrap_err().to_string();
+    assert!(e.contains("owned_step_limit"), "{e}");
 }
 
 #[test]

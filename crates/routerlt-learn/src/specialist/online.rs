@@ -43,6 +43,13 @@ pub struct PhaseTask {
     pub full_trajectory: bool,
     /// Reset options of every episode.
     pub reset: ResetOptions,
+    /// T_own: the episode is truncated (not done: its last window bootstraps) once π_k has owned this many
+    /// steps; `None` runs to phase exit or the env's end. A phase episode that has not exited after several
+    /// times the generalist's phase duration has lost its object: in cable pickup such an episode pressed the arm
+    /// into the table far from the connector for the remaining ≈ 280 steps, and those 141 transitions in half of
+    /// every batch lowered π₁'s validation score after a single episode. Training episodes only; validation runs to
+    /// the end, as deployment does.
+    pub owned_step_limit: Option<u64>,
 }
 
 /// Outcome of one training/evaluation episode.
@@ -332,6 +339,8 @@ pub fn run_phase_episode(
         }
         let terminated = step.terminated || phase_done;
         out.owned_steps += u64::from(owned);
+        let limit_hit = !terminated && task.owned_step_limit.is_some_and(|n| out.owned_steps >= n);
+        let truncated = step.truncated || limit_hit;
         if store != Store::Discard && (owned || feats.is_some()) {
             let here = match feats.take() {
                 Some(f) => f,
@@ -349,7 +358,7 @@ pub fn run_phase_episode(
                     controller,
                     reward,
                     terminated,
-                    truncated: step.truncated,
+                    truncated,
                     next_state: &next.0,
                     next_reference: &next.1,
                 },
@@ -394,7 +403,7 @@ pub fn run_phase_episode(
         }
         obs = step.observation;
         info = step.info;
-        if terminated || step.truncated {
+        if terminated || truncated {
             break;
         }
     }

@@ -92,6 +92,11 @@ pub struct TrainerConfig {
     /// share from the first online transition.
     #[serde(default, skip_serializing_if = "is_zero")]
     pub online_mix_min: usize,
+    /// T_own: warm-up and online episodes are truncated once π_k has owned this many steps
+    /// ([`PhaseTask::owned_step_limit`]); validation is not. `None` (the default, left out of the stage key):
+    /// every episode runs to phase exit or the env's end.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub owned_step_limit: Option<u32>,
     /// Δ_b, the transition anchor stride.
     pub anchor_stride: usize,
     /// Save the resumable state every N critic updates (checked at episode ends).
@@ -130,6 +135,9 @@ impl TrainerConfig {
         }
         if self.checkpoint_every == 0 {
             return bad("checkpoint_every", "must be ≥ 1".into());
+        }
+        if self.owned_step_limit == Some(0) {
+            return bad("owned_step_limit", "must be ≥ 1 (leave it unset for no limit)".into());
         }
         Ok(())
     }
@@ -480,8 +488,11 @@ pub fn train(
     let wall0 = progress.wall_s;
     let total = u64::from(cfg.warmup_episodes + cfg.episodes);
     let mut sink: Vec<Transition> = Vec::new();
-    let episode_task =
-        |i: u32| PhaseTask { reset: task.reset.for_episode(&cfg.items, u64::from(i)), ..task.clone() };
+    let episode_task = |i: u32| PhaseTask {
+        reset: task.reset.for_episode(&cfg.items, u64::from(i)),
+        owned_step_limit: cfg.owned_step_limit.map(u64::from),
+        ..task.clone()
+    };
     let save = |learner: &Learner, off: &ReplayBuffer, on: &ReplayBuffer, p: &mut Progress, rng: &ChaCha8Rng| {
         p.rng = RngState::of(rng);
         p.wall_s = wall0 + started.elapsed().as_secs_f64();
@@ -715,7 +726,11 @@ fn validate(
     let mut no_credit = 0.0;
     let mut successes = 0;
     for j in 0..cfg.eval_episodes {
-        let t = PhaseTask { reset: task.reset.for_episode(&cfg.items, u64::from(j)), ..task.clone() };
+        let t = PhaseTask {
+            reset: task.reset.for_episode(&cfg.items, u64::from(j)),
+            owned_step_limit: None,
+            ..task.clone()
+        };
         let out = run_phase_episode(
             EpisodeParts {
                 env: &mut *env,

@@ -45,6 +45,11 @@ pub struct Args {
     /// then batches sample every stored transition uniformly. 0: the configured share from the first one.
     #[arg(long, value_parser = crate::cmd::bounded::<usize>(0, 10_000_000), default_value_t = 0)]
     pub online_mix_min: usize,
+    /// T_own: warm-up and online episodes end (truncated, the last window bootstraps) once the specialist has
+    /// owned this many steps; validation runs to the end. Unset: every episode runs to phase exit or the time
+    /// limit.
+    #[arg(long, value_parser = crate::cmd::bounded::<u32>(1, 1_000_000))]
+    pub owned_step_limit: Option<u32>,
     /// Validate the deterministic actor every N online updates (and after the offline fit and at the end); the
     /// deployed actor is the best point. 0: only those two.
     #[arg(long, default_value_t = 4_000)]
@@ -90,6 +95,10 @@ pub struct Args {
     /// σ of the actor's fixed Gaussian, normalized action units.
     #[arg(long)]
     pub action_std: Option<f32>,
+    /// p_drop, the probability that the actor's reference input is zeroed in an update, in [0, 1]
+    /// (default 0.5, RLT's).
+    #[arg(long)]
+    pub ref_dropout: Option<f32>,
     /// Residual actor with |δ| ≤ B in normalized units (â = ã + δ); default: the direct actor.
     #[arg(long)]
     pub residual_bound: Option<f32>,
@@ -143,6 +152,7 @@ impl From<Args> for SpecialistStage {
             update_budget: a.update_budget,
             min_buffer: a.min_buffer,
             online_mix_min: a.online_mix_min,
+            owned_step_limit: a.owned_step_limit,
             eval_every: a.eval_every,
             eval_episodes: a.eval_episodes,
             offline_fraction: a.offline_fraction,
@@ -157,6 +167,7 @@ impl From<Args> for SpecialistStage {
             lambda_delta: a.lambda_delta,
             lambda_q_scale: a.lambda_q_scale,
             action_std: a.action_std,
+            ref_dropout: a.ref_dropout,
             residual_bound: a.residual_bound,
             lambda_delta_dims: a.lambda_delta_dims,
             q_normalize: a.q_normalize,
@@ -200,6 +211,30 @@ mod tests {
         let mixed = parse(&["--online-mix-min", "2000"]);
         assert_eq!(trainer_config(&mixed).online_mix_min, 2000);
         assert_eq!(serde_json::to_value(&mixed).unwrap()["online_mix_min"], 2000);
+        assert_eq!(trainer_config(&plain).owned_step_limit, None);
+        assert!(
+            serde_json::to_value(&plain).unwrap().get("owned_step_limit").is_none(),
+            "old stage keys unchanged"
+        );
+        assert!(serde_json::to_value(&plain).unwrap().get("ref_dropout").is_none(), "old stage keys unchanged");
+        assert_eq!(serde_json::to_value(parse(&["--ref-dropout", "0"])).unwrap()["ref_dropout"], 0.0);
+        let limited = parse(&["--owned-step-limit", "60"]);
+        assert_eq!(trainer_config(&limited).owned_step_limit, Some(60));
+        assert_eq!(serde_json::to_value(&limited).unwrap()["owned_step_limit"], 60);
+        assert!(
+            Cmd::try_parse_from([
+                "x",
+                "--task",
+                "pick-place",
+                "--phase",
+                "pickup",
+                "--run",
+                "R",
+                "--owned-step-limit",
+                "0"
+            ])
+            .is_err()
+        );
         let clipped = parse(&["--target-clip", "0,1"]);
         assert_eq!(clipped.target_clip, [0.0, 1.0]);
         assert!(serde_json::to_value(&plain).unwrap().get("target_clip").is_none(), "old stage keys unchanged");

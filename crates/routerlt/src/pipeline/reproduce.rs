@@ -496,6 +496,9 @@ fn train_seed(
             if args.task == Task::CableInsertion && phase == "insertion" {
                 a.entry_state = Some(phase.clone());
             }
+            if args.task == Task::CableInsertion && k == 0 {
+                a.owned_step_limit = Some(CABLE_PICKUP_OWNED_STEP_LIMIT);
+            }
             a.offline_demos = (prof.specialist_demo_episodes > 0).then(|| demos.clone());
             st.run(&format!("{tag}specialist-{phase}"), &a, |_| specialist::run(&a))?;
         }
@@ -623,6 +626,13 @@ fn link(at: &Path, target: &Path) -> anyhow::Result<()> {
         .with_context(|| format!("linking {} → {}", at.display(), target.display()))
 }
 
+/// T_own of the cable pickup specialist π_1's training episodes. Its phase exits within 12–34 owned steps in
+/// most successful episodes (a regrasp occasionally takes up to ≈ 200); a failed grasp otherwise leaves π_1 owning
+/// the ≈ 280 steps to the time limit, pressing the arm into the table away from the connector, and each such
+/// episode cost ≈ 705 updates (a 200-episode stage of over 3 h). At 60 the stage takes ≈ 6 min per 40 episodes and
+/// validates no lower (BENCHMARKS §4, "owned-step limit").
+pub const CABLE_PICKUP_OWNED_STEP_LIMIT: u32 = 60;
+
 #[allow(clippy::too_many_arguments)]
 fn specialist_args(
     args: &ReproduceStage,
@@ -645,6 +655,7 @@ fn specialist_args(
         update_budget: None,
         min_buffer: 256,
         online_mix_min: 0,
+        owned_step_limit: None,
         eval_every: prof.specialist_eval_every,
         eval_episodes: prof.specialist_eval_episodes,
         offline_fraction: 0.5,
@@ -659,6 +670,7 @@ fn specialist_args(
         lambda_delta,
         lambda_q_scale: 1.0,
         action_std: None,
+        ref_dropout: None,
         entry_state: None,
         item: training_items(args.task, prof),
         // The caller points this at the seed's demonstrations (the image-only sibling run has none of its own).

@@ -58,6 +58,10 @@ pub struct SpecialistStage {
     /// share from the first online transition.
     #[serde(skip_serializing_if = "crate::pipeline::is_default")]
     pub online_mix_min: usize,
+    /// T_own: warm-up and online episodes end (truncated) once the specialist has owned this many steps;
+    /// validation runs to the end. `None` (the default, left out of the stage key): no limit.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub owned_step_limit: Option<u32>,
     /// Validate the deterministic actor every N online updates (and after the offline fit and at the end); the
     /// deployed actor is the best point. 0: only those two.
     pub eval_every: u64,
@@ -89,6 +93,10 @@ pub struct SpecialistStage {
     pub lambda_q_scale: f32,
     /// σ of the actor's fixed Gaussian, normalized action units.
     pub action_std: Option<f32>,
+    /// p_drop, the probability that the actor's reference input is zeroed in an update (default: the
+    /// specialist default, 0.5). Left out of the stage key when unset.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub ref_dropout: Option<f32>,
     /// Residual actor with |δ| ≤ B in normalized units (â = ã + δ); default: the direct actor.
     pub residual_bound: Option<f32>,
     /// Action components L_Δ penalizes, e.g. `0,1,2,3,4,5` (the arm; default: all).
@@ -268,6 +276,7 @@ pub fn run(args: &SpecialistStage) -> anyhow::Result<()> {
         phase,
         full_trajectory: args.full_trajectory,
         reset: ResetOptions { entry_state: args.entry_state.clone(), ..ResetOptions::default() },
+        owned_step_limit: None,
     };
     let bar = ProgressBar::new(u64::from(args.warmup_episodes + args.episodes));
     bar.set_style(
@@ -370,6 +379,9 @@ fn specialist_config(
     if let Some(s) = args.action_std {
         cfg.action_std = s;
     }
+    if let Some(p) = args.ref_dropout {
+        cfg.ref_dropout = p;
+    }
     cfg.validate()?;
     Ok(cfg)
 }
@@ -387,6 +399,7 @@ pub fn trainer_config(args: &SpecialistStage) -> TrainerConfig {
         offline_fraction: args.offline_fraction,
         min_buffer: args.min_buffer,
         online_mix_min: args.online_mix_min,
+        owned_step_limit: args.owned_step_limit,
         anchor_stride: args.anchor_stride,
         checkpoint_every: args.checkpoint_every,
         eval_every: args.eval_every,
