@@ -188,6 +188,8 @@ fn only_seed_trains_and_reports_that_seed_alone() {
     let methods = report["methods"].as_array().unwrap();
     assert!(!methods.is_empty());
     assert!(methods.iter().all(|m| m["seed"] == 1), "only seed 1 was run: {methods:?}");
+    let md = std::fs::read_to_string(run.join("report.md")).unwrap();
+    assert!(md.starts_with("# RouteRLT reproduction — pick-place (tiny profile, seed(s) 1 of 2)"), "{md}");
     assert!(
         methods.iter().all(|m| m["method"] != "routerlt-image-only" && m["method"] != "full-trajectory-rl"),
         "{methods:?}"

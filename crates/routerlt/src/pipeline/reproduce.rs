@@ -205,8 +205,26 @@ pub fn reproduce(args: &ReproduceStage) -> anyhow::Result<Outcome> {
     // Aggregate over seeds and write the report.
     let mut combined = Report { task: args.task.to_string(), profile: prof.name.clone(), ..Default::default() };
     let mut md = String::new();
-    let _ =
-        writeln!(md, "# RouteRLT reproduction — {} ({} profile, {} seed(s))\n", args.task, prof.name, args.seeds);
+    // The report aggregates the seeds whose reports exist: a run of `--only-seed 0` out of 3 says so in its title.
+    let reported: Vec<String> = (0..args.seeds)
+        .filter(|s| {
+            protocols.iter().any(|p| {
+                let tag = p.as_deref().map(|p| format!("-{p}")).unwrap_or_default();
+                run.join(format!("seed{s}")).join(format!("report{tag}.json")).exists()
+            })
+        })
+        .map(|s| s.to_string())
+        .collect();
+    let seeds = if reported.len() as u64 == args.seeds {
+        format!("{} seed(s)", args.seeds)
+    } else {
+        format!(
+            "seed(s) {} of {}",
+            if reported.is_empty() { "none".into() } else { reported.join(", ") },
+            args.seeds
+        )
+    };
+    let _ = writeln!(md, "# RouteRLT reproduction — {} ({} profile, {seeds})\n", args.task, prof.name);
     for protocol in &protocols {
         let tag = protocol.as_deref().map(|p| format!("-{p}")).unwrap_or_default();
         let mut per = Report {
