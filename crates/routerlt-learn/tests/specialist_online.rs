@@ -9,7 +9,9 @@ use routerlt_core::{
     StepInfo,
 };
 use routerlt_learn::replay::{ReplayBuffer, Source, Transition};
-use routerlt_learn::specialist::online::{EpisodeParts, Mode, PhaseTask, Store, UpdatePlan, run_phase_episode};
+use routerlt_learn::specialist::online::{
+    EpisodeOutcome, EpisodeParts, Mode, PhaseTask, Store, UpdatePlan, run_phase_episode,
+};
 use routerlt_learn::specialist::training::{self, Budget, Scene, TrainDirs, TrainerConfig};
 use routerlt_learn::specialist::{Learner, SpecialistConfig};
 
@@ -118,9 +120,10 @@ fn setup() -> (Line, Runtime, PrivilegedSelector, Learner, PhaseTask) {
 
 const NO_UPDATES: UpdatePlan = UpdatePlan::NONE;
 
-#[test]
-fn warmup_episode_covers_exactly_the_phase_window_and_ends_at_phase_exit() {
-    let (mut env, mut rt, mut sel, mut learner, task) = setup();
+/// One episode of `task` executing the VLA reference, its transitions kept as warm-up data: the outcome, the
+/// transitions and the online buffer (which warm-up must leave empty).
+fn reference_episode(task: &PhaseTask) -> (EpisodeOutcome, Vec<Transition>, ReplayBuffer) {
+    let (mut env, mut rt, mut sel, mut learner, _) = setup();
     let mut rng = ChaCha8Rng::seed_from_u64(0);
     let offline = ReplayBuffer::new(3, 2, 1, 100);
     let mut online = ReplayBuffer::new(3, 2, 1, 100);
@@ -138,7 +141,7 @@ fn warmup_episode_covers_exactly_the_phase_window_and_ends_at_phase_exit() {
             online: &mut online,
             credit: &mut credit,
         },
-        &task,
+        task,
         Mode::Reference,
         2,
         0,
@@ -147,6 +150,12 @@ fn warmup_episode_covers_exactly_the_phase_window_and_ends_at_phase_exit() {
         &mut got,
     )
     .unwrap();
+    (out, got, online)
+}
+
+#[test]
+fn warmup_episode_covers_exactly_the_phase_window_and_ends_at_phase_exit() {
+    let (out, got, online) = reference_episode(&setup().4);
     // x: 0 → 0.5 under the VLA (10 steps of 0.05), then the pickup window 0.5 → 1.0 (10 steps).
     assert!(out.success);
     assert_eq!(out.owned_steps, 10);
@@ -166,34 +175,8 @@ fn warmup_episode_covers_exactly_the_phase_window_and_ends_at_phase_exit() {
 
 #[test]
 fn an_owned_step_limit_truncates_the_episode_and_its_last_window_bootstraps() {
-    let (mut env, mut rt, mut sel, mut learner, task) = setup();
-    let limited = PhaseTask { owned_step_limit: Some(5), ..task };
-    let mut rng = ChaCha8Rng::seed_from_u64(0);
-    let offline = ReplayBuffer::new(3, 2, 1, 100);
-    let mut online = ReplayBuffer::new(3, 2, 1, 100);
-    let mut got: Vec<Transition> = Vec::new();
-    let mut credit = 0.0;
-    let out = run_phase_episode(
-        EpisodeParts {
-            env: &mut env,
-            rt: &mut rt,
-            generalist: &mut Slow,
-            selector: &mut sel,
-            learner: &mut learner,
-            rng: &mut rng,
-            offline: &offline,
-            online: &mut online,
-            credit: &mut credit,
-        },
-        &limited,
-        Mode::Reference,
-        2,
-        0,
-        NO_UPDATES,
-        Store::Offline,
-        &mut got,
-    )
-    .unwrap();
+    let limited = PhaseTask { owned_step_limit: Some(5), ..setup().4 };
+    let (out, got, _) = reference_episode(&limited);
     // The same reference that exits pickup after 10 owned steps (the warm-up test) stops at 5: 10 VLA steps, then 5.
     assert!(!out.success);
     assert_eq!((out.owned_steps, out.steps), (5, 15));
