@@ -123,6 +123,8 @@ pub struct Batch {
     pub next_state: Vec<f32>,
     /// ã', `[B, C·d_a]` (normalised).
     pub next_reference: Vec<f32>,
+    /// Whether each row came from an offline transition, `[B]`.
+    pub offline: Vec<bool>,
 }
 
 const MAGIC: &[u8; 8] = b"RLTRPLY1";
@@ -350,6 +352,7 @@ fn assemble(picks: &[&Transition], c: usize, d_a: usize, gamma: f32, low: &[f32]
         let (sum, boot) = chunk_return(&tr.rewards, gamma, tr.done);
         b.reward_sum.push(sum);
         b.bootstrap.push(boot);
+        b.offline.push(tr.source == Source::Offline);
     }
     b
 }

@@ -185,6 +185,11 @@ pub struct SpecialistConfig {
     /// default, left out of `config.json`): TD3's unclipped target.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub target_clip: Option<[f32; 2]>,
+    /// The actor's loss is taken over the batch's offline rows only; the critics still learn from every row. A
+    /// diagnostic of where online data enters: cable π₁ loses validation after one online episode whether or
+    /// not the actor has a Q term (BENCHMARKS §4). Left out of `config.json` when false.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub actor_offline_only: bool,
 }
 
 /// Width of the privileged pose a [`SpecialistConfig::privileged_pose`] learner reads (offset in cm, yaw).
@@ -228,6 +233,7 @@ impl SpecialistConfig {
             q_normalize: false,
             privileged_pose: false,
             target_clip: None,
+            actor_offline_only: false,
         }
     }
 

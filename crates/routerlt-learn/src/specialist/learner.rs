@@ -186,8 +186,30 @@ impl Learner {
     }
 
     fn actor_step(&mut self, batch: &Batch, s: &Tensor<2>, stats: &mut UpdateStats) -> f32 {
-        let (b, c, da) = (batch.size, self.cfg.chunk_len, self.cfg.action_dim);
+        let (c, da) = (self.cfg.chunk_len, self.cfg.action_dim);
         let dc = c * da;
+        // Under `actor_offline_only` the actor's rows are the offline ones (all rows when there are none, or only
+        // those); the default path below is untouched.
+        let rows: Option<Vec<usize>> = self.cfg.actor_offline_only.then(|| {
+            (0..batch.size).filter(|&i| batch.offline.get(i).copied().unwrap_or(false)).collect::<Vec<_>>()
+        });
+        let sub;
+        let (batch, s) = match rows {
+            Some(r) if !r.is_empty() && r.len() < batch.size => {
+                let ds = self.cfg.state_dim();
+                let pick =
+                    |v: &[f32], w: usize| r.iter().flat_map(|&i| v[i * w..(i + 1) * w].iter().copied()).collect();
+                sub = Batch {
+                    size: r.len(),
+                    state: pick(&batch.state, ds),
+                    reference: pick(&batch.reference, dc),
+                    ..Batch::default()
+                };
+                (&sub, tensor2(&sub.state, sub.size, ds, &self.device))
+            }
+            _ => (batch, s.clone()),
+        };
+        let b = batch.size;
         let (lq, lr) = self.lambdas();
         stats.lambda_q = lq;
         stats.lambda_ref = lr;
@@ -203,7 +225,7 @@ impl Learner {
         let ref_true = tensor2(&batch.reference, b, dc, &dev);
         let residual = self.cfg.residual_bound.map(|rb| (rb, ref_true.clone()));
         let a_hat = self.actor.mean(s.clone(), tensor2(&ref_in, b, dc, &dev), residual);
-        let loss = actor_loss(&self.cfg, &self.critic, s.clone(), a_hat, ref_true, lq, lr, stats);
+        let loss = actor_loss(&self.cfg, &self.critic, s, a_hat, ref_true, lq, lr, stats);
         let value = scalar(loss.clone());
         let grads = GradientsParams::from_grads(loss.backward(), &self.actor);
         self.actor = self.actor_opt.step(self.cfg.actor_lr, self.actor.clone(), grads);
@@ -595,6 +617,40 @@ mod tests {
         // (q₁ − y)² + (q₂ − y)² with both q near 0: ≈ 2·9 unclipped, ≈ 2·1 clipped.
         assert!(plain.critic_loss > 4.0 * unit.critic_loss, "{} vs {}", plain.critic_loss, unit.critic_loss);
         assert!((unit.critic_loss - 2.0).abs() < 1.0, "{}", unit.critic_loss);
+    }
+
+    #[test]
+    fn an_offline_only_actor_ignores_the_online_rows_and_the_critics_do_not() {
+        // Half the rows offline, half online; the second batch changes only the online rows' references, which
+        // the critics never read (they see s, a, r, s', ã'), so only an actor that reads those rows can differ.
+        let mut cfg = tiny();
+        cfg.critic_updates_per_actor = 1;
+        let mut off = buffer(&cfg, 1.0, true);
+        let items: Vec<Transition> =
+            off.items().iter().map(|t| Transition { source: Source::Offline, ..t.clone() }).collect();
+        off = ReplayBuffer::new(cfg.state_dim(), cfg.chunk_len, cfg.action_dim, 64);
+        for t in items {
+            off.push(t).unwrap();
+        }
+        let on = buffer(&cfg, 0.0, true);
+        let mut rng = ChaCha8Rng::seed_from_u64(4);
+        let a =
+            crate::replay::sample_mixed(&off, &on, 0.5, 8, &mut rng, cfg.gamma, &cfg.action_low, &cfg.action_high);
+        assert_eq!(a.offline, [vec![true; 4], vec![false; 4]].concat());
+        let mut b = a.clone();
+        for (i, row) in b.reference.chunks_mut(cfg.chunk_dim()).enumerate() {
+            if !b.offline[i] {
+                row.fill(-0.9);
+            }
+        }
+        let after = |cfg: &SpecialistConfig, batch: &Batch| {
+            let mut l = Learner::new(cfg.clone(), &default_device()).unwrap();
+            l.update(batch);
+            l.act_mean(&[0.3, -0.3, 0.5], &[0.2, -0.2])
+        };
+        assert_ne!(after(&cfg, &a), after(&cfg, &b), "the default actor learns from every row");
+        cfg.actor_offline_only = true;
+        assert_eq!(after(&cfg, &a), after(&cfg, &b));
     }
 
     #[test]

@@ -108,6 +108,10 @@ pub struct Args {
     /// TD3+BC-style Q-scale normalization of the actor's Q term.
     #[arg(long)]
     pub q_normalize: bool,
+    /// Take the actor's loss over the offline rows of each batch only; the critics still learn from every row
+    /// (a diagnostic of where online data enters the actor).
+    #[arg(long)]
+    pub actor_offline_only: bool,
     /// Clip the critic's TD target to `LOW,HIGH`, the returns the reward can produce (a phase specialist: `0,1`);
     /// default: unclipped.
     #[arg(long, value_delimiter = ',')]
@@ -171,6 +175,7 @@ impl From<Args> for SpecialistStage {
             residual_bound: a.residual_bound,
             lambda_delta_dims: a.lambda_delta_dims,
             q_normalize: a.q_normalize,
+            actor_offline_only: a.actor_offline_only,
             target_clip: a.target_clip,
             privileged_pose: a.privileged_pose,
             entry_state: a.entry_state,
@@ -218,6 +223,11 @@ mod tests {
         );
         assert!(serde_json::to_value(&plain).unwrap().get("ref_dropout").is_none(), "old stage keys unchanged");
         assert_eq!(serde_json::to_value(parse(&["--ref-dropout", "0"])).unwrap()["ref_dropout"], 0.0);
+        assert!(
+            serde_json::to_value(&plain).unwrap().get("actor_offline_only").is_none(),
+            "old stage keys unchanged"
+        );
+        assert_eq!(serde_json::to_value(parse(&["--actor-offline-only"])).unwrap()["actor_offline_only"], true);
         let limited = parse(&["--owned-step-limit", "60"]);
         assert_eq!(trainer_config(&limited).owned_step_limit, Some(60));
         assert_eq!(serde_json::to_value(&limited).unwrap()["owned_step_limit"], 60);

@@ -697,6 +697,7 @@ fn specialist_args(
         residual_bound: None,
         lambda_delta_dims: Vec::new(),
         q_normalize: false,
+        actor_offline_only: false,
         target_clip: Vec::new(),
         privileged_pose: false,
         resume: false,

@@ -103,6 +103,9 @@ pub struct SpecialistStage {
     pub lambda_delta_dims: Vec<usize>,
     /// TD3+BC-style Q-scale normalization of the actor's Q term.
     pub q_normalize: bool,
+    /// The actor's loss over the offline rows of each batch only (diagnostic; left out of the stage key when off).
+    #[serde(default, skip_serializing_if = "crate::pipeline::is_default")]
+    pub actor_offline_only: bool,
     /// [low, high] clip of the critic's TD target ([`SpecialistConfig::target_clip`]); empty: unclipped (and left
     /// out of the stage key).
     #[serde(skip_serializing_if = "Vec::is_empty")]
@@ -369,6 +372,7 @@ fn specialist_config(
     cfg.residual_bound = args.residual_bound;
     cfg.lambda_delta_dims = (!args.lambda_delta_dims.is_empty()).then(|| args.lambda_delta_dims.clone());
     cfg.q_normalize = args.q_normalize;
+    cfg.actor_offline_only = args.actor_offline_only;
     cfg.target_clip = match args.target_clip[..] {
         [] => None,
         [lo, hi] => Some([lo, hi]),
