@@ -44,11 +44,11 @@ pub struct PhaseTask {
     /// Reset options of every episode.
     pub reset: ResetOptions,
     /// T_own: the episode is truncated (not done: its last window bootstraps) once π_k has owned this many
-    /// steps; `None` runs to phase exit or the env's end. A phase episode that has not exited after several
-    /// times the generalist's phase duration has lost its object: in cable pickup such an episode pressed the arm
-    /// into the table far from the connector for the remaining ≈ 280 steps, and those 141 transitions in half of
-    /// every batch lowered π₁'s validation score after a single episode. Training episodes only; validation runs to
-    /// the end, as deployment does.
+    /// steps; `None` runs to phase exit or the env's end. A phase episode that has not exited after several times
+    /// its usual duration has lost its object (a cable pickup whose grasp failed presses the arm into the table
+    /// away from the connector until the time limit): its tail costs UTD × its transitions in updates and fills the
+    /// buffer with states the phase does not come back from. Training episodes only; validation runs to the end,
+    /// as deployment does.
     pub owned_step_limit: Option<u64>,
 }
 

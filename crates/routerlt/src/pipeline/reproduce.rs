@@ -205,26 +205,8 @@ pub fn reproduce(args: &ReproduceStage) -> anyhow::Result<Outcome> {
     // Aggregate over seeds and write the report.
     let mut combined = Report { task: args.task.to_string(), profile: prof.name.clone(), ..Default::default() };
     let mut md = String::new();
-    // The report aggregates the seeds whose reports exist: a run of `--only-seed 0` out of 3 says so in its title.
-    let reported: Vec<String> = (0..args.seeds)
-        .filter(|s| {
-            protocols.iter().any(|p| {
-                let tag = p.as_deref().map(|p| format!("-{p}")).unwrap_or_default();
-                run.join(format!("seed{s}")).join(format!("report{tag}.json")).exists()
-            })
-        })
-        .map(|s| s.to_string())
-        .collect();
-    let seeds = if reported.len() as u64 == args.seeds {
-        format!("{} seed(s)", args.seeds)
-    } else {
-        format!(
-            "seed(s) {} of {}",
-            if reported.is_empty() { "none".into() } else { reported.join(", ") },
-            args.seeds
-        )
-    };
-    let _ = writeln!(md, "# RouteRLT reproduction — {} ({} profile, {seeds})\n", args.task, prof.name);
+    // The seeds whose reports were read: a run of `--only-seed 0` out of 3 says so in its title.
+    let mut reported = std::collections::BTreeSet::new();
     for protocol in &protocols {
         let tag = protocol.as_deref().map(|p| format!("-{p}")).unwrap_or_default();
         let mut per = Report {
@@ -236,6 +218,7 @@ pub fn reproduce(args: &ReproduceStage) -> anyhow::Result<Outcome> {
         for seed in 0..args.seeds {
             if let Some(r) = eval::read_report(&run.join(format!("seed{seed}")).join(format!("report{tag}.json")))?
             {
+                reported.insert(seed);
                 per.methods.extend(r.methods);
                 per.isolated.extend(r.isolated);
                 per.skipped.extend(r.skipped);
@@ -269,6 +252,15 @@ pub fn reproduce(args: &ReproduceStage) -> anyhow::Result<Outcome> {
             s
         }));
     }
+    let seeds = if reported.len() as u64 == args.seeds {
+        format!("{} seed(s)", args.seeds)
+    } else if reported.is_empty() {
+        format!("seed(s) none of {}", args.seeds)
+    } else {
+        let list: Vec<String> = reported.iter().map(u64::to_string).collect();
+        format!("seed(s) {} of {}", list.join(", "), args.seeds)
+    };
+    md.insert_str(0, &format!("# RouteRLT reproduction — {} ({} profile, {seeds})\n\n", args.task, prof.name));
     md.push_str(&specialists_markdown(&run, args.seeds));
     md.push_str(&stabilizer_markdown(&run, args.seeds));
     md.push_str(&relabel_markdown(&run, args.seeds));
@@ -647,8 +639,9 @@ fn link(at: &Path, target: &Path) -> anyhow::Result<()> {
 /// T_own of the cable pickup specialist π_1's training episodes. Its phase exits within 12–34 owned steps in
 /// most successful episodes (a regrasp occasionally takes up to ≈ 200); a failed grasp otherwise leaves π_1 owning
 /// the ≈ 280 steps to the time limit, pressing the arm into the table away from the connector, and each such
-/// episode cost ≈ 705 updates (a 200-episode stage of over 3 h). At 60 the stage takes ≈ 6 min per 40 episodes and
-/// validates no lower (BENCHMARKS §4, "owned-step limit").
+/// episode cost ≈ 705 updates (a 200-episode stage of over 3 h). At 60 the 200-episode stage of training seed 0
+/// took 486 s and deployed a point validating 17 of 20 against its offline fit's 15 (BENCHMARKS §4, "π₁ from the
+/// generalist's own pickup handovers").
 pub const CABLE_PICKUP_OWNED_STEP_LIMIT: u32 = 60;
 
 #[allow(clippy::too_many_arguments)]
