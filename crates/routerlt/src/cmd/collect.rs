@@ -32,6 +32,10 @@ pub struct EntriesArgs {
     /// Camera size of the embedded env (the evaluation's).
     #[arg(long, value_parser = super::bounded::<u32>(8, super::MAX_IMAGE_SIZE), default_value_t = 64)]
     pub image_size: u32,
+    /// Reset option `protocol` of the recorded episodes (cable-insertion: operator-aligned | autonomous; default:
+    /// the env's). Each entry keeps it, so its replay runs under the same protocol.
+    #[arg(long)]
+    pub protocol: Option<String>,
     /// Output file (default RUN/entries-<phase>.json).
     #[arg(long)]
     pub out: Option<PathBuf>,
@@ -48,6 +52,7 @@ impl From<EntriesArgs> for EntriesStage {
             phase: a.phase,
             episodes: a.episodes,
             image_size: a.image_size,
+            protocol: a.protocol,
             out: a.out,
             force: a.force,
         }

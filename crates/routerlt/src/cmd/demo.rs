@@ -187,7 +187,16 @@ fn deploy(args: &Args) -> anyhow::Result<()> {
         &proto,
         &report_path,
     )?;
-    routerlt::pipeline::reproduce::isolated_pickup(&mut st, &args.run, task, &prof, seed, &report_path)?;
+    routerlt::pipeline::reproduce::isolated_from_handovers(
+        &mut st,
+        &args.run,
+        task,
+        &prof,
+        seed,
+        "pickup",
+        None,
+        &report_path,
+    )?;
     let report = routerlt::pipeline::eval::read_report(&report_path)?.context("the evaluation wrote no report")?;
     print_table(&report);
     println!("report: {} (traces in {})", report_path.display(), args.run.join("traces").display());

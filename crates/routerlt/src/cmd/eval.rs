@@ -327,6 +327,11 @@ pub(crate) mod tests {
         usage(&EvalStage { entry_mode: EntryMode::Offset, ..on_cable.clone() }, "--entry-mode replay");
         let err = evaluate_method(&on_cable).unwrap_err().to_string();
         assert!(err.contains("loading the generalist"), "replay mode takes cable entries: {err}");
+        // Entries recorded under the env's default protocol do not label an autonomous row.
+        usage(
+            &EvalStage { protocol: Some("autonomous".into()), ..on_cable.clone() },
+            "was recorded under protocol (the env's default)",
+        );
         assert!(!run.path().join("traces").exists(), "nothing written");
     }
 
@@ -477,6 +482,31 @@ pub(crate) mod tests {
         for m in r.methods.iter().chain(&r.isolated) {
             assert_eq!(m.env, "embedded:cable-insertion");
         }
+    }
+
+    #[test]
+    fn isolated_modes_and_protocols_get_names_of_their_own() {
+        use routerlt::pipeline::eval::{entry_suffix, trace_stem};
+        // Replayed handovers keep the names every earlier report has; the other modes are rows of their own.
+        assert_eq!(entry_suffix(None, None), "");
+        assert_eq!(entry_suffix(Some("pickup"), Some("replay")), "-entry-pickup");
+        assert_eq!(entry_suffix(Some("insertion"), Some("standardized")), "-entry-insertion-standardized");
+        assert_eq!(entry_suffix(Some("pickup"), Some("offset")), "-entry-pickup-offset");
+        // Two protocols of one method are two traces.
+        assert_eq!(trace_stem("oracle-rlt", None), "oracle-rlt");
+        assert_ne!(
+            trace_stem("oracle-rlt", Some("autonomous")),
+            trace_stem("oracle-rlt", Some("operator-aligned"))
+        );
+        assert_eq!(
+            trace_name(
+                &trace_stem("routerlt", Some("autonomous")),
+                1,
+                "embedded:cable-insertion",
+                "cable-insertion"
+            ),
+            "routerlt@autonomous-seed1.jsonl"
+        );
     }
 
     #[test]

@@ -40,6 +40,10 @@ pub struct EntriesStage {
     pub episodes: u32,
     /// Camera size of the embedded env (the evaluation's).
     pub image_size: u32,
+    /// Reset option `protocol` of the recorded episodes (cable-insertion); `None`: the env's default, and left
+    /// out of the stage key.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub protocol: Option<String>,
     /// Output file (default RUN/entries-<phase>.json).
     #[serde(skip)]
     pub out: Option<PathBuf>,
@@ -101,7 +105,14 @@ pub fn entries(a: &EntriesStage) -> anyhow::Result<()> {
     }
     let path = a.out.clone().unwrap_or_else(|| a.run.join(format!("entries-{}.json", a.phase)));
     check_entries_out(&path, a.force)?;
-    let e = crate::pipeline::entries::collect(&a.run, a.task, &a.phase, a.episodes, a.image_size)?;
+    let e = crate::pipeline::entries::collect(
+        &a.run,
+        a.task,
+        &a.phase,
+        a.episodes,
+        a.image_size,
+        a.protocol.as_deref(),
+    )?;
     // Again just before the write: a file that appeared while the rollouts ran is not replaced either.
     check_entries_out(&path, a.force)?;
     routerlt_data::atomic::write_atomic(&path, serde_json::to_string_pretty(&e)?.as_bytes())?;

@@ -213,13 +213,15 @@ pub fn item_frame_offset(s: &[f64]) -> Option<[f32; 4]> {
     Some([x as f32, y as f32, (s[6] - s[2]) as f32, dyaw as f32])
 }
 
-/// Run VLA@10 of `run` on `episodes` entry seeds of `task` and record where it enters `phase`.
+/// Run VLA@10 of `run` on `episodes` entry seeds of `task` (under reset option `protocol`, when given) and record
+/// where it enters `phase`.
 pub fn collect(
     run: &Path,
     task: routerlt_sim::Task,
     phase: &str,
     episodes: u32,
     image_size: u32,
+    protocol: Option<&str>,
 ) -> anyhow::Result<EntryStates> {
     if !task.is_manipulation() {
         anyhow::bail!(
@@ -237,6 +239,7 @@ pub fn collect(
             let item = PICK_PLACE_EVAL_ITEMS[i as usize % PICK_PLACE_EVAL_ITEMS.len()];
             let o = ResetOptions {
                 task: (task == routerlt_sim::Task::PickPlace).then(|| item.to_string()),
+                protocol: protocol.map(String::from),
                 ..ResetOptions::default()
             };
             (ENTRY_SEED_BASE + u64::from(i), o)

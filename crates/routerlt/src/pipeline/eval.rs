@@ -221,10 +221,23 @@ pub fn evaluate_method_on(args: &EvalStage, remote: Remote<'_>) -> anyhow::Resul
                 Ok(m) => m,
                 Err(m) => usage_bail!("{}: `source`: {m}", path.display()),
             };
-            match e.replay_episodes(path, args.episodes) {
-                Ok(eps) => Some((eps, source)),
+            let eps = match e.replay_episodes(path, args.episodes) {
+                Ok(eps) => eps,
                 Err(m) => usage_bail!("{m}"),
+            };
+            // A replay runs under the protocol its entries were recorded with; a different --protocol would
+            // label the row with one protocol and measure another.
+            if let Some(p) = &args.protocol
+                && let Some((_, o)) = eps.iter().find(|(_, o)| o.protocol.as_ref() != Some(p))
+            {
+                usage_bail!(
+                    "--protocol {p}: {} was recorded under protocol {}; record the entries with \
+                     `collect entries --protocol {p}`",
+                    path.display(),
+                    o.protocol.as_deref().unwrap_or("(the env's default)")
+                );
             }
+            Some((eps, source))
         }
         _ => None,
     };
@@ -269,8 +282,13 @@ pub fn evaluate_method_on(args: &EvalStage, remote: Remote<'_>) -> anyhow::Resul
     };
     let traces = RunDir::new(&args.run).traces();
     std::fs::create_dir_all(&traces)?;
-    let suffix = args.entry_state.as_deref().map(|e| format!("-entry-{e}")).unwrap_or_default();
-    let trace_path = traces.join(trace_name(&format!("{method}{suffix}"), args.seed, &env_key, task.name()));
+    let suffix = entry_suffix(args.entry_state.as_deref(), entry_mode.as_deref());
+    let trace_path = traces.join(trace_name(
+        &trace_stem(&format!("{method}{suffix}"), args.protocol.as_deref()),
+        args.seed,
+        &env_key,
+        task.name(),
+    ));
     let mut trace_file = routerlt_data::AtomicFile::create(&trace_path)
         .with_context(|| format!("creating a temporary for {}", trace_path.display()))?;
     let mut trace = std::io::BufWriter::new(trace_file.file());
@@ -324,6 +342,27 @@ pub fn evaluate_method_on(args: &EvalStage, remote: Remote<'_>) -> anyhow::Resul
     entry.entry_mode = entry_mode;
     entry.env = env_key;
     Ok(Evaluated { entry, trace: trace_file })
+}
+
+/// What an evaluated entry's method name adds for an isolated evaluation: `-entry-<phase>` from replayed
+/// handovers (the default mode, so those names are the ones every earlier report has), `-entry-<phase>-<mode>` from
+/// a teleported (`offset`) or the env's `standardized` entry. Two modes of one phase are two rows of a report and two
+/// trace files, never one replacing the other.
+pub fn entry_suffix(entry_state: Option<&str>, entry_mode: Option<&str>) -> String {
+    match (entry_state, entry_mode) {
+        (None, _) => String::new(),
+        (Some(e), None | Some("replay")) => format!("-entry-{e}"),
+        (Some(e), Some(mode)) => format!("-entry-{e}-{mode}"),
+    }
+}
+
+/// The stem of a trace file: the entry's name, and `@<protocol>` when the evaluation named one (cable-insertion's
+/// operator-aligned and autonomous evaluations of one method are two traces, not one overwriting the other).
+pub fn trace_stem(name: &str, protocol: Option<&str>) -> String {
+    match protocol {
+        Some(p) => format!("{name}@{p}"),
+        None => name.to_string(),
+    }
 }
 
 /// The trace file of entry `name` at `seed` on `env` under `RUN/traces/`: `<name>-seed<S>.jsonl` on the embedded

@@ -62,7 +62,12 @@ pub fn timeline(
     let episodes = held_out_episodes(task, entry.episode_seeds.len(), first_seed, protocol);
     // The traces tell which episode to show without re-running them all: the first success, else the first
     // episode in which a specialist held control, else episode 0.
-    let trace_path = run_seed_dir.join("traces").join(format!("{name}-seed{seed}.jsonl"));
+    let trace_path = run_seed_dir.join("traces").join(crate::pipeline::eval::trace_name(
+        &crate::pipeline::eval::trace_stem(&name, protocol),
+        seed,
+        &crate::pipeline::report::embedded_env(task.name()),
+        task.name(),
+    ));
     let (mut first_success, mut first_switch) = (None, None);
     if let Ok(t) = std::fs::read_to_string(&trace_path) {
         for v in t.lines().filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok()) {

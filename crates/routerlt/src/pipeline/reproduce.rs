@@ -172,19 +172,27 @@ pub fn reproduce(args: &ReproduceStage) -> anyhow::Result<Outcome> {
                 &proto,
                 &report_path,
             )?;
-            if !cable {
-                isolated_pickup(&mut st, &sd, args.task, &prof, seed, &report_path)?;
+            // Isolated evaluations, router bypassed, from the states the generalist's own rollouts hand over
+            // (issue 18: an entry the scripted expert produces is one the generalist nearly always solves).
+            for phase in if cable { &["pickup", "insertion"][..] } else { &["pickup"][..] } {
+                isolated_from_handovers(
+                    &mut st,
+                    &sd,
+                    args.task,
+                    &prof,
+                    seed,
+                    phase,
+                    protocol.as_ref(),
+                    &report_path,
+                )?;
             }
             if cable {
-                // Isolated evaluations from standardized phase-entry states, router bypassed.
-                for (entry_state, method) in [
-                    ("pickup", Method::Vla(10)),
-                    ("pickup", Method::OracleRlt),
-                    ("insertion", Method::Vla(10)),
-                    ("insertion", Method::OracleRlt),
-                ] {
-                    let cfg = (entry_state, method.to_string(), &prof.eval_episodes, protocol);
-                    st.run(&format!("isolated{tag}-{entry_state}-{method}"), &cfg, |_| {
+                // And from the env's standardized insertion entry — the scripted expert's grasp at the
+                // operator-aligned pre-insertion pose, the entry of the paper's isolated figure — for comparison.
+                for method in [Method::Vla(10), Method::OracleRlt] {
+                    let entry_state = "insertion";
+                    let cfg = (entry_state, method.to_string(), &prof.eval_episodes, protocol, "standardized");
+                    st.run(&format!("isolated{tag}-{entry_state}-standardized-{method}"), &cfg, |_| {
                         let a = eval_args(
                             &sd,
                             method,
@@ -318,30 +326,38 @@ pub fn evaluate_methods(
     Ok(())
 }
 
-/// Isolated pickup on pick-place: π₁ vs VLA@10 from the entries the generalist's own rollouts produce (recorded
-/// on entry seeds and replayed up to the handover), router bypassed, the same entry list for both.
-pub fn isolated_pickup(
+/// Isolated evaluation of `phase`: its specialist (oracle-rlt) vs VLA@10 from the entries the generalist's own
+/// rollouts produce (recorded on entry seeds under `protocol` and replayed up to the handover), router bypassed,
+/// the same entry list for both. Pick-place's pickup stages keep their names (`entries-pickup`,
+/// `isolated-pickup-<method>`); cable's carry the protocol (`entries-<protocol>-<phase>`).
+#[allow(clippy::too_many_arguments)]
+pub fn isolated_from_handovers(
     st: &mut StageRunner,
     sd: &Path,
     task: Task,
     prof: &Profile,
     seed: u64,
+    phase: &str,
+    protocol: Option<&String>,
     report_path: &Path,
 ) -> anyhow::Result<()> {
-    let entries = sd.join("entries-pickup").join("entries.json");
+    let tag = protocol.map(|p| format!("-{p}")).unwrap_or_default();
+    let name = format!("entries{tag}-{phase}");
+    let entries = sd.join(&name).join("entries.json");
     let ecfg = EntriesStage {
         // A fresh stage folder; a re-run of the stage replaces its own file.
         force: true,
         run: sd.to_path_buf(),
         task,
-        phase: "pickup".into(),
+        phase: phase.into(),
         episodes: prof.eval_episodes as u32,
         image_size: prof.image_size,
+        protocol: protocol.cloned(),
         out: Some(entries.clone()),
     };
     // The entries' format: item-frame x, y, z and yaw, with the item, reset seed and options and entry step of each.
     let key = (stage_config(&ecfg)?, "offsets: item-frame x, y, z, yaw; items; seeds, steps, reset options");
-    st.run("entries-pickup", &key, |_| collect::entries(&ecfg))?;
+    st.run(&name, &key, |_| collect::entries(&ecfg))?;
     let recorded: crate::pipeline::entries::EntryStates = serde_json::from_str(
         &std::fs::read_to_string(&entries).with_context(|| format!("reading {}", entries.display()))?,
     )
@@ -350,10 +366,10 @@ pub fn isolated_pickup(
         if recorded.offsets.is_empty() {
             // A generalist that never enters the phase hands over no state to start from.
             let skip = report::Skipped {
-                method: format!("{method}-entry-pickup"),
+                method: format!("{method}-entry-{phase}"),
                 seed,
                 reason: format!(
-                    "isolated pickup: VLA@10 entered pickup in none of {} entry episodes",
+                    "isolated {phase}: VLA@10 entered {phase} in none of {} entry episodes",
                     recorded.episodes
                 ),
             };
@@ -365,9 +381,10 @@ pub fn isolated_pickup(
         }
         // Every recorded entry once (a replayed entry is one deterministic episode; repeating it adds nothing).
         let n = prof.eval_episodes.min(recorded.seeds.len());
-        let cfg = ("pickup", method.to_string(), &n, "replayed-entries");
-        st.run(&format!("isolated-pickup-{method}"), &cfg, |_| {
-            let mut a = eval_args(sd, method, task, n, seed, None, Some("pickup".into()), prof.image_size);
+        let cfg = (phase, method.to_string(), &n, "replayed-entries");
+        st.run(&format!("isolated{tag}-{phase}-{method}"), &cfg, |_| {
+            let mut a =
+                eval_args(sd, method, task, n, seed, protocol.cloned(), Some(phase.into()), prof.image_size);
             a.entry_offsets = Some(entries.clone());
             a.entry_mode = crate::pipeline::entries::EntryMode::Replay;
             eval::evaluate_method(&a)?.record(report_path, task.name(), true).map(drop)
@@ -789,7 +806,14 @@ fn write_markdown_section(md: &mut String, per: &Report, protocol: Option<&str>,
     if cable {
         md.push_str(&report::cable_markdown(&per.methods));
         if !per.isolated.is_empty() {
-            let _ = writeln!(md, "\n### Isolated evaluations (standardized phase-entry states, router bypassed)\n");
+            let _ = writeln!(
+                md,
+                "\n### Isolated evaluations (router bypassed)\n\n`<method>-entry-<phase>`: from the 60 entry seeds' \
+                 VLA@10 rollouts, replayed to the step each entered the phase and handed over live (the states the \
+                 generalist itself hands over; the rows count the entries recorded). \
+                 `<method>-entry-insertion-standardized`: from the env's standardized insertion entry, the scripted \
+                 expert's grasp at the operator-aligned pre-insertion pose.\n"
+            );
             md.push_str(&report::cable_markdown(&per.isolated));
             let _ = writeln!(
                 md,
