@@ -29,6 +29,9 @@ pub struct EntriesArgs {
     /// Episodes run (those that never enter the phase add no entry).
     #[arg(long, value_parser = super::bounded::<u32>(1, 100_000), default_value_t = 60)]
     pub episodes: u32,
+    /// Stop once this many entries are recorded (`--episodes` is then the most run).
+    #[arg(long, value_parser = super::bounded::<u32>(1, 100_000))]
+    pub entries: Option<u32>,
     /// Camera size of the embedded env (the evaluation's).
     #[arg(long, value_parser = super::bounded::<u32>(8, super::MAX_IMAGE_SIZE), default_value_t = 64)]
     pub image_size: u32,
@@ -51,6 +54,7 @@ impl From<EntriesArgs> for EntriesStage {
             task: a.task,
             phase: a.phase,
             episodes: a.episodes,
+            entries: a.entries,
             image_size: a.image_size,
             protocol: a.protocol,
             out: a.out,

@@ -38,6 +38,10 @@ pub struct EntriesStage {
     pub phase: String,
     /// Episodes run (those that never enter the phase add no entry).
     pub episodes: u32,
+    /// Stop once this many entries are recorded (`episodes` is then the most run); `None` (left out of the stage
+    /// key): run them all.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub entries: Option<u32>,
     /// Camera size of the embedded env (the evaluation's).
     pub image_size: u32,
     /// Reset option `protocol` of the recorded episodes (cable-insertion); `None`: the env's default, and left
@@ -110,6 +114,7 @@ pub fn entries(a: &EntriesStage) -> anyhow::Result<()> {
         a.task,
         &a.phase,
         a.episodes,
+        a.entries,
         a.image_size,
         a.protocol.as_deref(),
     )?;

@@ -213,13 +213,16 @@ pub fn item_frame_offset(s: &[f64]) -> Option<[f32; 4]> {
     Some([x as f32, y as f32, (s[6] - s[2]) as f32, dyaw as f32])
 }
 
-/// Run VLA@10 of `run` on `episodes` entry seeds of `task` (under reset option `protocol`, when given) and record
-/// where it enters `phase`.
+/// Run VLA@10 of `run` on up to `episodes` entry seeds of `task` (under reset option `protocol`, when given) and
+/// record where it enters `phase`, stopping early once `want` entries are recorded (a phase the generalist reaches
+/// in half its episodes, as cable's insertion, still gets its 60 entry states).
+#[allow(clippy::too_many_arguments)]
 pub fn collect(
     run: &Path,
     task: routerlt_sim::Task,
     phase: &str,
     episodes: u32,
+    want: Option<u32>,
     image_size: u32,
     protocol: Option<&str>,
 ) -> anyhow::Result<EntryStates> {
@@ -245,21 +248,22 @@ pub fn collect(
             (ENTRY_SEED_BASE + u64::from(i), o)
         })
         .collect();
-    let mut e = record(env.as_mut(), &mut comps, cfg, phase, &eps)?;
+    let mut e = record(env.as_mut(), &mut comps, cfg, phase, &eps, want.map(|n| n as usize))?;
     e.source = method.to_string();
     e.image_size = Some(image_size);
     Ok(e)
 }
 
 /// Run `comps` under `cfg` on the `(seed, options)` episodes of `env` and record, for each that enters `phase`,
-/// the entry's seed, options, step and TCP offset (the `source` and `image_size` of the result are left for the
-/// caller to name).
+/// the entry's seed, options, step and TCP offset, stopping after the episode that records the `want`-th entry
+/// (`episodes` of the result counts the episodes run; its `source` and `image_size` are left for the caller).
 pub fn record(
     env: &mut dyn Env,
     comps: &mut Components,
     cfg: RuntimeConfig,
     phase: &str,
     episodes: &[(u64, ResetOptions)],
+    want: Option<usize>,
 ) -> anyhow::Result<EntryStates> {
     let spec = env.spec().clone();
     let k = spec.phase_index(phase).with_context(|| format!("{} has no phase {phase:?}", spec.name))?;
@@ -277,7 +281,11 @@ pub fn record(
         reset_options: Vec::new(),
         image_size: None,
     };
-    for (seed, opts) in episodes {
+    for (run, (seed, opts)) in episodes.iter().enumerate() {
+        if want.is_some_and(|n| e.offsets.len() >= n) {
+            e.episodes = run as u32;
+            break;
+        }
         let mut t = 0u32;
         let mut entry = None;
         comps.run_episode(env, &mut rt, *seed, opts, &mut |ctx| {
@@ -587,7 +595,7 @@ mod tests {
         let (mut comps, cfg) = source();
         let opts = ResetOptions { task: Some("butter".into()), ..ResetOptions::default() };
         let eps = vec![(ENTRY_SEED_BASE + 4, opts.clone()), (ENTRY_SEED_BASE + 9, opts)];
-        let mut e = record(&mut PickupAt::new(at), &mut comps, cfg, "pickup", &eps).unwrap();
+        let mut e = record(&mut PickupAt::new(at), &mut comps, cfg, "pickup", &eps, None).unwrap();
         e.source = "vla@10".into();
         e.image_size = Some(16);
         e
@@ -644,6 +652,17 @@ mod tests {
     }
 
     #[test]
+    fn recording_stops_once_the_wanted_entries_are_recorded_and_counts_the_episodes_run() {
+        let (mut comps, cfg) = source();
+        let opts = ResetOptions { task: Some("butter".into()), ..ResetOptions::default() };
+        let eps: Vec<_> = (0..3).map(|i| (ENTRY_SEED_BASE + i, opts.clone())).collect();
+        let e = record(&mut PickupAt::new(7), &mut comps, cfg.clone(), "pickup", &eps, Some(2)).unwrap();
+        assert_eq!((e.seeds.clone(), e.episodes), (vec![ENTRY_SEED_BASE, ENTRY_SEED_BASE + 1], 2));
+        let all = record(&mut PickupAt::new(7), &mut comps, cfg, "pickup", &eps, Some(5)).unwrap();
+        assert_eq!((all.seeds.len(), all.episodes), (3, 3), "fewer entries than wanted: every episode ran");
+    }
+
+    #[test]
     fn cable_entries_are_recorded_against_the_connector_and_replayed_bitwise() {
         let cable = || PickupAt::on("cable-insertion", 6);
         assert_eq!(cable().spec().phase_index("pickup"), Some(1));
@@ -651,7 +670,7 @@ mod tests {
         // Cable has no task variants: its entries carry no item.
         let eps =
             vec![(ENTRY_SEED_BASE + 2, ResetOptions::default()), (ENTRY_SEED_BASE + 5, ResetOptions::default())];
-        let mut e = record(&mut cable(), &mut comps, cfg, "pickup", &eps).unwrap();
+        let mut e = record(&mut cable(), &mut comps, cfg, "pickup", &eps, None).unwrap();
         e.source = "vla@10".into();
         assert_eq!((e.task.as_str(), e.steps.clone()), ("cable-insertion", vec![6, 6]));
         assert_eq!(e.items, ["", ""]);

@@ -350,7 +350,10 @@ pub fn isolated_from_handovers(
         run: sd.to_path_buf(),
         task,
         phase: phase.into(),
-        episodes: prof.eval_episodes as u32,
+        // Cable's generalist reaches insertion in about half its episodes: up to 4× the episodes for the same
+        // number of entry states. Pick-place's pickup entries stay one per episode (and keep their stage key).
+        episodes: prof.eval_episodes as u32 * if task == Task::CableInsertion { 4 } else { 1 },
+        entries: (task == Task::CableInsertion).then_some(prof.eval_episodes as u32),
         image_size: prof.image_size,
         protocol: protocol.cloned(),
         out: Some(entries.clone()),
