@@ -336,3 +336,61 @@ fn a_privileged_pose_specialist_trains_and_runs_oracle_routed_and_nowhere_else()
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success() && err.contains("--offline-demos") && err.contains("pose"), "{err}");
 }
+
+#[test]
+fn tiny_cable_reproduction_evaluates_every_method_under_both_protocols_with_traces_of_its_own() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    let out = routerlt()
+        .args(["reproduce", "--task", "cable-insertion", "--seeds", "1", "--profile", "tiny", "--run"])
+        .arg(&run)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "reproduce failed:\n{}\n{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run.join("report.json")).unwrap()).unwrap();
+    assert_eq!(report["task"], "cable-insertion");
+    let names = |key: &str| -> Vec<String> {
+        report[key].as_array().into_iter().flatten().map(|m| m["method"].as_str().unwrap().to_string()).collect()
+    };
+    let (methods, isolated, skipped) = (names("methods"), names("isolated"), names("skipped"));
+    for protocol in ["operator-aligned", "autonomous"] {
+        // One generalist cadence on cable: no VLA@5 row.
+        for m in ["vla@10", "oracle-self-route", "oracle-rlt", "routerlt", "routerlt-relabel"] {
+            let name = format!("{m}@{protocol}");
+            assert!(methods.contains(&name), "{name} was not evaluated: {methods:?} / skipped {skipped:?}");
+            let trace = run.join("seed0").join("traces").join(format!("{m}@{protocol}-seed0.jsonl"));
+            assert!(trace.is_file(), "no trace of its own for {name}: {}", trace.display());
+        }
+        assert!(!methods.contains(&format!("vla@5@{protocol}")));
+        // The standardized insertion entry always exists; the replayed handovers exist when the tiny generalist
+        // reaches the phase, and say why not otherwise.
+        for m in ["vla@10", "oracle-rlt"] {
+            let standardized = format!("{m}-entry-insertion-standardized@{protocol}");
+            assert!(isolated.contains(&standardized), "{standardized}: {isolated:?}");
+            for phase in ["pickup", "insertion"] {
+                let replayed = format!("{m}-entry-{phase}@{protocol}");
+                assert!(
+                    isolated.contains(&replayed) || skipped.contains(&replayed),
+                    "{replayed}: {isolated:?} / {skipped:?}"
+                );
+            }
+        }
+    }
+    for m in report["methods"].as_array().unwrap().iter().chain(report["isolated"].as_array().unwrap()) {
+        assert_eq!(m["provenance"]["violations"].as_u64().unwrap(), 0, "{}", m["method"]);
+        assert!(m["episodes"].as_u64().unwrap() > 0);
+    }
+    for m in report["isolated"].as_array().unwrap() {
+        let mode = m["entry_mode"].as_str().unwrap();
+        let standardized = m["method"].as_str().unwrap().contains("-standardized@");
+        assert_eq!(mode == "standardized", standardized, "{m}");
+    }
+    let md = std::fs::read_to_string(run.join("report.md")).unwrap();
+    assert!(md.contains("## Protocol: operator-aligned") && md.contains("## Protocol: autonomous"), "{md}");
+}

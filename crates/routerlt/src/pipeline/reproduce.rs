@@ -246,13 +246,15 @@ pub fn reproduce(args: &ReproduceStage) -> anyhow::Result<Outcome> {
                 report::table2_markdown(&other.methods).replace("embedded benchmark", &env)
             });
         }
-        combined.methods.extend(per.methods.into_iter().map(|mut m| {
+        let tagged = |mut m: report::MethodReport| {
             if let Some(p) = protocol {
                 m.method = format!("{}@{p}", m.method);
             }
             m
-        }));
-        combined.isolated.extend(per.isolated);
+        };
+        combined.methods.extend(per.methods.into_iter().map(tagged));
+        // The isolated rows too: cable's replayed handovers differ per protocol.
+        combined.isolated.extend(per.isolated.into_iter().map(tagged));
         combined.skipped.extend(per.skipped.into_iter().map(|mut s| {
             if let Some(p) = protocol {
                 s.method = format!("{}@{p}", s.method);
