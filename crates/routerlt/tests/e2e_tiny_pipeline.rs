@@ -6,13 +6,11 @@ fn routerlt() -> Command {
     Command::new(env!("CARGO_BIN_EXE_routerlt"))
 }
 
-#[test]
-fn tiny_reproduction_report_is_consistent() {
-    let dir = tempfile::tempdir().unwrap();
-    let run = dir.path().join("run");
+/// `reproduce --task TASK --seeds 1 --profile tiny` into `run`, which must succeed; its combined `report.json`.
+fn tiny_reproduction(task: &str, run: &std::path::Path) -> serde_json::Value {
     let out = routerlt()
-        .args(["reproduce", "--task", "pick-place", "--seeds", "1", "--profile", "tiny", "--run"])
-        .arg(&run)
+        .args(["reproduce", "--task", task, "--seeds", "1", "--profile", "tiny", "--run"])
+        .arg(run)
         .output()
         .unwrap();
     assert!(
@@ -21,8 +19,14 @@ fn tiny_reproduction_report_is_consistent() {
         String::from_utf8_lossy(&out.stdout),
         String::from_utf8_lossy(&out.stderr)
     );
-    let report: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(run.join("report.json")).unwrap()).unwrap();
+    serde_json::from_str(&std::fs::read_to_string(run.join("report.json")).unwrap()).unwrap()
+}
+
+#[test]
+fn tiny_reproduction_report_is_consistent() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    let report = tiny_reproduction("pick-place", &run);
     assert_eq!(report["task"], "pick-place");
     let methods = report["methods"].as_array().unwrap();
     let names: Vec<&str> = methods.iter().map(|m| m["method"].as_str().unwrap()).collect();
@@ -341,19 +345,7 @@ fn a_privileged_pose_specialist_trains_and_runs_oracle_routed_and_nowhere_else()
 fn tiny_cable_reproduction_evaluates_every_method_under_both_protocols_with_traces_of_its_own() {
     let dir = tempfile::tempdir().unwrap();
     let run = dir.path().join("run");
-    let out = routerlt()
-        .args(["reproduce", "--task", "cable-insertion", "--seeds", "1", "--profile", "tiny", "--run"])
-        .arg(&run)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "reproduce failed:\n{}\n{}",
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let report: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(run.join("report.json")).unwrap()).unwrap();
+    let report = tiny_reproduction("cable-insertion", &run);
     assert_eq!(report["task"], "cable-insertion");
     let names = |key: &str| -> Vec<String> {
         report[key].as_array().into_iter().flatten().map(|m| m["method"].as_str().unwrap().to_string()).collect()
