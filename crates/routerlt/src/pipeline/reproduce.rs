@@ -813,9 +813,9 @@ fn write_markdown_section(md: &mut String, per: &Report, protocol: Option<&str>,
         if !per.isolated.is_empty() {
             let _ = writeln!(
                 md,
-                "\n### Isolated evaluations (router bypassed)\n\n`<method>-entry-<phase>`: from the 60 entry seeds' \
-                 VLA@10 rollouts, replayed to the step each entered the phase and handed over live (the states the \
-                 generalist itself hands over; the rows count the entries recorded). \
+                "\n### Isolated evaluations (router bypassed)\n\n`<method>-entry-<phase>`: from VLA@10's own rollouts on \
+                 entry seeds (6·10¹¹ + i, until 60 of them entered the phase), each replayed to the step it entered \
+                 the phase and handed over live: the states the generalist itself hands over. \
                  `<method>-entry-insertion-standardized`: from the env's standardized insertion entry, the scripted \
                  expert's grasp at the operator-aligned pre-insertion pose.\n"
             );
