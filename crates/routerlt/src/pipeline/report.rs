@@ -375,6 +375,27 @@ pub fn failures_markdown(reports: &[MethodReport]) -> String {
     s
 }
 
+/// The cable-insertion summary over training seeds: each stage's rate as mean ± sample std, one row per method, in
+/// first-appearance order (the per-seed rows with their Wilson intervals are [`cable_markdown`]'s).
+pub fn cable_over_seeds_markdown(reports: &[MethodReport]) -> String {
+    let mut s = String::new();
+    let seeds = reports.iter().map(|r| r.seed).collect::<std::collections::BTreeSet<_>>().len();
+    let _ = writeln!(s, "| Method | Pickup (%) | Pickup→fixture (%) | Final insertion (%) | paper: insertion |");
+    let _ = writeln!(s, "|---|---|---|---|---|");
+    for m in method_names(reports) {
+        let (_, pi, _) = paper_trossen(&m).unwrap_or(("–", "–", "–"));
+        let _ = writeln!(
+            s,
+            "| {m} | {} | {} | {} | {pi} |",
+            fmt_ms(over_seeds(reports, &m, "pickup"), 100.0),
+            fmt_ms(over_seeds(reports, &m, "fixture"), 100.0),
+            fmt_ms(over_seeds(reports, &m, "insertion"), 100.0),
+        );
+    }
+    let _ = writeln!(s, "\nOurs: mean ± sample std over {seeds} training seed(s), 60 episodes each.");
+    s
+}
+
 /// The cable-insertion table with Wilson intervals (ours beside the paper's).
 pub fn cable_markdown(reports: &[MethodReport]) -> String {
     let mut s = String::new();
@@ -559,6 +580,23 @@ mod tests {
         assert!(
             faults_markdown(&[old]).contains("| vla@10 | 900 | not recorded by kind (400 fault steps in all) |")
         );
+    }
+
+    #[test]
+    fn the_cable_summary_is_the_mean_and_sample_std_over_seeds_of_each_stage() {
+        let row = |seed: u64, ins: f64| MethodReport {
+            method: "oracle-rlt".into(),
+            seed,
+            rates: [("pickup", 0.8), ("fixture", 0.6), ("insertion", ins)]
+                .into_iter()
+                .map(|(k, v)| (k.to_string(), v))
+                .collect(),
+            ..MethodReport::default()
+        };
+        let md = cable_over_seeds_markdown(&[row(0, 0.1), row(1, 0.2), row(2, 0.3)]);
+        // Insertion 10, 20, 30 %: mean 20, sample std 10; the paper's oracle-RLT insertion beside it.
+        assert!(md.contains("| oracle-rlt | 80.00 ± 0.00 | 60.00 ± 0.00 | 20.00 ± 10.00 | 33.3 |"), "{md}");
+        assert!(md.contains("over 3 training seed(s)"), "{md}");
     }
 
     #[test]

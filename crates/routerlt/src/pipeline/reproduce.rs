@@ -809,6 +809,11 @@ fn write_figures(md: &mut String, per: &Report, run: &Path, tag: &str, protocol:
 fn write_markdown_section(md: &mut String, per: &Report, protocol: Option<&str>, cable: bool) {
     let _ = writeln!(md, "## {}\n", protocol.map_or("Main results".to_string(), |p| format!("Protocol: {p}")));
     if cable {
+        let seeds = per.methods.iter().map(|m| m.seed).collect::<std::collections::BTreeSet<_>>().len();
+        if seeds > 1 {
+            md.push_str(&report::cable_over_seeds_markdown(&per.methods));
+            let _ = writeln!(md, "\nPer seed, with Wilson 95 % intervals:\n");
+        }
         md.push_str(&report::cable_markdown(&per.methods));
         if !per.isolated.is_empty() {
             let _ = writeln!(
@@ -819,6 +824,10 @@ fn write_markdown_section(md: &mut String, per: &Report, protocol: Option<&str>,
                  `<method>-entry-insertion-standardized`: from the env's standardized insertion entry, the scripted \
                  expert's grasp at the operator-aligned pre-insertion pose.\n"
             );
+            if seeds > 1 {
+                md.push_str(&report::cable_over_seeds_markdown(&per.isolated));
+                let _ = writeln!(md, "\nPer seed, with Wilson 95 % intervals:\n");
+            }
             md.push_str(&report::cable_markdown(&per.isolated));
             let _ = writeln!(
                 md,
