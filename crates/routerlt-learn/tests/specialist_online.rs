@@ -10,7 +10,7 @@ use routerlt_core::{
 };
 use routerlt_learn::replay::{ReplayBuffer, Source, Transition};
 use routerlt_learn::specialist::online::{
-    EpisodeOutcome, EpisodeParts, Mode, PhaseTask, Store, UpdatePlan, run_phase_episode,
+    EpisodeOutcome, EpisodeParts, ExitGate, Mode, PhaseTask, Store, UpdatePlan, run_phase_episode,
 };
 use routerlt_learn::specialist::training::{self, Budget, Scene, TrainDirs, TrainerConfig};
 use routerlt_learn::specialist::{Learner, SpecialistConfig};
@@ -47,7 +47,16 @@ impl Line {
         };
         let stages = StageFlags { picked: self.x >= 1.0, success: self.x >= 1.5, ..Default::default() };
         let o = Observation { t: self.t, images: vec![], proprio: vec![self.x], instruction: "go".into() };
-        (o, StepInfo { privileged_phase: Some(phase), stages, ..Default::default() })
+        // The privileged state is x itself (the exit gate's test reads it as the offset's y).
+        (
+            o,
+            StepInfo {
+                privileged_phase: Some(phase),
+                stages,
+                state: Some(vec![f64::from(self.x)]),
+                ..Default::default()
+            },
+        )
     }
 }
 
@@ -114,6 +123,7 @@ fn setup() -> (Line, Runtime, PrivilegedSelector, Learner, PhaseTask) {
         full_trajectory: false,
         reset: ResetOptions::default(),
         owned_step_limit: None,
+        exit_gate: None,
     };
     (env, rt, sel, learner, task)
 }
@@ -171,6 +181,24 @@ fn warmup_episode_covers_exactly_the_phase_window_and_ends_at_phase_exit() {
     assert!(got[..4].iter().all(|t| !t.done && t.rewards == vec![0.0, 0.0]));
     // The reference stored is the generalist's ã_t = ã^VLA_{t,1:C}.
     assert_eq!(last.reference, vec![0.5, 0.5]);
+}
+
+#[test]
+fn an_exit_the_gate_refuses_ends_the_episode_unpaid_and_one_it_accepts_pays() {
+    // Line exits pickup at x ≈ 1.0; the gate reads x as the grasp's offset y.
+    let offset = |s: &[f64]| Some([0.0, s[0] as f32, 0.0, 0.0]);
+    let gated = |tolerance| PhaseTask { exit_gate: Some(ExitGate { tolerance, offset }), ..setup().4 };
+    let (out, got, _) = reference_episode(&gated(0.5));
+    assert!(!out.success, "|y| ≈ 1.0 > 0.5: the exit does not pay");
+    assert_eq!((out.owned_steps, out.steps), (10, 20), "it still ends the episode at the exit");
+    let last = got.last().unwrap();
+    assert!(last.done && last.rewards == vec![0.0, 0.0], "the terminal window is done and unpaid: {last:?}");
+    let (out, got, _) = reference_episode(&gated(2.0));
+    assert!(out.success);
+    assert_eq!(got.last().unwrap().rewards, vec![0.0, 1.0]);
+    // A state the gate cannot read never pays.
+    assert!(!ExitGate { tolerance: 1.0, offset: |_| None }.holds(Some(&[0.0])));
+    assert!(!ExitGate { tolerance: 1.0, offset }.holds(None));
 }
 
 #[test]

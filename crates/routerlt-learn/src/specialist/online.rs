@@ -50,6 +50,34 @@ pub struct PhaseTask {
     /// buffer with states the phase does not come back from. Training episodes only; validation runs to the end,
     /// as deployment does.
     pub owned_step_limit: Option<u64>,
+    /// A privileged condition on the phase-exit reward (beyond the paper; `None`: every exit pays). An exit that
+    /// fails it still ends the episode, unpaid — validation counts it as a failure too.
+    pub exit_gate: Option<ExitGate>,
+}
+
+/// Pays a phase exit only when the gripper holds the item near its centre: |y| ≤ `tolerance` (m), y being the
+/// TCP's offset from the item along the item's own y axis at the exit, from the env's privileged `info.state`
+/// through `offset` (the caller's reader of its layout). Cable's pickup: a connector lifted by the far end of its
+/// housing counts as picked, then slips or cannot be inserted, and the phase reward alone cannot tell the two apart.
+#[derive(Clone, Copy, Debug)]
+pub struct ExitGate {
+    /// The largest |y| that pays (m).
+    pub tolerance: f32,
+    /// TCP − item in the item's frame (x, y, z, yaw) from `info.state`; `None`: the state cannot say.
+    pub offset: fn(&[f64]) -> Option<[f32; 4]>,
+}
+
+impl PartialEq for ExitGate {
+    fn eq(&self, other: &Self) -> bool {
+        self.tolerance == other.tolerance && std::ptr::fn_addr_eq(self.offset, other.offset)
+    }
+}
+
+impl ExitGate {
+    /// Whether an exit with privileged state `state` pays (a missing or unreadable state never does).
+    pub fn holds(&self, state: Option<&[f64]>) -> bool {
+        state.and_then(self.offset).is_some_and(|o| o[1].abs() <= self.tolerance)
+    }
 }
 
 /// Outcome of one training/evaluation episode.
@@ -332,7 +360,8 @@ pub fn run_phase_episode(
             (f32::from(u8::from(step.info.stages.success)), false)
         } else {
             let exited = was_in_phase && step.info.privileged_phase.is_some_and(|p| p > task.phase);
-            (f32::from(u8::from(exited)), exited)
+            let paid = exited && task.exit_gate.is_none_or(|g| g.holds(step.info.state.as_deref()));
+            (f32::from(u8::from(paid)), exited)
         };
         if reward > 0.0 {
             out.success = true;

@@ -99,6 +99,10 @@ pub struct Args {
     /// (default 0.5, RLT's).
     #[arg(long)]
     pub ref_dropout: Option<f32>,
+    /// Pay the phase exit only when the gripper holds the item within this many mm of its centre along the
+    /// item's y axis, read from the env's privileged state (beyond the paper; cable's pickup). Default: every exit.
+    #[arg(long)]
+    pub exit_grasp_tolerance_mm: Option<f32>,
     /// Residual actor with |δ| ≤ B in normalized units (â = ã + δ); default: the direct actor.
     #[arg(long)]
     pub residual_bound: Option<f32>,
@@ -172,6 +176,7 @@ impl From<Args> for SpecialistStage {
             lambda_q_scale: a.lambda_q_scale,
             action_std: a.action_std,
             ref_dropout: a.ref_dropout,
+            exit_grasp_tolerance_mm: a.exit_grasp_tolerance_mm,
             residual_bound: a.residual_bound,
             lambda_delta_dims: a.lambda_delta_dims,
             q_normalize: a.q_normalize,
@@ -228,6 +233,19 @@ mod tests {
             "old stage keys unchanged"
         );
         assert_eq!(serde_json::to_value(parse(&["--actor-offline-only"])).unwrap()["actor_offline_only"], true);
+        assert!(
+            serde_json::to_value(&plain).unwrap().get("exit_grasp_tolerance_mm").is_none(),
+            "old stage keys unchanged"
+        );
+        let gated = parse(&["--exit-grasp-tolerance-mm", "5"]);
+        assert_eq!(serde_json::to_value(&gated).unwrap()["exit_grasp_tolerance_mm"], 5.0);
+        // A negative distance is a usage error before anything loads (R holds no run).
+        let bad = routerlt::pipeline::train::specialist::run(&SpecialistStage {
+            exit_grasp_tolerance_mm: Some(-1.0),
+            ..gated
+        })
+        .unwrap_err();
+        assert!(bad.to_string().contains("--exit-grasp-tolerance-mm -1"), "{bad}");
         let limited = parse(&["--owned-step-limit", "60"]);
         assert_eq!(trainer_config(&limited).owned_step_limit, Some(60));
         assert_eq!(serde_json::to_value(&limited).unwrap()["owned_step_limit"], 60);

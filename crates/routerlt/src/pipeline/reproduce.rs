@@ -704,6 +704,7 @@ fn specialist_args(
         lambda_q_scale: 1.0,
         action_std: None,
         ref_dropout: None,
+        exit_grasp_tolerance_mm: None,
         entry_state: None,
         item: training_items(args.task, prof),
         // The caller points this at the seed's demonstrations (the image-only sibling run has none of its own).

@@ -17,7 +17,7 @@ use routerlt_core::{
 };
 use routerlt_learn::specialist::SpecialistConfig;
 use routerlt_learn::specialist::offline::{Window, demo_transitions};
-use routerlt_learn::specialist::online::PhaseTask;
+use routerlt_learn::specialist::online::{ExitGate, PhaseTask};
 use routerlt_learn::specialist::training::{self, Budget, CurveRow, Observer, Scene, TrainDirs, TrainerConfig};
 use serde::Serialize;
 use std::path::PathBuf;
@@ -97,6 +97,11 @@ pub struct SpecialistStage {
     /// specialist default, 0.5). Left out of the stage key when unset.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub ref_dropout: Option<f32>,
+    /// The phase exit pays only with the item held within this many mm of its centre along its y axis
+    /// ([`routerlt_learn::specialist::online::ExitGate`], from the env's privileged state). Left out of the stage
+    /// key when unset (every exit pays).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub exit_grasp_tolerance_mm: Option<f32>,
     /// Residual actor with |δ| ≤ B in normalized units (â = ã + δ); default: the direct actor.
     pub residual_bound: Option<f32>,
     /// Action components L_Δ penalizes, e.g. `0,1,2,3,4,5` (the arm; default: all).
@@ -161,6 +166,11 @@ pub fn run(args: &SpecialistStage) -> anyhow::Result<()> {
     }
     if !(0.0..=1.0).contains(&args.offline_fraction) {
         crate::usage_bail!("--offline-fraction must be in [0, 1]");
+    }
+    if let Some(mm) = args.exit_grasp_tolerance_mm
+        && !(mm.is_finite() && mm >= 0.0)
+    {
+        crate::usage_bail!("--exit-grasp-tolerance-mm {mm}: must be a finite distance ≥ 0");
     }
     let mut env = args
         .task
@@ -280,6 +290,9 @@ pub fn run(args: &SpecialistStage) -> anyhow::Result<()> {
         full_trajectory: args.full_trajectory,
         reset: ResetOptions { entry_state: args.entry_state.clone(), ..ResetOptions::default() },
         owned_step_limit: None,
+        exit_gate: args
+            .exit_grasp_tolerance_mm
+            .map(|mm| ExitGate { tolerance: mm / 1000.0, offset: crate::pipeline::entries::item_frame_offset }),
     };
     let bar = ProgressBar::new(u64::from(args.warmup_episodes + args.episodes));
     bar.set_style(
