@@ -486,37 +486,27 @@ pub(crate) mod tests {
 
     #[test]
     fn isolated_modes_and_protocols_get_names_of_their_own() {
-        use routerlt::pipeline::eval::{entry_suffix, trace_stem};
+        use routerlt::pipeline::eval::entry_suffix;
         // Replayed handovers keep the names every earlier report has; the other modes are rows of their own.
         assert_eq!(entry_suffix(None, None), "");
         assert_eq!(entry_suffix(Some("pickup"), Some("replay")), "-entry-pickup");
         assert_eq!(entry_suffix(Some("insertion"), Some("standardized")), "-entry-insertion-standardized");
         assert_eq!(entry_suffix(Some("pickup"), Some("offset")), "-entry-pickup-offset");
-        // Two protocols of one method are two traces.
-        assert_eq!(trace_stem("oracle-rlt", None), "oracle-rlt");
-        assert_ne!(
-            trace_stem("oracle-rlt", Some("autonomous")),
-            trace_stem("oracle-rlt", Some("operator-aligned"))
-        );
-        assert_eq!(
-            trace_name(
-                &trace_stem("routerlt", Some("autonomous")),
-                1,
-                "embedded:cable-insertion",
-                "cable-insertion"
-            ),
-            "routerlt@autonomous-seed1.jsonl"
-        );
+        // Two protocols of one method are two traces; no protocol keeps the name.
+        let cable = |p| trace_name("routerlt", p, 1, "embedded:cable-insertion", "cable-insertion");
+        assert_eq!(cable(Some("autonomous")), "routerlt@autonomous-seed1.jsonl");
+        assert_ne!(cable(Some("autonomous")), cable(Some("operator-aligned")));
+        assert_eq!(cable(None), "routerlt-seed1.jsonl");
     }
 
     #[test]
     fn trace_names_keep_the_embedded_name_and_tag_every_other_env() {
-        assert_eq!(trace_name("vla@10", 2, "embedded:pick-place", "pick-place"), "vla@10-seed2.jsonl");
+        assert_eq!(trace_name("vla@10", None, 2, "embedded:pick-place", "pick-place"), "vla@10-seed2.jsonl");
         assert_eq!(
-            trace_name("vla@10", 2, "libero:libero_object", "pick-place"),
+            trace_name("vla@10", None, 2, "libero:libero_object", "pick-place"),
             "vla@10-seed2.libero-libero_object.jsonl"
         );
-        assert_eq!(trace_name("x", 0, "remote:a/../b", "pick-place"), "x-seed0.remote-a-..-b.jsonl");
+        assert_eq!(trace_name("x", None, 0, "remote:a/../b", "pick-place"), "x-seed0.remote-a-..-b.jsonl");
     }
 
     /// The embedded pick-place env at 16 px that fails like a killed server once `die_at` steps (over all its

@@ -284,7 +284,8 @@ pub fn evaluate_method_on(args: &EvalStage, remote: Remote<'_>) -> anyhow::Resul
     std::fs::create_dir_all(&traces)?;
     let suffix = entry_suffix(args.entry_state.as_deref(), entry_mode.as_deref());
     let trace_path = traces.join(trace_name(
-        &trace_stem(&format!("{method}{suffix}"), args.protocol.as_deref()),
+        &format!("{method}{suffix}"),
+        args.protocol.as_deref(),
         args.seed,
         &env_key,
         task.name(),
@@ -356,19 +357,16 @@ pub fn entry_suffix(entry_state: Option<&str>, entry_mode: Option<&str>) -> Stri
     }
 }
 
-/// The stem of a trace file: the entry's name, and `@<protocol>` when the evaluation named one (cable-insertion's
-/// operator-aligned and autonomous evaluations of one method are two traces, not one overwriting the other).
-pub fn trace_stem(name: &str, protocol: Option<&str>) -> String {
-    match protocol {
-        Some(p) => format!("{name}@{p}"),
-        None => name.to_string(),
-    }
-}
-
 /// The trace file of entry `name` at `seed` on `env` under `RUN/traces/`: `<name>-seed<S>.jsonl` on the embedded
 /// env of the run's `task` (what the figures read), `<name>-seed<S>.<env>.jsonl` on any other env (`:` written as
-/// `-`), so a remote evaluation never replaces the embedded trace of the same method.
-pub fn trace_name(name: &str, seed: u64, env: &str, task: &str) -> String {
+/// `-`), so a remote evaluation never replaces the embedded trace of the same method. An evaluation under a named
+/// `protocol` is `<name>@<protocol>-seed<S>…`: cable's operator-aligned and autonomous evaluations of one method are
+/// two traces, not one overwriting the other.
+pub fn trace_name(name: &str, protocol: Option<&str>, seed: u64, env: &str, task: &str) -> String {
+    let name = match protocol {
+        Some(p) => format!("{name}@{p}"),
+        None => name.to_string(),
+    };
     if env == embedded_env(task) {
         format!("{name}-seed{seed}.jsonl")
     } else {

@@ -62,10 +62,12 @@ pub fn timeline(
     let episodes = held_out_episodes(task, entry.episode_seeds.len(), first_seed, protocol);
     // The traces tell which episode to show without re-running them all: the first success, else the first
     // episode in which a specialist held control, else episode 0.
+    let embedded = crate::pipeline::report::embedded_env(task.name());
     let trace_path = run_seed_dir.join("traces").join(crate::pipeline::eval::trace_name(
-        &crate::pipeline::eval::trace_stem(&name, protocol),
+        &name,
+        protocol,
         seed,
-        &crate::pipeline::report::embedded_env(task.name()),
+        &embedded,
         task.name(),
     ));
     let (mut first_success, mut first_switch) = (None, None);

@@ -310,6 +310,11 @@ fn method_names(reports: &[MethodReport]) -> Vec<String> {
     names
 }
 
+/// How many training seeds `reports` hold.
+pub fn seed_count(reports: &[MethodReport]) -> usize {
+    reports.iter().map(|r| r.seed).collect::<std::collections::BTreeSet<_>>().len()
+}
+
 /// Mean ± sample std over seeds of one rate.
 pub fn over_seeds(reports: &[MethodReport], method: &str, rate: &str) -> Option<MeanStd> {
     let xs: Vec<f64> =
@@ -320,7 +325,7 @@ pub fn over_seeds(reports: &[MethodReport], method: &str, rate: &str) -> Option<
 /// The pick-place table (ours beside the paper's).
 pub fn table2_markdown(reports: &[MethodReport]) -> String {
     let mut s = String::new();
-    let seeds = reports.iter().map(|r| r.seed).collect::<std::collections::BTreeSet<_>>().len();
+    let seeds = seed_count(reports);
     let _ = writeln!(
         s,
         "| Method | Full-task success (%) | Pickup success (%) | Successes / 1k steps | paper: full-task | paper: pickup | paper: / 1k |"
@@ -379,7 +384,7 @@ pub fn failures_markdown(reports: &[MethodReport]) -> String {
 /// first-appearance order (the per-seed rows with their Wilson intervals are [`cable_markdown`]'s).
 pub fn cable_over_seeds_markdown(reports: &[MethodReport]) -> String {
     let mut s = String::new();
-    let seeds = reports.iter().map(|r| r.seed).collect::<std::collections::BTreeSet<_>>().len();
+    let seeds = seed_count(reports);
     let _ = writeln!(s, "| Method | Pickup (%) | Pickup→fixture (%) | Final insertion (%) | paper: insertion |");
     let _ = writeln!(s, "|---|---|---|---|---|");
     for m in method_names(reports) {
@@ -392,7 +397,10 @@ pub fn cable_over_seeds_markdown(reports: &[MethodReport]) -> String {
             fmt_ms(over_seeds(reports, &m, "insertion"), 100.0),
         );
     }
-    let _ = writeln!(s, "\nOurs: mean ± sample std over {seeds} training seed(s), 60 episodes each.");
+    // The episodes behind each rate, as the rows hold them (a replayed isolated row has as many as its entries).
+    let episodes: std::collections::BTreeSet<u64> = reports.iter().map(|r| r.episodes).collect();
+    let per_row = episodes.iter().map(u64::to_string).collect::<Vec<_>>().join(" or ");
+    let _ = writeln!(s, "\nOurs: mean ± sample std over {seeds} training seed(s), {per_row} episodes per seed.");
     s
 }
 
@@ -587,6 +595,7 @@ mod tests {
         let row = |seed: u64, ins: f64| MethodReport {
             method: "oracle-rlt".into(),
             seed,
+            episodes: 60,
             rates: [("pickup", 0.8), ("fixture", 0.6), ("insertion", ins)]
                 .into_iter()
                 .map(|(k, v)| (k.to_string(), v))
@@ -596,7 +605,7 @@ mod tests {
         let md = cable_over_seeds_markdown(&[row(0, 0.1), row(1, 0.2), row(2, 0.3)]);
         // Insertion 10, 20, 30 %: mean 20, sample std 10; the paper's oracle-RLT insertion beside it.
         assert!(md.contains("| oracle-rlt | 80.00 ± 0.00 | 60.00 ± 0.00 | 20.00 ± 10.00 | 33.3 |"), "{md}");
-        assert!(md.contains("over 3 training seed(s)"), "{md}");
+        assert!(md.contains("over 3 training seed(s), 60 episodes per seed"), "the rows' own counts: {md}");
     }
 
     #[test]

@@ -182,7 +182,7 @@ pub fn reproduce(args: &ReproduceStage) -> anyhow::Result<Outcome> {
                     &prof,
                     seed,
                     phase,
-                    protocol.as_ref(),
+                    protocol.as_deref(),
                     &report_path,
                 )?;
             }
@@ -340,7 +340,7 @@ pub fn isolated_from_handovers(
     prof: &Profile,
     seed: u64,
     phase: &str,
-    protocol: Option<&String>,
+    protocol: Option<&str>,
     report_path: &Path,
 ) -> anyhow::Result<()> {
     let tag = protocol.map(|p| format!("-{p}")).unwrap_or_default();
@@ -357,7 +357,7 @@ pub fn isolated_from_handovers(
         episodes: prof.eval_episodes as u32 * if task == Task::CableInsertion { 4 } else { 1 },
         entries: (task == Task::CableInsertion).then_some(prof.eval_episodes as u32),
         image_size: prof.image_size,
-        protocol: protocol.cloned(),
+        protocol: protocol.map(String::from),
         out: Some(entries.clone()),
     };
     // The entries' format: item-frame x, y, z and yaw, with the item, reset seed and options and entry step of each.
@@ -388,8 +388,16 @@ pub fn isolated_from_handovers(
         let n = prof.eval_episodes.min(recorded.seeds.len());
         let cfg = (phase, method.to_string(), &n, "replayed-entries");
         st.run(&format!("isolated{tag}-{phase}-{method}"), &cfg, |_| {
-            let mut a =
-                eval_args(sd, method, task, n, seed, protocol.cloned(), Some(phase.into()), prof.image_size);
+            let mut a = eval_args(
+                sd,
+                method,
+                task,
+                n,
+                seed,
+                protocol.map(String::from),
+                Some(phase.into()),
+                prof.image_size,
+            );
             a.entry_offsets = Some(entries.clone());
             a.entry_mode = crate::pipeline::entries::EntryMode::Replay;
             eval::evaluate_method(&a)?.record(report_path, task.name(), true).map(drop)
@@ -810,7 +818,7 @@ fn write_figures(md: &mut String, per: &Report, run: &Path, tag: &str, protocol:
 fn write_markdown_section(md: &mut String, per: &Report, protocol: Option<&str>, cable: bool) {
     let _ = writeln!(md, "## {}\n", protocol.map_or("Main results".to_string(), |p| format!("Protocol: {p}")));
     if cable {
-        let seeds = per.methods.iter().map(|m| m.seed).collect::<std::collections::BTreeSet<_>>().len();
+        let seeds = report::seed_count(&per.methods);
         if seeds > 1 {
             md.push_str(&report::cable_over_seeds_markdown(&per.methods));
             let _ = writeln!(md, "\nPer seed, with Wilson 95 % intervals:\n");
