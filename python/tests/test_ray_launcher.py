@@ -50,7 +50,17 @@ needs_ray = pytest.mark.skipif(not HAVE_RAY, reason='ray is not installed (pip i
 def local_ray():
     import ray  # noqa: PLC0415
 
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    # Ray waits a fixed 30 s for its raylet to register; on a loaded 2-core CI machine that start has timed out
+    # once in a run whose every other part passed (and the rerun passed). A second start is the remedy, not a
+    # longer test: the assertions below are untouched.
+    for attempt in range(3):
+        try:
+            ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+            break
+        except Exception as e:  # ray raises a bare Exception for the startup timeout
+            ray.shutdown()
+            if attempt == 2 or "timed out during startup" not in str(e):
+                raise
     yield ray
     ray.shutdown()
 
