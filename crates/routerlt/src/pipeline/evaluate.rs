@@ -407,6 +407,31 @@ pub fn read_trace(path: &std::path::Path) -> anyhow::Result<EpisodeTrace> {
     }
 }
 
+/// The episodes of a trace file as [`routing_analysis`] reads them: c_t and ȳ_t = g(y_t) per step, where g gives
+/// `critical[k]` to π_{k+1} and every other phase to the generalist (what [`EnvSpec::controller_of_phase`] gives at
+/// evaluation). A trace holds no stage flags, seeds or fault counts: those stay at their defaults.
+pub fn routing_episodes_from_trace(
+    path: &std::path::Path,
+    critical: &[String],
+) -> anyhow::Result<Vec<EpisodeRecord>> {
+    let trace = read_trace(path)?;
+    let episodes = routerlt_learn::router::episodes_from_trace(&trace.records, &path.display().to_string())?;
+    let g = |p: &Option<String>| {
+        p.as_ref()
+            .and_then(|n| critical.iter().position(|c| c == n))
+            .map_or(ControllerId::GENERALIST, ControllerId::specialist)
+    };
+    Ok(episodes
+        .into_iter()
+        .map(|e| EpisodeRecord {
+            steps: e.controllers.len() as u64,
+            labels: e.phases.iter().map(g).collect(),
+            controllers: e.controllers,
+            ..Default::default()
+        })
+        .collect())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

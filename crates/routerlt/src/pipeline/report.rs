@@ -1,9 +1,12 @@
 //! `report.json` (DESIGN §5: raw counts first, everything else derivable) and `report.md` (tables beside the
 //! paper's numbers, clearly labelled as the paper's).
 
-use super::evaluate::{MethodEval, SpecialistRouting, failure_phases, final_phases, routing_analysis, stage_names};
+use super::evaluate::{
+    EpisodeRecord, MethodEval, SpecialistRouting, failure_phases, final_phases, routing_analysis, stage_names,
+};
+use super::method::Method;
 use routerlt_core::ProvenanceReport;
-use routerlt_core::metrics::{self, MeanStd};
+use routerlt_core::metrics::{self, MeanStd, RoutingSummary};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
@@ -111,6 +114,31 @@ pub struct Report {
     /// Methods that could not be evaluated, with the reason (e.g. no router: no critical-phase labels).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub skipped: Vec<Skipped>,
+    /// The routing analysis of each routed method over the episodes of every training seed together (a report of
+    /// several seeds; absent in a single seed's).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub pooled_routing: Vec<PooledRouting>,
+}
+
+/// One method's routing analysis over the held-out episodes of all its training seeds together: counts are
+/// summed and the median entry delay is the median over the pooled covered intervals, not a mean of the seeds'
+/// medians ([`pool_routing`]).
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct PooledRouting {
+    /// DESIGN §5 method name, as its entries spell it.
+    pub method: String,
+    /// Where the pooled episodes ran ([`MethodReport::env`]).
+    pub env: String,
+    /// The training seeds pooled.
+    pub seeds: Vec<u64>,
+    /// Episodes over those seeds.
+    pub episodes: u64,
+    /// Full-task successes over those seeds.
+    pub successes: u64,
+    /// Mean switches per episode over the pooled episodes.
+    pub switches_per_episode: f64,
+    /// Routing analysis per specialist over the pooled episodes.
+    pub routing: Vec<SpecialistRouting>,
 }
 
 /// The env key of the embedded benchmark's `task` ([`MethodReport::env`]).
@@ -300,7 +328,7 @@ fn fmt_ms(m: Option<MeanStd>, scale: f64) -> String {
 }
 
 /// Methods in first-appearance order.
-fn method_names(reports: &[MethodReport]) -> Vec<String> {
+pub fn method_names(reports: &[MethodReport]) -> Vec<String> {
     let mut names: Vec<String> = Vec::new();
     for r in reports {
         if !names.contains(&r.method) {
@@ -521,36 +549,189 @@ pub fn claims_markdown(reports: &[MethodReport], cable: bool) -> String {
     s
 }
 
+/// One specialist's routing cells, from the specialist column to "failed, phase never completed".
+fn routing_cells(sr: &SpecialistRouting, switches_per_episode: f64) -> String {
+    let rec = |x: Option<f64>| x.map_or("–".into(), |v| format!("{v:.3}"));
+    format!(
+        "π{} ({}) | {} / {} (k = {}) | {} | {switches_per_episode:.2} | {} ({} episodes) | {} ({} episodes) | {}",
+        sr.controller.0,
+        sr.phase,
+        rec(sr.strict.entry_recall),
+        rec(sr.near_boundary.entry_recall),
+        sr.tolerance,
+        sr.near_boundary.median_entry_delay.map_or("–".into(), |d| format!("{d:.1}")),
+        sr.strict.false_entries,
+        sr.strict.episodes_with_false_entry,
+        sr.near_boundary.false_entries,
+        sr.near_boundary.episodes_with_false_entry,
+        sr.never_completed,
+    )
+}
+
+const ROUTING_COLUMNS: &str = "specialist | entry recall (strict / k) | median entry delay (steps) | switches / \
+                               episode | false entries strict | false entries near-boundary | failed, phase never \
+                               completed";
+
 /// Routing-analysis table.
 pub fn routing_markdown(reports: &[MethodReport]) -> String {
     let mut s = String::new();
-    let _ = writeln!(
-        s,
-        "| Method | seed | specialist | entry recall (strict / k) | median entry delay (steps) | switches / episode | false entries strict | false entries near-boundary | failed, phase never completed |"
-    );
+    let _ = writeln!(s, "| Method | seed | {ROUTING_COLUMNS} |");
     let _ = writeln!(s, "|---|---|---|---|---|---|---|---|---|");
     for r in reports {
         for sr in &r.routing {
-            let rec = |x: Option<f64>| x.map_or("–".into(), |v| format!("{v:.3}"));
-            let _ = writeln!(
-                s,
-                "| {} | {} | π{} ({}) | {} / {} (k = {}) | {} | {:.2} | {} ({} episodes) | {} ({} episodes) | {} |",
-                r.method,
-                r.seed,
-                sr.controller.0,
-                sr.phase,
-                rec(sr.strict.entry_recall),
-                rec(sr.near_boundary.entry_recall),
-                sr.tolerance,
-                sr.near_boundary.median_entry_delay.map_or("–".into(), |d| format!("{d:.1}")),
-                r.switches_per_episode,
-                sr.strict.false_entries,
-                sr.strict.episodes_with_false_entry,
-                sr.near_boundary.false_entries,
-                sr.near_boundary.episodes_with_false_entry,
-                sr.never_completed,
+            let _ = writeln!(s, "| {} | {} | {} |", r.method, r.seed, routing_cells(sr, r.switches_per_episode));
+        }
+    }
+    s
+}
+
+/// Whether two routing summaries hold the same numbers: the counts and the median exactly, the per-episode
+/// means to 1e-9 (a report read back from JSON need not hold their last bit).
+fn same_routing(a: &RoutingSummary, b: &RoutingSummary) -> bool {
+    let counts = |s: &RoutingSummary| {
+        (
+            s.episodes,
+            s.target_intervals,
+            s.covered,
+            s.false_entries,
+            s.episodes_with_false_entry,
+            s.median_entry_delay,
+        )
+    };
+    counts(a) == counts(b) && (a.switches_per_episode - b.switches_per_episode).abs() <= 1e-9
+}
+
+/// Pool one method's entries over training seeds: `entries` pairs each seed's entry with its evaluated episodes
+/// (c_t and ȳ_t per step, e.g. read back from the seed's trace), and the pooled analysis is [`routing_analysis`]
+/// over all of them together. Each seed's episodes must reproduce its entry's routing numbers first, so a trace
+/// rewritten by a later evaluation is refused rather than pooled.
+pub fn pool_routing(entries: &[(&MethodReport, Vec<EpisodeRecord>)]) -> anyhow::Result<PooledRouting> {
+    let Some((first, _)) = entries.first() else { anyhow::bail!("no entries to pool") };
+    let critical: Vec<String> = first.routing.iter().map(|r| r.phase.clone()).collect();
+    let tolerance = first.routing.first().map_or(0, |r| r.tolerance);
+    for (entry, eps) in entries {
+        let again = routing_analysis(eps, &critical, tolerance);
+        let same = eps.len() as u64 == entry.episodes
+            && again.len() == entry.routing.len()
+            && again.iter().zip(&entry.routing).all(|(a, b)| {
+                (a.controller, &a.phase, a.tolerance) == (b.controller, &b.phase, b.tolerance)
+                    && same_routing(&a.strict, &b.strict)
+                    && same_routing(&a.near_boundary, &b.near_boundary)
+            });
+        if !same {
+            anyhow::bail!(
+                "{} seed {}: its {} traced episodes do not reproduce the entry's {} episodes and routing numbers",
+                entry.method,
+                entry.seed,
+                eps.len(),
+                entry.episodes
             );
         }
+    }
+    let all: Vec<EpisodeRecord> = entries.iter().flat_map(|(_, eps)| eps.iter().cloned()).collect();
+    let mut routing = routing_analysis(&all, &critical, tolerance);
+    for (k, sr) in routing.iter_mut().enumerate() {
+        // A count of episodes pools as a sum; the stage flags it reads are in the entries, not in the traces.
+        sr.never_completed = entries.iter().map(|(e, _)| e.routing[k].never_completed).sum();
+    }
+    let episodes: u64 = entries.iter().map(|(e, _)| e.episodes).sum();
+    let switches: f64 = entries.iter().map(|(e, _)| e.switches_per_episode * e.episodes as f64).sum();
+    Ok(PooledRouting {
+        method: first.method.clone(),
+        env: first.env.clone(),
+        seeds: entries.iter().map(|(e, _)| e.seed).collect(),
+        episodes,
+        successes: entries.iter().map(|(e, _)| e.successes).sum(),
+        switches_per_episode: if episodes == 0 { 0.0 } else { switches / episodes as f64 },
+        routing,
+    })
+}
+
+/// The routing table pooled over seeds ([`pool_routing`]), with the methods that could not be pooled and why,
+/// then [`relabel_check_markdown`].
+pub fn pooled_routing_markdown(
+    pooled: &[PooledRouting],
+    not_pooled: &[(String, String)],
+    delta_r: usize,
+) -> String {
+    let mut s = String::from(
+        "\nPooled over seeds: every seed's episodes together (counts summed; the median over the pooled covered \
+         intervals).\n\n",
+    );
+    let _ = writeln!(
+        s,
+        "| Method | seeds | episodes | {ROUTING_COLUMNS} | strict false entries / episode | full task (%) |"
+    );
+    let _ = writeln!(s, "|---|---|---|---|---|---|---|---|---|---|---|---|");
+    for p in pooled {
+        let seeds = p.seeds.iter().map(u64::to_string).collect::<Vec<_>>().join(", ");
+        for sr in &p.routing {
+            let _ = writeln!(
+                s,
+                "| {} | {seeds} | {} | {} | {:.3} | {:.1} |",
+                p.method,
+                p.episodes,
+                routing_cells(sr, p.switches_per_episode),
+                sr.strict.false_entries_per_episode,
+                100.0 * metrics::rate(p.successes, p.episodes)
+            );
+        }
+    }
+    for (method, why) in not_pooled {
+        let _ = writeln!(s, "\n**Not pooled: {method}** — {why}");
+    }
+    s.push_str(&relabel_check_markdown(pooled, delta_r));
+    s
+}
+
+/// Issue 22's targets for the relabelled router, on the pooled numbers of `routerlt` and `routerlt-relabel` (empty
+/// unless both are pooled), per specialist: strict false entries per episode at most half the privileged router's,
+/// strict entry recall ≥ 0.98, median entry delay (the table's, at k) ≤ 1 decision (Δ_r steps), and full-task
+/// success not lower.
+pub fn relabel_check_markdown(pooled: &[PooledRouting], delta_r: usize) -> String {
+    let find = |m: Method| pooled.iter().find(|p| p.method == m.to_string());
+    let (Some(base), Some(relabel)) = (find(Method::RouterLt), find(Method::RouterLtRelabel)) else {
+        return String::new();
+    };
+    let verdict = |ok: bool| if ok { "pass" } else { "**fail**" };
+    let list = |p: &PooledRouting| p.seeds.iter().map(u64::to_string).collect::<Vec<_>>().join(", ");
+    let seeds = if base.seeds == relabel.seeds {
+        list(relabel)
+    } else {
+        format!("{}; routerlt over seeds {}", list(relabel), list(base))
+    };
+    let mut s = String::new();
+    let full = |p: &PooledRouting| 100.0 * metrics::rate(p.successes, p.episodes);
+    // Rates compared as cross-multiplied counts, so that exactly half (or an equal rate) is not lost to rounding.
+    let (ne_b, ne_r) = (base.episodes as u128, relabel.episodes as u128);
+    let full_ok = u128::from(relabel.successes) * ne_b >= u128::from(base.successes) * ne_r;
+    for (b, r) in base.routing.iter().zip(&relabel.routing) {
+        let (fb, fr) = (b.strict.false_entries_per_episode, r.strict.false_entries_per_episode);
+        let change =
+            if fb > 0.0 { format!("{:+.0} %", 100.0 * (fr / fb - 1.0)).replace('-', "−") } else { "–".into() };
+        let false_ok = 2 * r.strict.false_entries as u128 * ne_b <= b.strict.false_entries as u128 * ne_r;
+        let recall_ok = r.strict.entry_recall.is_some_and(|x| x >= 0.98);
+        let delay = r.near_boundary.median_entry_delay;
+        let delay_ok = delay.is_some_and(|d| d <= delta_r as f64);
+        let all = false_ok && recall_ok && delay_ok && full_ok;
+        let _ = writeln!(
+            s,
+            "\n**Relabel vs privileged router** (issue 22, pooled over seeds {seeds}), π{} ({}): strict false entries \
+             / episode {fr:.3} vs {fb:.3} ({change}; at most half: {}); strict entry recall {} (≥ 0.98: {}); median \
+             entry delay {}, Δ_r = {delta_r} (≤ 1 decision: {}); full task {:.1} vs {:.1} % (not lower: {}). \
+             {}",
+            r.controller.0,
+            r.phase,
+            verdict(false_ok),
+            r.strict.entry_recall.map_or("–".into(), |x| format!("{x:.3}")),
+            verdict(recall_ok),
+            delay.map_or("–".into(), |d| format!("{d:.1} steps")),
+            verdict(delay_ok),
+            full(relabel),
+            full(base),
+            verdict(full_ok),
+            if all { "All four hold." } else { "**Not all four hold.**" }
+        );
     }
     s
 }
@@ -682,6 +863,80 @@ mod tests {
         let cable = [r("vla@10", 0.0, 0.0, 0.067), r("routerlt", 0.0, 0.0, 0.35)];
         assert!(claims_markdown(&cable, true).contains("| yes |"));
         assert!(claims_markdown(&pick[..1], false).contains("not evaluated"));
+    }
+
+    #[test]
+    fn routing_pooled_over_seeds_takes_the_median_of_all_episodes_and_checks_the_relabel_targets() {
+        // One pickup interval at steps 2..=4; the specialist enters `delay` steps after its start, and re-enters
+        // outside it at step 8 when `false_entry`.
+        let ep = |delay: usize, false_entry: bool, success: bool| {
+            let labels: Vec<ControllerId> = (0..10).map(|t| ControllerId(u8::from((2..=4).contains(&t)))).collect();
+            let controllers = (0..10)
+                .map(|t| ControllerId(u8::from((2 + delay..=4).contains(&t) || (false_entry && t == 8))))
+                .collect();
+            EpisodeRecord {
+                steps: 10,
+                stages: StageFlags { picked: true, success, ..Default::default() },
+                controllers,
+                labels,
+                ..Default::default()
+            }
+        };
+        let entry = |method: &str, seed: u64, eps: &[EpisodeRecord]| {
+            let eval = MethodEval { episodes: eps.to_vec(), ..Default::default() };
+            method_report("pick-place", method, seed, &["pickup".into()], &eval, 2)
+        };
+        let pool = |method: &str, seeds: [&[EpisodeRecord]; 2]| {
+            let entries = [entry(method, 0, seeds[0]), entry(method, 1, seeds[1])];
+            let pairs: Vec<_> = entries.iter().zip(seeds).map(|(e, eps)| (e, eps.to_vec())).collect();
+            (pool_routing(&pairs).unwrap(), entries)
+        };
+        // Seed 0: three entries on time (median 0); seed 1: three of four 2 steps late (median 2). The mean of the
+        // seeds' medians is 1; the median of the seven pooled delays (0, 0, 0, 0, 2, 2, 2) is 0.
+        let seed0 = [ep(0, true, true), ep(0, false, true), ep(0, true, false)];
+        let seed1 = [ep(2, true, true), ep(2, false, true), ep(2, true, true), ep(0, false, true)];
+        let (base, entries) = pool("routerlt", [&seed0, &seed1]);
+        let medians: Vec<f64> =
+            entries.iter().map(|e| e.routing[0].near_boundary.median_entry_delay.unwrap()).collect();
+        assert_eq!(medians, [0.0, 2.0]);
+        let sr = &base.routing[0];
+        assert_eq!(sr.near_boundary.median_entry_delay, Some(0.0));
+        assert_eq!((base.seeds.clone(), base.episodes, base.successes), (vec![0, 1], 7, 6));
+        assert_eq!((sr.strict.false_entries, sr.strict.target_intervals, sr.strict.covered), (4, 7, 7));
+        assert!((sr.strict.false_entries_per_episode - 4.0 / 7.0).abs() < 1e-12);
+        assert_eq!(sr.never_completed, entries.iter().map(|e| e.routing[0].never_completed).sum::<u64>());
+        // A seed's episodes that are not its entry's (a trace rewritten by another evaluation) are refused.
+        let swapped = [(&entries[0], seed1.to_vec()), (&entries[1], seed1.to_vec())];
+        let err = pool_routing(&swapped).unwrap_err().to_string();
+        assert!(err.contains("routerlt seed 0"), "{err}");
+
+        // Without both routers there is nothing to compare; single seed reports never call this.
+        assert_eq!(relabel_check_markdown(std::slice::from_ref(&base), 1), "");
+        // One false entry in 7 episodes (−75 %), every interval covered, a median delay of 1 step, as many
+        // successes: every target holds.
+        let on_time = [ep(1, false, true), ep(1, false, true), ep(1, false, false)];
+        let one_false = [ep(1, true, true), ep(1, false, true), ep(1, false, true), ep(1, false, true)];
+        let (relabel, _) = pool("routerlt-relabel", [&on_time, &one_false]);
+        let md = pooled_routing_markdown(&[base.clone(), relabel.clone()], &[], 1);
+        assert!(md.contains("| routerlt | 0, 1 | 7 | π1 (pickup) | 1.000 / 1.000 (k = 2) | 0.0 |"), "{md}");
+        assert!(md.contains("| 0.571 | 85.7 |"), "{md}");
+        assert!(md.contains("strict false entries / episode 0.143 vs 0.571 (−75 %; at most half: pass)"), "{md}");
+        assert!(md.contains("strict entry recall 1.000 (≥ 0.98: pass)"), "{md}");
+        assert!(md.contains("median entry delay 1.0 steps, Δ_r = 1 (≤ 1 decision: pass)"), "{md}");
+        assert!(md.contains("full task 85.7 vs 85.7 % (not lower: pass). All four hold."), "{md}");
+        // Exactly half the false entries is at most half.
+        let two_false = [ep(1, true, true), ep(1, false, true), ep(1, false, false)];
+        let (half, _) = pool("routerlt-relabel", [&two_false, &one_false]);
+        let md = relabel_check_markdown(&[base.clone(), half], 1);
+        assert!(md.contains("0.286 vs 0.571 (−50 %; at most half: pass)"), "{md}");
+        // One success fewer and a delay of 2 steps: those two fail, and the line says not all hold.
+        let late0 = [ep(2, false, true), ep(2, false, true), ep(2, false, false)];
+        let late1 = [ep(2, false, true), ep(2, false, true), ep(2, false, true), ep(0, false, false)];
+        let (worse, _) = pool("routerlt-relabel", [&late0, &late1]);
+        let md = relabel_check_markdown(&[base, worse], 1);
+        assert!(md.contains("at most half: pass") && md.contains("≥ 0.98: pass"), "{md}");
+        assert!(md.contains("median entry delay 2.0 steps, Δ_r = 1 (≤ 1 decision: **fail**)"), "{md}");
+        assert!(md.contains("full task 71.4 vs 85.7 % (not lower: **fail**). **Not all four hold.**"), "{md}");
     }
 
     #[test]

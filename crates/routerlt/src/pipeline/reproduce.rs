@@ -235,8 +235,16 @@ pub fn reproduce(args: &ReproduceStage) -> anyhow::Result<Outcome> {
         // The tables and figures are the embedded benchmark's; entries evaluated elsewhere (`eval --env`) get a
         // table of their own per env, and all of them stay in report.json with their `env`.
         let embedded = report::embedded_env(args.task.name());
-        write_markdown_section(&mut md, &per.of_env(&embedded), protocol.as_deref(), cable);
-        write_figures(&mut md, &per.of_env(&embedded), &run, &tag, protocol.as_deref());
+        let here = per.of_env(&embedded);
+        let (pooled, not_pooled) = if report::seed_count(&here.methods) > 1 {
+            pool_over_seeds(&run, &here, protocol.as_deref())
+        } else {
+            Default::default()
+        };
+        let pooled_md = (!pooled.is_empty() || !not_pooled.is_empty())
+            .then(|| report::pooled_routing_markdown(&pooled, &not_pooled, proto.delta_r));
+        write_markdown_section(&mut md, &here, protocol.as_deref(), cable, pooled_md.as_deref());
+        write_figures(&mut md, &here, &run, &tag, protocol.as_deref());
         for env in per.other_envs(&embedded) {
             let _ = writeln!(md, "\n### Evaluated on {env}\n");
             let other = per.of_env(&env);
@@ -253,6 +261,12 @@ pub fn reproduce(args: &ReproduceStage) -> anyhow::Result<Outcome> {
             m
         };
         combined.methods.extend(per.methods.into_iter().map(tagged));
+        combined.pooled_routing.extend(pooled.into_iter().map(|mut p| {
+            if let Some(pr) = protocol {
+                p.method = format!("{}@{pr}", p.method);
+            }
+            p
+        }));
         // The isolated rows too: cable's replayed handovers differ per protocol.
         combined.isolated.extend(per.isolated.into_iter().map(tagged));
         combined.skipped.extend(per.skipped.into_iter().map(|mut s| {
@@ -815,7 +829,47 @@ fn write_figures(md: &mut String, per: &Report, run: &Path, tag: &str, protocol:
     }
 }
 
-fn write_markdown_section(md: &mut String, per: &Report, protocol: Option<&str>, cable: bool) {
+/// Each method's routing analysis pooled over the training seeds of `per` (the embedded benchmark's entries), from
+/// every seed's trace (`RUN/seed<S>/traces/`, [`eval::trace_name`]); a method whose traces are missing or do not
+/// reproduce their entries is listed with the reason instead.
+fn pool_over_seeds(
+    run: &Path,
+    per: &Report,
+    protocol: Option<&str>,
+) -> (Vec<report::PooledRouting>, Vec<(String, String)>) {
+    let (mut pooled, mut not_pooled) = (Vec::new(), Vec::new());
+    for method in report::method_names(&per.methods) {
+        let entries: Vec<&report::MethodReport> =
+            per.methods.iter().filter(|m| m.method == method && !m.routing.is_empty()).collect();
+        if entries.is_empty() {
+            continue;
+        }
+        let read = entries
+            .iter()
+            .map(|e| {
+                let critical: Vec<String> = e.routing.iter().map(|r| r.phase.clone()).collect();
+                let name = eval::trace_name(&e.method, protocol, e.seed, &e.env, &per.task);
+                let path = run.join(format!("seed{}", e.seed)).join("traces").join(name);
+                Ok((*e, crate::pipeline::evaluate::routing_episodes_from_trace(&path, &critical)?))
+            })
+            .collect::<anyhow::Result<Vec<_>>>();
+        match read.and_then(|entries| report::pool_routing(&entries)) {
+            Ok(p) => pooled.push(p),
+            Err(e) => not_pooled.push((method, format!("{e:#}"))),
+        }
+    }
+    (pooled, not_pooled)
+}
+
+/// One protocol's tables; `pooled` is the routing analysis pooled over seeds, placed after the per-seed one (a
+/// report of several seeds).
+fn write_markdown_section(
+    md: &mut String,
+    per: &Report,
+    protocol: Option<&str>,
+    cable: bool,
+    pooled: Option<&str>,
+) {
     let _ = writeln!(md, "## {}\n", protocol.map_or("Main results".to_string(), |p| format!("Protocol: {p}")));
     if cable {
         let seeds = report::seed_count(&per.methods);
@@ -862,6 +916,9 @@ fn write_markdown_section(md: &mut String, per: &Report, protocol: Option<&str>,
     }
     let _ = writeln!(md, "\n### Routing analysis\n");
     md.push_str(&report::routing_markdown(&per.methods));
+    if let Some(pooled) = pooled {
+        md.push_str(pooled);
+    }
     let _ = writeln!(md, "\n### Faults (clamped actions apart from real faults)\n");
     md.push_str(&report::faults_markdown(&per.methods));
     let checked: u64 = per.methods.iter().chain(&per.isolated).map(|m| m.provenance.episodes_checked).sum();
