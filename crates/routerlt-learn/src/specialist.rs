@@ -12,6 +12,7 @@ pub mod nets;
 pub mod offline;
 pub mod online;
 pub mod policy;
+pub mod select;
 pub mod training;
 
 pub use config::{Schedule, SpecialistConfig};

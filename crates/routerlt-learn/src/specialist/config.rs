@@ -190,6 +190,29 @@ pub struct SpecialistConfig {
     /// not the actor has a Q term (BENCHMARKS §4). Left out of `config.json` when false.
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub actor_offline_only: bool,
+    /// Critic re-ranking at deployment and validation (beyond the paper; [`super::select`]): the executed chunk is
+    /// the best by min(Q_1, Q_2) of this many candidates — μ, ã and μ + σ·ε_j for fixed ε_j. 0 (the default,
+    /// left out of `config.json`): the actor's mean acts, as in the paper. The deployed folder then holds the
+    /// critics beside the actor. Training (exploration, updates) is the same either way.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub select_candidates: usize,
+    /// Per-component σ of the exploration noise (normalized units; `None`: `action_std` for every component).
+    /// The gripper channel is a ±1 command that flips within 2–3 steps of the reference, so σ = 0.1 never moves
+    /// a close by more than a step: a larger σ there is the only way the learner can try closing earlier,
+    /// later, or re-opening. The TD target's smoothing noise keeps `action_std`. Left out of `config.json` when
+    /// unset.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub action_std_dims: Option<Vec<f32>>,
+    /// Per-component weights of the deviation penalty ‖â − ã‖² (`None`: 1 for every component). Moving the ±1
+    /// gripper command against the reference costs λ_ref·4/(C·d_a) per step at weight 1 — more than any Q gain
+    /// the critic can show — so a weight below 1 there is what lets the actor overrule the generalist's close.
+    /// The logged deviation stays the unweighted one. Left out of `config.json` when unset.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub lambda_ref_weights: Option<Vec<f32>>,
+}
+
+fn is_zero(n: &usize) -> bool {
+    *n == 0
 }
 
 /// Width of the privileged pose a [`SpecialistConfig::privileged_pose`] learner reads (offset in cm, yaw).
@@ -234,12 +257,20 @@ impl SpecialistConfig {
             privileged_pose: false,
             target_clip: None,
             actor_offline_only: false,
+            select_candidates: 0,
+            action_std_dims: None,
+            lambda_ref_weights: None,
         }
     }
 
     /// Dimension of s = (z, q).
     pub fn state_dim(&self) -> usize {
         self.latent_dim + self.proprio_dim
+    }
+
+    /// σ of the exploration noise of action component `i` (`action_std_dims`, else `action_std`).
+    pub fn exploration_std(&self, i: usize) -> f32 {
+        self.action_std_dims.as_ref().and_then(|v| v.get(i).copied()).unwrap_or(self.action_std)
     }
 
     /// C · d_a, the flattened chunk width.
@@ -303,6 +334,15 @@ impl SpecialistConfig {
                 return bad(f, format!("at most {MAX_LAYERS} layers of at most {MAX_WIDTH} units"));
             }
         }
+        if self.select_candidates == 1 || self.select_candidates > MAX_BATCH {
+            return bad(
+                "select_candidates",
+                format!(
+                    "{} is not 0 (off) or 2..={MAX_BATCH} (μ, ã and the perturbations)",
+                    self.select_candidates
+                ),
+            );
+        }
         if self.batch_size > MAX_BATCH {
             return bad("batch_size", format!("{} exceeds the supported maximum {MAX_BATCH}", self.batch_size));
         }
@@ -348,6 +388,20 @@ impl SpecialistConfig {
             if let Some(d) = dims.iter().find(|&&d| d >= self.action_dim) {
                 return bad("lambda_delta_dims", format!("component {d} ≥ action_dim {}", self.action_dim));
             }
+        }
+        for (v, f) in [(&self.action_std_dims, "action_std_dims"), (&self.lambda_ref_weights, "lambda_ref_weights")]
+        {
+            if let Some(v) = v {
+                if v.len() != self.action_dim {
+                    return bad(f, format!("{} values for action_dim {}", v.len(), self.action_dim));
+                }
+                if let Some(x) = v.iter().find(|x| !(x.is_finite() && **x >= 0.0)) {
+                    return bad(f, format!("{x} is not a finite value ≥ 0"));
+                }
+            }
+        }
+        if self.lambda_ref_weights.as_ref().is_some_and(|w| w.iter().all(|&x| x == 0.0)) {
+            return bad("lambda_ref_weights", "all 0 (set lambda_ref to 0 for no deviation penalty)".into());
         }
         if let Some([lo, hi]) = self.target_clip
             && !(lo.is_finite() && hi.is_finite() && lo < hi)
@@ -415,6 +469,27 @@ mod tests {
         // An ordinary specialist's config.json does not mention the privileged pose or a target clip at all.
         assert!(serde_json::to_value(&c).unwrap().get("privileged_pose").is_none());
         assert!(serde_json::to_value(&c).unwrap().get("target_clip").is_none());
+        assert!(serde_json::to_value(&c).unwrap().get("select_candidates").is_none());
+        let mut r = c.clone();
+        r.select_candidates = 1;
+        assert_eq!(field(r.validate().unwrap_err()), "select_candidates");
+        r.select_candidates = 16;
+        r.validate().unwrap();
+        assert!(serde_json::to_value(&c).unwrap().get("action_std_dims").is_none());
+        assert!(serde_json::to_value(&c).unwrap().get("lambda_ref_weights").is_none());
+        let mut g = c.clone();
+        assert_eq!(g.exploration_std(1), 0.1);
+        g.action_std_dims = Some(vec![0.1, 0.5]);
+        assert_eq!(g.exploration_std(1), 0.5);
+        g.lambda_ref_weights = Some(vec![1.0, 0.1]);
+        g.validate().unwrap();
+        g.lambda_ref_weights = Some(vec![1.0]);
+        assert_eq!(field(g.validate().unwrap_err()), "lambda_ref_weights");
+        g.lambda_ref_weights = Some(vec![0.0, 0.0]);
+        assert_eq!(field(g.validate().unwrap_err()), "lambda_ref_weights");
+        g.lambda_ref_weights = None;
+        g.action_std_dims = Some(vec![0.1, -1.0]);
+        assert_eq!(field(g.validate().unwrap_err()), "action_std_dims");
         let mut t = c.clone();
         t.target_clip = Some([1.0, 0.0]);
         assert!(t.validate().unwrap_err().to_string().contains("target_clip"));

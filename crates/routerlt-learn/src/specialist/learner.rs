@@ -65,6 +65,8 @@ pub struct Learner {
     rng: ChaCha8Rng,
     /// Cached inference copy of the actor (no autodiff), refreshed after each actor step.
     actor_eval: Option<Actor>,
+    /// Cached inference copy of the critics for re-ranking (`select_candidates`), refreshed after each critic step.
+    critic_eval: Option<TwinCritic>,
     /// Fraction of the online budget spent, set by the trainer; [`super::Schedule::Progress`] reads it.
     progress: f32,
 }
@@ -100,6 +102,7 @@ impl Learner {
             counters: LearnerCounters::default(),
             rng,
             actor_eval: None,
+            critic_eval: None,
             progress: 0.0,
             cfg,
         })
@@ -173,6 +176,7 @@ impl Learner {
         stats.critic_loss = loss.clone().into_data().try_to_vec::<f32>().unwrap_or_default()[0];
         let grads = GradientsParams::from_grads(loss.backward(), &self.critic);
         self.critic = self.critic_opt.step(self.cfg.critic_lr, self.critic.clone(), grads);
+        self.critic_eval = None;
         self.counters.critic_updates += 1;
 
         // ---- Actor step.
@@ -242,13 +246,39 @@ impl Learner {
         denormalise_chunk(&mu, &cfg)
     }
 
+    /// The chunk the deployed specialist executes, env units: μ(s, ã), or under `select_candidates` the
+    /// critics' choice among μ, ã and the fixed perturbations ([`super::select::CriticSelect`]) — what validation
+    /// scores, so checkpoint choice sees the deployed behaviour.
+    pub fn act_deployed(&mut self, state: &[f32], reference: &[f32]) -> Vec<f32> {
+        let cfg = self.cfg.clone();
+        let plain = self.plain.clone();
+        let mu = self.mean_normalised(state, reference, &cfg, &plain);
+        let Some(select) = super::select::CriticSelect::of(&cfg) else { return denormalise_chunk(&mu, &cfg) };
+        let r = normalise_chunk(reference, &cfg);
+        let chosen = select.choose(self.eval_critic(), &plain, state, &mu, &r);
+        denormalise_chunk(&chosen, &cfg)
+    }
+
+    fn eval_critic(&mut self) -> &TwinCritic {
+        if self.critic_eval.is_none() {
+            self.critic_eval = Some(self.critic.valid());
+        }
+        self.critic_eval.as_ref().expect("just set")
+    }
+
+    /// The inference copy of the critics (deployed beside the actor under `select_candidates`).
+    pub fn critic_snapshot(&mut self) -> TwinCritic {
+        self.eval_critic().clone()
+    }
+
     /// A chunk sampled from π(· | s, ã) = N(μ, σ²) (clipped to the bounds), env units, noise from `rng`.
     pub fn act_sample(&mut self, state: &[f32], reference: &[f32], rng: &mut ChaCha8Rng) -> Vec<f32> {
         let cfg = self.cfg.clone();
         let plain = self.plain.clone();
         let mut mu = self.mean_normalised(state, reference, &cfg, &plain);
-        for m in &mut mu {
-            *m = (*m + rng.sample::<f32, _>(StandardNormal) * cfg.action_std).clamp(-1.0, 1.0);
+        for (i, m) in mu.iter_mut().enumerate() {
+            let std = cfg.exploration_std(i % cfg.action_dim);
+            *m = (*m + rng.sample::<f32, _>(StandardNormal) * std).clamp(-1.0, 1.0);
         }
         denormalise_chunk(&mu, &cfg)
     }
@@ -345,6 +375,7 @@ impl Learner {
             .from_bytes(Bytes::from_bytes_vec(read("critic_opt.bpk")?))
             .map_err(|e| err(&dir.join("critic_opt.bpk"), format!("{e:?}")))?;
         me.actor_eval = None;
+        me.critic_eval = None;
         Ok(me)
     }
 }
@@ -376,10 +407,20 @@ pub(crate) fn actor_loss(
     let q_scale = if cfg.q_normalize { scalar(q_all.detach().abs().mean()).max(1e-6) } else { 1.0 };
     let mut loss = q1.mul_scalar(-lambda_q / q_scale);
     // ‖â − ã‖² / (C·d_a), averaged over the batch = the element mean.
-    let deviation = a_hat.clone().sub(ref_true).square().mean();
+    let sq = a_hat.clone().sub(ref_true).square();
+    let deviation = sq.clone().mean();
     stats.actor_deviation = Some(scalar(deviation.clone().detach()));
+    // Under per-component weights the penalty is the weighted element mean; the logged deviation is not.
+    let penalty = match &cfg.lambda_ref_weights {
+        None => deviation,
+        Some(w) => {
+            let row: Vec<f32> = (0..c * da).map(|i| w[i % da]).collect();
+            let w = Tensor::<2>::from_data(TensorData::new(row, [1, c * da]), &sq.device());
+            sq.mul(w).mean()
+        }
+    };
     if lambda_ref != 0.0 {
-        loss = loss.add(deviation.mul_scalar(lambda_ref));
+        loss = loss.add(penalty.mul_scalar(lambda_ref));
     }
     if c > 1 {
         let rows = a_hat.reshape([b, c, da]);
@@ -578,6 +619,14 @@ mod tests {
         arm.q_normalize = true;
         let (l, _) = run(&arm, 0.5, 4.0);
         assert!((l - (0.38 - 0.5 * q.signum())).abs() < 1e-5, "{l}");
+        // Per-component deviation weights (1, 0.1): (0.25 + 0.1·0.01 + 0.04 + 0.1·0) / 4 = 0.07275 in the loss; the
+        // logged deviation stays the unweighted 0.075.
+        let mut w = cfg.clone();
+        w.lambda_delta = 0.0;
+        w.lambda_ref_weights = Some(vec![1.0, 0.1]);
+        let (l, st) = run(&w, 0.0, 4.0);
+        assert!((st.actor_deviation.unwrap() - 0.075).abs() < 1e-6);
+        assert!((l - 4.0 * 0.07275).abs() < 1e-6, "{l}");
     }
 
     #[test]

@@ -137,6 +137,15 @@ impl TwinCritic {
         }
     }
 
+    /// The critics of `cfg` with lazy parameters (see [`Mlp::skeleton`]).
+    pub fn skeleton(cfg: &SpecialistConfig, device: &Device) -> Self {
+        let input = cfg.state_dim() + cfg.chunk_dim();
+        Self {
+            q1: Mlp::skeleton(input, &cfg.critic_hidden, 1, true, device),
+            q2: Mlp::skeleton(input, &cfg.critic_hidden, 1, true, device),
+        }
+    }
+
     /// (Q_1, Q_2), each `[B, 1]`.
     pub fn forward(&self, state: Tensor<2>, chunk: Tensor<2>) -> (Tensor<2>, Tensor<2>) {
         let x = Tensor::cat(vec![state, chunk], 1);

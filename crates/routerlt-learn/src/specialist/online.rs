@@ -195,7 +195,7 @@ impl Specialist for Acting<'_> {
         let chunk = match self.mode {
             Mode::Reference => r.to_vec(),
             Mode::Explore => self.learner.act_sample(&self.state, r, self.rng),
-            Mode::Eval => self.learner.act_mean(&self.state, r),
+            Mode::Eval => self.learner.act_deployed(&self.state, r),
         };
         *out = ActionChunk::new(d_a, chunk).ok_or_else(|| ControllerError::Shape {
             what: "specialist chunk",

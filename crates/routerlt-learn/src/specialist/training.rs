@@ -644,7 +644,7 @@ pub fn train(
     }
     // Without validation the final actor is the deployed one.
     if cfg.eval_episodes == 0 {
-        RlSpecialist::new(spec.clone(), learner.actor_snapshot()).save(&dirs.out)?;
+        deployable(&spec, &mut learner).save(&dirs.out)?;
         write_selection(cfg, dirs, &progress)?;
     }
     let successes = progress.curve.iter().filter(|r| r.success).count() as u32;
@@ -772,10 +772,17 @@ fn validate(
     );
     progress.points.push(point.clone());
     if progress.chosen.as_ref().is_none_or(|c| point.successes >= c.successes) {
-        RlSpecialist::new(spec.clone(), learner.actor_snapshot()).save(&dirs.out)?;
+        deployable(spec, learner).save(&dirs.out)?;
         progress.chosen = Some(point);
     }
     write_selection(cfg, dirs, progress)
+}
+
+/// The specialist as deployed from the learner's current networks: the actor, and the critics when they
+/// re-rank its chunk (`select_candidates`).
+fn deployable(spec: &SpecialistConfig, learner: &mut Learner) -> RlSpecialist {
+    let me = RlSpecialist::new(spec.clone(), learner.actor_snapshot());
+    if spec.select_candidates > 0 { me.with_critic(learner.critic_snapshot()) } else { me }
 }
 
 fn write_selection(cfg: &TrainerConfig, dirs: &TrainDirs, progress: &Progress) -> Result<(), TrainError> {

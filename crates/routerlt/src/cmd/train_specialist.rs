@@ -116,6 +116,19 @@ pub struct Args {
     /// (a diagnostic of where online data enters the actor).
     #[arg(long)]
     pub actor_offline_only: bool,
+    /// Re-rank the deployed chunk with the critics: execute the best by min(Q_1, Q_2) of N candidates (the actor's
+    /// mean, the reference, and N − 2 fixed σ-sized perturbations of the mean); validation scores the same
+    /// behaviour, and the deployed folder holds the critics. Beyond the paper; default 0 (off).
+    #[arg(long, default_value_t = 0)]
+    pub select_candidates: usize,
+    /// Exploration σ per action component, normalized units, e.g. `0.1,0.1,0.1,0.1,0.1,0.1,0.5` (a wider σ on
+    /// the gripper lets the learner try other close times); default: `--action-std` for every component.
+    #[arg(long, value_delimiter = ',')]
+    pub action_std_dims: Vec<f32>,
+    /// Weights of the deviation penalty ‖â − ã‖² per action component, e.g. `1,1,1,1,1,1,0.1` (a light anchor on
+    /// the gripper lets the actor overrule the reference's close); default: 1 for every component.
+    #[arg(long, value_delimiter = ',')]
+    pub lambda_ref_weights: Vec<f32>,
     /// Clip the critic's TD target to `LOW,HIGH`, the returns the reward can produce (a phase specialist: `0,1`);
     /// default: unclipped.
     #[arg(long, value_delimiter = ',')]
@@ -181,6 +194,9 @@ impl From<Args> for SpecialistStage {
             lambda_delta_dims: a.lambda_delta_dims,
             q_normalize: a.q_normalize,
             actor_offline_only: a.actor_offline_only,
+            select_candidates: a.select_candidates,
+            action_std_dims: a.action_std_dims,
+            lambda_ref_weights: a.lambda_ref_weights,
             target_clip: a.target_clip,
             privileged_pose: a.privileged_pose,
             entry_state: a.entry_state,
@@ -233,6 +249,16 @@ mod tests {
             "old stage keys unchanged"
         );
         assert_eq!(serde_json::to_value(parse(&["--actor-offline-only"])).unwrap()["actor_offline_only"], true);
+        assert!(
+            serde_json::to_value(&plain).unwrap().get("select_candidates").is_none(),
+            "old stage keys unchanged"
+        );
+        assert_eq!(serde_json::to_value(parse(&["--select-candidates", "16"])).unwrap()["select_candidates"], 16);
+        for k in ["action_std_dims", "lambda_ref_weights"] {
+            assert!(serde_json::to_value(&plain).unwrap().get(k).is_none(), "old stage keys unchanged");
+        }
+        let g = parse(&["--action-std-dims", "0.1,0.5", "--lambda-ref-weights", "1,0.1"]);
+        assert_eq!(serde_json::to_value(&g).unwrap()["lambda_ref_weights"][1], serde_json::json!(0.1f32));
         assert!(
             serde_json::to_value(&plain).unwrap().get("exit_grasp_tolerance_mm").is_none(),
             "old stage keys unchanged"

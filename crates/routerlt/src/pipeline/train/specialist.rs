@@ -111,6 +111,18 @@ pub struct SpecialistStage {
     /// The actor's loss over the offline rows of each batch only (diagnostic; left out of the stage key when off).
     #[serde(default, skip_serializing_if = "crate::pipeline::is_default")]
     pub actor_offline_only: bool,
+    /// Critic re-ranking of the deployed chunk among this many candidates
+    /// ([`SpecialistConfig::select_candidates`]; validation scores it too). 0: off, left out of the stage key.
+    #[serde(default, skip_serializing_if = "crate::pipeline::is_default")]
+    pub select_candidates: usize,
+    /// Per-component exploration σ ([`SpecialistConfig::action_std_dims`]); empty: `action_std` for all (and left
+    /// out of the stage key).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub action_std_dims: Vec<f32>,
+    /// Per-component weights of the deviation penalty ([`SpecialistConfig::lambda_ref_weights`]); empty: all 1
+    /// (and left out of the stage key).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub lambda_ref_weights: Vec<f32>,
     /// [low, high] clip of the critic's TD target ([`SpecialistConfig::target_clip`]); empty: unclipped (and left
     /// out of the stage key).
     #[serde(skip_serializing_if = "Vec::is_empty")]
@@ -386,6 +398,9 @@ fn specialist_config(
     cfg.lambda_delta_dims = (!args.lambda_delta_dims.is_empty()).then(|| args.lambda_delta_dims.clone());
     cfg.q_normalize = args.q_normalize;
     cfg.actor_offline_only = args.actor_offline_only;
+    cfg.select_candidates = args.select_candidates;
+    cfg.action_std_dims = (!args.action_std_dims.is_empty()).then(|| args.action_std_dims.clone());
+    cfg.lambda_ref_weights = (!args.lambda_ref_weights.is_empty()).then(|| args.lambda_ref_weights.clone());
     cfg.target_clip = match args.target_clip[..] {
         [] => None,
         [lo, hi] => Some([lo, hi]),
