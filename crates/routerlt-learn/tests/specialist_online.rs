@@ -124,6 +124,7 @@ fn setup() -> (Line, Runtime, PrivilegedSelector, Learner, PhaseTask) {
         reset: ResetOptions::default(),
         owned_step_limit: None,
         exit_gate: None,
+        carry: false,
     };
     (env, rt, sel, learner, task)
 }
@@ -199,6 +200,71 @@ fn an_exit_the_gate_refuses_ends_the_episode_unpaid_and_one_it_accepts_pays() {
     // A state the gate cannot read never pays.
     assert!(!ExitGate { tolerance: 1.0, offset: |_| None }.holds(Some(&[0.0])));
     assert!(!ExitGate { tolerance: 1.0, offset }.holds(None));
+}
+
+/// Like [`Slow`] until the item is past the pickup exit (x ≥ 1), then it pulls back: it cannot carry.
+struct Drops;
+
+impl Generalist for Drops {
+    fn spec(&self) -> GeneralistSpec {
+        Slow.spec()
+    }
+    fn encode(&mut self, obs: &Observation, out: &mut Encoding) -> Result<(), ControllerError> {
+        Slow.encode(obs, out)
+    }
+    fn propose(&mut self, obs: &Observation, _: &Encoding, out: &mut ActionChunk) -> Result<(), ControllerError> {
+        *out = ActionChunk::repeat(&[if obs.proprio[0] >= 1.0 { -0.5 } else { 0.5 }], 4);
+        Ok(())
+    }
+}
+
+#[test]
+fn a_carried_exit_pays_only_when_the_generalist_carries_the_item_through_the_next_phase() {
+    let carried = PhaseTask { carry: true, ..setup().4 };
+    // Slow carries: after the pickup exit at step 20 the generalist takes x from 1.0 to the task's 1.5 in 10–11
+    // steps of 0.05 (f32 sums).
+    let (out, got, _) = reference_episode(&carried);
+    assert!(out.success);
+    assert_eq!(out.owned_steps, 10);
+    assert!((30..=31).contains(&out.steps), "the carry's steps count, none of them owned: {}", out.steps);
+    assert_eq!(got.len(), 5, "the carry adds no transition");
+    let last = got.last().unwrap();
+    assert!(last.done && last.rewards == vec![0.0, 1.0], "{last:?}");
+    // Drops pulls the item back into pickup right after the exit: the exit does not pay, and π_k's last window
+    // is terminal and unpaid.
+    let (mut env, mut rt, mut sel, mut learner, _) = setup();
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    let offline = ReplayBuffer::new(3, 2, 1, 100);
+    let mut online = ReplayBuffer::new(3, 2, 1, 100);
+    let (mut got, mut credit) = (Vec::new(), 0.0);
+    let out = run_phase_episode(
+        EpisodeParts {
+            env: &mut env,
+            rt: &mut rt,
+            generalist: &mut Drops,
+            selector: &mut sel,
+            learner: &mut learner,
+            rng: &mut rng,
+            offline: &offline,
+            online: &mut online,
+            credit: &mut credit,
+        },
+        &carried,
+        Mode::Reference,
+        2,
+        0,
+        NO_UPDATES,
+        Store::Offline,
+        &mut got,
+    )
+    .unwrap();
+    assert!(!out.success);
+    assert_eq!((out.owned_steps, out.steps), (10, 21), "one generalist step back into pickup ends the carry");
+    let last = got.last().unwrap();
+    assert!(last.done && last.rewards == vec![0.0, 0.0], "{last:?}");
+    // Without the carry the same exit pays at once.
+    let (out, _, _) = reference_episode(&setup().4);
+    assert!(out.success && out.steps == 20);
 }
 
 #[test]

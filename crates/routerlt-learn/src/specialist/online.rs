@@ -53,6 +53,14 @@ pub struct PhaseTask {
     /// A privileged condition on the phase-exit reward (beyond the paper; `None`: every exit pays). An exit that
     /// fails it still ends the episode, unpaid — validation counts it as a failure too.
     pub exit_gate: Option<ExitGate>,
+    /// The exit pays only once the generalist has carried the item through the *next* phase (beyond the paper;
+    /// `false`: every exit pays). After a paid exit the episode goes on under the generalist until that phase
+    /// ends — the privileged phase passes `phase + 1` or the task succeeds: paid — or falls back to `phase` or
+    /// below, or the episode ends: unpaid; π_k's last window is then terminal with that outcome as its reward.
+    /// Cable's π₁ picks more than the generalist but reaches the fixture less (BENCHMARKS §4): a grasp that
+    /// satisfies the pickup exit and then slips in transport earns the same reward as one that holds, and only
+    /// the carry's outcome tells them apart. Validation scores the same outcome, so checkpoint choice does too.
+    pub carry: bool,
 }
 
 /// Pays a phase exit only when the gripper holds the item near its centre: |y| ≤ `tolerance` (m), y being the
@@ -356,13 +364,37 @@ pub fn run_phase_episode(
         out.steps += 1;
         let owned = step_out.controller == task.controller;
         let was_in_phase = info.privileged_phase == Some(task.phase);
-        let (reward, phase_done) = if task.full_trajectory {
+        let (mut reward, phase_done) = if task.full_trajectory {
             (f32::from(u8::from(step.info.stages.success)), false)
         } else {
             let exited = was_in_phase && step.info.privileged_phase.is_some_and(|p| p > task.phase);
             let paid = exited && task.exit_gate.is_none_or(|g| g.holds(step.info.state.as_deref()));
             (f32::from(u8::from(paid)), exited)
         };
+        // The step's features come first: the carry below runs the generalist on.
+        let record = if store != Store::Discard && (owned || feats.is_some()) {
+            let here = match feats.take() {
+                Some(f) => f,
+                None => features(generalist, &obs, c)?,
+            };
+            Some((here, features(generalist, &step.observation, c)?))
+        } else {
+            None
+        };
+        if task.carry && phase_done && reward > 0.0 {
+            let (carried, steps) = carry_through(
+                &mut *env,
+                &mut *rt,
+                &mut *generalist,
+                &mut *selector,
+                &mut placeholders,
+                task.phase,
+                step.observation.clone(),
+                step.info.clone(),
+            )?;
+            out.steps += steps;
+            reward = f32::from(u8::from(carried));
+        }
         if reward > 0.0 {
             out.success = true;
         }
@@ -370,12 +402,7 @@ pub fn run_phase_episode(
         out.owned_steps += u64::from(owned);
         let limit_hit = !terminated && task.owned_step_limit.is_some_and(|n| out.owned_steps >= n);
         let truncated = step.truncated || limit_hit;
-        if store != Store::Discard && (owned || feats.is_some()) {
-            let here = match feats.take() {
-                Some(f) => f,
-                None => features(generalist, &obs, c)?,
-            };
-            let next = features(generalist, &step.observation, c)?;
+        if let Some((here, next)) = record {
             let controller = if mode == Mode::Reference { ControllerId::GENERALIST } else { task.controller };
             windower.push(
                 &StepRecord {
@@ -437,6 +464,46 @@ pub fn run_phase_episode(
         }
     }
     Ok(out)
+}
+
+/// After π_k's paid exit from `phase`, run the generalist (every specialist slot a [`ReferenceSpecialist`]
+/// placeholder: the privileged selector hands the next phase to the generalist, and the carry stops before π_k
+/// could own a step again) until the next phase ends: `true` once the privileged phase passes `phase + 1` or the
+/// task succeeds, `false` when it falls back to `phase` or below or the episode ends. Returns the outcome and the
+/// env steps it took.
+///
+/// [`ReferenceSpecialist`]: routerlt_core::ReferenceSpecialist
+#[allow(clippy::too_many_arguments)]
+fn carry_through(
+    env: &mut dyn Env,
+    rt: &mut Runtime,
+    generalist: &mut dyn Generalist,
+    selector: &mut dyn PhaseSelector,
+    bank: &mut [Box<dyn Specialist>],
+    phase: u32,
+    mut obs: Observation,
+    mut info: StepInfo,
+) -> Result<(bool, u64), Error> {
+    let mut steps = 0;
+    loop {
+        let mut specs: Vec<&mut dyn Specialist> =
+            bank.iter_mut().map(|b| b.as_mut() as &mut dyn Specialist).collect();
+        let mut ctl =
+            Controllers { generalist: &mut *generalist, specialists: &mut specs, selector: &mut *selector };
+        rt.step(&mut ctl, &obs, Some(&info))
+            .map_err(|e| Error::Rollout(format!("runtime at t={} (carry): {e}", obs.t)))?;
+        let action = rt.action().to_vec();
+        let st = env.step(&action).map_err(|e| Error::Rollout(format!("env step at t={} (carry): {e}", obs.t)))?;
+        steps += 1;
+        if st.info.stages.success || st.info.privileged_phase.is_some_and(|p| p > phase + 1) {
+            return Ok((true, steps));
+        }
+        if st.info.privileged_phase.is_some_and(|p| p <= phase) || st.terminated || st.truncated {
+            return Ok((false, steps));
+        }
+        obs = st.observation;
+        info = st.info;
+    }
 }
 
 #[cfg(test)]

@@ -103,6 +103,11 @@ pub struct Args {
     /// item's y axis, read from the env's privileged state (beyond the paper; cable's pickup). Default: every exit.
     #[arg(long)]
     pub exit_grasp_tolerance_mm: Option<f32>,
+    /// Pay the phase exit only once the generalist has then carried the item through the next phase (cable's
+    /// pickup: to the fixture); the episode goes on under the generalist until that phase ends. Beyond the paper;
+    /// default: every exit pays.
+    #[arg(long)]
+    pub exit_carried: bool,
     /// Residual actor with |δ| ≤ B in normalized units (â = ã + δ); default: the direct actor.
     #[arg(long)]
     pub residual_bound: Option<f32>,
@@ -190,6 +195,7 @@ impl From<Args> for SpecialistStage {
             action_std: a.action_std,
             ref_dropout: a.ref_dropout,
             exit_grasp_tolerance_mm: a.exit_grasp_tolerance_mm,
+            exit_carried: a.exit_carried,
             residual_bound: a.residual_bound,
             lambda_delta_dims: a.lambda_delta_dims,
             q_normalize: a.q_normalize,
@@ -254,7 +260,8 @@ mod tests {
             "old stage keys unchanged"
         );
         assert_eq!(serde_json::to_value(parse(&["--select-candidates", "16"])).unwrap()["select_candidates"], 16);
-        for k in ["action_std_dims", "lambda_ref_weights"] {
+        assert_eq!(serde_json::to_value(parse(&["--exit-carried"])).unwrap()["exit_carried"], true);
+        for k in ["action_std_dims", "lambda_ref_weights", "exit_carried"] {
             assert!(serde_json::to_value(&plain).unwrap().get(k).is_none(), "old stage keys unchanged");
         }
         let g = parse(&["--action-std-dims", "0.1,0.5", "--lambda-ref-weights", "1,0.1"]);

@@ -727,6 +727,7 @@ fn specialist_args(
         action_std: None,
         ref_dropout: None,
         exit_grasp_tolerance_mm: None,
+        exit_carried: false,
         entry_state: None,
         item: training_items(args.task, prof),
         // The caller points this at the seed's demonstrations (the image-only sibling run has none of its own).

@@ -102,6 +102,10 @@ pub struct SpecialistStage {
     /// key when unset (every exit pays).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub exit_grasp_tolerance_mm: Option<f32>,
+    /// The phase exit pays only once the generalist has carried the item through the next phase
+    /// ([`routerlt_learn::specialist::online::PhaseTask::carry`]). Left out of the stage key when off.
+    #[serde(default, skip_serializing_if = "crate::pipeline::is_default")]
+    pub exit_carried: bool,
     /// Residual actor with |δ| ≤ B in normalized units (â = ã + δ); default: the direct actor.
     pub residual_bound: Option<f32>,
     /// Action components L_Δ penalizes, e.g. `0,1,2,3,4,5` (the arm; default: all).
@@ -305,6 +309,7 @@ pub fn run(args: &SpecialistStage) -> anyhow::Result<()> {
         exit_gate: args
             .exit_grasp_tolerance_mm
             .map(|mm| ExitGate { tolerance: mm / 1000.0, offset: crate::pipeline::entries::item_frame_offset }),
+        carry: args.exit_carried,
     };
     let bar = ProgressBar::new(u64::from(args.warmup_episodes + args.episodes));
     bar.set_style(
