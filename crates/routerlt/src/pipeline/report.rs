@@ -461,10 +461,13 @@ pub fn cable_markdown(reports: &[MethodReport]) -> String {
             r.rates.get("conversion").copied().unwrap_or(0.0) * 100.0
         );
     }
-    let _ = writeln!(
-        s,
-        "\nPaper: real Trossen robot with SmolVLA, operator-aligned protocol, quoted for comparison only."
-    );
+    // Only a table that quotes the paper says where the quote is from (the isolated rows have no paper figure).
+    if reports.iter().any(|r| paper_trossen(&r.method).is_some()) {
+        let _ = writeln!(
+            s,
+            "\nPaper: real Trossen robot with SmolVLA, operator-aligned protocol, quoted for comparison only."
+        );
+    }
     s
 }
 
@@ -787,6 +790,11 @@ mod tests {
         // Insertion 10, 20, 30 %: mean 20, sample std 10; the paper's oracle-RLT insertion beside it.
         assert!(md.contains("| oracle-rlt | 80.00 ± 0.00 | 60.00 ± 0.00 | 20.00 ± 10.00 | 33.3 |"), "{md}");
         assert!(md.contains("over 3 training seed(s), 60 episodes per seed"), "the rows' own counts: {md}");
+        // The per-seed table quotes the paper's source only where a row has a paper figure.
+        let trossen = "Paper: real Trossen robot";
+        assert!(cable_markdown(&[row(0, 0.1)]).contains(trossen));
+        let isolated = MethodReport { method: "oracle-rlt-entry-pickup".into(), ..row(0, 0.1) };
+        assert!(!cable_markdown(&[isolated]).contains(trossen), "no paper column, no footnote");
     }
 
     #[test]
