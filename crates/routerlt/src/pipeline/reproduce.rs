@@ -552,6 +552,11 @@ fn train_seed(
             }
             if args.task == Task::CableInsertion && k == 0 {
                 a.owned_step_limit = Some(CABLE_PICKUP_OWNED_STEP_LIMIT);
+                // π₁'s exit pays only once the generalist has carried the connector to the fixture, and validation
+                // scores that: paid on the pickup exit alone, π₁ picked more than the generalist but reached the
+                // fixture less (28.3 and 51.7 % from its handovers on seeds 1 and 2, against 63.3 and 65.0 %);
+                // carried, 68.3 / 70.0 / 70.0 % (BENCHMARKS §4, "π₁ paid for the carry").
+                a.exit_carried = true;
             }
             a.offline_demos = (prof.specialist_demo_episodes > 0).then(|| demos.clone());
             st.run(&format!("{tag}specialist-{phase}"), &a, |_| specialist::run(&a))?;
