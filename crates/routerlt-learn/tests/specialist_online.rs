@@ -134,6 +134,14 @@ const NO_UPDATES: UpdatePlan = UpdatePlan::NONE;
 /// One episode of `task` executing the VLA reference, its transitions kept as warm-up data: the outcome, the
 /// transitions and the online buffer (which warm-up must leave empty).
 fn reference_episode(task: &PhaseTask) -> (EpisodeOutcome, Vec<Transition>, ReplayBuffer) {
+    reference_episode_under(task, &mut Slow)
+}
+
+/// [`reference_episode`] with another generalist.
+fn reference_episode_under(
+    task: &PhaseTask,
+    generalist: &mut dyn Generalist,
+) -> (EpisodeOutcome, Vec<Transition>, ReplayBuffer) {
     let (mut env, mut rt, mut sel, mut learner, _) = setup();
     let mut rng = ChaCha8Rng::seed_from_u64(0);
     let offline = ReplayBuffer::new(3, 2, 1, 100);
@@ -144,7 +152,7 @@ fn reference_episode(task: &PhaseTask) -> (EpisodeOutcome, Vec<Transition>, Repl
         EpisodeParts {
             env: &mut env,
             rt: &mut rt,
-            generalist: &mut Slow,
+            generalist,
             selector: &mut sel,
             learner: &mut learner,
             rng: &mut rng,
@@ -232,32 +240,7 @@ fn a_carried_exit_pays_only_when_the_generalist_carries_the_item_through_the_nex
     assert!(last.done && last.rewards == vec![0.0, 1.0], "{last:?}");
     // Drops pulls the item back into pickup right after the exit: the exit does not pay, and π_k's last window
     // is terminal and unpaid.
-    let (mut env, mut rt, mut sel, mut learner, _) = setup();
-    let mut rng = ChaCha8Rng::seed_from_u64(0);
-    let offline = ReplayBuffer::new(3, 2, 1, 100);
-    let mut online = ReplayBuffer::new(3, 2, 1, 100);
-    let (mut got, mut credit) = (Vec::new(), 0.0);
-    let out = run_phase_episode(
-        EpisodeParts {
-            env: &mut env,
-            rt: &mut rt,
-            generalist: &mut Drops,
-            selector: &mut sel,
-            learner: &mut learner,
-            rng: &mut rng,
-            offline: &offline,
-            online: &mut online,
-            credit: &mut credit,
-        },
-        &carried,
-        Mode::Reference,
-        2,
-        0,
-        NO_UPDATES,
-        Store::Offline,
-        &mut got,
-    )
-    .unwrap();
+    let (out, got, _) = reference_episode_under(&carried, &mut Drops);
     assert!(!out.success);
     assert_eq!((out.owned_steps, out.steps), (10, 21), "one generalist step back into pickup ends the carry");
     let last = got.last().unwrap();

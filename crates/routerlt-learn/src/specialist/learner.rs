@@ -67,6 +67,8 @@ pub struct Learner {
     actor_eval: Option<Actor>,
     /// Cached inference copy of the critics for re-ranking (`select_candidates`), refreshed after each critic step.
     critic_eval: Option<TwinCritic>,
+    /// The fixed re-ranking candidates under `select_candidates` (drawn once: the config never changes).
+    select: Option<super::select::CriticSelect>,
     /// Fraction of the online budget spent, set by the trainer; [`super::Schedule::Progress`] reads it.
     progress: f32,
 }
@@ -103,6 +105,7 @@ impl Learner {
             rng,
             actor_eval: None,
             critic_eval: None,
+            select: super::select::CriticSelect::of(&cfg),
             progress: 0.0,
             cfg,
         })
@@ -252,10 +255,12 @@ impl Learner {
     pub fn act_deployed(&mut self, state: &[f32], reference: &[f32]) -> Vec<f32> {
         let cfg = self.cfg.clone();
         let plain = self.plain.clone();
-        let mu = self.mean_normalised(state, reference, &cfg, &plain);
-        let Some(select) = super::select::CriticSelect::of(&cfg) else { return denormalise_chunk(&mu, &cfg) };
         let r = normalise_chunk(reference, &cfg);
-        let chosen = select.choose(self.eval_critic(), &plain, state, &mu, &r);
+        let mu = self.mean_of(state, &r, &cfg, &plain);
+        let Some(select) = &self.select else { return denormalise_chunk(&mu, &cfg) };
+        // Disjoint fields: the cached critics are filled in place while the candidates are borrowed.
+        let critic = self.critic_eval.get_or_insert_with(|| self.critic.valid());
+        let chosen = select.choose(critic, &plain, state, &mu, &r);
         denormalise_chunk(&chosen, &cfg)
     }
 
@@ -291,7 +296,12 @@ impl Learner {
         cfg: &SpecialistConfig,
         plain: &Device,
     ) -> Vec<f32> {
-        let r = tensor2(&normalise_chunk(reference, cfg), 1, cfg.chunk_dim(), plain);
+        self.mean_of(state, &normalise_chunk(reference, cfg), cfg, plain)
+    }
+
+    /// μ(s, ã) in normalized units for one state; `reference` already normalized.
+    fn mean_of(&mut self, state: &[f32], reference: &[f32], cfg: &SpecialistConfig, plain: &Device) -> Vec<f32> {
+        let r = tensor2(reference, 1, cfg.chunk_dim(), plain);
         let residual = cfg.residual_bound.map(|b| (b, r.clone()));
         to_vec(self.eval_actor().mean(tensor2(state, 1, cfg.state_dim(), plain), r, residual))
     }

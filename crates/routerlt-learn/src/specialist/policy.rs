@@ -123,20 +123,17 @@ impl Specialist for RlSpecialist {
         self.input.extend_from_slice(z);
         self.input.extend_from_slice(proprio);
         let s = Tensor::<2>::from_data(TensorData::new(self.input.clone(), [1, cfg.state_dim()]), &self.device);
-        let r = normalise_chunk(&reference.as_slice()[..cfg.chunk_dim()], cfg);
-        let r = Tensor::<2>::from_data(TensorData::new(r, [1, cfg.chunk_dim()]), &self.device);
+        let r_norm = normalise_chunk(&reference.as_slice()[..cfg.chunk_dim()], cfg);
+        let r = Tensor::<2>::from_data(TensorData::new(r_norm.clone(), [1, cfg.chunk_dim()]), &self.device);
         let residual = cfg.residual_bound.map(|b| (b, r.clone()));
         let mu = self
             .actor
-            .mean(s, r.clone(), residual)
+            .mean(s, r, residual)
             .into_data()
             .try_to_vec::<f32>()
             .map_err(|e| ControllerError::Backend(format!("specialist: {e:?}")))?;
         let mu = match (&self.select, cfg.select_candidates) {
-            (Some((critic, select)), _) => {
-                let r = r.into_data().try_to_vec::<f32>().unwrap_or_default();
-                select.choose(critic, &self.device, &self.input, &mu, &r)
-            }
+            (Some((critic, select)), _) => select.choose(critic, &self.device, &self.input, &mu, &r_norm),
             (None, 0) => mu,
             (None, _) => {
                 return Err(ControllerError::Backend("specialist: re-ranking configured without critics".into()));
