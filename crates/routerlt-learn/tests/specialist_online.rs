@@ -355,6 +355,7 @@ fn trainer(episodes: u32, eval_episodes: u32) -> TrainerConfig {
         eval_episodes,
         buffer_capacity: 1000,
         items: vec![],
+        entry_fraction: None,
         seed: 3,
     }
 }

@@ -28,7 +28,7 @@ use crate::checkpoint::CheckpointError;
 use crate::replay::{ReplayBuffer, ReplayError, Transition, sample_mixed};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
-use routerlt_core::{Env, Generalist, PhaseSelector, Runtime};
+use routerlt_core::{Env, Generalist, PhaseSelector, ResetOptions, Runtime};
 use routerlt_data::{AtomicDir, Existing};
 use serde::{Deserialize, Serialize};
 use std::fmt::Write as _;
@@ -110,11 +110,40 @@ pub struct TrainerConfig {
     pub buffer_capacity: usize,
     /// Task variants taken in turn, episode by episode (empty: the env's choice per seed).
     pub items: Vec<String>,
+    /// The share of warm-up, online and validation episodes that start from the task's entry state
+    /// ([`PhaseTask::reset`]'s `entry_state`); the others start from a full reset, and the generalist hands the
+    /// phase over in a state of its own making (beyond the paper). Spread evenly over each sequence
+    /// ([`takes_entry_state`]). `None` (the default, left out of the stage key): every episode starts from it.
+    /// Cable's π₂ practised only from the expert's centred grasp inserts 2.2–2.9× as often as the generalist from
+    /// there and 1.1–1.7× from the generalist's own handovers, a third of which hold the connector off centre.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub entry_fraction: Option<f32>,
     /// Seed of the online episodes and the trainer's RNG.
     pub seed: u64,
 }
 
+/// Whether episode `i` of a sequence starts from the entry state when a share `f` of them does: episode `i`
+/// does when ⌊(i + 1)·f⌋ > ⌊i·f⌋, so that every prefix of the sequence holds its share (f = ½ alternates, a full
+/// reset first) and the choice depends on the index alone (a resumed run makes the same one).
+pub fn takes_entry_state(i: u64, f: f32) -> bool {
+    let f = f64::from(f);
+    ((i + 1) as f64 * f).floor() > (i as f64 * f).floor()
+}
+
 impl TrainerConfig {
+    /// The reset options of episode `i` of a sequence (warm-up, online or validation) under `base`: its task
+    /// variant ([`ResetOptions::for_episode`]) and, with [`TrainerConfig::entry_fraction`], a full reset instead
+    /// of the entry state where [`takes_entry_state`] says so.
+    pub fn episode_reset(&self, base: &ResetOptions, i: u64) -> ResetOptions {
+        let mut o = base.for_episode(&self.items, i);
+        if let Some(f) = self.entry_fraction
+            && !takes_entry_state(i, f)
+        {
+            o.entry_state = None;
+        }
+        o
+    }
+
     /// Check every field; the error names the first bad one.
     pub fn validate(&self) -> Result<(), TrainError> {
         let bad = |f: &str, why: String| Err(TrainError::Config(format!("{f}: {why}")));
@@ -138,6 +167,11 @@ impl TrainerConfig {
         }
         if self.owned_step_limit == Some(0) {
             return bad("owned_step_limit", "must be ≥ 1 (leave it unset for no limit)".into());
+        }
+        if let Some(f) = self.entry_fraction
+            && !(0.0..=1.0).contains(&f)
+        {
+            return bad("entry_fraction", format!("{f} is not in [0, 1]"));
         }
         Ok(())
     }
@@ -489,7 +523,7 @@ pub fn train(
     let total = u64::from(cfg.warmup_episodes + cfg.episodes);
     let mut sink: Vec<Transition> = Vec::new();
     let episode_task = |i: u32| PhaseTask {
-        reset: task.reset.for_episode(&cfg.items, u64::from(i)),
+        reset: cfg.episode_reset(&task.reset, u64::from(i)),
         owned_step_limit: cfg.owned_step_limit.map(u64::from),
         ..task.clone()
     };
@@ -727,7 +761,7 @@ fn validate(
     let mut successes = 0;
     for j in 0..cfg.eval_episodes {
         let t = PhaseTask {
-            reset: task.reset.for_episode(&cfg.items, u64::from(j)),
+            reset: cfg.episode_reset(&task.reset, u64::from(j)),
             owned_step_limit: None,
             ..task.clone()
         };
@@ -920,6 +954,74 @@ mod tests {
         assert_eq!(online_episode_seed(31_676, 3), 31_676 * 100_003 + 3, "small seeds keep their episodes");
         // Training seed 4's pickup specialist (stage_seed(4, 4) = 4_031_688) keeps its episodes too.
         assert_eq!(online_episode_seed(4_031_688, 0), 4_031_688 * 100_003);
+    }
+
+    proptest::proptest! {
+        /// Every prefix of a sequence holds its share of entry-state episodes, to within one.
+        #[test]
+        fn every_prefix_holds_the_entry_share(f in 0.0f32..=1.0, n in 0u64..400) {
+            let taken = (0..n).filter(|&i| takes_entry_state(i, f)).count() as f64;
+            let share = n as f64 * f64::from(f);
+            proptest::prop_assert!((taken - share).abs() < 1.0 + 1e-9, "{taken} of {n} at {f}");
+        }
+    }
+
+    #[test]
+    fn the_entry_share_alternates_at_a_half_and_is_all_or_nothing_at_the_ends() {
+        let at = |f: f32| (0..6).map(|i| takes_entry_state(i, f)).collect::<Vec<_>>();
+        assert_eq!(at(0.5), [false, true, false, true, false, true], "a full reset first");
+        assert!(at(1.0).iter().all(|&t| t));
+        assert!(at(0.0).iter().all(|&t| !t));
+        assert_eq!(at(0.25), [false, false, false, true, false, false]);
+    }
+
+    #[test]
+    fn episode_reset_drops_the_entry_state_off_its_share_and_keeps_the_item() {
+        let mut cfg = TrainerConfig {
+            episodes: 4,
+            warmup_episodes: 0,
+            offline_updates: 0,
+            budget: Budget::Utd { ratio: 5.0 },
+            offline_fraction: 0.5,
+            min_buffer: 1,
+            online_mix_min: 0,
+            owned_step_limit: None,
+            anchor_stride: 2,
+            checkpoint_every: 10,
+            eval_every: 0,
+            eval_episodes: 0,
+            buffer_capacity: 10,
+            items: vec!["a".into(), "b".into()],
+            entry_fraction: None,
+            seed: 0,
+        };
+        let base = ResetOptions { entry_state: Some("insertion".into()), ..ResetOptions::default() };
+        let entries = |cfg: &TrainerConfig| {
+            (0..4).map(|i| cfg.episode_reset(&base, i)).map(|o| (o.entry_state, o.task)).collect::<Vec<_>>()
+        };
+        let e = |s: &str| Some(s.to_string());
+        assert_eq!(
+            entries(&cfg),
+            [
+                (e("insertion"), e("a")),
+                (e("insertion"), e("b")),
+                (e("insertion"), e("a")),
+                (e("insertion"), e("b"))
+            ],
+            "unset: every episode from the entry state"
+        );
+        cfg.entry_fraction = Some(0.5);
+        assert_eq!(
+            entries(&cfg),
+            [(None, e("a")), (e("insertion"), e("b")), (None, e("a")), (e("insertion"), e("b"))]
+        );
+        assert!(cfg.validate().is_ok());
+        cfg.entry_fraction = Some(1.5);
+        let err = cfg.validate().unwrap_err().to_string();
+        assert!(err.contains("entry_fraction: 1.5 is not in [0, 1]"), "{err}");
+        // Unset, the field stays out of the serde form (and so out of every existing stage key).
+        cfg.entry_fraction = None;
+        assert!(serde_json::to_value(&cfg).unwrap().get("entry_fraction").is_none());
     }
 
     #[test]

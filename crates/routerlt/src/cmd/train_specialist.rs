@@ -147,6 +147,11 @@ pub struct Args {
     /// rarely reaches on its own (cable insertion: 7 % of full episodes get to the fixture).
     #[arg(long)]
     pub entry_state: Option<String>,
+    /// With --entry-state: the share of warm-up, online and validation episodes (spread evenly) that start from
+    /// it; the others start from a full reset and the generalist hands the phase over in its own state (cable's
+    /// π₂: practice from off-centre grasps too). Default: every episode. Beyond the paper
+    #[arg(long)]
+    pub entry_state_fraction: Option<f32>,
     /// Task variants taken in turn, episode by episode (pick-place: target items, e.g. `--item "tomato
     /// sauce,butter,chocolate pudding"`); default: the env's choice per seed.
     #[arg(long, value_delimiter = ',')]
@@ -206,6 +211,7 @@ impl From<Args> for SpecialistStage {
             target_clip: a.target_clip,
             privileged_pose: a.privileged_pose,
             entry_state: a.entry_state,
+            entry_state_fraction: a.entry_state_fraction,
             item: a.item,
             resume: a.resume,
             force: a.force,
@@ -264,6 +270,21 @@ mod tests {
         for k in ["action_std_dims", "lambda_ref_weights", "exit_carried"] {
             assert!(serde_json::to_value(&plain).unwrap().get(k).is_none(), "old stage keys unchanged");
         }
+        assert!(
+            serde_json::to_value(&plain).unwrap().get("entry_state_fraction").is_none(),
+            "old stage keys unchanged"
+        );
+        let mix = parse(&["--entry-state", "insertion", "--entry-state-fraction", "0.5"]);
+        assert_eq!(trainer_config(&mix).entry_fraction, Some(0.5));
+        assert_eq!(serde_json::to_value(&mix).unwrap()["entry_state_fraction"], 0.5);
+        // A share without an entry to start from is a usage error before anything loads (R holds no run).
+        let bad = routerlt::pipeline::train::specialist::run(&SpecialistStage { entry_state: None, ..mix.clone() })
+            .unwrap_err();
+        assert!(bad.to_string().contains("--entry-state-fraction 0.5 needs --entry-state"), "{bad}");
+        let bad =
+            routerlt::pipeline::train::specialist::run(&SpecialistStage { entry_state_fraction: Some(2.0), ..mix })
+                .unwrap_err();
+        assert!(bad.to_string().contains("--entry-state-fraction 2: must be in [0, 1]"), "{bad}");
         let g = parse(&["--action-std-dims", "0.1,0.5", "--lambda-ref-weights", "1,0.1"]);
         assert_eq!(serde_json::to_value(&g).unwrap()["lambda_ref_weights"][1], serde_json::json!(0.1f32));
         assert!(

@@ -734,6 +734,7 @@ fn specialist_args(
         exit_grasp_tolerance_mm: None,
         exit_carried: false,
         entry_state: None,
+        entry_state_fraction: None,
         item: training_items(args.task, prof),
         // The caller points this at the seed's demonstrations (the image-only sibling run has none of its own).
         offline_demos: None,

@@ -135,6 +135,11 @@ pub struct SpecialistStage {
     /// `entry_state`, e.g. `insertion`) instead of a full reset: phase-local practice for a phase the generalist
     /// rarely reaches on its own (cable insertion: 7 % of full episodes get to the fixture).
     pub entry_state: Option<String>,
+    /// The share of episodes (warm-up, online and validation, spread evenly) that start from `entry_state`; the
+    /// others start from a full reset and the generalist hands the phase over ([`TrainerConfig::entry_fraction`];
+    /// beyond the paper). Unset: every episode, and left out of the stage key.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub entry_state_fraction: Option<f32>,
     /// Task variants taken in turn, episode by episode (pick-place: target items, e.g. `--item "tomato
     /// sauce,butter,chocolate pudding"`); default: the env's choice per seed.
     pub item: Vec<String>,
@@ -182,6 +187,14 @@ pub fn run(args: &SpecialistStage) -> anyhow::Result<()> {
     }
     if !(0.0..=1.0).contains(&args.offline_fraction) {
         crate::usage_bail!("--offline-fraction must be in [0, 1]");
+    }
+    if let Some(f) = args.entry_state_fraction {
+        if args.entry_state.is_none() {
+            crate::usage_bail!("--entry-state-fraction {f} needs --entry-state (the entry the share starts from)");
+        }
+        if !(0.0..=1.0).contains(&f) {
+            crate::usage_bail!("--entry-state-fraction {f}: must be in [0, 1]");
+        }
     }
     if let Some(mm) = args.exit_grasp_tolerance_mm
         && !(mm.is_finite() && mm >= 0.0)
@@ -443,6 +456,7 @@ pub fn trainer_config(args: &SpecialistStage) -> TrainerConfig {
         eval_episodes: args.eval_episodes,
         buffer_capacity: 200_000,
         items: args.item.clone(),
+        entry_fraction: args.entry_state_fraction,
         seed: args.seed,
     }
 }
