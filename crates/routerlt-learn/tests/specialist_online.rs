@@ -19,6 +19,8 @@ struct Line {
     spec: EnvSpec,
     x: f32,
     t: u64,
+    /// Every reset's seed and requested entry state, in order (the start is the same either way).
+    resets: Vec<(u64, Option<String>)>,
 }
 
 impl Line {
@@ -35,7 +37,7 @@ impl Line {
             control_hz: 20.0,
             max_steps: 60,
         };
-        Self { spec, x: 0.0, t: 0 }
+        Self { spec, x: 0.0, t: 0, resets: Vec::new() }
     }
     fn obs(&self) -> (Observation, StepInfo) {
         let phase = if self.x < 0.5 {
@@ -64,7 +66,8 @@ impl Env for Line {
     fn spec(&self) -> &EnvSpec {
         &self.spec
     }
-    fn reset(&mut self, seed: u64, _: &ResetOptions) -> Result<(Observation, StepInfo), EnvError> {
+    fn reset(&mut self, seed: u64, options: &ResetOptions) -> Result<(Observation, StepInfo), EnvError> {
+        self.resets.push((seed, options.entry_state.clone()));
         self.x = (seed % 3) as f32 * 0.05;
         self.t = 0;
         Ok(self.obs())
@@ -388,6 +391,44 @@ fn train_tiny(
 }
 
 #[test]
+fn the_entry_share_reaches_every_warm_up_online_and_validation_reset() {
+    let dir = tempfile::tempdir().unwrap();
+    let (mut env, mut rt, mut sel, learner, mut task) = setup();
+    task.reset.entry_state = Some("pickup".into());
+    let cfg = TrainerConfig { entry_fraction: Some(0.5), ..trainer(5, 4) };
+    let dirs =
+        TrainDirs { out: dir.path().join("specialist-pickup"), train: dir.path().join("specialist-pickup.train") };
+    training::train(
+        &cfg,
+        learner.config().clone(),
+        &task,
+        Scene {
+            env: &mut env,
+            rt: &mut rt,
+            generalist: &mut Slow,
+            selector: &mut sel,
+            device: &routerlt_learn::default_device(),
+        },
+        vec![],
+        &dirs,
+        false,
+        false,
+        &mut training::Quiet,
+    )
+    .unwrap();
+    let base = training::VALIDATION_SEED_BASE;
+    let (validation, practice): (Vec<_>, Vec<_>) = env.resets.iter().partition(|(seed, _)| *seed >= base);
+    // Warm-up and online episodes are one sequence (1 warm-up, then 5 online), a full reset first.
+    let got: Vec<bool> = practice.iter().map(|(_, e)| e.is_some()).collect();
+    assert_eq!(got, [false, true, false, true, false, true], "{practice:?}");
+    // Every validation point runs the same 4 episodes: full, entry, full, entry.
+    assert!(!validation.is_empty());
+    for (seed, entry) in &validation {
+        assert_eq!(entry.is_some(), (seed - base) % 2 == 1, "validation seed {seed}: {entry:?}");
+    }
+}
+
+#[test]
 fn realized_utd_equals_the_configured_ratio_and_the_curve_records_it() {
     let dir = tempfile::tempdir().unwrap();
     let cfg = trainer(4, 0);
@@ -463,6 +504,10 @@ fn validation_points_choose_the_best_actor_ties_to_the_later_and_a_fresh_run_ref
     other.offline_fraction = 0.25;
     let e = train_tiny(&other, dir.path(), true, false).unwrap_err().to_string();
     assert!(e.contains("offline_fraction"), "{e}");
+    // A field only the new arguments set (an option left out of the saved config when unset) is named too.
+    let added = TrainerConfig { entry_fraction: Some(0.5), ..cfg.clone() };
+    let e = train_tiny(&added, dir.path(), true, false).unwrap_err().to_string();
+    assert!(e.contains("field `entry_fraction` differs"), "{e}");
     train_tiny(&cfg, dir.path(), false, true).unwrap();
 }
 

@@ -112,10 +112,12 @@ pub struct TrainerConfig {
     pub items: Vec<String>,
     /// The share of warm-up, online and validation episodes that start from the task's entry state
     /// ([`PhaseTask::reset`]'s `entry_state`); the others start from a full reset, and the generalist hands the
-    /// phase over in a state of its own making (beyond the paper). Spread evenly over each sequence
-    /// ([`takes_entry_state`]). `None` (the default, left out of the stage key): every episode starts from it.
-    /// Cable's π₂ practised only from the expert's centred grasp inserts 2.2–2.9× as often as the generalist from
-    /// there and 1.1–1.7× from the generalist's own handovers, a third of which hold the connector off centre.
+    /// phase over in a state of its own making (beyond the paper): a specialist that practises only from a
+    /// standardized entry (cable's π₂: the expert's centred grasp) never sees the grasps the generalist hands it.
+    /// Spread evenly within each task variant's episodes ([`TrainerConfig::episode_reset`]); warm-up and online
+    /// episodes count as one sequence (as their seeds and items do), validation as another. `None` (the default,
+    /// left out of the stage key): every episode starts from it. Measured on cable π₂: BENCHMARKS.md §4, "π₂
+    /// practised from the generalist's own handovers too" (the default stays).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub entry_fraction: Option<f32>,
     /// Seed of the online episodes and the trainer's RNG.
@@ -131,13 +133,16 @@ pub fn takes_entry_state(i: u64, f: f32) -> bool {
 }
 
 impl TrainerConfig {
-    /// The reset options of episode `i` of a sequence (warm-up, online or validation) under `base`: its task
-    /// variant ([`ResetOptions::for_episode`]) and, with [`TrainerConfig::entry_fraction`], a full reset instead
-    /// of the entry state where [`takes_entry_state`] says so.
+    /// The reset options of episode `i` of a sequence (warm-up and online, or validation) under `base`: its task
+    /// variant ([`ResetOptions::for_episode`]: item `i mod n`) and, with [`TrainerConfig::entry_fraction`], a full
+    /// reset instead of the entry state where [`takes_entry_state`] says so. The share is taken within each item's
+    /// own episodes (index `i div n`): on the episode index itself, two items at ½ would put one item always at
+    /// the entry and the other never.
     pub fn episode_reset(&self, base: &ResetOptions, i: u64) -> ResetOptions {
         let mut o = base.for_episode(&self.items, i);
+        let per_item = i / self.items.len().max(1) as u64;
         if let Some(f) = self.entry_fraction
-            && !takes_entry_state(i, f)
+            && !takes_entry_state(per_item, f)
         {
             o.entry_state = None;
         }
@@ -915,10 +920,11 @@ fn load_checkpoint(
     if progress.trainer != *cfg {
         let a = serde_json::to_value(&progress.trainer).unwrap_or_default();
         let b = serde_json::to_value(cfg).unwrap_or_default();
-        let field = a
-            .as_object()
-            .and_then(|a| a.iter().find(|(k, v)| b.get(k.as_str()) != Some(v)).map(|(k, _)| k.clone()))
-            .unwrap_or_else(|| "?".into());
+        // Either side's keys: a field only the new config sets (an option left out when unset) differs too.
+        let differs = |x: &serde_json::Value, y: &serde_json::Value| {
+            x.as_object().and_then(|x| x.iter().find(|(k, v)| y.get(k.as_str()) != Some(v)).map(|(k, _)| k.clone()))
+        };
+        let field = differs(&a, &b).or_else(|| differs(&b, &a)).unwrap_or_else(|| "?".into());
         return Err(TrainError::Resume(format!(
             "{} was started with a different trainer config (field `{field}` differs)",
             pj.display()
@@ -1013,8 +1019,21 @@ mod tests {
         cfg.entry_fraction = Some(0.5);
         assert_eq!(
             entries(&cfg),
-            [(None, e("a")), (e("insertion"), e("b")), (None, e("a")), (e("insertion"), e("b"))]
+            [(None, e("a")), (None, e("b")), (e("insertion"), e("a")), (e("insertion"), e("b"))],
+            "each item gets both kinds of start"
         );
+        cfg.items.clear();
+        assert_eq!(entries(&cfg).iter().map(|(s, _)| s.is_some()).collect::<Vec<_>>(), [false, true, false, true]);
+        cfg.items = vec!["a".into(), "b".into(), "c".into()];
+        cfg.entry_fraction = Some(1.0 / 3.0);
+        for item in ["a", "b", "c"] {
+            let starts = (0..9)
+                .map(|i| cfg.episode_reset(&base, i))
+                .filter(|o| o.task.as_deref() == Some(item) && o.entry_state.is_some())
+                .count();
+            assert_eq!(starts, 1, "item {item}: one entry start in its three episodes");
+        }
+        cfg.entry_fraction = Some(0.5);
         assert!(cfg.validate().is_ok());
         cfg.entry_fraction = Some(1.5);
         let err = cfg.validate().unwrap_err().to_string();

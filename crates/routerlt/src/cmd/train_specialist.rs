@@ -142,14 +142,15 @@ pub struct Args {
     /// simulator (pick-place; warm-up rollouts only, no --offline-demos). Only `eval --method oracle-rlt` runs it.
     #[arg(long)]
     pub privileged_pose: bool,
-    /// Start every warm-up and online episode from the env's standardized entry state of this phase (reset option
-    /// `entry_state`, e.g. `insertion`) instead of a full reset: phase-local practice for a phase the generalist
-    /// rarely reaches on its own (cable insertion: 7 % of full episodes get to the fixture).
+    /// Start the warm-up, online and validation episodes (all of them, or the `--entry-state-fraction` share) from
+    /// the env's standardized entry state of this phase (reset option `entry_state`, e.g. `insertion`) instead of a
+    /// full reset: phase-local practice for a phase the generalist rarely reaches on its own (cable insertion: 7 %
+    /// of full episodes get to the fixture).
     #[arg(long)]
     pub entry_state: Option<String>,
     /// With --entry-state: the share of warm-up, online and validation episodes (spread evenly) that start from
     /// it; the others start from a full reset and the generalist hands the phase over in its own state (cable's
-    /// π₂: practice from off-centre grasps too). Default: every episode. Beyond the paper
+    /// π₂: practice from off-centre grasps too). Default: every episode. Beyond the paper.
     #[arg(long)]
     pub entry_state_fraction: Option<f32>,
     /// Task variants taken in turn, episode by episode (pick-place: target items, e.g. `--item "tomato
@@ -270,21 +271,6 @@ mod tests {
         for k in ["action_std_dims", "lambda_ref_weights", "exit_carried"] {
             assert!(serde_json::to_value(&plain).unwrap().get(k).is_none(), "old stage keys unchanged");
         }
-        assert!(
-            serde_json::to_value(&plain).unwrap().get("entry_state_fraction").is_none(),
-            "old stage keys unchanged"
-        );
-        let mix = parse(&["--entry-state", "insertion", "--entry-state-fraction", "0.5"]);
-        assert_eq!(trainer_config(&mix).entry_fraction, Some(0.5));
-        assert_eq!(serde_json::to_value(&mix).unwrap()["entry_state_fraction"], 0.5);
-        // A share without an entry to start from is a usage error before anything loads (R holds no run).
-        let bad = routerlt::pipeline::train::specialist::run(&SpecialistStage { entry_state: None, ..mix.clone() })
-            .unwrap_err();
-        assert!(bad.to_string().contains("--entry-state-fraction 0.5 needs --entry-state"), "{bad}");
-        let bad =
-            routerlt::pipeline::train::specialist::run(&SpecialistStage { entry_state_fraction: Some(2.0), ..mix })
-                .unwrap_err();
-        assert!(bad.to_string().contains("--entry-state-fraction 2: must be in [0, 1]"), "{bad}");
         let g = parse(&["--action-std-dims", "0.1,0.5", "--lambda-ref-weights", "1,0.1"]);
         assert_eq!(serde_json::to_value(&g).unwrap()["lambda_ref_weights"][1], serde_json::json!(0.1f32));
         assert!(
@@ -325,6 +311,31 @@ mod tests {
 
     /// A cable dataset stores insertion as the shared vocabulary's index 4, not the env's 3; the window of the
     /// offline demonstrations must be looked up by name.
+    #[test]
+    fn the_entry_share_reaches_the_trainer_enters_the_stage_key_only_when_set_and_needs_an_entry() {
+        let parse = |extra: &[&str]| {
+            let mut argv = vec!["x", "--task", "cable-insertion", "--phase", "insertion", "--run", "R"];
+            argv.extend_from_slice(extra);
+            SpecialistStage::from(Cmd::try_parse_from(argv).unwrap().args)
+        };
+        let plain = parse(&[]);
+        assert!(
+            serde_json::to_value(&plain).unwrap().get("entry_state_fraction").is_none(),
+            "old stage keys unchanged"
+        );
+        let mix = parse(&["--entry-state", "insertion", "--entry-state-fraction", "0.5"]);
+        assert_eq!(trainer_config(&mix).entry_fraction, Some(0.5));
+        assert_eq!(serde_json::to_value(&mix).unwrap()["entry_state_fraction"], 0.5);
+        // A share without an entry to start from is a usage error before anything loads (R holds no run).
+        let bad = routerlt::pipeline::train::specialist::run(&SpecialistStage { entry_state: None, ..mix.clone() })
+            .unwrap_err();
+        assert!(bad.to_string().contains("--entry-state-fraction 0.5 needs --entry-state"), "{bad}");
+        let bad =
+            routerlt::pipeline::train::specialist::run(&SpecialistStage { entry_state_fraction: Some(2.0), ..mix })
+                .unwrap_err();
+        assert!(bad.to_string().contains("--entry-state-fraction 2: must be in [0, 1]"), "{bad}");
+    }
+
     #[test]
     fn offline_demo_phases_are_found_by_name() {
         let d = tempfile::tempdir().unwrap();

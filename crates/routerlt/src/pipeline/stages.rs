@@ -80,7 +80,13 @@ impl StageRunner {
 
     /// The key a stage with `config` gets at this point of the run: its configuration after everything upstream.
     fn stage_key<T: Serialize>(&self, config: &T) -> anyhow::Result<String> {
-        config_hash(&(config, &self.lineage, PIPELINE_REVISION))
+        // A `fast-kernels` build computes other floats (Cargo.toml), so its stages are not the default build's:
+        // it keys them apart, and a run folder never mixes the two. The default build's keys stay as they were.
+        if cfg!(feature = "fast-kernels") {
+            config_hash(&(config, &self.lineage, PIPELINE_REVISION, "fast-kernels"))
+        } else {
+            config_hash(&(config, &self.lineage, PIPELINE_REVISION))
+        }
     }
 
     /// Whether stage `name` completed with this configuration after the same upstream stages (tests ask this;

@@ -131,9 +131,10 @@ pub struct SpecialistStage {
     /// out of the stage key).
     #[serde(skip_serializing_if = "Vec::is_empty")]
     pub target_clip: Vec<f32>,
-    /// Start every warm-up and online episode from the env's standardized entry state of this phase (reset option
-    /// `entry_state`, e.g. `insertion`) instead of a full reset: phase-local practice for a phase the generalist
-    /// rarely reaches on its own (cable insertion: 7 % of full episodes get to the fixture).
+    /// Start the warm-up, online and validation episodes (all of them, or the `--entry-state-fraction` share) from
+    /// the env's standardized entry state of this phase (reset option `entry_state`, e.g. `insertion`) instead of a
+    /// full reset: phase-local practice for a phase the generalist rarely reaches on its own (cable insertion: 7 %
+    /// of full episodes get to the fixture).
     pub entry_state: Option<String>,
     /// The share of episodes (warm-up, online and validation, spread evenly) that start from `entry_state`; the
     /// others start from a full reset and the generalist hands the phase over ([`TrainerConfig::entry_fraction`];
