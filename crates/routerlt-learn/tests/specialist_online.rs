@@ -369,12 +369,24 @@ fn train_tiny(
     resume: bool,
     force: bool,
 ) -> Result<training::TrainSummary, training::TrainError> {
+    train_observed(cfg, dir, resume, force, |t| t, &mut training::Quiet).0
+}
+
+/// [`train_tiny`] with `edit` applied to the setup's task and `observer` watching; also returns the env.
+fn train_observed(
+    cfg: &TrainerConfig,
+    dir: &std::path::Path,
+    resume: bool,
+    force: bool,
+    edit: impl FnOnce(PhaseTask) -> PhaseTask,
+    observer: &mut dyn training::Observer,
+) -> (Result<training::TrainSummary, training::TrainError>, Line) {
     let (mut env, mut rt, mut sel, learner, task) = setup();
     let dirs = TrainDirs { out: dir.join("specialist-pickup"), train: dir.join("specialist-pickup.train") };
-    training::train(
+    let out = training::train(
         cfg,
         learner.config().clone(),
-        &task,
+        &edit(task),
         Scene {
             env: &mut env,
             rt: &mut rt,
@@ -386,36 +398,21 @@ fn train_tiny(
         &dirs,
         resume,
         force,
-        &mut training::Quiet,
-    )
+        observer,
+    );
+    (out, env)
 }
 
 #[test]
 fn the_entry_share_reaches_every_warm_up_online_and_validation_reset() {
     let dir = tempfile::tempdir().unwrap();
-    let (mut env, mut rt, mut sel, learner, mut task) = setup();
-    task.reset.entry_state = Some("pickup".into());
     let cfg = TrainerConfig { entry_fraction: Some(0.5), ..trainer(5, 4) };
-    let dirs =
-        TrainDirs { out: dir.path().join("specialist-pickup"), train: dir.path().join("specialist-pickup.train") };
-    training::train(
-        &cfg,
-        learner.config().clone(),
-        &task,
-        Scene {
-            env: &mut env,
-            rt: &mut rt,
-            generalist: &mut Slow,
-            selector: &mut sel,
-            device: &routerlt_learn::default_device(),
-        },
-        vec![],
-        &dirs,
-        false,
-        false,
-        &mut training::Quiet,
-    )
-    .unwrap();
+    let from_pickup = |mut t: PhaseTask| {
+        t.reset.entry_state = Some("pickup".into());
+        t
+    };
+    let (out, env) = train_observed(&cfg, dir.path(), false, false, from_pickup, &mut training::Quiet);
+    out.unwrap();
     let base = training::VALIDATION_SEED_BASE;
     let (validation, practice): (Vec<_>, Vec<_>) = env.resets.iter().partition(|(seed, _)| *seed >= base);
     // Warm-up and online episodes are one sequence (1 warm-up, then 5 online), a full reset first.
@@ -548,31 +545,9 @@ fn a_run_killed_mid_way_resumes_to_the_same_actor_bit_for_bit() {
     let live = tempfile::tempdir().unwrap();
     let killed = tempfile::tempdir().unwrap();
     {
-        let (mut env, mut rt, mut sel, learner, task) = setup();
-        let dirs = TrainDirs {
-            out: live.path().join("specialist-pickup"),
-            train: live.path().join("specialist-pickup.train"),
-        };
         // Warm-up is 1 episode, so done = 6 is online episode 5 of 8: the last checkpoint is mid-run.
         let mut snap = Snapshot { at: 6, from: live.path().to_path_buf(), to: killed.path().to_path_buf() };
-        training::train(
-            &cfg,
-            learner.config().clone(),
-            &task,
-            Scene {
-                env: &mut env,
-                rt: &mut rt,
-                generalist: &mut Slow,
-                selector: &mut sel,
-                device: &routerlt_learn::default_device(),
-            },
-            vec![],
-            &dirs,
-            false,
-            false,
-            &mut snap,
-        )
-        .unwrap();
+        train_observed(&cfg, live.path(), false, false, |t| t, &mut snap).0.unwrap();
     }
     let state = killed.path().join("specialist-pickup.train").join("state");
     let progress: serde_json::Value =

@@ -237,13 +237,15 @@ mod tests {
         args: super::Args,
     }
 
+    /// The stage `train specialist --task pick-place --phase pickup --run R` plus `extra` runs.
+    fn parse(extra: &[&str]) -> SpecialistStage {
+        let mut argv = vec!["x", "--task", "pick-place", "--phase", "pickup", "--run", "R"];
+        argv.extend_from_slice(extra);
+        SpecialistStage::from(Cmd::try_parse_from(argv).unwrap().args)
+    }
+
     #[test]
     fn the_online_mix_minimum_reaches_the_trainer_and_enters_the_stage_key_only_when_set() {
-        let parse = |extra: &[&str]| {
-            let mut argv = vec!["x", "--task", "pick-place", "--phase", "pickup", "--run", "R"];
-            argv.extend_from_slice(extra);
-            SpecialistStage::from(Cmd::try_parse_from(argv).unwrap().args)
-        };
         let plain = parse(&[]);
         assert_eq!(trainer_config(&plain).online_mix_min, 0);
         assert!(serde_json::to_value(&plain).unwrap().get("online_mix_min").is_none(), "old stage keys unchanged");
@@ -309,15 +311,8 @@ mod tests {
     }
     use routerlt_data::lerobot::LeRobotDataset;
 
-    /// A cable dataset stores insertion as the shared vocabulary's index 4, not the env's 3; the window of the
-    /// offline demonstrations must be looked up by name.
     #[test]
     fn the_entry_share_reaches_the_trainer_enters_the_stage_key_only_when_set_and_needs_an_entry() {
-        let parse = |extra: &[&str]| {
-            let mut argv = vec!["x", "--task", "cable-insertion", "--phase", "insertion", "--run", "R"];
-            argv.extend_from_slice(extra);
-            SpecialistStage::from(Cmd::try_parse_from(argv).unwrap().args)
-        };
         let plain = parse(&[]);
         assert!(
             serde_json::to_value(&plain).unwrap().get("entry_state_fraction").is_none(),
@@ -336,6 +331,8 @@ mod tests {
         assert!(bad.to_string().contains("--entry-state-fraction 2: must be in [0, 1]"), "{bad}");
     }
 
+    /// A cable dataset stores insertion as the shared vocabulary's index 4, not the env's 3; the window of the
+    /// offline demonstrations must be looked up by name.
     #[test]
     fn offline_demo_phases_are_found_by_name() {
         let d = tempfile::tempdir().unwrap();
