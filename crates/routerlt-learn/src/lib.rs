@@ -8,6 +8,7 @@
 pub mod checkpoint;
 pub mod encoder;
 mod error;
+pub mod kernels;
 pub mod limits;
 pub mod replay;
 pub mod router;

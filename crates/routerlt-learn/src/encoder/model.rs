@@ -1,9 +1,10 @@
 //! E_φ ([`RlTokenEncoder`]) and its parallel reconstruction decoder ([`RlTokenDecoder`]), burn modules.
 
 use super::config::EncoderConfig;
+use crate::kernels::transformer;
 use crate::vla::seeded_init;
 use burn::module::{Module, Param};
-use burn::nn::transformer::{TransformerEncoder, TransformerEncoderConfig, TransformerEncoderInput};
+use burn::nn::transformer::{TransformerEncoder, TransformerEncoderConfig};
 use burn::nn::{Initializer, LayerNorm, LayerNormConfig, Linear, LinearConfig};
 use burn::tensor::{Device, Tensor};
 
@@ -68,8 +69,8 @@ impl RlTokenEncoder {
         let x = self.in_proj.forward(tokens) + self.pos_emb.val().unsqueeze::<3>();
         let d_z = x.dims()[2];
         let e = self.rl_token_emb.val().unsqueeze::<3>().expand([b, 1, d_z]);
-        let h = self.tf.forward(TransformerEncoderInput::new(Tensor::cat(vec![x, e], 1)));
-        self.norm.forward(h.narrow(1, l, 1)).reshape([b, d_z])
+        let h = transformer::encoder(&self.tf, Tensor::cat(vec![x, e], 1), None);
+        crate::kernels::model_layer_norm(&self.norm, h.narrow(1, l, 1)).reshape([b, d_z])
     }
 }
 
@@ -95,7 +96,7 @@ impl RlTokenDecoder {
         let l = self.query_emb.dims()[0];
         let q = self.query_emb.val().unsqueeze::<3>().expand([b, l, d_z]);
         let c = self.z_proj.forward(z).unsqueeze_dim::<3>(1);
-        let h = self.tf.forward(TransformerEncoderInput::new(Tensor::cat(vec![c, q], 1)));
+        let h = transformer::encoder(&self.tf, Tensor::cat(vec![c, q], 1), None);
         self.out.forward(h.narrow(1, 1, l))
     }
 }

@@ -74,7 +74,7 @@ impl Mlp {
             h = layer.forward(h);
             if i < last {
                 if let Some(norm) = self.norms.get(i) {
-                    h = norm.forward(h);
+                    h = crate::kernels::model_layer_norm(norm, h);
                 }
                 h = relu(h);
             }

@@ -2,10 +2,10 @@
 
 use super::config::{StateAttention, StemActivation, VlaConfig};
 use super::init::seeded_init;
+use crate::kernels::transformer;
 use burn::module::{Module, Param};
 use burn::nn::transformer::{
-    TransformerDecoder, TransformerDecoderConfig, TransformerDecoderInput, TransformerEncoder,
-    TransformerEncoderConfig, TransformerEncoderInput,
+    TransformerDecoder, TransformerDecoderConfig, TransformerEncoder, TransformerEncoderConfig,
 };
 use burn::nn::{Initializer, LayerNorm, LayerNormConfig, Linear, LinearConfig};
 use burn::tensor::{Bool, Device, Tensor, TensorData};
@@ -94,7 +94,7 @@ fn film_act<const D: usize>(h: Tensor<D>, film: Tensor<D>, act: StemActivation) 
     let gamma = halves.pop().unwrap_or_else(|| unreachable!("chunk(2) of an even width"));
     let x = h.clone() + h * gamma + beta;
     match act {
-        StemActivation::Gelu => burn::tensor::activation::gelu(x),
+        StemActivation::Gelu => crate::kernels::model_gelu(x),
         StemActivation::Relu => burn::tensor::activation::relu(x),
     }
 }
@@ -224,15 +224,13 @@ impl VlaModel {
         let st = self.state_embed.forward(state).unsqueeze_dim::<3>(1);
         let x = Tensor::cat(vec![img, kp, lang, st], 1);
         let ([b, l, _], device) = (x.dims(), x.device());
-        let mut input = TransformerEncoderInput::new(x);
-        if self.state_attention == StateAttention::Isolated {
+        let mask = (self.state_attention == StateAttention::Isolated).then(|| {
             // Row i, column j true = token i does not attend to token j: every token but the state token itself
             // is blind to the state token (the last); a masked score is −∞ in effect, its softmax weight exactly 0.
             let mask: Vec<bool> = (0..l * l).map(|k| k % l == l - 1 && k / l != l - 1).collect();
-            let mask = Tensor::<2, Bool>::from_data(TensorData::new(mask, [l, l]), &device);
-            input = input.mask_attn(mask.unsqueeze::<3>().expand([b, l, l]));
-        }
-        self.prefix_norm.forward(self.prefix_tf.forward(input))
+            Tensor::<2, Bool>::from_data(TensorData::new(mask, [l, l]), &device).unsqueeze::<3>().expand([b, l, l])
+        });
+        crate::kernels::model_layer_norm(&self.prefix_norm, transformer::encoder(&self.prefix_tf, x, mask))
     }
 
     /// Spatial-softmax keypoint tokens (deep visuomotor policies' keypoint layer): a language-FiLMed per-pixel
@@ -255,7 +253,7 @@ impl VlaModel {
         let pix = patches.reshape([b, n_cam, npx, 3]);
         let film = self.kp_film.forward(lang_mean.clone()).unsqueeze_dim::<4>(1);
         let h = film_act(self.kp_in.forward(pix), film, self.kp_activation);
-        let w = burn::tensor::activation::softmax(self.kp_logits.forward(h), 2); // [B, n_cam, npx, K]
+        let w = crate::kernels::model_softmax(self.kp_logits.forward(h), 2); // [B, n_cam, npx, K]
         let coords = Tensor::<2>::from_data(TensorData::new(pixel_coords(g, p), [npx, 2]), &device);
         let cx = coords.clone().narrow(1, 0, 1).reshape([1, 1, npx, 1]);
         let cy = coords.narrow(1, 1, 1).reshape([1, 1, npx, 1]);
@@ -277,7 +275,7 @@ impl VlaModel {
         let q = self.action_query_emb.val().unsqueeze::<3>()
             + self.action_in.forward(x)
             + self.time_in.forward(time).unsqueeze_dim::<3>(1);
-        let h_out = self.expert_tf.forward(TransformerDecoderInput::new(q, prefix));
+        let h_out = transformer::decoder(&self.expert_tf, q, prefix);
         self.action_out.forward(h_out).reshape([b, h, da])
     }
 }
