@@ -14,6 +14,7 @@ STAGES = [
     ("gemm", re.compile(r"^gemm|gemm_common|gemm_f32")),
     ("elementwise and reductions", re.compile(
         r"burn_flex::(ops::(binary|unary|activation|reduce|comparison|mask|expand)|zip|simd)|macerator|"
+        r"routerlt_learn::kernels|pulp::|"
         r"expm1f|tanhf|erff?$|__exp|__log|libm|exp(f)?$|powf|sqrtf")),
     ("allocation, copies, page faults", re.compile(
         r"memmove|memcpy|memset|malloc|_int_free|_int_malloc|cfree|free$|realloc|from_iter|to_vec|clone|"
