@@ -154,9 +154,12 @@ impl FusedOps for Flex {
     }
 
     fn fused_softmax_backward(y: FloatTensor<Self>, g: FloatTensor<Self>, dim: usize) -> FloatTensor<Self> {
-        let (Some(y), Some(g)) = (contiguous_f32(&y), contiguous_f32(&g)) else {
-            unreachable!("the fused softmax saves an f32 output, and its gradient has the output's dtype")
+        let (Some(yc), Some(gc)) = (contiguous_f32(&y), contiguous_f32(&g)) else {
+            // Another dtype's forward fell back to burn's softmax; its backward is composed the same way.
+            let dot = Flex::float_sum_dim(Flex::float_mul(g.clone(), y.clone()), dim);
+            return Flex::float_mul(y, Flex::float_sub(g, dot));
         };
+        let (y, g) = (yc, gc);
         let shape = y.shape();
         let (n, inner) = around(&shape, dim);
         let (ys, gs) = (y.as_slice::<f32>().unwrap_or_default(), g.as_slice::<f32>().unwrap_or_default());
