@@ -58,8 +58,9 @@ impl RlTokenEncoder {
             tf: TransformerEncoderConfig::new(cfg.d_z, cfg.d_ff, cfg.n_heads, cfg.layers)
                 .with_dropout(0.0)
                 .with_norm_first(true)
+                .with_layer_norm_eps(crate::kernels::LAYER_NORM_EPS)
                 .init(device),
-            norm: LayerNormConfig::new(cfg.d_z).init(device),
+            norm: LayerNormConfig::new(cfg.d_z).with_epsilon(crate::kernels::LAYER_NORM_EPS).init(device),
         }
     }
 
@@ -84,6 +85,7 @@ impl RlTokenDecoder {
             tf: TransformerEncoderConfig::new(cfg.d_z, cfg.d_ff, cfg.n_heads, cfg.decoder_layers)
                 .with_dropout(0.0)
                 .with_norm_first(true)
+                .with_layer_norm_eps(crate::kernels::LAYER_NORM_EPS)
                 .init(device),
             out: LinearConfig::new(cfg.d_z, cfg.d_prefix).init(device),
         };

@@ -11,8 +11,9 @@
 //! not the floats.
 //!
 //! `exp` is Cephes' `expf` (range reduction by ln 2 split in two, a degree-5 polynomial; ≤ 2 ulp on the range
-//! softmax uses), `erf` Abramowitz & Stegun 7.1.26 (absolute error ≤ 1.5 × 10⁻⁷, which is one ulp of GELU's
-//! `1 + erf` term); both are checked against `f64` in the tests.
+//! softmax uses), `erf` Abramowitz & Stegun 7.1.26 (absolute error ≤ 1.5 × 10⁻⁷: about one ulp of GELU's `1 + erf`
+//! term for x ≥ 0, where GELU ≈ x; for x < 0 GELU's own value is small and the same absolute error is what the
+//! tests bound); both are checked against `f64` in the tests.
 
 /// Which instruction set a kernel runs on: the best the CPU has, or the x86-64 baseline (the tests' reference).
 #[derive(Clone, Copy, Debug)]
@@ -41,10 +42,11 @@ const EXP_LO: f32 = -87.336_55;
 /// Above this, `exp` would overflow the exponent field (Cephes' `MAXLOGF` less the polynomial's slack).
 const EXP_HI: f32 = 88.376_26;
 
-/// e^x, branch-free (so that loops over it vectorize). NaN in, NaN out; −∞ → 0; +∞ → f32::MAX-ish saturation
-/// is not needed by any caller (softmax feeds it x − max ≤ 0, GELU −x²/2 ≤ 0).
+/// e^x, branch-free (so that loops over it vectorize). NaN in, NaN out; below −87.34 (−∞ included) exactly 0.
+/// Above 88.376 it saturates at ≈ 2.4 × 10³⁸ instead of overflowing to +∞, which no caller reaches: softmax
+/// feeds it x − max ≤ 0 and GELU −x²/2 ≤ 0. Crate-private for that reason.
 #[inline(always)]
-pub fn exp(x: f32) -> f32 {
+pub(crate) fn exp(x: f32) -> f32 {
     let xc = x.clamp(EXP_LO, EXP_HI);
     // n = round(x / ln 2); r = x − n ln 2 with ln 2 in two parts so that r is exact.
     let n = (xc * std::f32::consts::LOG2_E + 0.5).floor();
@@ -415,17 +417,7 @@ mod tests {
     use super::*;
 
     fn erf64(x: f64) -> f64 {
-        // Abramowitz & Stegun 7.1.28-free reference: the series to convergence (|x| ≤ 6 here).
-        if x.abs() > 5.0 {
-            return x.signum();
-        }
-        let (mut term, mut sum, mut k) = (x, x, 0.0f64);
-        while term.abs() > 1e-17 * sum.abs().max(1e-300) {
-            k += 1.0;
-            term *= -x * x / k;
-            sum += term / (2.0 * k + 1.0);
-        }
-        sum * 2.0 / std::f64::consts::PI.sqrt()
+        libm::erf(x)
     }
 
     #[test]

@@ -59,14 +59,19 @@ pub fn gelu<const D: usize>(x: Tensor<D>) -> Tensor<D> {
     Tensor::from_dispatch(<Dispatch as FusedOps>::fused_gelu(x.into_dispatch()))
 }
 
-/// ε of every LayerNorm in the models: burn's default (`LayerNormConfig`, `TransformerEncoderConfig` and
-/// `TransformerDecoderConfig` all start at 1e-5, and no model changes it). The fused op needs it passed because a
-/// `LayerNorm` keeps its ε private; `model_layer_norm_uses_each_models_epsilon` holds the two to each other.
+/// ε of every LayerNorm in the models. The fused op needs it passed because a `LayerNorm` keeps its ε private, so
+/// every model builds its LayerNorms with this constant (`with_epsilon`, `with_layer_norm_eps`); it is burn's
+/// default, so the default build's floats are those of before. `model_layer_norm_uses_each_models_epsilon` holds
+/// the fused op to the models' own modules.
 pub const LAYER_NORM_EPS: f64 = 1e-5;
 
-/// LayerNorm as one fused op; a LayerNorm without a shift falls back to burn's.
+/// LayerNorm as one fused op. A LayerNorm without a shift, or an input that is not f32 (burn's forward widens
+/// f16 to f32 for the sums), falls back to burn's.
 pub fn layer_norm<const D: usize>(ln: &LayerNorm, x: Tensor<D>) -> Tensor<D> {
     let Some(beta) = &ln.beta else { return ln.forward(x) };
+    if x.dtype() != burn::tensor::DType::F32 {
+        return ln.forward(x);
+    }
     Tensor::from_dispatch(<Dispatch as FusedOps>::fused_layer_norm(
         x.into_dispatch(),
         ln.gamma.val().into_dispatch(),
@@ -90,7 +95,7 @@ pub fn model_gelu<const D: usize>(x: Tensor<D>) -> Tensor<D> {
     if FUSED { gelu(x) } else { burn::tensor::activation::gelu(x) }
 }
 
-/// `(outer, n, inner)` of `shape` around axis `dim`: the row-major layout the slice kernels read.
+/// `(n, inner)` of `shape` around axis `dim` (the slice kernels read `[outer, n, inner]` row-major).
 fn around(shape: &[usize], dim: usize) -> (usize, usize) {
     (shape[dim], shape[dim + 1..].iter().product())
 }
@@ -273,7 +278,18 @@ impl<C: CheckpointStrategy> FusedOps for Autodiff<Flex, C> {
     }
 
     fn fused_gelu_backward(x: FloatTensor<Self>, g: FloatTensor<Self>) -> FloatTensor<Self> {
-        <Self as ActivationOps<Self>>::gelu_backward(x, g)
+        // Never on the tape either; composed as the erf form's derivative g (Φ(x) + x φ(x)). (burn's default
+        // `gelu_backward` is the tanh approximation's.)
+        let cdf = Self::float_mul_scalar(
+            Self::float_add_scalar(
+                Self::float_erf(Self::float_mul_scalar(x.clone(), std::f64::consts::FRAC_1_SQRT_2.into())),
+                1.0.into(),
+            ),
+            0.5.into(),
+        );
+        let gauss = Self::float_exp(Self::float_mul_scalar(Self::float_mul(x.clone(), x.clone()), (-0.5).into()));
+        let pdf = Self::float_mul_scalar(gauss, (1.0 / (2.0 * std::f64::consts::PI).sqrt()).into());
+        Self::float_mul(g, Self::float_add(cdf, Self::float_mul(x, pdf)))
     }
 
     fn fused_layer_norm(
@@ -300,7 +316,6 @@ impl<C: CheckpointStrategy> FusedOps for Autodiff<Flex, C> {
 mod tests {
     use super::*;
     use burn::nn::LayerNormConfig;
-    use burn::nn::transformer::{TransformerDecoderConfig, TransformerEncoderConfig};
     use burn::tensor::TensorData;
 
     fn values<const D: usize>(t: Tensor<D>) -> Vec<f32> {
@@ -376,20 +391,31 @@ mod tests {
 
     #[test]
     fn model_layer_norm_uses_each_models_epsilon() {
-        // Rows whose variance (≈ 3 × 10⁻⁷) is below ε: a wrong ε moves the output by a factor, not a rounding.
+        // Every LayerNorm the models build: the generalist's prefix and expert layers and its final norm, the
+        // RL-token encoder's and decoder's, and a specialist critic's. On rows whose variance (≈ 3 × 10⁻⁷) is below
+        // ε, a wrong ε moves the output by a factor, not a rounding.
+        use crate::encoder::{EncoderConfig, RlTokenDecoder, RlTokenEncoder};
+        use rand::SeedableRng;
         let device = crate::default_device();
-        let x = input([2, 3, 16], 10, 1e-3, &device);
-        let enc = TransformerEncoderConfig::new(16, 32, 2, 1).init(&device);
-        let dec = TransformerDecoderConfig::new(16, 32, 2, 1).init(&device);
-        let norms = [
-            LayerNormConfig::new(16).init(&device),
-            enc.layers[0].norm_1.clone(),
-            enc.layers[0].norm_2.clone(),
-            dec.layers[0].norm_1.clone(),
-            dec.layers[0].norm_3.clone(),
-        ];
+        let (t, _) = crate::vla::tests::tiny_vla(crate::vla::ActionHead::Regression, 1, 3);
+        let vla = &t.vla.model;
+        let enc_cfg = EncoderConfig::for_vla(&t.vla, false, 16);
+        let (enc, dec) = (RlTokenEncoder::new(&enc_cfg, 1, &device), RlTokenDecoder::new(&enc_cfg, 1, &device));
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
+        let critic = crate::specialist::nets::Mlp::new(8, &[16, 16], 1, true, &mut rng, &device);
+        let mut norms = vec![vla.prefix_norm.clone(), enc.norm.clone()];
+        for l in vla.prefix_tf.layers.iter().chain(&enc.tf.layers).chain(&dec.tf.layers) {
+            norms.extend([l.norm_1.clone(), l.norm_2.clone()]);
+        }
+        for l in &vla.expert_tf.layers {
+            norms.extend([l.norm_1.clone(), l.norm_2.clone(), l.norm_3.clone()]);
+        }
+        norms.extend(critic.norms.iter().cloned());
+        assert!(norms.len() >= 10);
         for ln in &norms {
-            assert_close(&values(layer_norm(ln, x.clone())), &values(ln.forward(x.clone())), 1e-4, "ε");
+            let [d] = ln.gamma.dims();
+            let x = input([2, 3, d], 10, 1e-3, &device);
+            assert_close(&values(layer_norm(ln, x.clone())), &values(ln.forward(x)), 1e-4, "ε");
         }
     }
 

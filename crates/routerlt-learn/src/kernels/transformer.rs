@@ -151,9 +151,14 @@ mod tests {
         }
     }
 
-    /// Every parameter gradient of `module` from two losses, compared.
-    fn grads_close<M: Module>(module: &M, la: Tensor<1>, lb: Tensor<1>, tol: f32) -> usize {
+    /// Every parameter gradient of `module`, and the gradients of `inputs`, from two losses, compared; returns how
+    /// many parameters had one.
+    fn grads_close<M: Module>(module: &M, inputs: &[&Tensor<3>], la: Tensor<1>, lb: Tensor<1>, tol: f32) -> usize {
         let (ga, gb) = (la.backward(), lb.backward());
+        for x in inputs {
+            let (a, b) = (x.grad(&ga).expect("fused input gradient"), x.grad(&gb).expect("burn input gradient"));
+            close(a, b, tol);
+        }
         let mut compared = 0;
         let mut visit = GradCompare { ga: &ga, gb: &gb, tol, compared: &mut compared };
         module.visit(&mut visit);
@@ -170,7 +175,11 @@ mod tests {
     impl burn::module::ModuleVisitor for GradCompare<'_> {
         fn visit_float<const D: usize>(&mut self, param: &burn::module::Param<Tensor<D>>) {
             let t = param.val();
-            let (Some(a), Some(b)) = (t.grad(self.ga), t.grad(self.gb)) else { return };
+            let (a, b) = match (t.grad(self.ga), t.grad(self.gb)) {
+                (Some(a), Some(b)) => (a, b),
+                (None, None) => return,
+                (a, b) => panic!("a gradient on one side only (fused: {}, burn: {})", a.is_some(), b.is_some()),
+            };
             let (a, b) = (a.into_data().try_to_vec::<f32>().unwrap(), b.into_data().try_to_vec::<f32>().unwrap());
             let scale = b.iter().fold(0.0f32, |m, v| m.max(v.abs())).max(1e-3);
             for (x, y) in a.iter().zip(&b) {
@@ -210,8 +219,9 @@ mod tests {
             let theirs = tf.forward(TransformerEncoderInput::new(x.clone()).mask_attn(mask));
             close(ours.clone(), theirs.clone(), 1e-5);
             let w = rand3([3, 7, 16], 2, &device);
-            let n = grads_close(&tf, (ours * w.clone()).sum(), (theirs * w).sum(), 1e-4);
-            assert!(n >= 2 * 12, "every layer's parameters were compared ({n})");
+            let n = grads_close(&tf, &[&x], (ours * w.clone()).sum(), (theirs * w).sum(), 1e-4);
+            // Per layer: q, k, v, out (weight + bias), the feed-forward's two linears, two LayerNorms' γ and β.
+            assert_eq!(n, 2 * 16, "every parameter of both layers was compared");
         }
     }
 
@@ -222,11 +232,12 @@ mod tests {
         let target = rand3([2, 5, 16], 3, &device).require_grad();
         let memory = rand3([2, 9, 16], 4, &device).require_grad();
         let ours = decoder_forward(&tf, target.clone(), &memory);
-        let theirs = tf.forward(TransformerDecoderInput::new(target, memory));
+        let theirs = tf.forward(TransformerDecoderInput::new(target.clone(), memory.clone()));
         close(ours.clone(), theirs.clone(), 1e-5);
         let w = rand3([2, 5, 16], 5, &device);
-        let n = grads_close(&tf, (ours * w.clone()).sum(), (theirs * w).sum(), 1e-4);
-        assert!(n >= 2 * 20, "every layer's parameters were compared ({n})");
+        let n = grads_close(&tf, &[&target, &memory], (ours * w.clone()).sum(), (theirs * w).sum(), 1e-4);
+        // Per layer: two attentions (8 each), the feed-forward (4), three LayerNorms (2 each).
+        assert_eq!(n, 2 * 26, "every parameter of both layers was compared");
     }
 
     #[test]

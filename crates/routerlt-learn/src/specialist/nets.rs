@@ -15,7 +15,7 @@ use rand_chacha::ChaCha8Rng;
 #[derive(Module, Debug)]
 pub struct Mlp {
     layers: Vec<Linear>,
-    norms: Vec<LayerNorm>,
+    pub(crate) norms: Vec<LayerNorm>,
 }
 
 impl Mlp {
@@ -44,7 +44,10 @@ impl Mlp {
             });
         }
         let norms = if layer_norm {
-            hidden.iter().map(|&h| LayerNormConfig::new(h).init(device)).collect()
+            hidden
+                .iter()
+                .map(|&h| LayerNormConfig::new(h).with_epsilon(crate::kernels::LAYER_NORM_EPS).init(device))
+                .collect()
         } else {
             Vec::new()
         };
@@ -59,7 +62,10 @@ impl Mlp {
         dims.push(output);
         let layers = dims.windows(2).map(|w| LinearConfig::new(w[0], w[1]).init(device)).collect();
         let norms = if layer_norm {
-            hidden.iter().map(|&h| LayerNormConfig::new(h).init(device)).collect()
+            hidden
+                .iter()
+                .map(|&h| LayerNormConfig::new(h).with_epsilon(crate::kernels::LAYER_NORM_EPS).init(device))
+                .collect()
         } else {
             Vec::new()
         };

@@ -189,14 +189,16 @@ impl VlaModel {
             prefix_tf: TransformerEncoderConfig::new(d, cfg.d_ff, cfg.n_heads, cfg.prefix_layers)
                 .with_dropout(0.0)
                 .with_norm_first(true)
+                .with_layer_norm_eps(crate::kernels::LAYER_NORM_EPS)
                 .init(device),
-            prefix_norm: LayerNormConfig::new(d).init(device),
+            prefix_norm: LayerNormConfig::new(d).with_epsilon(crate::kernels::LAYER_NORM_EPS).init(device),
             action_query_emb: z([cfg.action_queries(), d]),
             action_in: LinearConfig::new(cfg.action_dim * cfg.actions_per_query, d).init(device),
             time_in: LinearConfig::new(d, d).init(device),
             expert_tf: TransformerDecoderConfig::new(d, cfg.d_ff, cfg.n_heads, cfg.expert_layers)
                 .with_dropout(0.0)
                 .with_norm_first(true)
+                .with_layer_norm_eps(crate::kernels::LAYER_NORM_EPS)
                 .init(device),
             action_out: LinearConfig::new(d, cfg.action_dim * cfg.actions_per_query).init(device),
         }

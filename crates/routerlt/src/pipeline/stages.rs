@@ -82,8 +82,10 @@ impl StageRunner {
     fn stage_key<T: Serialize>(&self, config: &T) -> anyhow::Result<String> {
         // A `fast-kernels` build computes other floats (Cargo.toml), so its stages are not the default build's:
         // it keys them apart, and a run folder never mixes the two. The default build's keys stay as they were.
+        // The tag names the fast build's kernels: "+fused" since the models run on `kernels`' fused ops, whose
+        // floats differ from the earlier fast build's, so that build's stages are not reused either.
         if cfg!(feature = "fast-kernels") {
-            config_hash(&(config, &self.lineage, PIPELINE_REVISION, "fast-kernels"))
+            config_hash(&(config, &self.lineage, PIPELINE_REVISION, "fast-kernels+fused"))
         } else {
             config_hash(&(config, &self.lineage, PIPELINE_REVISION))
         }
