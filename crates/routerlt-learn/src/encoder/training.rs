@@ -5,7 +5,7 @@ use super::data::{PrefixCache, TokenKind, mean_token_errors};
 use super::model::{AutoEncoder, RlTokenDecoder, RlTokenEncoder};
 use crate::Error;
 use burn::module::Module;
-use burn::optim::{AdamConfig, GradientsParams};
+use burn::optim::GradientsParams;
 use burn::tensor::{Device, Tensor, TensorData};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -163,8 +163,10 @@ pub fn train_encoder(
         enc: RlTokenEncoder::new(&cfg, tc.seed, &device),
         dec: RlTokenDecoder::new(&cfg, tc.seed ^ 0xdec0, &device),
     };
-    let mut optim =
-        AdamConfig::new().with_grad_clipping(Some(burn::grad_clipping::GradientClippingConfig::Norm(1.0))).init();
+    let mut optim = crate::kernels::adam::adam(
+        crate::kernels::adam::DEFAULT_EPSILON,
+        Some(burn::grad_clipping::GradientClippingConfig::Norm(1.0)),
+    );
     let mut rng = ChaCha8Rng::seed_from_u64(tc.seed ^ 0xe1c0);
     let w = l_in * cfg.d_prefix;
     let every = (tc.steps / 50).max(1);

@@ -26,7 +26,7 @@ pub(crate) enum Isa {
 /// `f` compiled for `isa` (`f` must be an `#[inline(always)]` closure, so that its loops are compiled inside pulp's
 /// target-feature function and vectorize there).
 #[inline(always)]
-fn run<R>(isa: Isa, f: impl FnOnce() -> R) -> R {
+pub(crate) fn run<R>(isa: Isa, f: impl FnOnce() -> R) -> R {
     match isa {
         Isa::Best => pulp::Arch::new().dispatch(f),
         Isa::Baseline => f(),

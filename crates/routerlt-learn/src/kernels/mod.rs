@@ -11,6 +11,7 @@
 //! burn's `Dispatch` routes a tensor to the one matching its device. Models call [`softmax`] and [`gelu`] here
 //! only where [`FUSED`] says so: the default build keeps burn's own ops, so that its numbers stay those published.
 
+pub mod adam;
 pub mod math;
 pub mod transformer;
 

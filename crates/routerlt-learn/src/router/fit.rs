@@ -11,7 +11,7 @@
 
 use super::net::SelectorNet;
 use super::{LearnedSelector, RouterError, Standardization, router_bail};
-use burn::optim::{AdamConfig, GradientsParams};
+use burn::optim::GradientsParams;
 use burn::prelude::*;
 use burn::tensor::TensorData;
 use burn::tensor::activation::{log_sigmoid, log_softmax};
@@ -256,7 +256,7 @@ pub fn fit_selector(
     let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
     let init = SelectorNet::init(d, w, cfg.hidden, kind.outputs(), &mut rng);
     let mut net = SelectorNet::from_weights(&init, &device);
-    let mut optim = AdamConfig::new().init();
+    let mut optim = crate::kernels::adam::adam(crate::kernels::adam::DEFAULT_EPSILON, None);
 
     let mut order: Vec<usize> = (0..train.len()).collect();
     let (mut best, mut best_epoch, mut best_auprc) = (init, 0usize, f64::NEG_INFINITY);

@@ -10,9 +10,10 @@
 use super::config::SpecialistConfig;
 use super::nets::{Actor, TwinCritic, polyak_update};
 use crate::Error;
+use crate::kernels::adam::adam;
 use crate::replay::Batch;
 use burn::module::Module;
-use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
+use burn::optim::{GradientsParams, ModuleOptimizer};
 use burn::store::ModuleRecord;
 use burn::tensor::{Bytes, Device, Tensor, TensorData};
 use rand::{Rng, SeedableRng};
@@ -99,8 +100,8 @@ impl Learner {
             actor,
             critic,
             target,
-            actor_opt: AdamConfig::new().with_epsilon(1e-8).init(),
-            critic_opt: AdamConfig::new().with_epsilon(1e-8).init(),
+            actor_opt: adam(1e-8, None),
+            critic_opt: adam(1e-8, None),
             counters: LearnerCounters::default(),
             rng,
             actor_eval: None,
@@ -374,14 +375,10 @@ impl Learner {
             .target
             .try_load_record(record("target.bpk")?)
             .map_err(|e| err(&dir.join("target.bpk"), format!("{e:?}")))?;
-        me.actor_opt = AdamConfig::new()
-            .with_epsilon(1e-8)
-            .init()
+        me.actor_opt = adam(1e-8, None)
             .from_bytes(Bytes::from_bytes_vec(read("actor_opt.bpk")?))
             .map_err(|e| err(&dir.join("actor_opt.bpk"), format!("{e:?}")))?;
-        me.critic_opt = AdamConfig::new()
-            .with_epsilon(1e-8)
-            .init()
+        me.critic_opt = adam(1e-8, None)
             .from_bytes(Bytes::from_bytes_vec(read("critic_opt.bpk")?))
             .map_err(|e| err(&dir.join("critic_opt.bpk"), format!("{e:?}")))?;
         me.actor_eval = None;

@@ -7,7 +7,7 @@ use super::model::{VlaModel, time_features};
 use crate::Error;
 use crate::tokenizer::Tokenizer;
 use burn::module::Module;
-use burn::optim::{AdamConfig, GradientsParams};
+use burn::optim::GradientsParams;
 use burn::tensor::{Device, Tensor, TensorData};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -176,8 +176,10 @@ pub fn train_vla_from(
     if let Some(init) = init {
         model = model.load_record(init.clone().into_record());
     }
-    let mut optim =
-        AdamConfig::new().with_grad_clipping(Some(burn::grad_clipping::GradientClippingConfig::Norm(1.0))).init();
+    let mut optim = crate::kernels::adam::adam(
+        crate::kernels::adam::DEFAULT_EPSILON,
+        Some(burn::grad_clipping::GradientClippingConfig::Norm(1.0)),
+    );
     let mut rng = ChaCha8Rng::seed_from_u64(tc.seed ^ 0x5eed_0001);
     let mut curve = Vec::new();
     let every = (tc.steps / 50).max(1);

@@ -1,0 +1,138 @@
+//! One Adam step over a whole model, burn's `Adam` (a step composed of eleven tensor ops per parameter) beside
+//! `kernels::adam` (one pass per parameter), on the models the trainers step: the specialist's twin critic and
+//! actor (pick-place shape, 2×256) and the default-profile generalist. The two optimizers give the same floats
+//! (`kernels::adam::tests::fused_steps_are_burns_bitwise`); only the time differs. Every sample steps from a state
+//! that already holds moments (the fused pass covers every step after a parameter's first).
+//!
+//! `cargo bench -p routerlt-learn --bench adam_step`
+
+use burn::module::{Module, ModuleVisitor, Param};
+use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
+use burn::tensor::Tensor;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use routerlt_learn::kernels::adam::{DEFAULT_EPSILON, adam};
+use routerlt_learn::specialist::SpecialistConfig;
+use routerlt_learn::specialist::nets::{Actor, TwinCritic};
+use routerlt_learn::tokenizer::Tokenizer;
+use routerlt_learn::vla::{
+    ActionHead, DemoEpisode, DemoFrame, DemoSet, Profile, VlaModel, config_for, profile_sizes,
+};
+use std::cell::RefCell;
+
+fn main() {
+    divan::main();
+}
+
+/// Σ ‖p‖² over a module's parameters: its gradient 2p reaches every parameter at the cost of one cheap backward.
+struct SquaredNorm(Option<Tensor<1>>);
+
+impl ModuleVisitor for SquaredNorm {
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        let s = param.val().square().sum();
+        self.0 = Some(match self.0.take() {
+            Some(acc) => acc + s,
+            None => s,
+        });
+    }
+}
+
+fn grads<M: Module>(model: &M) -> GradientsParams {
+    let mut v = SquaredNorm(None);
+    model.visit(&mut v);
+    let loss = v.0.expect("a model with parameters");
+    GradientsParams::from_grads(loss.backward(), model)
+}
+
+/// `optim`'s step over `model`, timed without the backward that makes its gradients.
+fn bench_step<M: Module>(bencher: divan::Bencher, model: M, mut optim: ModuleOptimizer) {
+    // Two untimed steps first: the first builds the moments (burn's own step on both sides).
+    let mut model = Some(model);
+    for _ in 0..2 {
+        let m = model.take().expect("the model");
+        let g = grads(&m);
+        model = Some(optim.step(1e-4, m, g));
+    }
+    let model = RefCell::new(model);
+    let optim = RefCell::new(optim);
+    bencher.with_inputs(|| grads(model.borrow().as_ref().expect("the model"))).bench_local_values(|g| {
+        let m = model.borrow_mut().take().expect("the model");
+        let stepped = optim.borrow_mut().step(1e-4, m, g);
+        *model.borrow_mut() = Some(stepped);
+    });
+}
+
+fn burn_adam(epsilon: f32) -> ModuleOptimizer {
+    AdamConfig::new().with_epsilon(epsilon).init()
+}
+
+fn specialist_nets() -> (Actor, TwinCritic) {
+    // The pick-place pickup specialist: d_z 64 + q 8, C = 5, d_a = 7, 2×256.
+    let cfg = SpecialistConfig::new(72, 0, 5, vec![-1.0; 7], vec![1.0; 7]);
+    let device = routerlt_learn::default_device().autodiff();
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    (Actor::new(&cfg, &mut rng, &device), TwinCritic::new(&cfg, &mut rng, &device))
+}
+
+fn generalist() -> VlaModel {
+    let size = profile_sizes(Profile::Default).0;
+    let mut rng = ChaCha8Rng::seed_from_u64(7);
+    let mut set = DemoSet::new(vec!["agentview".into(), "wrist".into()], size, 8, 7);
+    let frames = (0..4)
+        .map(|_| DemoFrame {
+            images: (0..2).map(|_| (0..size * size * 3).map(|_| rng.random::<u8>()).collect()).collect(),
+            state: vec![0.0; 8],
+            action: vec![0.0; 7],
+        })
+        .collect();
+    set.push(DemoEpisode { task: "pick up the item and place it in the basket".into(), frames })
+        .expect("frames match the layout");
+    let tok = Tokenizer::build(set.tasks(), None);
+    let cfg = config_for(&set, &tok, Profile::Default, ActionHead::Regression, 50);
+    VlaModel::new(&cfg, 0, &routerlt_learn::default_device().autodiff())
+}
+
+#[divan::bench_group(sample_count = 30, sample_size = 1)]
+mod critic {
+    use super::*;
+
+    #[divan::bench]
+    fn burn(bencher: divan::Bencher) {
+        bench_step(bencher, specialist_nets().1, burn_adam(1e-8));
+    }
+
+    #[divan::bench]
+    fn fused(bencher: divan::Bencher) {
+        bench_step(bencher, specialist_nets().1, adam(1e-8, None));
+    }
+}
+
+#[divan::bench_group(sample_count = 30, sample_size = 1)]
+mod actor {
+    use super::*;
+
+    #[divan::bench]
+    fn burn(bencher: divan::Bencher) {
+        bench_step(bencher, specialist_nets().0, burn_adam(1e-8));
+    }
+
+    #[divan::bench]
+    fn fused(bencher: divan::Bencher) {
+        bench_step(bencher, specialist_nets().0, adam(1e-8, None));
+    }
+}
+
+#[divan::bench_group(sample_count = 20, sample_size = 1)]
+mod generalist {
+    use super::*;
+
+    #[divan::bench]
+    fn burn(bencher: divan::Bencher) {
+        bench_step(bencher, super::generalist(), burn_adam(DEFAULT_EPSILON));
+    }
+
+    #[divan::bench]
+    fn fused(bencher: divan::Bencher) {
+        bench_step(bencher, super::generalist(), adam(DEFAULT_EPSILON, None));
+    }
+}
