@@ -30,7 +30,8 @@ def time_v(path):
 
 
 def minutes(s):
-    return f"{int(s // 60)} min {int(round(s % 60))} s"
+    m, s = divmod(round(s), 60)
+    return f"{m} min {s} s"
 
 
 def main(root):
@@ -47,7 +48,7 @@ def main(root):
         rows.append((m.group(1), int(m.group(2)), v))
     print(f"# The paper table, {len(rows)} processes on {cores} cores\n")
     print(f"Wall, first start to last end: **{minutes(wall)}** ({wall:.0f} s); CPU (user + sys) {cpu:,.0f} s, "
-          f"{cpu / (cores * wall):.0%} of {cores} cores × wall.\n")
+          f"{cpu / (cores * max(wall, 1.0)):.0%} of {cores} cores × wall.\n")
     print("| task | seed | wall | CPU (user + sys) s | peak RSS MiB | exit |")
     print("|---|---|---|---|---|---|")
     for task, seed, v in sorted(rows, key=lambda r: (r[0], r[1])):

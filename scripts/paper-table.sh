@@ -14,6 +14,8 @@ BIN=${1:?usage: scripts/paper-table.sh BIN ROOT [SEEDS]}
 ROOT=${2:?usage: scripts/paper-table.sh BIN ROOT [SEEDS]}
 SEEDS=${3:-3}
 TASKS="pick-place cable-insertion"
+read -ra extra <<< "${EXTRA:-}"
+[[ "$SEEDS" =~ ^[1-9][0-9]*$ ]] || { echo "error: SEEDS must be a positive integer, not '$SEEDS'" >&2; exit 2; }
 [ -x "$BIN" ] || { echo "error: $BIN is not an executable" >&2; exit 2; }
 [ -x /usr/bin/time ] || { echo "error: /usr/bin/time is missing (apt-get install time)" >&2; exit 2; }
 if [ -e "$ROOT" ]; then echo "error: $ROOT exists; the table is measured from scratch into a new folder" >&2; exit 2; fi
@@ -22,21 +24,28 @@ nproc > "$ROOT/logs/nproc"
 date -u +%FT%TZ > "$ROOT/logs/start"
 start=$(date +%s)
 pids=()
+# Background jobs of a script ignore SIGINT, so an interrupted table would leave its seeds running: stop them.
+trap 'kill "${pids[@]}" 2> /dev/null' INT TERM
 for task in $TASKS; do
   for ((s = 0; s < SEEDS; s++)); do
     /usr/bin/time -v -o "$ROOT/logs/$task-seed$s.time" \
-      "$BIN" reproduce --task "$task" --seeds "$SEEDS" --only-seed "$s" --run "$ROOT/$task" ${EXTRA:-} \
+      "$BIN" reproduce --task "$task" --seeds "$SEEDS" --only-seed "$s" --run "$ROOT/$task" ${extra[@]+"${extra[@]}"} \
       > "$ROOT/logs/$task-seed$s.log" 2>&1 &
     pids+=($!)
   done
 done
 failed=0
 for p in "${pids[@]}"; do wait "$p" || failed=1; done
+trap - INT TERM
 end=$(date +%s)
 echo "$((end - start))" > "$ROOT/logs/wall_s"
-if [ "$failed" != 0 ]; then echo "error: a seed's process failed; see $ROOT/logs/*.log" >&2; exit 1; fi
-# Every stage is cached now: these only assemble the three-seed reports (seconds).
-for task in $TASKS; do
-  "$BIN" reproduce --task "$task" --seeds "$SEEDS" --run "$ROOT/$task" ${EXTRA:-} > "$ROOT/logs/$task-report.log" 2>&1
-done
+if [ "$failed" = 0 ]; then
+  # Every stage is cached now: these only assemble the three-seed reports (seconds).
+  for task in $TASKS; do
+    "$BIN" reproduce --task "$task" --seeds "$SEEDS" --run "$ROOT/$task" ${extra[@]+"${extra[@]}"} \
+      > "$ROOT/logs/$task-report.log" 2>&1 ||
+      { echo "error: assembling the $task report failed; see $ROOT/logs/$task-report.log" >&2; failed=1; }
+  done
+fi
 python3 "$(dirname "$0")/paper-table-summary.py" "$ROOT" | tee "$ROOT/summary.md"
+if [ "$failed" != 0 ]; then echo "error: a seed's process failed (its exit status is in the table); see $ROOT/logs/*.log" >&2; exit 1; fi

@@ -12,7 +12,8 @@
 #
 # Variants: D (default), R (residual), S05 (σ 0.05), Q (Q-scale normalization), and the upper-bound pair, both
 # trained from the warm-up rollouts only because recorded demonstrations hold no target pose: W (the default
-# learner without demonstrations, the control) and P (the same with the privileged target pose in q_t).
+# learner without demonstrations, the control) and P (the same with the privileged target pose in q_t). The budget
+# pair: B (the default learner, without D's stage-4 rows) and E400 (the same with 400 online episodes, not 200).
 set -euo pipefail
 ROOT=${1:-runs}
 JOBS=${JOBS:-1}
@@ -69,7 +70,8 @@ cell() { # NAME SEED FLAGS...
 
 flags() { # VARIANT → its flags
   case $1 in
-    D | W) ;;
+    D | W | B) ;;
+    E400) echo --episodes 400 ;;
     R) echo --residual-bound 0.25 ;;
     S05) echo --action-std 0.05 ;;
     Q) echo --q-normalize ;;

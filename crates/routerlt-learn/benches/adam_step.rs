@@ -1,11 +1,17 @@
-//! One Adam step over a whole model, burn's `Adam` (a step composed of eleven tensor ops per parameter) beside
+//! One Adam step over a whole model, burn's `Adam` (a step composed of thirteen tensor ops per parameter) beside
 //! `kernels::adam` (one pass per parameter), on the models the trainers step: the specialist's twin critic and
 //! actor (pick-place shape, 2×256) and the default-profile generalist. The two optimizers give the same floats
 //! (`kernels::adam::tests::fused_steps_are_burns_bitwise`); only the time differs. Every sample steps from a state
 //! that already holds moments (the fused pass covers every step after a parameter's first).
 //!
+//! The specialist's learner steps a clone of its networks (`self.critic.clone()`), so their parameters are shared
+//! when the step runs and the fused pass copies each one before writing: `fused` here holds a clone too, as the
+//! learner does; `fused_owned` hands the only copy over (the generalist's and the encoder's trainers do), so the
+//! pass writes in place. The generalist's step clips the gradient norm at 1, as its trainer does.
+//!
 //! `cargo bench -p routerlt-learn --bench adam_step`
 
+use burn::grad_clipping::GradientClippingConfig;
 use burn::module::{Module, ModuleVisitor, Param};
 use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
 use burn::tensor::Tensor;
@@ -44,8 +50,9 @@ fn grads<M: Module>(model: &M) -> GradientsParams {
     GradientsParams::from_grads(loss.backward(), model)
 }
 
-/// `optim`'s step over `model`, timed without the backward that makes its gradients.
-fn bench_step<M: Module>(bencher: divan::Bencher, model: M, mut optim: ModuleOptimizer) {
+/// `optim`'s step over `model`, timed without the backward that makes its gradients. With `shared` a clone of the
+/// model is alive while it steps (the specialist learner's case).
+fn bench_step<M: Module>(bencher: divan::Bencher, model: M, mut optim: ModuleOptimizer, shared: bool) {
     // Two untimed steps first: the first builds the moments (burn's own step on both sides).
     let mut model = Some(model);
     for _ in 0..2 {
@@ -57,13 +64,15 @@ fn bench_step<M: Module>(bencher: divan::Bencher, model: M, mut optim: ModuleOpt
     let optim = RefCell::new(optim);
     bencher.with_inputs(|| grads(model.borrow().as_ref().expect("the model"))).bench_local_values(|g| {
         let m = model.borrow_mut().take().expect("the model");
+        let held = shared.then(|| m.clone());
         let stepped = optim.borrow_mut().step(1e-4, m, g);
+        drop(held);
         *model.borrow_mut() = Some(stepped);
     });
 }
 
-fn burn_adam(epsilon: f32) -> ModuleOptimizer {
-    AdamConfig::new().with_epsilon(epsilon).init()
+fn burn_adam(epsilon: f32, clip: Option<GradientClippingConfig>) -> ModuleOptimizer {
+    AdamConfig::new().with_epsilon(epsilon).with_grad_clipping(clip).init()
 }
 
 fn specialist_nets() -> (Actor, TwinCritic) {
@@ -98,12 +107,17 @@ mod critic {
 
     #[divan::bench]
     fn burn(bencher: divan::Bencher) {
-        bench_step(bencher, specialist_nets().1, burn_adam(1e-8));
+        bench_step(bencher, specialist_nets().1, burn_adam(1e-8, None), true);
     }
 
     #[divan::bench]
     fn fused(bencher: divan::Bencher) {
-        bench_step(bencher, specialist_nets().1, adam(1e-8, None));
+        bench_step(bencher, specialist_nets().1, adam(1e-8, None), true);
+    }
+
+    #[divan::bench]
+    fn fused_owned(bencher: divan::Bencher) {
+        bench_step(bencher, specialist_nets().1, adam(1e-8, None), false);
     }
 }
 
@@ -113,12 +127,17 @@ mod actor {
 
     #[divan::bench]
     fn burn(bencher: divan::Bencher) {
-        bench_step(bencher, specialist_nets().0, burn_adam(1e-8));
+        bench_step(bencher, specialist_nets().0, burn_adam(1e-8, None), true);
     }
 
     #[divan::bench]
     fn fused(bencher: divan::Bencher) {
-        bench_step(bencher, specialist_nets().0, adam(1e-8, None));
+        bench_step(bencher, specialist_nets().0, adam(1e-8, None), true);
+    }
+
+    #[divan::bench]
+    fn fused_owned(bencher: divan::Bencher) {
+        bench_step(bencher, specialist_nets().0, adam(1e-8, None), false);
     }
 }
 
@@ -126,13 +145,15 @@ mod actor {
 mod generalist {
     use super::*;
 
+    const CLIP: GradientClippingConfig = GradientClippingConfig::Norm(1.0);
+
     #[divan::bench]
     fn burn(bencher: divan::Bencher) {
-        bench_step(bencher, super::generalist(), burn_adam(DEFAULT_EPSILON));
+        bench_step(bencher, super::generalist(), burn_adam(DEFAULT_EPSILON, Some(CLIP)), false);
     }
 
     #[divan::bench]
     fn fused(bencher: divan::Bencher) {
-        bench_step(bencher, super::generalist(), adam(DEFAULT_EPSILON, None));
+        bench_step(bencher, super::generalist(), adam(DEFAULT_EPSILON, Some(CLIP)), false);
     }
 }

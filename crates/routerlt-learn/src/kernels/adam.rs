@@ -1,9 +1,9 @@
 //! Adam with the moment and parameter updates as one pass over each parameter (issue 24's "the optimizer's moment
 //! updates in place").
 //!
-//! Why: burn's `Adam` composes a step from eleven tensor ops (m₁ β₁, g (1 − β₁), their sum, g², its scaling, the
-//! m₂ sum, √m₂, + ε′, m₁ c, the division, the learning-rate product, the subtraction), each a pass over the
-//! parameter and most an allocation. Every trainer here steps every parameter every update, so on the specialist's
+//! Why: burn's `Adam` composes a step from thirteen tensor ops (m₁ β₁, g (1 − β₁), their sum, m₂ β₂, g², its
+//! scaling, the m₂ sum, m₁ c, √m₂, + ε′, the division, the learning-rate product, the subtraction), each a pass
+//! over the parameter and most an allocation. Every trainer here steps every parameter every update, so on the specialist's
 //! small networks those passes were a visible share of the update (BENCHMARKS.md §5.7).
 //!
 //! Why the floats are burn's, bitwise: per element the pass computes the very f32 operations of burn-optim's
@@ -125,12 +125,20 @@ impl FusedAdamOps for Flex {
         }
         let grad = grad.to_contiguous();
         let (mut param, mut m1, mut m2) = (owned_f32(param), owned_f32(moment_1), owned_f32(moment_2));
-        match (grad.as_slice::<f32>(), param.try_storage_mut::<f32>(), m1.try_storage_mut::<f32>()) {
+        // `owned_f32` returns tensors this call owns alone, so every slice is there; should one not be (a weak
+        // reference `is_unique` does not count, say), nothing has been written yet and the composed step runs.
+        let stepped = match (grad.as_slice::<f32>(), param.try_storage_mut::<f32>(), m1.try_storage_mut::<f32>()) {
             (Some(g), Some(p), Some(a)) => match m2.try_storage_mut::<f32>() {
-                Some(b) => adam_step(p, g, a, b, c),
-                None => unreachable!("owned_f32 returns a uniquely owned tensor"),
+                Some(b) => {
+                    adam_step(p, g, a, b, c);
+                    true
+                }
+                None => false,
             },
-            _ => unreachable!("owned_f32 returns a uniquely owned tensor and the gradient is contiguous f32"),
+            _ => false,
+        };
+        if !stepped {
+            return composed(param, grad, m1, m2, c);
         }
         (param, m1, m2)
     }
@@ -331,6 +339,19 @@ mod tests {
                 theirs.iter().map(|v| v.to_bits()).collect::<Vec<_>>()
             );
         }
+    }
+
+    #[test]
+    fn a_sole_parameter_is_written_in_place() {
+        // The point of the pass: no new buffer for the parameter or its moments when nothing else holds them.
+        let n = 5;
+        let t = |v: f32| FlexTensor::new(Bytes::from_elems(vec![v; n]), Layout::contiguous([n].into()), DType::F32);
+        let (p, m1, m2) = (t(1.0), t(0.1), t(0.2));
+        let ptrs = [&p, &m1, &m2].map(|x| x.as_slice::<f32>().unwrap().as_ptr());
+        let c = AdamCoefficients::at(BETA_1, BETA_2, 1e-8, 3, 0.1);
+        let (p, m1, m2) = Flex::fused_adam_step(p, t(0.5), m1, m2, c);
+        assert_eq!([&p, &m1, &m2].map(|x| x.as_slice::<f32>().unwrap().as_ptr()), ptrs);
+        assert!(p.as_slice::<f32>().unwrap().iter().all(|v| *v < 1.0));
     }
 
     #[test]
