@@ -108,7 +108,7 @@ def main():
     ap.add_argument("run")
     ap.add_argument("--d-z", type=int, default=64)
     ap.add_argument("--d-q", type=int, default=8)
-    ap.add_argument("--mlp", action="store_true", help="also fit a 2×256 MLP reader (≈ 1 min a row)")
+    ap.add_argument("--mlp", action="store_true", help="also fit a 2×256 MLP reader (≈ 30 s a row on 4,000 states)")
     args = ap.parse_args()
     parts = [read_replay(f"{args.run}/specialist-pickup.train/state/{k}.bin") for k in ("offline", "online")]
     s = np.vstack([p[0] for p in parts])

@@ -101,59 +101,25 @@ fn generalist() -> VlaModel {
     VlaModel::new(&cfg, 0, &routerlt_learn::default_device().autodiff())
 }
 
-#[divan::bench_group(sample_count = 30, sample_size = 1)]
-mod critic {
-    use super::*;
-
-    #[divan::bench]
-    fn burn(bencher: divan::Bencher) {
-        bench_step(bencher, specialist_nets().1, burn_adam(1e-8, None), true);
-    }
-
-    #[divan::bench]
-    fn fused(bencher: divan::Bencher) {
-        bench_step(bencher, specialist_nets().1, adam(1e-8, None), true);
-    }
-
-    #[divan::bench]
-    fn fused_owned(bencher: divan::Bencher) {
-        bench_step(bencher, specialist_nets().1, adam(1e-8, None), false);
-    }
+/// The optimizer of a benchmark's variant: burn's for "burn", ours for the others.
+fn optimizer(name: &str, epsilon: f32, clip: Option<GradientClippingConfig>) -> ModuleOptimizer {
+    if name == "burn" { burn_adam(epsilon, clip) } else { adam(epsilon, clip) }
 }
 
-#[divan::bench_group(sample_count = 30, sample_size = 1)]
-mod actor {
-    use super::*;
-
-    #[divan::bench]
-    fn burn(bencher: divan::Bencher) {
-        bench_step(bencher, specialist_nets().0, burn_adam(1e-8, None), true);
-    }
-
-    #[divan::bench]
-    fn fused(bencher: divan::Bencher) {
-        bench_step(bencher, specialist_nets().0, adam(1e-8, None), true);
-    }
-
-    #[divan::bench]
-    fn fused_owned(bencher: divan::Bencher) {
-        bench_step(bencher, specialist_nets().0, adam(1e-8, None), false);
-    }
+/// The specialist's networks, stepped as its learner steps them (a clone alive) except under "fused_owned".
+#[divan::bench(args = ["burn", "fused", "fused_owned"], sample_count = 30, sample_size = 1)]
+fn critic(bencher: divan::Bencher, name: &str) {
+    bench_step(bencher, specialist_nets().1, optimizer(name, 1e-8, None), name != "fused_owned");
 }
 
-#[divan::bench_group(sample_count = 20, sample_size = 1)]
-mod generalist {
-    use super::*;
+#[divan::bench(args = ["burn", "fused", "fused_owned"], sample_count = 30, sample_size = 1)]
+fn actor(bencher: divan::Bencher, name: &str) {
+    bench_step(bencher, specialist_nets().0, optimizer(name, 1e-8, None), name != "fused_owned");
+}
 
-    const CLIP: GradientClippingConfig = GradientClippingConfig::Norm(1.0);
-
-    #[divan::bench]
-    fn burn(bencher: divan::Bencher) {
-        bench_step(bencher, super::generalist(), burn_adam(DEFAULT_EPSILON, Some(CLIP)), false);
-    }
-
-    #[divan::bench]
-    fn fused(bencher: divan::Bencher) {
-        bench_step(bencher, super::generalist(), adam(DEFAULT_EPSILON, Some(CLIP)), false);
-    }
+/// The generalist's trainer hands its only copy over and clips the gradient norm at 1.
+#[divan::bench(args = ["burn", "fused"], sample_count = 20, sample_size = 1)]
+fn generalist_step(bencher: divan::Bencher, name: &str) {
+    let optim = optimizer(name, DEFAULT_EPSILON, Some(GradientClippingConfig::Norm(1.0)));
+    bench_step(bencher, generalist(), optim, false);
 }

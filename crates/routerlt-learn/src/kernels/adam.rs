@@ -127,20 +127,16 @@ impl FusedAdamOps for Flex {
         let (mut param, mut m1, mut m2) = (owned_f32(param), owned_f32(moment_1), owned_f32(moment_2));
         // `owned_f32` returns tensors this call owns alone, so every slice is there; should one not be (a weak
         // reference `is_unique` does not count, say), nothing has been written yet and the composed step runs.
-        let stepped = match (grad.as_slice::<f32>(), param.try_storage_mut::<f32>(), m1.try_storage_mut::<f32>()) {
-            (Some(g), Some(p), Some(a)) => match m2.try_storage_mut::<f32>() {
-                Some(b) => {
-                    adam_step(p, g, a, b, c);
-                    true
-                }
-                None => false,
-            },
-            _ => false,
-        };
-        if !stepped {
-            return composed(param, grad, m1, m2, c);
+        if let (Some(g), Some(p), Some(a), Some(b)) = (
+            grad.as_slice::<f32>(),
+            param.try_storage_mut::<f32>(),
+            m1.try_storage_mut::<f32>(),
+            m2.try_storage_mut::<f32>(),
+        ) {
+            adam_step(p, g, a, b, c);
+            return (param, m1, m2);
         }
-        (param, m1, m2)
+        composed(param, grad, m1, m2, c)
     }
 }
 
